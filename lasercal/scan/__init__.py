@@ -1,0 +1,1 @@
+"""scan layer of lasercal."""
