@@ -1,0 +1,238 @@
+"""The calibration result ``OUT/calibration.yaml`` (FORMATS.md "Result"): typed records, strict reader, writer.
+
+Frames: ``T_body_scan`` maps scan-frame points into the body frame; ``T_body_cam`` maps optical-frame points into
+the body frame; pan-tilt chains as in :mod:`lasercal.geometry.pantilt`. ``sigma`` holds standard deviations
+``{x_m, y_m, z_m, roll_rad, pitch_rad, yaw_rad}`` (metres, radians about the body axes); ``rms_px`` is the RMS
+reprojection error in pixels. A camera on a pan-tilt has no fixed ``T_body_cam`` (None): evaluate its chain.
+
+Top-level keys beyond the contract are kept in ``Calibration.extra`` and written after ``captures``; so are
+further keys of ``generated``; all other sections are strict. The writer refuses NaN / inf anywhere, and checks
+that what it writes loads back.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import shlex
+import sys
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from .. import __version__
+from ..errors import InputError
+from ..geometry.pantilt import PanTiltChain
+from ..geometry.pose import AXES, pose_dict
+from .yamlio import (Fields, check_schema_version, identifier, pose_field, read_pose, read_yaml, require_finite,
+                     write_yaml_atomic)
+
+CONTRACT_KEYS = ("schema_version", "robot", "body_frame", "generated", "T_body_scan", "cameras", "pan_tilts",
+                 "captures")
+CHAIN_KEYS = ("T_body_pan", "T_pan_tilt", "T_tilt_cam")
+
+
+@dataclass(frozen=True, eq=False)
+class CameraResult:
+    """The joint estimate of one camera. ``T_body_cam`` (4, 4) for mount 'body', None on a pan-tilt."""
+
+    frame: str
+    mount: str
+    T_body_cam: np.ndarray | None
+    sigma: dict | None = None
+    rms_px: float | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class CaptureResult:
+    """One capture's own estimate of one camera (what a repeatability test compares)."""
+
+    T_body_cam: np.ndarray
+    sigma: dict | None
+    rms_px: float | None
+    n_points: int
+
+
+@dataclass(frozen=True, eq=False)
+class Calibration:
+    """A calibration result. ``captures``: ``{capture_id: {camera: CaptureResult}}``."""
+
+    robot: str
+    body_frame: str
+    generated: dict
+    T_body_scan: np.ndarray
+    T_body_scan_rms_m: float
+    cameras: dict[str, CameraResult]
+    pan_tilts: dict[str, PanTiltChain] = field(default_factory=dict)
+    captures: dict[str, dict[str, CaptureResult]] = field(default_factory=dict)
+    extra: dict = field(default_factory=dict)
+
+    def T_body_cam(self, camera: str, pan_rad: float = 0.0, tilt_rad: float = 0.0) -> np.ndarray:
+        """(4, 4) calibrated T_body_cam; for a pan-tilt camera the chain at the given angles (radians)."""
+        if camera not in self.cameras:
+            raise InputError(f"calibration of '{self.robot}' has no camera '{camera}'",
+                             fix=f"use one of: {', '.join(self.cameras)}")
+        cam = self.cameras[camera]
+        if cam.mount == "body":
+            return np.array(cam.T_body_cam, dtype=np.float64)
+        return self.pan_tilts[cam.mount].T_body_cam(pan_rad, tilt_rad)
+
+    def to_dict(self) -> dict:
+        """The FORMATS.md layout, in its key order (schema_version first), as plain Python values."""
+        out = {"schema_version": 1, "robot": self.robot, "body_frame": self.body_frame,
+               "generated": dict(self.generated),
+               "T_body_scan": _pose(self.T_body_scan, rms_m=float(self.T_body_scan_rms_m)), "cameras": {}}
+        for name, cam in self.cameras.items():
+            d = {"frame": cam.frame, "mount": cam.mount}
+            if cam.T_body_cam is not None:
+                d["T_body_cam"] = _pose(cam.T_body_cam)
+            if cam.sigma is not None:
+                d["sigma"] = _sigma(cam.sigma)
+            if cam.rms_px is not None:
+                d["rms_px"] = float(cam.rms_px)
+            out["cameras"][name] = d
+        out["pan_tilts"] = {name: {k: _pose(getattr(chain, k)) for k in CHAIN_KEYS}
+                            for name, chain in self.pan_tilts.items()}
+        out["captures"] = {cid: {cam: _capture_dict(r) for cam, r in per_cam.items()}
+                           for cid, per_cam in self.captures.items()}
+        for k, v in self.extra.items():
+            if k in out:
+                raise ValueError(f"Calibration.extra key {k!r} collides with a FORMATS.md key")
+            out[k] = v
+        return out
+
+
+def _pose(T, **extra) -> dict:
+    T = np.asarray(T, dtype=np.float64)
+    if not np.isfinite(T).all():  # keep the NaNs visible so require_finite names the key
+        return {"xyz_m": [float(v) for v in T[:3, 3]], "quat_xyzw": [float("nan")] * 4, **extra}
+    return pose_dict(T, **extra)
+
+
+def _sigma(sigma) -> dict:
+    return {k: float(sigma[k]) for k in AXES} if sigma is not None else None
+
+
+def _capture_dict(r: CaptureResult) -> dict:
+    d = {"T_body_cam": _pose(r.T_body_cam)}
+    if r.sigma is not None:
+        d["sigma"] = _sigma(r.sigma)
+    if r.rms_px is not None:
+        d["rms_px"] = float(r.rms_px)
+    d["n_points"] = int(r.n_points)
+    return d
+
+
+# --- reading ---------------------------------------------------------------------------------------------------------
+
+def _read_sigma(f: Fields, name: str) -> dict | None:
+    s = f.sub(name, required=False)
+    if s is None:
+        return None
+    sigma = {k: s.req(k, float) for k in AXES}
+    s.done()
+    for k, v in sigma.items():
+        if v < 0:
+            raise s.error(k, f"a standard deviation cannot be negative, got {v}", fix="check the writer")
+    return sigma
+
+
+def _nonneg(f: Fields, name: str, kind=float, required=False):
+    v = f.req(name, kind) if required else f.opt(name, kind)
+    if v is not None and v < 0:
+        raise f.error(name, f"cannot be negative, got {v}", fix="check the writer")
+    return v
+
+
+def calibration_from_dict(data, path) -> Calibration:
+    """Validate a parsed calibration.yaml (``path`` is used in messages)."""
+    path = str(path)
+    f = Fields(data, path)
+    check_schema_version(f)
+    robot, body_frame = f.req("robot", str), f.req("body_frame", str)
+    g = f.sub("generated", required=False)
+    generated = {}
+    if g is not None:
+        for k in ("time", "lasercal_version", "command"):
+            g.opt(k, str)
+        generated = dict(g.mapping)  # provenance: further keys are kept as they are
+    s = f.sub("T_body_scan")
+    T_body_scan = read_pose(s, allow_rpy=False)
+    rms_m = _nonneg(s, "rms_m", required=True)
+    s.done()
+
+    pan_tilts = {}
+    pf = f.sub("pan_tilts", required=False)
+    if pf is not None:
+        for name in pf.mapping:
+            c = pf.sub(name)
+            pan_tilts[str(name)] = PanTiltChain(**{k: pose_field(c.req(k, dict), path, c.key(k), allow_rpy=False)
+                                                   for k in CHAIN_KEYS})
+            c.done()
+        pf.done()
+
+    cameras = {}
+    cf = f.sub("cameras")
+    for name in cf.mapping:
+        c = cf.sub(name)
+        frame, mount = c.req("frame", str), c.req("mount", str)
+        T = c.opt("T_body_cam", dict)
+        sigma, rms_px = _read_sigma(c, "sigma"), _nonneg(c, "rms_px")
+        c.done()
+        if mount == "body" and T is None:
+            raise c.error("T_body_cam", f"body-mounted camera '{name}' has no pose", fix="re-run lasercal calibrate")
+        if mount != "body" and mount not in pan_tilts:
+            raise c.error("mount", f"camera '{name}' is on pan-tilt '{mount}' which is not in pan_tilts "
+                          f"(has: {', '.join(pan_tilts) or 'none'})", fix="re-run lasercal calibrate")
+        T = pose_field(T, path, c.key("T_body_cam"), allow_rpy=False) if T is not None else None
+        cameras[str(name)] = CameraResult(frame, mount, T, sigma, rms_px)
+    cf.done()
+
+    captures = {}
+    pc = f.sub("captures", required=False)
+    if pc is not None:
+        for cid in pc.mapping:
+            per_cam = pc.sub(cid)
+            cid_s = identifier(cid, path, pc.key(str(cid)))
+            captures[cid_s] = {}
+            for cam in per_cam.mapping:
+                if cam not in cameras:
+                    raise per_cam.error(str(cam), f"'{cam}' is not one of the cameras ({', '.join(cameras)})",
+                                        fix="re-run lasercal calibrate")
+                r = per_cam.sub(cam)
+                T = pose_field(r.req("T_body_cam", dict), path, r.key("T_body_cam"), allow_rpy=False)
+                sigma, rms_px = _read_sigma(r, "sigma"), _nonneg(r, "rms_px")
+                n_points = _nonneg(r, "n_points", int, required=True)
+                r.done()
+                captures[cid_s][str(cam)] = CaptureResult(T, sigma, rms_px, n_points)
+            per_cam.done()
+        pc.done()
+    extra = {k: v for k, v in data.items() if k not in CONTRACT_KEYS}
+    return Calibration(robot, body_frame, generated, T_body_scan, rms_m, cameras, pan_tilts, captures, extra)
+
+
+def load_calibration(path) -> Calibration:
+    """Read and validate ``calibration.yaml``."""
+    return calibration_from_dict(read_yaml(path), path)
+
+
+def write_calibration(path, calibration: Calibration, command: str | Sequence[str] | None = None) -> Path:
+    """Write ``calibration`` atomically with a header of time, lasercal version and command.
+
+    ``command``: the exact command line (a string or argv list); None keeps ``generated.command`` or uses sys.argv.
+    ``generated`` is refreshed with the time (UTC) and version. Raises :class:`ValidationError` naming the key if
+    any value is NaN / inf, or if the result would not load back; the previous file is then left untouched.
+    """
+    if command is None:
+        command = calibration.generated.get("command") or shlex.join(["lasercal", *sys.argv[1:]])
+    elif not isinstance(command, str):
+        command = shlex.join([str(a) for a in command])
+    now = _dt.datetime.now(_dt.timezone.utc).replace(tzinfo=None).isoformat(timespec="seconds") + "Z"
+    generated = {**calibration.generated, "time": now, "lasercal_version": __version__, "command": command}
+    data = replace(calibration, generated=generated).to_dict()
+    require_finite(data, path)
+    calibration_from_dict(data, path)
+    header = [f"lasercal calibration of robot '{calibration.robot}'", f"generated {now} by lasercal {__version__}",
+              f"command: {command}"]
+    return write_yaml_atomic(path, data, header_lines=header)

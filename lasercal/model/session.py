@@ -1,0 +1,166 @@
+"""A calibration session ``SESSION/session.yaml`` (FORMATS.md): the robot, the scan, and the image captures.
+
+Paths in the file are relative to session.yaml. Pan-tilt angles are radians as reported (or commanded, for a unit
+without encoders). Image files are not checked at load: a missing image is reported and skipped by the calibration
+(see :meth:`Session.missing_images`).
+"""
+
+from __future__ import annotations
+
+import difflib
+from dataclasses import dataclass
+from pathlib import Path
+
+from .robot import Robot, load_robot
+from .targets import TargetSpec, parse_target_spec
+from .yamlio import Fields, check_schema_version, identifier, iso_stamp, read_yaml, resolve, write_yaml_atomic
+
+SCAN_EXTENSIONS = (".e57", ".ply", ".pcd", ".las", ".laz", ".xyz", ".txt", ".csv")
+SESSION_FILE = "session.yaml"
+
+
+@dataclass(frozen=True)
+class Capture:
+    """One capture. ``stamp``: UTC ISO 8601 ending in Z, or None. ``pan_tilt``: ``{ptu: (pan_rad, tilt_rad)}``.
+    ``images``: ``{camera: absolute image path}`` (may not exist)."""
+
+    id: str
+    stamp: str | None
+    pan_tilt: dict[str, tuple[float, float]]
+    images: dict[str, Path]
+
+
+@dataclass(frozen=True, eq=False)
+class Session:
+    """A validated session. ``path`` is session.yaml, ``root`` its folder; all paths are absolute."""
+
+    path: Path
+    root: Path
+    robot_path: Path
+    robot: Robot
+    scan_file: Path
+    scan_targets: TargetSpec
+    captures: tuple[Capture, ...]
+    description: str | None = None
+
+    def capture(self, capture_id: str) -> Capture:
+        """The capture with this id (KeyError if absent)."""
+        for c in self.captures:
+            if c.id == capture_id:
+                return c
+        raise KeyError(capture_id)
+
+    def missing_images(self) -> list[tuple[str, str, Path]]:
+        """``(capture_id, camera, path)`` of every image file that does not exist."""
+        return [(c.id, cam, p) for c in self.captures for cam, p in c.images.items() if not p.is_file()]
+
+
+def _stamp(f: Fields):
+    value = f.opt("stamp", lambda v, p, k: v)
+    if value is None:
+        return None
+    try:
+        return iso_stamp(value)
+    except (ValueError, TypeError):
+        raise f.error("stamp", f"{value!r} is not an ISO 8601 date and time", fix="write e.g. 2026-12-12T10:00:00.000Z")
+
+
+def _capture(f: Fields, robot: Robot) -> Capture:
+    cid = f.req("id", identifier)
+    stamp = _stamp(f)
+    pf = f.sub("pan_tilt", required=False)
+    images_f = f.sub("images")
+    f.done()
+    images = {}
+    for cam, rel in images_f.mapping.items():
+        if cam not in robot.cameras:
+            close = difflib.get_close_matches(str(cam), list(robot.cameras), n=1)
+            hint = f" — did you mean '{close[0]}'?" if close else ""
+            raise images_f.error(str(cam), f"capture '{cid}' has an image for '{cam}', which is not a camera of "
+                                 f"robot '{robot.name}' (cameras: {', '.join(robot.cameras)}){hint}",
+                                 fix="use the camera names of the robot file")
+        images[str(cam)] = resolve(f.path, images_f.req(cam, str))
+    images_f.done()
+    if not images:
+        raise images_f.error(None, f"capture '{cid}' has no images", fix="add 'CAMERA: path/to/image.png' entries")
+    pan_tilt = {}
+    if pf is not None:
+        for name in pf.mapping:
+            if name not in robot.pan_tilts:
+                have = ", ".join(robot.pan_tilts) or "none"
+                raise pf.error(str(name), f"pan-tilt '{name}' does not exist in robot '{robot.name}' "
+                               f"(pan_tilts: {have})", fix="use the pan-tilt names of the robot file")
+            a = pf.sub(name)
+            pan_tilt[str(name)] = (a.req("pan_rad", float), a.req("tilt_rad", float))
+            a.done()
+        pf.done()
+    for cam in images:
+        mount = robot.cameras[cam].mount
+        if mount != "body" and mount not in pan_tilt:
+            raise f.error("pan_tilt", f"capture '{cid}' images camera '{cam}' on pan-tilt '{mount}' but gives no "
+                          f"angles for it", fix=f"add pan_tilt: {{{mount}: {{pan_rad: P, tilt_rad: T}}}}")
+    return Capture(cid, stamp, pan_tilt, images)
+
+
+def session_from_dict(data, path) -> Session:
+    """Validate a parsed session.yaml (read from ``path``); loads the robot it names."""
+    path = Path(path).resolve()
+    f = Fields(data, path)
+    check_schema_version(f)
+    description = f.opt("description", str)
+    robot_path = resolve(path, f.req("robot", str))
+    if not robot_path.is_file():
+        raise f.error("robot", f"robot file {robot_path} not found", fix="the path is relative to session.yaml")
+    robot = load_robot(robot_path)
+    s = f.sub("scan")
+    scan_file = resolve(path, s.req("file", str))
+    targets = parse_target_spec(s.req("targets", dict), path, s.key("targets"))
+    s.done()
+    if scan_file.suffix.lower() not in SCAN_EXTENSIONS:
+        raise s.error("file", f"unknown scan format '{scan_file.suffix}' of {scan_file.name}",
+                      fix=f"export the scan as one of: {' '.join(SCAN_EXTENSIONS)}")
+    if not scan_file.is_file():
+        raise s.error("file", f"scan file {scan_file} not found", fix="the path is relative to session.yaml")
+    items = f.req("captures", list)
+    f.done()
+    if not items:
+        raise f.error("captures", "has no captures", fix="add at least one capture with images")
+    captures, seen = [], {}
+    for i, item in enumerate(items):
+        c = _capture(Fields(item, path, f"captures[{i}]"), robot)
+        if c.id in seen:
+            raise f.error(f"captures[{i}].id", f"duplicate capture id '{c.id}' (also captures[{seen[c.id]}])",
+                          fix="give every capture a unique id")
+        seen[c.id] = i
+        captures.append(c)
+    return Session(path, path.parent, robot_path, robot, scan_file, targets, tuple(captures), description)
+
+
+def load_session(path_or_dir) -> Session:
+    """Read and validate a session: ``SESSION_DIR`` (its session.yaml) or the path of the YAML file itself."""
+    path = Path(path_or_dir)
+    if path.is_dir():
+        path = path / SESSION_FILE
+    return session_from_dict(read_yaml(path), path)
+
+
+def write_session(path, session: dict, header_lines=("lasercal calibration session",)) -> Path:
+    """Write a plain session dict in the FORMATS.md layout atomically (for the simulator).
+
+    ``path`` is session.yaml or its folder. Paths in ``session`` should be relative to session.yaml (Path values are
+    written as POSIX strings); datetime stamps become ISO strings ending in Z. No validation: call
+    :func:`load_session` afterwards to check the result.
+    """
+    path = Path(path)
+    if path.is_dir() or path.suffix == "":
+        path = path / SESSION_FILE
+    data = {"schema_version": 1, **session}
+    captures = []
+    for c in data.get("captures", []):
+        c = dict(c)
+        if c.get("stamp") is not None and not isinstance(c["stamp"], str):
+            c["stamp"] = iso_stamp(c["stamp"])
+        captures.append(c)
+    if "captures" in data:
+        data["captures"] = captures
+    return write_yaml_atomic(path, data, header_lines=header_lines)
