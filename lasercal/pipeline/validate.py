@@ -59,9 +59,9 @@ def validate_session(session, read_scan_points: bool = True) -> SessionReport:
     """Validate a loaded :class:`lasercal.model.Session` (images, sizes, scan readable)."""
     n_points = None
     if read_scan_points:
-        from ..scan.read import scan_summary
+        from ..scan.read import read_scan
 
-        n_points = scan_summary(session.scan_file)["points"]
+        n_points = int(len(read_scan(session.scan_file).points))
     robot = session.robot
     skipped, ok = [], 0
     for cap in session.captures:

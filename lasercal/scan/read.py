@@ -24,7 +24,6 @@ evidently in millimetres (see :func:`looks_like_millimetres`).
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
@@ -246,7 +245,7 @@ def looks_like_millimetres(points, *, seed: int = 0) -> tuple[bool, float, float
     if n < 2:
         return False, 0.0, 0.0
     rng = np.random.default_rng(seed)
-    sample = points[np.unique(rng.integers(0, n, 1_000_000))] if n > 1_000_000 else points
+    sample = points[rng.integers(0, n, 1_000_000)] if n > 1_000_000 else points
     lo, hi = np.percentile(sample, [0.1, 99.9], axis=0)
     extent = float(np.linalg.norm(hi - lo))
     if extent <= MM_EXTENT_MIN:
@@ -254,7 +253,7 @@ def looks_like_millimetres(points, *, seed: int = 0) -> tuple[bool, float, float
     from scipy.spatial import cKDTree
 
     m = min(n, 100_000)
-    sample = points[np.unique(rng.integers(0, n, m))] if m < n else points
+    sample = points[np.sort(rng.choice(n, m, replace=False))] if m < n else points
     # Coordinates relative to the sample's first point: keeps the KD-tree exact for UTM-sized coordinates.
     local = sample - sample[0]
     dist, _ = cKDTree(local).query(local, k=2)
@@ -476,7 +475,7 @@ def _read_e57_scan(node, index: int, path: Path, out: np.ndarray, libe57, progre
     has_grid = {"rowIndex", "columnIndex"} <= set(fields)
 
     chunk = max(1, min(n, _E57_CHUNK))
-    imf = libe57_image_file(node)
+    imf = node.destImageFile()
     buffers = libe57.VectorSourceDestBuffer()
 
     def add(field_name, array, stride=0):
@@ -511,7 +510,23 @@ def _read_e57_scan(node, index: int, path: Path, out: np.ndarray, libe57, progre
         row = np.empty(n, dtype=np.int32)
         col = np.empty(n, dtype=np.int32)
 
-    R, t = T_file_scan[:3, :3], T_file_scan[:3, 3]
+    # Scratch buffers reused for every chunk. Fresh memory costs a page fault per 4 kB on first touch (10x the
+    # arithmetic on some hosts), so results are computed in these and copied once into the output arrays.
+    mask = np.empty(chunk, dtype=bool)
+    valid_xyz = np.empty((chunk, 3), dtype=np.float64)
+    xyz_file = np.empty((chunk, 3), dtype=np.float64)
+    scratch_1 = np.empty(chunk, dtype=np.float64) if has_intensity else None
+    scratch_rgb = np.empty((chunk, 3), dtype=np.longlong) if has_color else None
+    scratch_rc = np.empty((chunk, 2), dtype=np.longlong) if has_grid else None
+
+    def valid_of(src, scratch, got, m):
+        """The valid rows of ``src[:got]`` (a view when every row is valid)."""
+        if state is None or m == got:
+            return src[:got]
+        return np.compress(mask[:got], src[:got], axis=0, out=scratch[:m])
+
+    R_T = np.ascontiguousarray(T_file_scan[:3, :3].T)
+    t = T_file_scan[:3, 3].copy()
     identity = np.array_equal(T_file_scan, np.eye(4))
     reader = points_node.reader(buffers)
     n_valid = n_read = 0
@@ -520,23 +535,28 @@ def _read_e57_scan(node, index: int, path: Path, out: np.ndarray, libe57, progre
             got = int(reader.read())
             if got == 0:
                 break
-            sel = slice(None) if state is None else (state[:got] == 0)
-            local = coords[:got][sel]
-            m = local.shape[0]
+            if state is not None:
+                np.equal(state[:got], 0, out=mask[:got])
+                m = int(np.count_nonzero(mask[:got]))
+            else:
+                m = got
+            local = valid_of(coords, valid_xyz, got, m)
             if spherical:
                 local = _cartesian_from_spherical(local)
             dst = out[n_valid:n_valid + m]
             if identity:
                 dst[...] = local
             else:
-                np.matmul(local, R.T, out=dst)  # float64 throughout: UTM-sized t keeps sub-micrometre precision
-                dst += t
+                # float64 throughout: a UTM-sized t keeps sub-micrometre precision.
+                np.matmul(local, R_T, out=xyz_file[:m])
+                xyz_file[:m] += t
+                dst[...] = xyz_file[:m]
             if has_intensity:
-                intensity[n_valid:n_valid + m] = inten_raw[:got][sel]
+                intensity[n_valid:n_valid + m] = valid_of(inten_raw, scratch_1, got, m)
             if has_color:
-                color[n_valid:n_valid + m] = _color_uint8(rgb_raw[:got][sel], color_full)
+                color[n_valid:n_valid + m] = _color_uint8(valid_of(rgb_raw, scratch_rgb, got, m), color_full)
             if has_grid:
-                rc = rc_raw[:got][sel]
+                rc = valid_of(rc_raw, scratch_rc, got, m)
                 row[n_valid:n_valid + m] = rc[:, 0]
                 col[n_valid:n_valid + m] = rc[:, 1]
             n_valid += m
@@ -575,11 +595,6 @@ def _read_e57_scan(node, index: int, path: Path, out: np.ndarray, libe57, progre
             col -= col0
         piece.update(row=row, col=col, grid=grid)
     return piece, n_valid
-
-
-def libe57_image_file(node):
-    """The libE57 ``ImageFile`` a node belongs to."""
-    return node.destImageFile()
 
 
 def _cartesian_from_spherical(rae: np.ndarray) -> np.ndarray:
@@ -784,8 +799,9 @@ def _read_ascii(path: Path, progress: Progress | None) -> Scan:
         data = np.loadtxt(path, dtype=np.float64, delimiter=sep, comments=_COMMENTS, skiprows=skip, ndmin=2,
                           encoding="utf-8")
     except ValueError as exc:
-        raise InputError(f"cannot parse the points ({_first_line(exc)}; rows count from line {skip + 1})",
-                         path=str(path), fix="every line must hold the same number of numbers") from None
+        where = _first_bad_ascii_line(path, skip, sep, ncols) or _first_line(exc)
+        raise InputError(f"cannot parse the points: {where}", path=str(path),
+                         fix=f"every line must hold the same {ncols} numbers as line {lineno}") from None
     if data.shape[1] < 3:
         raise InputError(f"{data.shape[1]} column(s) but a point needs at least x y z", path=str(path),
                          fix="give one point a line: x y z [intensity]")
@@ -800,6 +816,22 @@ def _read_ascii(path: Path, progress: Progress | None) -> Scan:
     part = ScanPart(name=path.stem, points=points, intensity=intensity, color=color, row=None, col=None, grid=None,
                     T_file_scan=np.eye(4), fields=list(fields))
     return _single_part_scan(path, part)
+
+
+def _first_bad_ascii_line(path: Path, skip: int, sep: str | None, ncols: int) -> str | None:
+    """``"line N: ..."`` for the first line after ``skip`` that is not ``ncols`` numbers (the slow path, on error)."""
+    with open(path, encoding="utf-8", errors="replace") as fh:
+        for lineno, line in enumerate(fh, start=1):
+            stripped = line.strip()
+            if lineno <= skip or not stripped or stripped.startswith(_COMMENTS):
+                continue
+            tokens = _split(stripped, sep)
+            if len(tokens) != ncols:
+                return f"line {lineno} has {len(tokens)} column(s), not {ncols}"
+            bad = [t for t in tokens if not _is_number(t)]
+            if bad:
+                return f"line {lineno}: {bad[0]!r} is not a number"
+    return None
 
 
 def _ascii_columns(names: list[str] | None, data: np.ndarray, path: Path) -> dict:

@@ -5,10 +5,12 @@ pinhole image), moved into the body frame by ``T_body_cam`` and cast with the sc
 
 Anti-aliasing is adaptive and exact enough for sub-0.05 px geometric tests: one ray goes through each pixel centre
 first; every pixel whose 3x3 neighbourhood sees more than one primitive or material (or, in the visible image, a
-shadow boundary) is then re-rendered as the mean of S x S stratified sub-pixel rays (one at the centre of each
-cell of an S x S grid over the pixel's square ``[u - 1/2, u + 1/2] x [v - 1/2, v + 1/2]``). The pixel value is thus
-the box-filtered scene radiance, the way a sensor pixel integrates light over its area. A feature thinner than a
-pixel that falls between pixel centres everywhere is missed; targets are many pixels wide.
+shadow boundary) is then re-rendered as the mean of S x S sub-pixel rays over the pixel's square
+``[u - 1/2, u + 1/2] x [v - 1/2, v + 1/2]`` (multi-jittered: one ray in each of the S x S cells and in each of the
+S^2 rows and columns, a pattern fixed per pixel, so renders are deterministic). For straight edges the 3x3 test is
+exact: an edge that crosses a pixel's square separates its centre from one of the 8 neighbour centres. The pixel
+value is thus the box-filtered scene radiance, the way a sensor pixel integrates light over its area. A feature
+thinner than a pixel that falls between pixel centres everywhere is missed; targets are many pixels wide.
 
 The split ``render_*_clean`` (deterministic, expensive) / ``thermal_counts`` and ``visible_gray`` (noise, cheap)
 lets a caller render a fixed camera once and draw fresh noise for every capture.
@@ -275,7 +277,7 @@ def _render(scene: Scene, camera: CameraModel, T_body_cam, shade: Shader, supers
     tile = (v_pix // _TILE_PX) * tiles_x + u_pix // _TILE_PX          # (n,) tile label of each pixel
 
     # pass 1: one ray per pixel centre
-    dirs = _unit_rows(_pixel_center_rays(camera) @ R_body_cam.T)
+    dirs = _pixel_center_rays(camera) @ R_body_cam.T
     hits = _raycast_tiled(scene, origin, dirs, tile)
     value, key = shade(hits, tile)
     value = np.array(value, dtype=np.float64)
@@ -285,14 +287,14 @@ def _render(scene: Scene, camera: CameraModel, T_body_cam, shade: Shader, supers
     edge = _mixed_3x3(key) if S > 1 else np.zeros((H, W), dtype=bool)
     idx = np.flatnonzero(edge)
     if idx.size:
-        offsets = (np.arange(S) + 0.5) / S - 0.5
-        du, dv = np.meshgrid(offsets, offsets)
-        sub = np.column_stack([du.ravel(), dv.ravel()])                    # (S^2, 2)
+        u_edge, v_edge = u_pix[idx], v_pix[idx]
+        sub = _subpixel_offsets(u_edge, v_edge, S)                          # (n_edge, S^2, 2)
         per_chunk = max(1, _CHUNK_RAYS // (S * S))
         for s in range(0, idx.size, per_chunk):
-            ids = idx[s:s + per_chunk]
-            uv = np.column_stack([u_pix[ids], v_pix[ids]]).astype(np.float64)
-            uv_sub = (uv[:, None, :] + sub[None, :, :]).reshape(-1, 2)
+            sl = slice(s, s + per_chunk)
+            ids = idx[sl]
+            uv = np.column_stack([u_edge[sl], v_edge[sl]]).astype(np.float64)
+            uv_sub = (uv[:, None, :] + sub[sl]).reshape(-1, 2)
             dirs_sub = _unit_rows(camera.unproject(uv_sub) @ R_body_cam.T)
             tile_sub = np.repeat(tile[ids], S * S)
             v, _ = shade(_raycast_tiled(scene, origin, dirs_sub, tile_sub), tile_sub)
@@ -350,17 +352,20 @@ def _raycast_tiled(scene: Scene, origin: np.ndarray, dirs: np.ndarray, tiles: np
     planar = [k for k, p in enumerate(scene.primitives) if p.kind in ("rect", "disk")]
     plane_n = np.array([scene.primitives[k].normal for k in planar]).reshape(-1, 3)
     plane_side = np.einsum("ij,ij->i", -w[planar], plane_n)                      # signed height of the origin
+    # work in tile order so that every group is a contiguous slice; undo the permutation once at the end
     order = np.argsort(tiles, kind="stable")
-    bounds = np.flatnonzero(np.diff(tiles[order])) + 1
-    for group in np.split(order, bounds):
-        d = dirs[group]
+    dirs_sorted = dirs[order]
+    t_end_sorted = None if max_t is None else np.asarray(max_t, dtype=np.float64)[order]
+    starts = np.concatenate([[0], np.flatnonzero(np.diff(tiles[order])) + 1, [n]])
+    for a, b in zip(starts[:-1], starts[1:]):
+        d = dirs_sorted[a:b]
         axis = d.sum(axis=0)
         axis /= np.linalg.norm(axis)
         half = np.arccos(np.clip((d @ axis).min(), -1.0, 1.0))
         angle = np.arccos(np.clip(w_unit @ axis, -1.0, 1.0))
         candidate = inside | (angle <= half + beta + 1e-9)
-        if max_t is not None:
-            t_end = max_t[group]
+        if t_end_sorted is not None:
+            t_end = t_end_sorted[a:b]
             candidate &= dist - radii <= t_end.max() + 1e-6
             if planar:
                 # signed height of each segment end over each plane, relative to the origin's side
@@ -373,13 +378,44 @@ def _raycast_tiled(scene: Scene, origin: np.ndarray, dirs: np.ndarray, tiles: np
         sub = Scene(materials=scene.materials, primitives=[scene.primitives[k] for k in keep],
                     ambient_c=scene.ambient_c)
         h = sub.raycast(origin, d)
-        hit = h.prim >= 0
-        t[group] = h.t
-        prim[group] = np.where(hit, keep[np.maximum(h.prim, 0)], -1)
-        point[group] = h.point
-        normal[group] = h.normal
-        material[group] = h.material
+        t[a:b] = h.t
+        prim[a:b] = np.where(h.prim >= 0, keep[np.maximum(h.prim, 0)], -1)
+        point[a:b] = h.point
+        normal[a:b] = h.normal
+        material[a:b] = h.material
+    inverse = np.empty(n, dtype=np.int64)
+    inverse[order] = np.arange(n)
+    t, prim, point, normal, material = t[inverse], prim[inverse], point[inverse], normal[inverse], material[inverse]
     return Hits(t=t, prim=prim, point=point, normal=normal, material=material)
+
+
+_N_PATTERNS = 1024
+
+
+@lru_cache(maxsize=4)
+def _multijitter_patterns(S: int) -> np.ndarray:
+    """(_N_PATTERNS, S^2, 2) sub-pixel offsets in [-1/2, 1/2)^2: correlated multi-jittered sampling (Chiu, Shirley and
+    Wang 1994). Each pattern has one sample in each of the S x S cells *and* one in each of the S^2 columns and S^2
+    rows of width 1/S^2 (n-rooks), so an edge along a pixel axis is located to 1/S^2 px, not 1/S px as with a regular
+    grid (where every pixel along a straight image-aligned edge makes the same error and the errors add up).
+    Fixed seed: renders are deterministic."""
+    rng = np.random.default_rng(0x1A5E)
+    i, j = np.meshgrid(np.arange(S), np.arange(S), indexing="ij")          # cell column i, cell row j
+    perm_x = np.argsort(rng.random((_N_PATTERNS, S, S)), axis=2)           # per column: which x-substratum
+    perm_y = np.argsort(rng.random((_N_PATTERNS, S, S)), axis=2)           # per row: which y-substratum
+    jitter = rng.random((_N_PATTERNS, S, S, 2))
+    x = (i + (perm_x[:, i, j] + jitter[..., 0]) / S) / S
+    y = (j + (perm_y[:, j, i] + jitter[..., 1]) / S) / S
+    out = np.stack([x, y], axis=-1).reshape(_N_PATTERNS, S * S, 2) - 0.5
+    out.setflags(write=False)
+    return out
+
+
+def _subpixel_offsets(u: np.ndarray, v: np.ndarray, S: int) -> np.ndarray:
+    """(n, S^2, 2) sample offsets for pixels (u, v): a pattern chosen by a hash of the pixel, so neighbouring pixels
+    along an edge make independent errors and a pixel's samples do not depend on the rest of the scene."""
+    h = (u.astype(np.int64) * 73856093) ^ (v.astype(np.int64) * 19349663)
+    return _multijitter_patterns(S)[h % _N_PATTERNS]
 
 
 def _mixed_3x3(key: np.ndarray) -> np.ndarray:
@@ -399,13 +435,13 @@ def _mixed_3x3(key: np.ndarray) -> np.ndarray:
 def _center_rays_cached(width: int, height: int, K_bytes: bytes, dist_bytes: bytes, model: str) -> np.ndarray:
     camera = CameraModel(width, height, np.frombuffer(K_bytes).reshape(3, 3), np.frombuffer(dist_bytes), model)
     v, u = np.mgrid[0:height, 0:width]
-    rays = camera.unproject(np.column_stack([u.ravel(), v.ravel()]).astype(np.float64))
+    rays = _unit_rows(camera.unproject(np.column_stack([u.ravel(), v.ravel()]).astype(np.float64)))
     rays.setflags(write=False)
     return rays
 
 
 def _pixel_center_rays(camera: CameraModel) -> np.ndarray:
-    """(H*W, 3) optical-frame rays (z = 1) through the pixel centres, row-major; cached per camera model."""
+    """(H*W, 3) optical-frame unit rays through the pixel centres, row-major; cached per camera model."""
     return _center_rays_cached(camera.width, camera.height, camera.K.tobytes(), camera.dist.tobytes(),
                                camera.distortion_model)
 

@@ -1,0 +1,349 @@
+"""Flat scan targets: two-by-two checkerboard quadrant targets and disks (heated plates) on a backing board.
+
+Frames: arrays are in a LOCAL frame (the file frame minus a local origin chosen by the caller); ``origin`` is the
+scanner position there, or None when unknown.
+
+Both fits run in two steps:
+
+1. the target plane, fitted to the points of the target face (orthogonal least squares, trimmed at 3.5 sigma);
+2. the centre on that plane from the INTENSITY of the returns: every point is put on the plane along its own ray
+   (so its range noise drops out and only the beam direction counts) and a blurred intensity model is fitted by
+   least squares: a saddle ``m + A tanh(x'/w) tanh(y'/w)`` for the quadrant target (``x', y'`` the two edge lines
+   through the centre, at an angle ``theta``), a disk edge ``b + (a - b) S((R - |q - c|) / w)`` of known radius R for
+   the disk.
+
+The covariance of the centre is the in-plane part ``sigma_I^2 (J^T J)^-1`` of the intensity fit (``sigma_I`` the
+RMS intensity residual) plus the plane-offset uncertainty, which moves the centre along the viewing ray
+(``sigma_d / cos(inc)``).
+
+Candidates come from intensity regions: pixels (organised) or points (unorganised) are split at strong intensity
+edges and range jumps, and the regions of the right size and flatness are kept: two diagonal squares of side
+size/2 for a quadrant target, a disk of the known diameter for a circle (:func:`region_stats`, :func:`blob_kind`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+
+
+@dataclass(frozen=True)
+class FlatFit:
+    """Result of :func:`fit_checkerboard` or :func:`fit_disk` (local frame).
+
+    center : (3,) float64; cov : (3, 3) m^2; normal : (3,) unit, towards the scanner
+    n_points : points in the intensity fit; rms_m : RMS of the plane fit, metres
+    rms_intensity : RMS of the intensity model; contrast : |A| or |a - b|, intensity units
+    incidence_deg : angle between the beam to the centre and the normal
+    quadrant_counts : (4,) points per quadrant (checkerboard), or (n_inside, n_outside) (disk)
+    """
+
+    center: np.ndarray
+    cov: np.ndarray
+    normal: np.ndarray
+    n_points: int
+    rms_m: float
+    rms_intensity: float
+    contrast: float
+    incidence_deg: float
+    quadrant_counts: tuple
+
+
+# --- plane ---------------------------------------------------------------------------------------------------------
+
+def fit_plane(points, trim_sigmas: float = 3.5, iterations: int = 4):
+    """Orthogonal least-squares plane with trimming. Returns ``(centroid, normal, rms, inliers)`` or None."""
+    points = np.asarray(points, dtype=np.float64)
+    sel = np.ones(len(points), dtype=bool)
+    for _ in range(iterations):
+        if np.count_nonzero(sel) < 5:
+            return None
+        c = points[sel].mean(axis=0)
+        _, _, vt = np.linalg.svd(points[sel] - c, full_matrices=False)
+        n = vt[2]
+        d = (points - c) @ n
+        s = max(1.4826 * np.median(np.abs(d[sel])), 1e-4)
+        new = np.abs(d) < trim_sigmas * s
+        if np.array_equal(new, sel):
+            break
+        sel = new
+    if np.count_nonzero(sel) < 5:
+        return None
+    c = points[sel].mean(axis=0)
+    _, _, vt = np.linalg.svd(points[sel] - c, full_matrices=False)
+    n = vt[2]
+    rms = float(np.sqrt(np.mean(((points[sel] - c) @ n) ** 2)))
+    return c, n, rms, sel
+
+
+def _on_plane(points, c, n, origin):
+    """Points moved onto the plane (c, n): along their rays from ``origin``, or orthogonally when it is None."""
+    if origin is None:
+        return points - np.outer((points - c) @ n, n)
+    rel = points - origin
+    denom = rel @ n
+    t = ((c - origin) @ n) / np.where(np.abs(denom) > 1e-12, denom, np.nan)
+    return origin + t[:, None] * rel
+
+
+def _plane_axes(n, hint=None):
+    """Two unit in-plane axes (e1, e2) with e1 x e2 = n; e1 along ``hint`` projected on the plane if given."""
+    if hint is None or np.linalg.norm(hint - (hint @ n) * n) < 1e-9:
+        hint = np.array([0.0, 0.0, 1.0]) if abs(n[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+        hint = np.cross(hint, n)
+    e1 = hint - (hint @ n) * n
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(n, e1)
+
+
+def _offset_cov(center, n, origin, sigma_offset):
+    """Covariance of a centre found on a plane whose offset has std ``sigma_offset``: along the ray (or normal)."""
+    if origin is None:
+        return sigma_offset ** 2 * np.outer(n, n)
+    u = center - origin
+    u = u / np.linalg.norm(u)
+    cos_inc = max(abs(u @ n), 0.2)
+    return (sigma_offset / cos_inc) ** 2 * np.outer(u, u)
+
+
+def _incidence_deg(center, n, origin):
+    if origin is None:
+        return float("nan")
+    u = center - origin
+    u = u / np.linalg.norm(u)
+    return float(np.degrees(np.arccos(min(1.0, abs(u @ n)))))
+
+
+def _facing(n, center, origin):
+    if origin is not None and n @ (origin - center) < 0:
+        return -n
+    return n
+
+
+# --- checkerboard (2 x 2 quadrant target) --------------------------------------------------------------------------
+
+def fit_checkerboard(points, intensity, size_m: float, center0, origin=None, diagonal0=None,
+                     spacing_m: float = 0.005, range_sigma_m: float = 0.002) -> FlatFit | None:
+    """Centre of a two-by-two quadrant target of side ``size_m`` from its points and intensities.
+
+    points : (N, 3) local frame, the neighbourhood of one candidate (within about size_m of ``center0``)
+    intensity : (N,) return intensity
+    center0 : (3,) starting centre (within about size/8); diagonal0 : (3,) direction from one dark quadrant to the
+        other (optional: fixes the starting edge angle); spacing_m : point spacing on the target (starting blur)
+    """
+    points = np.asarray(points, dtype=np.float64)
+    intensity = np.asarray(intensity, dtype=np.float64)
+    center0 = np.asarray(center0, dtype=np.float64)
+    face = np.linalg.norm(points - center0, axis=1) < 0.42 * size_m
+    plane = fit_plane(points[face])
+    if plane is None:
+        return None
+    pc, n, rms_plane, plane_in = plane
+    n = _facing(n, pc, origin)
+    e1, e2 = _plane_axes(n, diagonal0)
+    # all points onto the plane, along their rays; the fit uses a disk inside the two-by-two square
+    on = _on_plane(points, pc, n, origin)
+    rel = on - center0
+    dist_plane = np.abs((points - pc) @ n)
+    x, y = rel @ e1, rel @ e2
+    use = (np.hypot(x, y) < 0.4 * size_m) & np.isfinite(x) & (dist_plane < max(5 * rms_plane, 0.004))
+    if np.count_nonzero(use) < 16:
+        return None
+    x, y, I = x[use], y[use], intensity[use]
+    theta0 = np.pi / 4 if diagonal0 is not None else 0.0  # e1 runs along a diagonal: the edges are at 45 deg
+    best = None
+    for th in (theta0, theta0 + np.pi / 8, theta0 - np.pi / 8):
+        p0 = np.array([0.0, 0.0, th, np.mean(I), -(np.ptp(I) / 2), np.log(max(spacing_m, 1e-3))])
+        w_lo = np.log(max(0.25 * spacing_m, 2e-4))
+        try:
+            res = least_squares(_saddle_residuals, p0, args=(x, y, I), method="trf",
+                                bounds=([-0.15 * size_m, -0.15 * size_m, -np.inf, -np.inf, -np.inf, w_lo],
+                                        [0.15 * size_m, 0.15 * size_m, np.inf, np.inf, np.inf, np.log(0.05)]),
+                                x_scale=[0.01, 0.01, 0.1, 0.1, 0.1, 1.0])
+        except ValueError:
+            continue
+        if best is None or res.cost < best.cost:
+            best = res
+    if best is None:
+        return None
+    x0, y0, th, m, A, logw = best.x
+    resid = best.fun
+    dof = max(len(resid) - 6, 1)
+    sigma_I = float(np.sqrt(resid @ resid / dof))
+    cov_p = _param_cov(best.jac, sigma_I)
+    if cov_p is None:
+        return None
+    center = center0 + x0 * e1 + y0 * e2
+    # points per quadrant, in the fitted edge frame
+    xr = np.cos(th) * (x - x0) + np.sin(th) * (y - y0)
+    yr = -np.sin(th) * (x - x0) + np.cos(th) * (y - y0)
+    counts = tuple(int(np.count_nonzero((np.sign(xr) == sx) & (np.sign(yr) == sy)))
+                   for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1)))
+    E = np.column_stack([e1, e2])
+    cov = E @ cov_p[:2, :2] @ E.T
+    sigma_offset = max(rms_plane, range_sigma_m * 0.5) / np.sqrt(np.count_nonzero(plane_in))
+    cov = cov + _offset_cov(center, n, origin, sigma_offset)
+    return FlatFit(center=center, cov=cov, normal=n, n_points=int(len(x)), rms_m=rms_plane, rms_intensity=sigma_I,
+                   contrast=float(abs(A)), incidence_deg=_incidence_deg(center, n, origin), quadrant_counts=counts)
+
+
+def _saddle_residuals(p, x, y, I):
+    x0, y0, th, m, A, logw = p
+    w = np.exp(logw)
+    c, s = np.cos(th), np.sin(th)
+    xr = c * (x - x0) + s * (y - y0)
+    yr = -s * (x - x0) + c * (y - y0)
+    return m + A * np.tanh(xr / w) * np.tanh(yr / w) - I
+
+
+def _param_cov(jac, sigma):
+    J = np.asarray(jac)
+    try:
+        return sigma ** 2 * np.linalg.inv(J.T @ J)
+    except np.linalg.LinAlgError:
+        return None
+
+
+# --- disk ----------------------------------------------------------------------------------------------------------
+
+def fit_disk(points, intensity, diameter_m: float, center0, origin=None, spacing_m: float = 0.005,
+             range_sigma_m: float = 0.002, fit_radius: bool = False) -> FlatFit | None:
+    """Centre of a flat disk of known diameter whose intensity differs from its backing board.
+
+    points, intensity : the neighbourhood of one candidate (within about diameter_m of ``center0``), local frame
+    The plane is fitted to the disk's own face (it may stand proud of the board); the edge from intensity.
+    With ``fit_radius`` the radius is a free parameter too (a check on the size); FlatFit.quadrant_counts then
+    holds (n_inside, n_outside, radius_mm).
+    """
+    points = np.asarray(points, dtype=np.float64)
+    intensity = np.asarray(intensity, dtype=np.float64)
+    center0 = np.asarray(center0, dtype=np.float64)
+    R = diameter_m / 2
+    dist0 = np.linalg.norm(points - center0, axis=1)
+    core = dist0 < 0.7 * R
+    if np.count_nonzero(core) < 5:
+        return None
+    I_disk = np.median(intensity[core])
+    ring = (dist0 > 1.3 * R) & (dist0 < 2.0 * R)
+    if np.count_nonzero(ring) < 5:
+        return None
+    I_board = np.median(intensity[ring])
+    plane = fit_plane(points[core])
+    if plane is None:
+        return None
+    pc, n, rms_plane, plane_in = plane
+    n = _facing(n, pc, origin)
+    e1, e2 = _plane_axes(n)
+    on = _on_plane(points, pc, n, origin)
+    rel = on - center0
+    x, y = rel @ e1, rel @ e2
+    # the board lies a few mm behind the disk's plane: both belong to the target
+    dist_plane = np.abs((points - pc) @ n)
+    use = (np.hypot(x, y) < 1.8 * R) & np.isfinite(x) & (dist_plane < max(5 * rms_plane, 0.012))
+    if np.count_nonzero(use) < 16:
+        return None
+    x, y, I = x[use], y[use], intensity[use]
+    w_lo = np.log(max(0.25 * spacing_m, 2e-4))
+    p0 = [0.0, 0.0, I_disk, I_board, np.log(max(spacing_m, 1e-3))]
+    lo = [-0.5 * R, -0.5 * R, -np.inf, -np.inf, w_lo]
+    hi = [0.5 * R, 0.5 * R, np.inf, np.inf, np.log(0.05)]
+    scale = [0.01, 0.01, 0.1, 0.1, 1.0]
+    if fit_radius:
+        p0, lo, hi, scale = p0 + [R], lo + [0.5 * R], hi + [1.5 * R], scale + [0.01]
+    try:
+        res = least_squares(_disk_residuals, np.array(p0), args=(x, y, I, R), method="trf", bounds=(lo, hi),
+                            x_scale=scale)
+    except ValueError:
+        return None
+    x0, y0, a, b = res.x[:4]
+    radius = res.x[5] if fit_radius else R
+    resid = res.fun
+    sigma_I = float(np.sqrt(resid @ resid / max(len(resid) - len(p0), 1)))
+    cov_p = _param_cov(res.jac, sigma_I)
+    if cov_p is None:
+        return None
+    center = center0 + x0 * e1 + y0 * e2
+    r = np.hypot(x - x0, y - y0)
+    counts = (int(np.count_nonzero(r < radius)), int(np.count_nonzero(r >= radius)))
+    if fit_radius:
+        counts = counts + (float(radius * 1000),)
+    E = np.column_stack([e1, e2])
+    cov = E @ cov_p[:2, :2] @ E.T
+    sigma_offset = max(rms_plane, range_sigma_m * 0.5) / np.sqrt(np.count_nonzero(plane_in))
+    cov = cov + _offset_cov(center, n, origin, sigma_offset)
+    return FlatFit(center=center, cov=cov, normal=n, n_points=int(len(x)), rms_m=rms_plane, rms_intensity=sigma_I,
+                   contrast=float(abs(a - b)), incidence_deg=_incidence_deg(center, n, origin), quadrant_counts=counts)
+
+
+def _disk_residuals(p, x, y, I, R):
+    x0, y0, a, b, logw = p[:5]
+    radius = p[5] if len(p) > 5 else R
+    w = np.exp(logw)
+    r = np.hypot(x - x0, y - y0)
+    return b + (a - b) * 0.5 * (1 + np.tanh((radius - r) / w)) - I
+
+
+# --- candidate regions ---------------------------------------------------------------------------------------------
+
+def region_stats(labels, points, n_labels: int):
+    """Per-region moments of labelled points, vectorised.
+
+    labels : (N,) int, 0 = no region, 1..n_labels; points : (N, 3) local frame
+    Returns ``(count (L+1,), mean (L+1, 3), eigval (L+1, 3) ascending, eigvec (L+1, 3, 3))``, index = label.
+    """
+    labels = np.asarray(labels).ravel()
+    L = n_labels + 1
+    count = np.bincount(labels, minlength=L).astype(np.float64)
+    safe = np.maximum(count, 1)
+    mean = np.column_stack([np.bincount(labels, weights=points[:, a], minlength=L) for a in range(3)]) / safe[:, None]
+    cov = np.empty((L, 3, 3))
+    for a in range(3):
+        da = points[:, a] - mean[labels, a]
+        for b in range(a, 3):
+            db = points[:, b] - mean[labels, b]
+            v = np.bincount(labels, weights=da * db, minlength=L) / safe
+            cov[:, a, b] = v
+            cov[:, b, a] = v
+    eigval, eigvec = np.linalg.eigh(cov)
+    return count, mean, np.maximum(eigval, 0.0), eigvec
+
+
+def blob_kind(eigval, expected_std_m: float, tol: float = 0.4, flat_m: float = 0.008) -> np.ndarray:
+    """(L,) bool: flat regions whose two in-plane standard deviations match ``expected_std_m`` within ``tol``
+    (relative; edge pixels are left out of regions, so they come out a little small)."""
+    s = np.sqrt(eigval)
+    lo, hi = expected_std_m * (1 - tol), expected_std_m * (1 + tol * 0.5)
+    return (s[:, 0] < flat_m) & (s[:, 1] > lo) & (s[:, 2] < hi) & (s[:, 1] > 0.6 * s[:, 2])
+
+
+def edge_free_mask_grid(intensity_img, range_img, rel_contrast: float = 0.2, noise_sigmas: float = 5.0,
+                        range_jump_m: float = 0.02):
+    """(rows, cols) bool: valid pixels with no strong intensity edge or range jump to any 4-neighbour.
+
+    An intensity edge between a and b: ``|Ia - Ib| > rel_contrast * max(Ia, Ib)`` and ``> noise_sigmas * sigma_I``,
+    sigma_I estimated from the whole image (robust). A range jump: ``|ra - rb| > range_jump_m + 2 * r * step``.
+    """
+    I = intensity_img
+    valid = np.isfinite(I) & np.isfinite(range_img)
+    dh = np.abs(np.diff(I, axis=1))
+    sample = dh[np.isfinite(dh)]
+    if sample.size > 2_000_000:
+        sample = sample[:: sample.size // 1_000_000]
+    sigma_I = 1.4826 * np.median(sample) / np.sqrt(2) if sample.size else 0.01
+    sigma_I = max(float(sigma_I), 1e-3)
+    free = valid.copy()
+    for axis in (0, 1):
+        a = [slice(None), slice(None)]
+        b = [slice(None), slice(None)]
+        a[axis], b[axis] = slice(None, -1), slice(1, None)
+        Ia, Ib = I[tuple(a)], I[tuple(b)]
+        dI = np.abs(Ia - Ib)
+        edge = (dI > rel_contrast * np.fmax(Ia, Ib)) & (dI > noise_sigmas * sigma_I)
+        dr = np.abs(range_img[tuple(a)] - range_img[tuple(b)])
+        edge |= dr > range_jump_m
+        edge |= ~(np.isfinite(dI) & np.isfinite(dr))
+        free[tuple(a)] &= ~edge
+        free[tuple(b)] &= ~edge
+    return free, sigma_I

@@ -1,0 +1,313 @@
+"""Sphere targets of a known diameter in a laser scan: candidate search and a fixed-radius least-squares fit.
+
+Frames: every array here is in a LOCAL frame, the file frame shifted by a local origin chosen by the caller (UTM
+coordinates lose precision in the squares of a fit). ``origin`` is the scanner position in that local frame, or
+None when it is unknown (a registered or merged cloud).
+
+Measurement model (TLS, FARO Focus3D class): the noise is along the beam, ``sigma_i = sigma0 / cos(inc_i) **
+grazing_exponent`` (a grazing beam spreads its footprint over a range interval). With a known scanner origin the
+fit minimises range residuals along each ray, ``r_i = rho_i - t_i(c)``, where ``t_i(c)`` is the range at which ray
+i meets the sphere of centre ``c``: the residual model matches the noise, so ``sigma0^2 (J^T W J)^-1`` is an honest
+covariance. Without an origin, the residual is the distance to the sphere surface, ``|p_i - c| - R``.
+
+Candidate search:
+
+- organised scans (:func:`sphere_seeds_grid`): in the range image, a sphere's nearest point is a local range
+  minimum whose surroundings at 1.4 angular radii are background (farther by more than R/2, or no return) and whose
+  inner ring at half a radius is on the sphere. Vectorised over the whole image; only the survivors are fitted.
+- unorganised clouds (:func:`sphere_seeds_cloud`): normals (open3d) vote for a centre ``R`` behind each point; a
+  voxel hash of the votes gives the candidates.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+MIN_COS_INCIDENCE = 0.2
+"""Points whose beam meets the fitted sphere more grazing than this (78 deg) are left out: mixed pixels live there."""
+
+
+@dataclass(frozen=True)
+class SphereFit:
+    """Result of :func:`fit_sphere` (local frame).
+
+    center : (3,) float64 fitted centre
+    cov : (3, 3) float64 covariance of the centre, m^2 (``sigma0^2 (J^T W J)^-1``)
+    inliers : (N,) bool, the points used in the final fit
+    rms_m : RMS of the inliers' residuals (range residuals along the rays when the origin is known), metres
+    sigma0_m : noise level used for the covariance: max(estimated from the residuals, the floor given)
+    converged : the Gauss-Newton step fell below 1 um
+    """
+
+    center: np.ndarray
+    cov: np.ndarray
+    inliers: np.ndarray
+    rms_m: float
+    sigma0_m: float
+    converged: bool
+
+    @property
+    def n_points(self) -> int:
+        return int(np.count_nonzero(self.inliers))
+
+
+def _ray_model(points, center, radius, origin):
+    """Range residuals of points along their rays from ``origin`` to the sphere (center, radius).
+
+    Returns ``(r, J, cos_inc, hit)``: (N,) residual measured - predicted range, (N, 3) d r / d center,
+    (N,) cosine of the incidence at the predicted hit, (N,) bool ray meets the sphere.
+    """
+    rel = points - origin
+    rho = np.linalg.norm(rel, axis=1)
+    u = rel / rho[:, None]
+    q = center - origin
+    b = u @ q
+    disc = b * b - (q @ q - radius * radius)
+    hit = disc > 0
+    sq = np.sqrt(np.where(hit, disc, 0.0))
+    t = b - sq
+    r = rho - t
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dt_dc = u - (b[:, None] * u - q) / sq[:, None]
+    J = np.where(hit[:, None], -dt_dc, 0.0)
+    return r, J, sq / radius, hit
+
+
+def _surface_model(points, center, radius):
+    d = points - center
+    dist = np.linalg.norm(d, axis=1)
+    return dist - radius, -d / np.maximum(dist, 1e-12)[:, None]
+
+
+def fit_sphere(points, radius: float, center0, origin=None, *, range_sigma_m: float = 0.002,
+               grazing_exponent: float = 0.5, trim_sigmas: float = 3.5, gate_m: float | None = None,
+               max_outer: int = 6, max_iter: int = 15) -> SphereFit | None:
+    """Least-squares centre of a sphere of KNOWN radius, trimming outliers (stand, board, mixed edge pixels).
+
+    Parameters
+    ----------
+    points : (N, 3) float64, local frame, metres (the neighbourhood of one candidate; clutter allowed)
+    radius : sphere radius, metres (fixed)
+    center0 : (3,) starting centre, within about R/2 of the truth
+    origin : (3,) scanner position in the local frame, or None (unknown: surface-distance residuals)
+    range_sigma_m : noise floor at normal incidence; the covariance uses max(this, the residual estimate)
+    grazing_exponent : noise model sigma_i = sigma0 / cos(inc) ** exponent (0: constant)
+    trim_sigmas : residuals beyond this many (robust) sigmas are outliers
+    gate_m : first-pass outlier gate, metres (default R / 3)
+
+    Returns
+    -------
+    SphereFit, or None when fewer than 6 points support the sphere.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    c = np.asarray(center0, dtype=np.float64).copy()
+    n = len(points)
+    if n < 6:
+        return None
+    gate = radius / 3 if gate_m is None else gate_m
+    sel = np.ones(n, dtype=bool)
+    scale = None
+    converged = False
+    for outer in range(max_outer):
+        # inner Gauss-Newton on a fixed selection
+        for _ in range(max_iter):
+            r, J, g, ok = _residuals(points, c, radius, origin, grazing_exponent)
+            use = sel & ok
+            if np.count_nonzero(use) < 6:
+                return None
+            Jw, rw = J[use] * g[use, None], r[use] * g[use]
+            H = Jw.T @ Jw
+            try:
+                step = np.linalg.solve(H, -Jw.T @ rw)
+            except np.linalg.LinAlgError:
+                return None
+            step_norm = np.linalg.norm(step)
+            if step_norm > radius:  # do not jump off the candidate
+                step *= radius / step_norm
+            c = c + step
+            converged = step_norm < 1e-6
+            if converged:
+                break
+        r, J, g, ok = _residuals(points, c, radius, origin, grazing_exponent)
+        z = r * g  # residuals in units of sigma0 (sigma0 not yet known)
+        inl = ok & (np.abs(z) < (gate if scale is None else trim_sigmas * scale))
+        if np.count_nonzero(inl) < 6:
+            return None
+        scale = max(1.4826 * np.median(np.abs(z[inl])), range_sigma_m * 0.25)
+        new_sel = ok & (np.abs(z) < trim_sigmas * scale)
+        if outer > 0 and np.array_equal(new_sel, sel):
+            break
+        sel = new_sel
+    r, J, g, ok = _residuals(points, c, radius, origin, grazing_exponent)
+    use = sel & ok
+    m = int(np.count_nonzero(use))
+    if m < 6:
+        return None
+    Jw, zw = J[use] * g[use, None], r[use] * g[use]
+    H = Jw.T @ Jw
+    sigma0_est = float(np.sqrt(zw @ zw / max(m - 3, 1)))
+    sigma0 = max(sigma0_est, range_sigma_m)
+    try:
+        cov = sigma0 ** 2 * np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        return None
+    rms = float(np.sqrt(np.mean(r[use] ** 2)))
+    return SphereFit(center=c, cov=cov, inliers=use, rms_m=rms, sigma0_m=sigma0, converged=converged)
+
+
+def _residuals(points, c, radius, origin, grazing_exponent):
+    """(r, J, g, ok): residuals, Jacobian, weights 1/sigma_i (sigma0 = 1) and usable flags."""
+    if origin is None:
+        r, J = _surface_model(points, c, radius)
+        return r, J, np.ones(len(r)), np.ones(len(r), dtype=bool)
+    r, J, cos_inc, hit = _ray_model(points, c, radius, origin)
+    ok = hit & (cos_inc >= MIN_COS_INCIDENCE)
+    g = np.maximum(cos_inc, 0.1) ** grazing_exponent
+    return r, J, g, ok
+
+
+def sphere_support(points, center, radius, origin, sigma_m: float) -> dict:
+    """How the neighbourhood of a fitted sphere agrees with a solid sphere seen from ``origin``.
+
+    For every point whose ray passes within 0.9 R of the centre: ``support`` (range within 4 sigma of the sphere's
+    front), ``occluded`` (nearer: something in front, allowed) and ``violations`` (farther: a solid sphere would
+    hide it, so there is no sphere there). Returns a dict of those three counts.
+    """
+    rel = points - origin
+    rho = np.linalg.norm(rel, axis=1)
+    u = rel / rho[:, None]
+    q = center - origin
+    b = u @ q
+    disc = b * b - (q @ q - (0.9 * radius) ** 2)
+    inside = disc > 0
+    disc_full = b * b - (q @ q - radius ** 2)
+    t = b - np.sqrt(np.maximum(disc_full, 0.0))
+    cos_inc = np.sqrt(np.maximum(disc_full, 0.0)) / radius
+    tol = 4 * sigma_m / np.maximum(cos_inc, 0.3) ** 0.5 + 0.002
+    dr = rho - t
+    return {"support": int(np.count_nonzero(inside & (np.abs(dr) <= tol))),
+            "occluded": int(np.count_nonzero(inside & (dr < -tol))),
+            "violations": int(np.count_nonzero(inside & (dr > tol)))}
+
+
+# --- candidates on an organised grid -------------------------------------------------------------------------------
+
+_RING_ANGLES = np.linspace(0.0, 2 * np.pi, 16, endpoint=False)
+_INNER_ANGLES = np.linspace(0.0, 2 * np.pi, 8, endpoint=False) + np.pi / 8
+
+
+def sphere_seeds_grid(range_img, cos_el_img_fn, step_row_rad: float, step_col_rad: float, radius: float,
+                      min_radius_px: float = 1.5) -> np.ndarray:
+    """Candidate sphere front points in a range image.
+
+    Parameters
+    ----------
+    range_img : (rows, cols) float32 range, metres, NaN for no return; rows go with elevation, columns with azimuth
+    cos_el_img_fn : callable (rows_idx, cols_idx) -> cos(elevation) of those pixels (columns shrink by cos(el))
+    step_row_rad, step_col_rad : angular step between rows and between columns (at the horizon)
+    radius : sphere radius, metres
+    min_radius_px : spheres smaller than this many pixels in radius are not searched for
+
+    Returns
+    -------
+    (K, 2) int64 ``(row, col)`` of the seeds, nearest first, one per sphere-sized neighbourhood.
+    """
+    rows, cols = range_img.shape
+    rng = np.where(np.isfinite(range_img), range_img, np.inf).astype(np.float32)
+    local_min = (rng == ndimage.minimum_filter(rng, size=5, mode="nearest")) & np.isfinite(rng)
+    ri, ci = np.nonzero(local_min)
+    if len(ri) == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    d = rng[ri, ci].astype(np.float64)
+    alpha = np.arcsin(np.clip(radius / (d + radius), 0, 1))  # angular radius of the silhouette
+    cos_el = np.maximum(cos_el_img_fn(ri, ci), 0.05)
+    a_row = alpha / step_row_rad
+    a_col = alpha / (step_col_rad * cos_el)
+    keep = np.minimum(a_row, a_col) >= min_radius_px
+    ri, ci, d, a_row, a_col = ri[keep], ci[keep], d[keep], a_row[keep], a_col[keep]
+
+    def sample(frac, angles):
+        rr = np.rint(ri[:, None] + frac * a_row[:, None] * np.sin(angles)[None]).astype(np.int64)
+        cc = np.rint(ci[:, None] + frac * a_col[:, None] * np.cos(angles)[None]).astype(np.int64)
+        inside = (rr >= 0) & (rr < rows) & (cc >= 0) & (cc < cols)
+        vals = np.full(rr.shape, np.nan, dtype=np.float32)
+        vals[inside] = range_img[rr[inside], cc[inside]]
+        return vals, inside
+
+    # outer ring: background (no return, or farther than the sphere's middle)
+    outer, outer_in = sample(1.45, _RING_ANGLES)
+    background = (~np.isfinite(outer) & outer_in) | (outer > d[:, None] + 0.5 * radius)
+    ok = np.count_nonzero(background, axis=1) >= 12
+    # inner ring: on the sphere (valid, between the front and the middle)
+    inner, _ = sample(0.5, _INNER_ANGLES)
+    on = np.isfinite(inner) & (inner > d[:, None] - 0.02) & (inner < d[:, None] + 0.5 * radius)
+    ok &= np.count_nonzero(on, axis=1) >= 6
+    ri, ci, d, a_row, a_col = ri[ok], ci[ok], d[ok], a_row[ok], a_col[ok]
+    # non-maximum suppression: nearest first, one seed per silhouette
+    order = np.argsort(d)
+    taken = np.zeros(len(order), dtype=bool)
+    seeds = []
+    for k in order:
+        if taken[k]:
+            continue
+        seeds.append((ri[k], ci[k]))
+        near = (np.abs(ri - ri[k]) <= a_row[k]) & (np.abs(ci - ci[k]) <= a_col[k])
+        taken |= near
+    return np.array(seeds, dtype=np.int64).reshape(-1, 2)
+
+
+# --- candidates in an unorganised cloud ----------------------------------------------------------------------------
+
+def sphere_seeds_cloud(points, radius: float, origin=None, voxel_m: float | None = None,
+                       min_votes: int = 8) -> np.ndarray:
+    """Candidate sphere centres of an unorganised cloud by normal voting.
+
+    Each point's normal (open3d, from neighbours within R/2) is turned towards the scanner (``origin``; towards
+    the outside of the point's neighbourhood when unknown, both ways) and votes for a centre R behind the point.
+    Votes are counted in a voxel hash of side ``voxel_m`` (default R/3); voxels with at least ``min_votes`` votes
+    that are the best of their 3x3x3 neighbourhood are the candidates.
+
+    points : (N, 3) float64 local frame. Returns (K, 3) float64 candidate centres, most votes first.
+    """
+    import open3d as o3d
+
+    points = np.asarray(points, dtype=np.float64)
+    if len(points) < min_votes:
+        return np.zeros((0, 3))
+    voxel = radius / 3 if voxel_m is None else voxel_m
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius / 2, max_nn=24))
+    normals = np.asarray(pcd.normals)
+    if origin is not None:
+        towards = np.einsum("ij,ij->i", normals, np.asarray(origin) - points) < 0
+        normals[towards] *= -1  # now pointing towards the scanner (out of the sphere)
+        votes = points - radius * normals
+    else:
+        votes = np.concatenate([points - radius * normals, points + radius * normals])
+    key_xyz = np.floor(votes / voxel).astype(np.int64)
+    lo = key_xyz.min(axis=0)
+    key_xyz -= lo
+    span = key_xyz.max(axis=0) + 3
+    keys = (key_xyz[:, 0] * span[1] + key_xyz[:, 1]) * span[2] + key_xyz[:, 2]
+    uniq, inv, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    strong = counts >= min_votes
+    if not np.any(strong):
+        return np.zeros((0, 3))
+    # local maximum among the 26 neighbours, by hash look-up
+    count_of = dict(zip(uniq[strong].tolist(), counts[strong].tolist()))
+    offsets = [(dx * span[1] + dy) * span[2] + dz for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)
+               if (dx, dy, dz) != (0, 0, 0)]
+    cands = []
+    for k, cnt in count_of.items():
+        if all(count_of.get(k + o, 0) <= cnt for o in offsets):
+            cands.append((cnt, k))
+    cands.sort(reverse=True)
+    if not cands:
+        return np.zeros((0, 3))
+    idx = np.searchsorted(uniq, np.array([k for _, k in cands]))
+    mean = np.column_stack([np.bincount(inv.ravel(), weights=votes[:, a], minlength=len(uniq)) for a in range(3)])
+    return mean[idx] / counts[idx, None]
