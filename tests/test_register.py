@@ -103,7 +103,9 @@ def test_recovers_T_body_scan_over_random_utm_poses(n_visible):
         err = centroid_error(reg, T_true)                  # translation at the fiducials
         assert np.all(np.abs(err / reg.sigma_at_fiducials) < 4.0), err / reg.sigma_at_fiducials
         assert np.linalg.norm(err[:3]) < 0.005 and np.linalg.norm(err[3:]) < 0.010
-        chi2.append(dev @ np.linalg.solve(reg.cov, dev))
+        # Mahalanobis norm at the fiducials: at UTM scale the scan-origin translation's second-order lever-arm
+        # term (metres) swamps the thin direction of reg.cov, so that one is checked per axis only (above).
+        chi2.append(err @ np.linalg.solve(reg.cov_at_fiducials, err))
         assert ("only 3 fiducials matched" in " ".join(reg.warnings)) == (n_visible == 3)
     # Mahalanobis error of a 6-dof estimate: mean 6 (std of the mean over 40 trials ~0.55).
     assert 4.3 < np.mean(chi2) < 7.7, np.mean(chi2)
@@ -183,18 +185,23 @@ def _rectangle():
     return np.array([[1.0, 0.5, 0.8], [-1.0, 0.5, 0.8], [-1.0, -0.5, 0.8], [1.0, -0.5, 0.8]])
 
 
-def test_rectangle_layout_is_refused_naming_a_fiducial():
+def _square():
+    return np.array([[0.8, 0.8, 1.0], [-0.8, 0.8, 1.0], [-0.8, -0.8, 1.0], [0.8, -0.8, 1.0]])
+
+
+@pytest.mark.parametrize("layout", [_rectangle(), _square()], ids=["rectangle", "square"])
+def test_symmetric_layout_is_refused_naming_a_fiducial(layout):
     rng = np.random.default_rng(21)
     ids = ["FL", "RL", "RR", "FR"]
-    pts, cov, _, _ = make_scan(rng, _rectangle(), np.arange(4))
+    pts, cov, _, _ = make_scan(rng, layout, np.arange(4))
     with pytest.raises(DegenerateError) as exc:
-        register_scan(pts, cov, list(zip(ids, _rectangle())))
+        register_scan(pts, cov, list(zip(ids, layout)))
     msg = str(exc.value)
     assert "symmetric" in msg
     m = re.search(r"move fiducial (\w+) by about (\d+) mm \(e\.g\. along body \[([-\d., ]+)\]\)", msg)
     assert m and m.group(1) in ids, msg
     # Doing what the message says breaks the symmetry: the registration is then unique and right.
-    moved = _rectangle()
+    moved = layout.copy()
     k = ids.index(m.group(1))
     moved[k] += float(m.group(2)) * 1e-3 * np.array([float(v) for v in m.group(3).split(",")])
     pts, cov, T_true, truth = make_scan(rng, moved, np.arange(4))
@@ -230,7 +237,7 @@ def test_collinear_fiducials_are_refused():
     rng = np.random.default_rng(24)
     line = np.array([[1.0, 0.2, 0.5], [0.0, 0.2, 0.5], [-1.5, 0.2, 0.5], [-2.0, 0.2, 0.5]])
     pts, cov, _, _ = make_scan(rng, line, np.arange(4))
-    with pytest.raises(DegenerateError, match=r"collinear.*add a fiducial off the line through F4-F1"):
+    with pytest.raises(DegenerateError, match=r"collinear.*add a fiducial off the line through F1-F4"):
         register_scan(pts, cov, list(zip(["F1", "F2", "F3", "F4"], line)))
     with pytest.raises(DegenerateError, match=r"add a fiducial off the line through F1-F3"):
         fit_rigid(line[:3] + 1e5, line[:3], ids=["F1", "F2", "F3"])

@@ -114,7 +114,7 @@ def _heated_sphere_image(camera: CameraModel, uv, options=NO_BLUR):
     return image, t_app[wall], t_app[hot], center_cam
 
 
-# --- geometry ------------------------------------------------------------------------------------------------------
+# --- geometry -----------------------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("uv", [(161.0, 118.0), (24.3, 21.7), (296.6, 219.4)], ids=["centre", "corner", "corner2"])
 def test_sphere_silhouette_centroid_is_the_ellipse_centre(uv):
@@ -243,7 +243,7 @@ def test_tiled_caster_equals_plain_raycast():
     np.testing.assert_array_equal(seg.t < max_t, plain.t < max_t)
 
 
-# --- thermal radiometry --------------------------------------------------------------------------------------------
+# --- thermal radiometry -------------------------------------------------------------------------------------------
 
 def test_thermal_counts_noise_level_and_convention():
     scene, wall, hot = _scene()
@@ -283,7 +283,7 @@ def test_thermal_sky_and_fixed_pattern():
     assert corner - centre == pytest.approx(-0.3, abs=0.011)
 
 
-# --- visible ---------------------------------------------------------------------------------------------------------
+# --- visible ------------------------------------------------------------------------------------------------------
 
 def _visible_scene(light_from_sphere=(-1.0, 2.0, 0.5)):
     """A 0.3 m sphere 3 m ahead; by default the light is up and to the left (body +y), so the left of the sphere
@@ -327,7 +327,7 @@ def test_visible_shadow_on_the_wall():
     assert np.all(clean <= no_shadow + 1e-3)
 
 
-# --- determinism and speed -------------------------------------------------------------------------------------------
+# --- determinism and speed ----------------------------------------------------------------------------------------
 
 def test_determinism_for_a_seed():
     scene, options = _visible_scene()

@@ -100,7 +100,7 @@ class ScanPart:
         values = np.asarray(values)
         if values.shape[0] != self.n_points:
             raise ValueError(f"values.shape={values.shape} but expected ({self.n_points}, ...)")
-        dtype = np.result_type(values.dtype, np.min_scalar_type(fill)) if fill is not None else values.dtype
+        dtype = np.result_type(values.dtype, fill)  # NumPy 2 promotion: float32 + nan -> float32, int + nan -> float64
         image = np.full(self.grid + values.shape[1:], fill, dtype=dtype)
         image[row, col] = values
         return image

@@ -104,7 +104,7 @@ def _line_check(points: np.ndarray, ids: Sequence[str]) -> None:
     off_line_rms = s[1] / np.sqrt(len(points))
     if off_line_rms < COLLINEAR_RMS_M or s[1] < 1e-3 * s[0]:
         along = centred @ Vt[0]
-        a, b = ids[int(np.argmin(along))], ids[int(np.argmax(along))]
+        a, b = (ids[k] for k in sorted((int(np.argmin(along)), int(np.argmax(along)))))
         raise DegenerateError(f"fiducials {', '.join(ids)} are collinear (RMS {off_line_rms * 1e3:.2f} mm off one "
                               "line): the rotation about that line is not determined",
                               fix=f"add a fiducial off the line through {a}-{b} (at least 0.1 m off it)")
@@ -332,7 +332,7 @@ def _cycles(perm: dict[int, int], ids: Sequence[str]) -> str:
             cyc.append(f)
             f = perm[f]
         if len(cyc) == 2 and f == cyc[0]:
-            parts.append(f"{ids[cyc[0]]}<->{ids[cyc[1]]}")
+            parts.append("<->".join(ids[c] for c in sorted(cyc)))
         else:
             parts.append("->".join(ids[c] for c in cyc + ([f] if f in perm else [])))
     return ", ".join(parts)
@@ -344,6 +344,7 @@ def _ambiguity_error(best: _Hypothesis, rivals: list[_Hypothesis], fb: np.ndarra
     target_of = best.matches
     fid_of = {s: f for f, s in target_of.items()}
     conflicts: Counter = Counter()
+    fixed_by: dict[int, list[np.ndarray]] = {f: [] for f in target_of}   # rotation axes of rivals that fix f
     descriptions = []
     for h in rivals:
         perm = {}
@@ -352,6 +353,10 @@ def _ambiguity_error(best: _Hypothesis, rivals: list[_Hypothesis], fb: np.ndarra
                 conflicts[f] += 1
                 if s in fid_of:
                     perm[fid_of[s]] = f   # best's F(fid_of[s]) target is taken by F(f) in the rival
+        rotvec = Rotation.from_matrix(h.R @ best.R.T).as_rotvec()   # the layout's symmetry, in the body frame
+        for f in target_of:
+            if h.matches.get(f) == target_of[f] and np.linalg.norm(rotvec) > 0:
+                fixed_by[f].append(rotvec / np.linalg.norm(rotvec))
         _, _, angle = _differ(best, h, q)
         swaps = _cycles(perm, ids) if perm else "other scan targets"
         descriptions.append(f"{swaps} (turned {np.degrees(angle):.1f} deg, RMS {h.rms_m * 1e3:.1f} mm)")
@@ -359,11 +364,20 @@ def _ambiguity_error(best: _Hypothesis, rivals: list[_Hypothesis], fb: np.ndarra
     candidates = sorted(target_of, key=lambda f: (-conflicts[f], f))
     move = candidates[0]
     others = [f for f in target_of if f != move]
-    # Direction that changes its distances to the other matched fiducials most (top right-singular vector):
-    # moving a corner of a flat rectangle along the plane's normal would barely change any distance.
+    # Direction: one that changes its distances to the other matched fiducials most (top right-singular vector;
+    # moving a corner of a flat rectangle along the plane's normal would barely change any distance), kept off
+    # the axes of the symmetries that leave it in place (moving a square's corner along its diagonal keeps the
+    # flip about that diagonal).
     units = fb[others] - fb[move]
     units /= np.linalg.norm(units, axis=1, keepdims=True)
-    direction = np.linalg.svd(units)[2][0]
+    basis = np.eye(3)
+    if fixed_by[move]:
+        _, sv, Vt = np.linalg.svd(np.array(fixed_by[move]))
+        rank = int(np.sum(sv > 1e-3))
+        if rank < 3:
+            basis = Vt[rank:]                       # directions perpendicular to every such axis
+    direction = basis.T @ np.linalg.svd(units @ basis.T)[2][0]
+    direction /= np.linalg.norm(direction)
     direction *= np.sign(direction[np.argmax(np.abs(direction))])
     move_m = max(0.05, np.ceil(5 * tol * 100) / 100)
     seen = ", ".join(ids[f] for f in target_of)
@@ -530,8 +544,11 @@ class Registration:
 
     ``T_body_scan`` (4, 4) maps scan points into the body frame. ``cov`` (6, 6) and ``sigma`` (6,): per-axis
     deviation of FORMATS.md (x, y, z in m along body axes, roll, pitch, yaw in rad; the translation is that of the
-    scan origin, see :class:`RigidFit`); ``sigma_at_fiducials`` (6,) the same with the translation at the
-    fiducials' centroid. ``matches`` {fiducial id: scan target index}; ``residuals_m`` {fiducial id: norm of
+    scan origin, see :class:`RigidFit`); ``cov_at_fiducials`` (6, 6), ``sigma_at_fiducials`` (6,) the same
+    with the translation taken at the matched fiducials' centroid ``centroid_body`` (3,). At UTM scale use these
+    to propagate: the FORMATS.md translation is the rotation error times a lever arm of kilometres, whose
+    second-order term (|drot|^2 |lever| / 2, metres) swamps the millimetre-thin direction of ``cov``, so ``cov``
+    is right axis by axis but its Mahalanobis norm is not meaningful there. ``matches`` {fiducial id: scan target index}; ``residuals_m`` {fiducial id: norm of
     ``T_body_scan @ p_scan - p_body`` (m)}; ``rms_m``; ``worst`` (fiducial id, residual m);
     ``unmatched_fiducials`` ids not found; ``warnings``: messages for a person; ``chi2_per_dof``: the weighted
     residual against the stated noise (~1 when the noise model is right; 3 fiducials leave 3 degrees of
@@ -542,6 +559,8 @@ class Registration:
     cov: np.ndarray
     sigma: np.ndarray
     sigma_at_fiducials: np.ndarray
+    cov_at_fiducials: np.ndarray
+    centroid_body: np.ndarray
     matches: dict[str, int]
     residuals_m: dict[str, float]
     rms_m: float
@@ -631,7 +650,8 @@ def register_scan(targets_scan, cov_scan, robot_fiducials, *, tol_m: float = DEF
                                 f"from where it should be (tolerance {tol_m * 1e3:.0f} mm); has it moved, or is "
                                 "its body coordinate wrong?")
     return Registration(T_body_scan=fit.T_body_scan, cov=fit.cov, sigma=fit.sigma,
-                        sigma_at_fiducials=fit.sigma_at_centroid,
+                        sigma_at_fiducials=fit.sigma_at_centroid, cov_at_fiducials=fit.cov_at_centroid,
+                        centroid_body=fit.centroid_body,
                         matches={ids[f]: int(s) for f, s in match.matches.items()}, residuals_m=residuals,
                         rms_m=fit.rms_m, worst=(matched_ids[worst_k], float(fit.residuals_m[worst_k])),
                         unmatched_fiducials=unmatched, warnings=warnings, chi2_per_dof=float(chi2_per_dof),

@@ -41,6 +41,7 @@ import cv2
 import numpy as np
 
 from lasercal.geometry.camera import CameraModel
+from lasercal.geometry.pose import check_T
 from lasercal.sim.scene import Hits, Scene
 
 KELVIN_OFFSET_C = 273.15
@@ -51,7 +52,7 @@ _CHUNK_RAYS = 1 << 18
 _TILE_PX = 48
 
 
-# --- options ---------------------------------------------------------------------------------------------------------
+# --- options ------------------------------------------------------------------------------------------------------
 
 @dataclass
 class ThermalOptions:
@@ -122,7 +123,7 @@ class RenderTruth:
 Shader = Callable[[Hits, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 
-# --- thermal -----------------------------------------------------------------------------------------------------------
+# --- thermal ------------------------------------------------------------------------------------------------------
 
 def apparent_temperature_c(scene: Scene) -> np.ndarray:
     """(n_materials,) apparent temperature of each material, C: ``e * T + (1 - e) * scene.ambient_c``."""
@@ -179,7 +180,7 @@ def celsius_from_counts(counts) -> np.ndarray:
     return np.asarray(counts, dtype=np.float64) / COUNTS_PER_KELVIN - KELVIN_OFFSET_C
 
 
-# --- visible -------------------------------------------------------------------------------------------------------------
+# --- visible ------------------------------------------------------------------------------------------------------
 
 def render_visible_clean(scene: Scene, camera: CameraModel, T_body_cam, options: VisibleOptions | None = None, *,
                          return_truth: bool = False):
@@ -235,7 +236,7 @@ def visible_gray(clean: np.ndarray, rng: np.random.Generator, options: VisibleOp
     return np.clip(np.rint(g), 0, 255).astype(np.uint8)
 
 
-# --- coverage (ground truth for detectors) -------------------------------------------------------------------------------
+# --- coverage (ground truth for detectors) ------------------------------------------------------------------------
 
 def render_coverage(scene: Scene, camera: CameraModel, T_body_cam, prims: Sequence[int], supersample: int = 8, *,
                     return_truth: bool = False):
@@ -253,7 +254,7 @@ def render_coverage(scene: Scene, camera: CameraModel, T_body_cam, prims: Sequen
     return (image, truth) if return_truth else image
 
 
-# --- machinery -------------------------------------------------------------------------------------------------------------
+# --- machinery ----------------------------------------------------------------------------------------------------
 
 def _material_key(scene: Scene, hits: Hits) -> np.ndarray:
     """(N,) int64 label that changes whenever the primitive or the material changes (-1 hits map to 0)."""
@@ -262,9 +263,7 @@ def _material_key(scene: Scene, hits: Hits) -> np.ndarray:
 
 
 def _render(scene: Scene, camera: CameraModel, T_body_cam, shade: Shader, supersample: int):
-    T_body_cam = np.asarray(T_body_cam, dtype=np.float64)
-    if T_body_cam.shape != (4, 4):
-        raise ValueError(f"{T_body_cam.shape=} but expected (4, 4)")
+    T_body_cam = check_T(T_body_cam)
     S = int(supersample)
     if S < 1:
         raise ValueError(f"supersample={supersample} but expected an integer >= 1")

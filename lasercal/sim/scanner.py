@@ -239,7 +239,9 @@ def simulate_scan(scene: Scene, T_body_scanner, options: ScannerOptions | None =
         intensity_noise = rng_intensity.standard_normal(len(idx))
 
         dirs_body = _unit_dirs(az_true, el_true) @ R_body_scanner.T
-        hits = scene.raycast(origin_body, dirs_body)
+        # tiles of 16 x 16 grid cells: neighbouring beams are culled against the scene together
+        tiles = (idx // cols // 16) * (cols // 16 + 1) + (idx % cols) // 16
+        hits = scene.raycast_from(origin_body, dirs_body, tiles)
         hit = hits.prim >= 0
         t = hits.t
         cos_inc = np.zeros(len(idx))

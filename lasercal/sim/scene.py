@@ -39,7 +39,13 @@ class Primitive:
     kind : "rect" (finite plane: centre, u, v unit axes, half sizes), "sphere" (centre, radius),
            "disk" (centre, normal, radius), "cylinder" (centre of the base, unit axis, radius, height)
     material : index into :attr:`Scene.materials`
-    pattern : None, or "quadrant" (rect only: quadrants with u*v > 0 use ``material``, the others ``material2``)
+    pattern : None, or for rects:
+              "quadrant": quadrants with u*v > 0 use ``material``, the others ``material2``;
+              "checker": ``pattern_params = (n_u, n_v, square_m)`` squares centred on the rect, square (i, j) uses
+              ``material`` when i + j is even, ``material2`` otherwise and outside the squares (a light border);
+              "circles" / "acircles": ``pattern_params = (n_u, n_v, spacing_m, diameter_m)``, circles of
+              ``material`` on ``material2``, a symmetric grid or OpenCV's asymmetric one (odd rows shifted by
+              half a spacing, columns 2 * spacing apart)
     owner : free label (target id, "hull", "floor", ...) used for ground truth and visibility checks
     """
 
@@ -56,6 +62,7 @@ class Primitive:
     pattern: str | None = None
     material2: int = -1
     owner: str = ""
+    pattern_params: tuple = ()
 
 
 @dataclass(frozen=True)
@@ -109,13 +116,15 @@ class Scene:
         self.materials.append(Material(name=name, **props))
         return len(self.materials) - 1
 
-    def add_rect(self, center, u, v, half_u, half_v, material, owner="", pattern=None, material2=-1):
+    def add_rect(self, center, u, v, half_u, half_v, material, owner="", pattern=None, material2=-1,
+                 pattern_params=()):
         u = _unit(u)
         v = np.asarray(v, dtype=np.float64)
         v = _unit(v - u * (u @ v))
         self.primitives.append(Primitive("rect", np.asarray(center, float), material, u=u, v=v,
                                          half=(float(half_u), float(half_v)), normal=np.cross(u, v),
-                                         owner=owner, pattern=pattern, material2=material2))
+                                         owner=owner, pattern=pattern, material2=material2,
+                                         pattern_params=tuple(pattern_params)))
 
     def add_box(self, center, R, half_extents, material, owner=""):
         """Six rectangles of an oriented box (R: (3, 3), columns are the box axes in the body frame)."""
@@ -177,9 +186,9 @@ class Scene:
             p = self.primitives[k]
             normal[m] = _normal(p, point[m])
             material[m] = p.material
-            if p.pattern == "quadrant":
+            if p.pattern:
                 rel = point[m] - p.center
-                second = (rel @ p.u) * (rel @ p.v) < 0
+                second = pattern_second(p, rel @ p.u, rel @ p.v)
                 mk = np.full(int(m.sum()), p.material, dtype=np.int32)
                 mk[second] = p.material2
                 material[m] = mk
@@ -188,10 +197,93 @@ class Scene:
         normal[flip] *= -1
         return Hits(t=t, prim=prim, point=point, normal=normal, material=material)
 
+    def bounding_spheres(self) -> tuple[np.ndarray, np.ndarray]:
+        """(n_prims, 3) centres and (n_prims,) radii of spheres enclosing each primitive."""
+        centers, radii = [], []
+        for p in self.primitives:
+            if p.kind == "rect":
+                c, r = p.center, float(np.hypot(*p.half))
+            elif p.kind in ("sphere", "disk"):
+                c, r = p.center, p.radius
+            elif p.kind == "cylinder":
+                c, r = p.center + 0.5 * p.height * p.axis, float(np.hypot(p.radius, 0.5 * p.height))
+            else:
+                raise ValueError(f"unknown primitive kind {p.kind!r}")
+            centers.append(np.asarray(c, dtype=np.float64))
+            radii.append(r)
+        return np.array(centers).reshape(-1, 3), np.array(radii, dtype=np.float64)
+
+    def raycast_from(self, origin, dirs, tiles) -> Hits:
+        """:meth:`raycast` for rays from one ``origin`` (a scanner, a camera), faster: rays are grouped by the
+        labels ``tiles`` (N,) (neighbouring directions share a label) and each group is cast only against the
+        primitives whose bounding sphere meets the group's cone of directions. Culling only skips primitives that no
+        ray of the group can hit, so the hits are exactly those of :meth:`raycast`."""
+        origin = np.asarray(origin, dtype=np.float64).reshape(3)
+        dirs = np.asarray(dirs, dtype=np.float64).reshape(-1, 3)
+        dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+        tiles = np.asarray(tiles).ravel()
+        n = len(dirs)
+        out = Hits(t=np.full(n, np.inf), prim=np.full(n, -1, dtype=np.int32), point=np.full((n, 3), np.nan),
+                   normal=np.zeros((n, 3)), material=np.full(n, -1, dtype=np.int32))
+        if n == 0 or not self.primitives:
+            return out
+        centers, radii = self.bounding_spheres()
+        w = centers - origin
+        dist = np.linalg.norm(w, axis=1)
+        inside = dist <= radii
+        safe = np.where(dist > 0, dist, 1.0)
+        w_unit = w / safe[:, None]
+        beta = np.arcsin(np.clip(radii / safe, 0.0, 1.0))  # angular radius of each bounding sphere
+        order = np.argsort(tiles, kind="stable")
+        bounds = np.flatnonzero(np.diff(tiles[order])) + 1
+        for group in np.split(order, bounds):
+            d = dirs[group]
+            axis = d.sum(axis=0)
+            axis /= np.linalg.norm(axis)
+            half = np.arccos(np.clip((d @ axis).min(), -1.0, 1.0))
+            angle = np.arccos(np.clip(w_unit @ axis, -1.0, 1.0))
+            keep = np.flatnonzero(inside | (angle <= half + beta + 1e-9))
+            if keep.size == 0:
+                continue
+            sub = Scene(materials=self.materials, primitives=[self.primitives[k] for k in keep],
+                        ambient_c=self.ambient_c)
+            h = sub.raycast(origin, d)
+            hit = h.prim >= 0
+            out.t[group] = h.t
+            out.prim[group] = np.where(hit, keep[np.maximum(h.prim, 0)], -1)
+            out.point[group] = h.point
+            out.normal[group] = h.normal
+            out.material[group] = h.material
+        return out
+
     def owners(self, prim: np.ndarray) -> np.ndarray:
         """(N,) owner labels of primitive indices (empty string for -1)."""
         labels = np.array([p.owner for p in self.primitives] + [""], dtype=object)
         return labels[np.where(prim >= 0, prim, len(self.primitives))]
+
+
+def pattern_second(p: Primitive, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N,) bool: the in-plane coordinates (a along u, b along v, metres from the centre) fall on ``material2``."""
+    if p.pattern == "quadrant":
+        return a * b < 0
+    if p.pattern == "checker":
+        n_u, n_v, sq = p.pattern_params
+        i = np.floor(a / sq + n_u / 2)
+        j = np.floor(b / sq + n_v / 2)
+        inside = (i >= 0) & (i < n_u) & (j >= 0) & (j < n_v)
+        return ~inside | ((i + j) % 2 == 1)
+    if p.pattern in ("circles", "acircles"):
+        n_u, n_v, sp, dia = p.pattern_params
+        if p.pattern == "circles":
+            cu = (np.arange(n_u) - (n_u - 1) / 2) * sp
+            cv = (np.arange(n_v) - (n_v - 1) / 2) * sp
+            centres = np.array([(x, y) for y in cv for x in cu])
+        else:  # OpenCV asymmetric grid: point (i, j) at ((2 i + j % 2) * sp, j * sp)
+            pts = np.array([((2 * i + j % 2) * sp, j * sp) for j in range(int(n_v)) for i in range(int(n_u))])
+            centres = pts - pts.mean(axis=0)
+        d2 = (a[:, None] - centres[None, :, 0]) ** 2 + (b[:, None] - centres[None, :, 1]) ** 2
+        return d2.min(axis=1) > (dia / 2) ** 2
+    raise ValueError(f"unknown pattern {p.pattern!r}")
 
 
 def _unit(v) -> np.ndarray:

@@ -1,0 +1,566 @@
+"""Find targets in a laser scan, with covariances: :func:`detect_targets`.
+
+Kinds (FORMATS.md "Target spec"): spheres of a known diameter, two-by-two checkerboard quadrant targets of side
+``size_m``, flat disks of a known diameter. Every detection is a :class:`ScanTarget` in the FILE frame (float64: UTM
+coordinates keep their millimetres) with a 3x3 covariance from its fit.
+
+Two paths, same fits (:mod:`lasercal.scan.sphere`, :mod:`lasercal.scan.planar`):
+
+- FAST PATH, organised scans (E57 rowIndex/columnIndex, organised PCD): the points are scattered into the
+  scanner's range / intensity images, candidates are found with whole-image numpy / scipy.ndimage operations, and
+  only candidate neighbourhoods are fitted. Cost: a few passes over the image, below the cost of reading the file.
+- GENERAL PATH, unorganised clouds (PLY, LAS, XYZ, or parts without a grid): normal voting (spheres) and intensity
+  regions on a k-nearest-neighbour graph (flat targets), candidates fitted the same way.
+
+The scanner position of a part is the translation of its ``T_file_scan`` for organised parts and for parts with a
+pose; otherwise it is unknown and the fits fall back to isotropic surface residuals.
+
+Checks that keep false targets out: the fitted sphere must explain its silhouette (no points seen THROUGH it:
+"free-space violations"), hold at least half the points a sphere there should show, fit at the noise level; flat
+targets must be planar, of the right size, show high intensity contrast explained by the model, four quadrants of
+at least 4 points each (checkerboard) at an incidence below ``max_incidence_deg``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+from scipy import ndimage
+
+from ..errors import InputError
+from . import planar, sphere
+
+Progress = Callable[[int, int], None]
+KIND_ORDER = ("sphere", "checkerboard", "circle")
+
+
+@dataclass(frozen=True)
+class ScanTarget:
+    """One target found in the scan.
+
+    id : "T01", "T02", ... (by part, then kind, then azimuth)
+    kind : "sphere" | "checkerboard" | "circle"
+    center : (3,) float64, FILE frame, metres (centre of the sphere / the quadrant crossing / the disk)
+    cov : (3, 3) float64 covariance of ``center``, m^2
+    n_points : points in the final fit
+    rms_m : RMS residual, metres (sphere: range residuals along the rays; flat: distance to the fitted plane)
+    normal : (3,) unit normal of a flat target, towards the scanner; zeros for spheres
+    part : index of the scan (``Scan.parts``) it was found in
+    """
+
+    id: str
+    kind: str
+    center: np.ndarray
+    cov: np.ndarray
+    n_points: int
+    rms_m: float
+    normal: np.ndarray
+    part: int
+
+    @property
+    def sigma_m(self) -> np.ndarray:
+        """(3,) standard deviations of x, y, z, metres."""
+        return np.sqrt(np.clip(np.diag(self.cov), 0.0, None))
+
+
+@dataclass(frozen=True)
+class DetectOptions:
+    """Tuning of :func:`detect_targets` (defaults: FARO Focus3D class, 2 mm range noise).
+
+    range_sigma_m : range noise floor at normal incidence; covariances use max(this, the fit's own estimate)
+    grazing_exponent : noise grows as 1 / cos(incidence) ** exponent
+    min_points : fewer supporting points than this and a candidate is dropped
+    min_coverage : a sphere must show at least this fraction of the points the grid should put on it
+    max_incidence_deg : flat targets seen more obliquely are dropped (CONVENTIONS.md: 45 deg for quadrants)
+    min_quadrant_points : points per quadrant of a checkerboard
+    """
+
+    range_sigma_m: float = 0.002
+    grazing_exponent: float = 0.5
+    min_points: int = 12
+    min_coverage: float = 0.5
+    max_incidence_deg: float = 45.0
+    min_quadrant_points: int = 4
+
+
+@dataclass
+class _Found:
+    kind: str
+    center_local: np.ndarray
+    cov: np.ndarray
+    n_points: int
+    rms_m: float
+    normal: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+
+# --- spec --------------------------------------------------------------------------------------------------------
+
+def _specs(spec) -> list[tuple[str, float]]:
+    """Normalise ``spec`` (TargetSpec, dict, or a sequence of them) to ``[(kind, size_m)]``."""
+    items = spec if isinstance(spec, (list, tuple)) else [spec]
+    out = []
+    for s in items:
+        if isinstance(s, dict):
+            kind = s.get("kind")
+            size = s.get("size_m") if kind == "checkerboard" else s.get("diameter_m")
+        else:
+            kind = getattr(s, "kind", None)
+            size = getattr(s, "size_m", None) if kind == "checkerboard" else getattr(s, "diameter_m", None)
+        if kind == "picked":
+            raise InputError("targets of kind 'picked' are not detected in the scan",
+                             fix="read them with lasercal.scan.read_picks, or give kind sphere|checkerboard|circle")
+        if kind not in KIND_ORDER:
+            raise InputError(f"unknown target kind {kind!r}", fix=f"use one of {', '.join(KIND_ORDER)}")
+        if size is None or not np.isfinite(size) or not 0.005 <= float(size) <= 2.0:
+            key = "size_m" if kind == "checkerboard" else "diameter_m"
+            raise InputError(f"target {key}={size!r} is not a size in metres",
+                             fix=f"give {key} in metres, e.g. {0.2 if kind == 'checkerboard' else 0.145}")
+        out.append((kind, float(size)))
+    if not out:
+        raise InputError("no target kind given", fix="give at least one {kind: sphere, diameter_m: 0.145}")
+    return out
+
+
+# --- entry point -------------------------------------------------------------------------------------------------
+
+def detect_targets(scan, spec, progress: Progress | None = None,
+                   options: DetectOptions | None = None) -> list[ScanTarget]:
+    """Find the targets of ``spec`` in every part of ``scan``.
+
+    Parameters
+    ----------
+    scan : lasercal.scan.read.Scan
+    spec : TargetSpec or dict ``{kind, diameter_m | size_m}``, or a sequence of them (several kinds in one pass)
+    progress : optional ``progress(done, total)`` called as parts and stages finish
+    options : DetectOptions
+
+    Returns
+    -------
+    list of ScanTarget, file frame, ids T01.. by part, kind and azimuth. Empty when nothing was found.
+    """
+    specs = _specs(spec)
+    options = options or DetectOptions()
+    total = max(len(scan.parts) * (1 + len(specs)), 1)
+    done = 0
+    found: list[tuple[int, float, int, _Found, np.ndarray]] = []
+    for ip, part in enumerate(scan.parts):
+        ctx = _PartContext(part)
+        done += 1
+        if progress is not None:
+            progress(done, total)
+        for kind, size in specs:
+            if ctx.n == 0:
+                hits = []
+            elif kind == "sphere":
+                hits = _spheres(ctx, size / 2, options)
+            else:
+                hits = _flat(ctx, kind, size, options)
+            for h in hits:
+                found.append((ip, KIND_ORDER.index(kind), ctx.azimuth(h.center_local), h, ctx.local_origin))
+            done += 1
+            if progress is not None:
+                progress(done, total)
+    found.sort(key=lambda f: (f[0], f[1], f[2]))
+    out = []
+    for k, (ip, _, _, h, local_origin) in enumerate(found, start=1):
+        out.append(ScanTarget(id=f"T{k:02d}", kind=h.kind, center=local_origin + h.center_local, cov=h.cov,
+                              n_points=int(h.n_points), rms_m=float(h.rms_m), normal=np.asarray(h.normal, float),
+                              part=ip))
+    return out
+
+
+# --- one part ----------------------------------------------------------------------------------------------------
+
+class _PartContext:
+    """A part's points in a local frame, its scanner origin and (when organised) its range / intensity images."""
+
+    def __init__(self, part):
+        self.part = part
+        points = part.points
+        self.n = len(points)
+        T = np.asarray(part.T_file_scan, dtype=np.float64)
+        has_pose = not np.allclose(T, np.eye(4))
+        self.R_file_scan = T[:3, :3]
+        if part.is_organised or has_pose:
+            self.local_origin = T[:3, 3].copy()
+            self.origin = np.zeros(3)  # the scanner, in the local frame
+        else:
+            self.local_origin = np.round(np.median(points, axis=0), 0) if self.n else np.zeros(3)
+            self.origin = None
+        self.local = points - self.local_origin
+        self.intensity = part.intensity
+        self.grid = None
+        if part.is_organised and self.n >= 16:
+            self._build_grid()
+        self._tree = None
+
+    # local frame -> scanner frame directions
+    def scanner_xyz(self, local):
+        return (np.asarray(local) - self.origin) @ self.R_file_scan
+
+    def azimuth(self, center_local) -> float:
+        if self.origin is None:
+            return float(np.arctan2(center_local[1], center_local[0]))
+        s = self.scanner_xyz(center_local[None])[0]
+        return float(np.arctan2(s[1], s[0]))
+
+    def _build_grid(self):
+        part = self.part
+        s = self.scanner_xyz(self.local)
+        rng = np.linalg.norm(s, axis=1)
+        if np.median(rng) > 5000:  # the grid's scanner is not at the pose: treat as unorganised
+            return
+        row, col = part.row, part.col
+        shape = tuple(int(v) for v in part.grid)
+        el = np.arcsin(np.clip(s[:, 2] / np.maximum(rng, 1e-9), -1, 1))
+        # rows must follow elevation (FARO); a transposed grid is turned round
+        sub = slice(None, None, max(1, self.n // 200000))
+        if _axis_change(row[sub], col[sub], el[sub]) == 1:
+            row, col, shape = col, row, shape[::-1]
+        idx = np.full(shape, -1, dtype=np.int32)
+        idx[row, col] = np.arange(self.n, dtype=np.int32)
+        range_img = np.full(shape, np.nan, dtype=np.float32)
+        range_img[row, col] = rng
+        az = np.arctan2(s[:, 1], s[:, 0])
+        step_row = _median_step(idx, el, axis=0)
+        step_col = _median_step(idx, az, axis=1, wrap=True)
+        if not (step_row > 0 and step_col > 0):
+            return
+        intensity_img = None
+        if self.intensity is not None:
+            intensity_img = np.full(shape, np.nan, dtype=np.float32)
+            intensity_img[row, col] = self.intensity
+        self.grid = {"idx": idx, "range": range_img, "intensity": intensity_img, "step_row": step_row,
+                     "step_col": step_col, "cos_el": np.cos(el)}
+
+    def tree(self):
+        if self._tree is None:
+            from scipy.spatial import cKDTree
+            self._tree = cKDTree(self.local)
+        return self._tree
+
+    def window(self, r0: float, c0: float, half_rows: float, half_cols: float) -> np.ndarray:
+        """Point indices of the grid window centred on (r0, c0)."""
+        g = self.grid
+        rows, cols = g["idx"].shape
+        a, b = max(int(np.floor(r0 - half_rows)), 0), min(int(np.ceil(r0 + half_rows)) + 1, rows)
+        c, d = max(int(np.floor(c0 - half_cols)), 0), min(int(np.ceil(c0 + half_cols)) + 1, cols)
+        w = g["idx"][a:b, c:d].ravel()
+        return w[w >= 0]
+
+    def rc(self) -> np.ndarray:
+        """(N, 2) int32 (row, col) of every point in the (possibly transposed) grid."""
+        if getattr(self, "_rc", None) is None:
+            g = self.grid
+            rr, cc = np.nonzero(g["idx"] >= 0)
+            rc = np.empty((self.n, 2), dtype=np.int32)
+            rc[g["idx"][rr, cc]] = np.column_stack([rr, cc])
+            self._rc = rc
+        return self._rc
+
+def _axis_change(row, col, el) -> int:
+    """Which grid axis (0 rows, 1 cols) elevation changes along the most, from a sample of points."""
+    A = np.column_stack([row.astype(float), col.astype(float), np.ones(len(row))])
+    coef, *_ = np.linalg.lstsq(A, el, rcond=None)
+    return 0 if abs(coef[0]) >= abs(coef[1]) else 1
+
+
+def _median_step(idx, angle, axis: int, wrap: bool = False) -> float:
+    a = idx[:-1, :] if axis == 0 else idx[:, :-1]
+    b = idx[1:, :] if axis == 0 else idx[:, 1:]
+    ok = (a >= 0) & (b >= 0)
+    aa, bb = a[ok], b[ok]
+    if aa.size > 2_000_000:
+        stride = aa.size // 1_000_000
+        aa, bb = aa[::stride], bb[::stride]
+    if aa.size == 0:
+        return float("nan")
+    d = angle[bb] - angle[aa]
+    if wrap:
+        d = np.angle(np.exp(1j * d))
+    return float(np.median(np.abs(d)))
+
+
+# --- spheres -----------------------------------------------------------------------------------------------------
+
+def _spheres(ctx: _PartContext, radius: float, opt: DetectOptions) -> list[_Found]:
+    fits = []
+    if ctx.grid is not None:
+        g = ctx.grid
+
+        def cos_el_of(ri, ci):
+            k = g["idx"][ri, ci]
+            return g["cos_el"][k]
+
+        seeds = sphere.sphere_seeds_grid(g["range"], cos_el_of, g["step_row"], g["step_col"], radius)
+        for ri, ci in seeds:
+            k = g["idx"][ri, ci]
+            p = ctx.local[k]
+            u = (p - ctx.origin) / np.linalg.norm(p - ctx.origin)
+            d = float(g["range"][ri, ci])
+            c0 = ctx.origin + u * (d + radius)
+            alpha = np.arcsin(min(radius / (d + radius), 1.0))
+            cos_el = max(g["cos_el"][k], 0.05)
+            w = ctx.window(ri, ci, 1.7 * alpha / g["step_row"], 1.7 * alpha / (g["step_col"] * cos_el))
+            f = _fit_and_check_sphere(ctx, ctx.local[w], radius, c0, opt, grid=True)
+            if f is not None:
+                fits.append(f)
+    else:
+        seeds = sphere.sphere_seeds_cloud(ctx.local, radius, ctx.origin)
+        tree = ctx.tree()
+        for c0 in seeds:
+            w = np.asarray(tree.query_ball_point(c0, 2.0 * radius), dtype=np.int64)
+            if len(w) < opt.min_points:
+                continue
+            f = _fit_and_check_sphere(ctx, ctx.local[w], radius, c0, opt, grid=False)
+            if f is not None:
+                fits.append(f)
+    return _dedupe(fits, radius)
+
+
+def _fit_and_check_sphere(ctx, nbhd, radius, c0, opt: DetectOptions, grid: bool) -> _Found | None:
+    near = np.linalg.norm(nbhd - c0, axis=1) < radius + 0.03
+    pts = nbhd[near]
+    if len(pts) < opt.min_points:
+        return None
+    fit = sphere.fit_sphere(pts, radius, c0, ctx.origin, range_sigma_m=opt.range_sigma_m,
+                            grazing_exponent=opt.grazing_exponent, gate_m=radius / 3)
+    if fit is None or not fit.converged and np.linalg.norm(fit.center - c0) > radius:
+        return None
+    # second pass around the fitted centre (the first window was centred on a guess)
+    pts = nbhd[np.abs(np.linalg.norm(nbhd - fit.center, axis=1) - radius) < 0.02]
+    if len(pts) < opt.min_points:
+        return None
+    fit = sphere.fit_sphere(pts, radius, fit.center, ctx.origin, range_sigma_m=opt.range_sigma_m,
+                            grazing_exponent=opt.grazing_exponent, gate_m=0.01)
+    if fit is None or fit.n_points < opt.min_points or np.linalg.norm(fit.center - c0) > radius:
+        return None
+    if fit.sigma0_m > 3 * opt.range_sigma_m:
+        return None
+    if not np.all(np.isfinite(fit.cov)) or np.sqrt(np.trace(fit.cov)) > radius / 5:
+        return None
+    if ctx.origin is not None:
+        sup = sphere.sphere_support(nbhd, fit.center, radius, ctx.origin, fit.sigma0_m)
+        if sup["violations"] > max(2, 0.05 * sup["support"]):
+            return None
+        if grid:
+            g = ctx.grid
+            dist = np.linalg.norm(fit.center - ctx.origin)
+            alpha = np.arcsin(min(radius / dist, 1.0))
+            s = ctx.scanner_xyz(fit.center[None])[0]
+            cos_el = max(np.sqrt(s[0] ** 2 + s[1] ** 2) / dist, 0.05)
+            expected = np.pi * alpha ** 2 * (1 - sphere.MIN_COS_INCIDENCE ** 2) / (g["step_row"] * g["step_col"]
+                                                                                     * cos_el)
+            if fit.n_points + sup["occluded"] < opt.min_coverage * expected:
+                return None
+    else:
+        normals = (pts[fit.inliers] - fit.center) / radius
+        if np.linalg.norm(normals.mean(axis=0)) > 0.93:  # a cap narrower than ~40 deg: a bump on a surface
+            return None
+    return _Found("sphere", fit.center, fit.cov, fit.n_points, fit.rms_m)
+
+
+def _dedupe(fits: list[_Found], min_sep: float) -> list[_Found]:
+    fits = sorted(fits, key=lambda f: -f.n_points)
+    kept: list[_Found] = []
+    for f in fits:
+        if all(np.linalg.norm(f.center_local - k.center_local) > min_sep for k in kept):
+            kept.append(f)
+    return kept
+
+
+# --- flat targets ------------------------------------------------------------------------------------------------
+
+def _flat(ctx: _PartContext, kind: str, size: float, opt: DetectOptions) -> list[_Found]:
+    if ctx.intensity is None:
+        return []
+    labels, n_labels, spacing_of = _intensity_regions(ctx, size)
+    if n_labels == 0:
+        return []
+    sel = labels > 0
+    count, mean, eigval, eigvec = planar.region_stats(labels[sel], ctx.local[sel], n_labels)
+    inten = np.bincount(labels[sel], weights=ctx.intensity[sel], minlength=n_labels + 1) / np.maximum(count, 1)
+    if ctx.grid is not None:
+        rc = ctx.rc()[sel].astype(np.float64)
+        pix = np.column_stack([np.bincount(labels[sel], weights=rc[:, a], minlength=n_labels + 1)
+                               for a in range(2)]) / np.maximum(count, 1)[:, None]
+    else:
+        pix = np.zeros((n_labels + 1, 2))
+    if kind == "checkerboard":
+        blob = planar.blob_kind(eigval, (size / 2) / np.sqrt(12)) & (count >= opt.min_quadrant_points)
+    else:
+        blob = planar.blob_kind(eigval, (size / 2) / 2) & (count >= opt.min_points)
+    blob[0] = False
+    ids = np.nonzero(blob)[0]
+    candidates = []  # (center0, diagonal0)
+    if kind == "checkerboard":
+        diag = size / 2 * np.sqrt(2)
+        nrm = eigvec[:, :, 0]
+        for a_i, a in enumerate(ids):
+            for b in ids[a_i + 1:]:
+                dvec = mean[b] - mean[a]
+                dist = np.linalg.norm(dvec)
+                if not 0.7 * diag < dist < 1.3 * diag:
+                    continue
+                if abs(nrm[a] @ nrm[b]) < 0.95 or abs(dvec @ nrm[a]) > 0.2 * dist:
+                    continue
+                if not 0.6 < (inten[a] + 1e-6) / (inten[b] + 1e-6) < 1.6:
+                    continue
+                candidates.append(((mean[a] + mean[b]) / 2, dvec / dist, (pix[a] + pix[b]) / 2))
+    else:
+        candidates = [(mean[i], None, pix[i]) for i in ids]
+    found = []
+    for c0, diag0, pix0 in candidates:
+        reach = 0.75 * size if kind == "checkerboard" else 1.0 * size
+        w = _neighbourhood(ctx, c0, reach, pix0)
+        if len(w) < 16:
+            continue
+        pts, I = ctx.local[w], ctx.intensity[w].astype(np.float64)
+        spacing = spacing_of(c0)
+        if kind == "checkerboard":
+            f = planar.fit_checkerboard(pts, I, size, c0, ctx.origin, diag0, spacing, opt.range_sigma_m)
+            ok = f is not None and _check_checkerboard(f, c0, size, opt)
+        else:
+            free = planar.fit_disk(pts, I, size, c0, ctx.origin, spacing, opt.range_sigma_m, fit_radius=True)
+            ok = free is not None and abs(free.quadrant_counts[2] / 1000 - size / 2) < 0.15 * size / 2
+            f = planar.fit_disk(pts, I, size, free.center if ok else c0, ctx.origin, spacing,
+                                opt.range_sigma_m) if ok else None
+            ok = ok and f is not None and _check_disk(f, c0, size, opt)
+        if ok:
+            found.append(_Found(kind, f.center, f.cov, f.n_points, f.rms_m, f.normal))
+    return _dedupe(found, size / 4)
+
+
+def _check_flat(f, c0, size, opt) -> bool:
+    if not np.all(np.isfinite(f.cov)) or np.sqrt(np.trace(f.cov)) > size / 10:
+        return False
+    if np.linalg.norm(f.center - c0) > size / 4:
+        return False
+    if f.rms_m > 4 * opt.range_sigma_m:
+        return False
+    if np.isfinite(f.incidence_deg) and f.incidence_deg > opt.max_incidence_deg:
+        return False
+    return f.contrast > 4 * f.rms_intensity
+
+
+def _check_checkerboard(f, c0, size, opt) -> bool:
+    return _check_flat(f, c0, size, opt) and min(f.quadrant_counts) >= opt.min_quadrant_points
+
+
+def _check_disk(f, c0, size, opt) -> bool:
+    return _check_flat(f, c0, size, opt) and f.quadrant_counts[0] >= opt.min_quadrant_points * 2
+
+
+def _neighbourhood(ctx: _PartContext, center_local, reach: float, pix=None) -> np.ndarray:
+    """Indices of the points within ``reach`` of ``center_local``; ``pix`` (row, col) of it on the grid."""
+    if ctx.grid is not None:
+        g = ctx.grid
+        r0, c0 = pix
+        s = ctx.scanner_xyz(np.asarray(center_local)[None])[0]
+        rng = float(np.linalg.norm(s))
+        cos_el = np.hypot(s[0], s[1]) / max(rng, 1e-9)
+        ang = reach / max(rng, 1e-3)
+        w = ctx.window(r0, c0, ang / g["step_row"] + 1, ang / (g["step_col"] * max(cos_el, 0.05)) + 1)
+    else:
+        w = np.asarray(ctx.tree().query_ball_point(center_local, reach), dtype=np.int64)
+    if len(w):
+        w = w[np.linalg.norm(ctx.local[w] - center_local, axis=1) < reach]
+    return w
+
+
+def _intensity_regions(ctx: _PartContext, size: float):
+    """Labels (N,) int of intensity regions of the part's points (0: edge / none), their count, and a function
+    centre -> point spacing there."""
+    if ctx.grid is not None:
+        g = ctx.grid
+        if "labels" not in g:
+            free, _ = planar.edge_free_mask_grid(g["intensity"], g["range"])
+            lab_img, n = ndimage.label(free)
+            labels = np.zeros(ctx.n, dtype=np.int64)
+            ok = g["idx"] >= 0
+            labels[g["idx"][ok]] = lab_img[ok]
+            g["labels"], g["n_labels"] = labels, int(n)
+        step = np.sqrt(g["step_row"] * g["step_col"])
+
+        def spacing_of(c):
+            return float(np.linalg.norm(c - ctx.origin) * step)
+
+        return g["labels"], g["n_labels"], spacing_of
+    labels, n, spacing = _cloud_regions(ctx, size)
+    return labels, n, lambda c: spacing
+
+
+def _cloud_regions(ctx: _PartContext, size: float):
+    """Intensity regions of an unorganised cloud on its k-nearest-neighbour graph, restricted to the points near
+    intensity contrast (voxels of side size/4 whose intensity range is large, and their neighbours)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    if getattr(ctx, "_regions", None) is not None and ctx._regions[0] == size:
+        return ctx._regions[1:]
+    pts, I = ctx.local, ctx.intensity.astype(np.float64)
+    voxel = size / 4
+    key = np.floor(pts / voxel).astype(np.int64)
+    key -= key.min(axis=0)
+    span = key.max(axis=0) + 3
+    flat = (key[:, 0] * span[1] + key[:, 1]) * span[2] + key[:, 2]
+    uniq, inv = np.unique(flat, return_inverse=True)
+    inv = inv.ravel()
+    vmin = np.full(len(uniq), np.inf)
+    vmax = np.full(len(uniq), -np.inf)
+    np.minimum.at(vmin, inv, I)
+    np.maximum.at(vmax, inv, I)
+    contrast = (vmax - vmin) > 0.2 * np.maximum(vmax, 1e-6)
+    hot = set(uniq[contrast].tolist())
+    offsets = [(dx * span[1] + dy) * span[2] + dz for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)]
+    near = {k + o for k in hot for o in offsets}
+    cand = np.isin(flat, np.fromiter(near, dtype=np.int64, count=len(near))) if near else np.zeros(len(pts), bool)
+    ci = np.nonzero(cand)[0]
+    labels = np.zeros(ctx.n, dtype=np.int64)
+    if len(ci) < 8:
+        ctx._regions = (size, labels, 0, 0.005)
+        return labels, 0, 0.005
+    from scipy.spatial import cKDTree
+
+    sub = pts[ci]
+    tree = cKDTree(sub)
+    k = min(9, len(ci))
+    dist, nb = tree.query(sub, k=k)
+    spacing = float(np.median(dist[:, 1]))
+    # sigma of the intensity noise from nearest-neighbour differences
+    dI1 = np.abs(I[ci] - I[ci][nb[:, 1]])
+    sigma_I = max(1.4826 * np.median(dI1) / np.sqrt(2), 1e-3)
+    Ia, Ib = I[ci][:, None], I[ci][nb]
+    dI = np.abs(Ia - Ib)
+    edge = (dI > 0.2 * np.fmax(Ia, Ib)) & (dI > 5 * sigma_I) & (dist < 3 * spacing)
+    edge_pt = np.any(edge[:, 1:5], axis=1)
+    keep = ~edge_pt
+    ii = np.repeat(np.arange(len(ci)), k - 1)
+    jj = nb[:, 1:].ravel()
+    good = (dist[:, 1:].ravel() < 2.5 * spacing) & keep[ii] & keep[jj] & ~edge[:, 1:].ravel()
+    graph = coo_matrix((np.ones(np.count_nonzero(good)), (ii[good], jj[good])), shape=(len(ci), len(ci)))
+    n, lab = connected_components(graph, directed=False)
+    lab = lab + 1
+    lab[~keep] = 0
+    labels[ci] = lab
+    ctx._regions = (size, labels, int(n), spacing)
+    return labels, int(n), spacing
+
+
+def angular_step_rad(part) -> float | None:
+    """The angular step of an organised part (radians, between rows), or None for an unorganised one."""
+    ctx = _PartContext(part)
+    if ctx.grid is None:
+        return None
+    return float(ctx.grid["step_row"])
+
+
+def expected_sphere_points(step_rad: float, diameter_m: float, range_m: float) -> float:
+    """Points a sphere of ``diameter_m`` shows at ``range_m`` on a grid of step ``step_rad`` (about)."""
+    alpha = np.arcsin(min(diameter_m / 2 / range_m, 1.0))
+    return float(np.pi * alpha ** 2 / step_rad ** 2)
+
+
+__all__ = ["DetectOptions", "ScanTarget", "angular_step_rad", "detect_targets", "expected_sphere_points"]
