@@ -86,7 +86,7 @@ def centroid_error(reg, T_body_scan_true) -> np.ndarray:
     return np.concatenate([e_t, e_r])
 
 
-# --- accuracy over random poses ----------------------------------------------------------------------------------------
+# --- accuracy over random poses ---------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("n_visible", [3, 4, 6])
 def test_recovers_T_body_scan_over_random_utm_poses(n_visible):
@@ -153,7 +153,7 @@ def test_fit_rigid_full_covariance_matches_monte_carlo_without_matching():
     assert np.all(np.abs(ratio - 1) < 0.2), ratio
 
 
-# --- matching ------------------------------------------------------------------------------------------------------------
+# --- matching ---------------------------------------------------------------------------------------------------------
 
 def test_matching_is_fast_for_40_targets_and_8_fiducials():
     rng = np.random.default_rng(3)
@@ -264,7 +264,7 @@ def test_moved_fiducial_is_reported():
     assert any("F4 not matched" in w for w in reg.warnings), reg.warnings
 
 
-# --- command line --------------------------------------------------------------------------------------------------------
+# --- command line -----------------------------------------------------------------------------------------------------
 
 def write_targets_csv(path, pts, cov, ids=None):
     ids = ids or [f"T{k:02d}" for k in range(len(pts))]

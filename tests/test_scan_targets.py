@@ -50,10 +50,10 @@ def _site(rng, kinds=("sphere", "sphere", "checkerboard", "circle", "sphere", "c
     add_ground_and_walls(scene, mats, ground_z)
     if hull:
         scene.add_box([4.0, 2.2, -0.6], np.eye(3), [0.9, 0.5, 0.6], mats["hull"], owner="hull")
-        add_sphere_target(scene, mats, "F1", [3.6, 1.62, -0.2], DIAMETER_M, None, "fiducial", False, True,
-                          post_axis=np.array([0.0, 1.0, 0.0]))
-        add_sphere_target(scene, mats, "F2", [4.5, 1.62, 0.1], DIAMETER_M, None, "fiducial", False, True,
-                          post_axis=np.array([0.0, 1.0, 0.0]))
+        # fiducials on short posts out of the hull's side (post axis from the hull towards the sphere)
+        for fid, xyz in (("F1", [3.5, 1.55, 0.15]), ("F2", [4.5, 1.55, -0.3])):
+            add_sphere_target(scene, mats, fid, xyz, DIAMETER_M, None, "fiducial", False, True,
+                              post_axis=np.array([0.0, -1.0, 0.0]))
     scanner_xyz = np.array([0.0, 0.0, 0.3])
     for k, kind in enumerate(kinds):
         az = np.radians(-15 + 30 * (k + rng.uniform(0.2, 0.8)) / len(kinds))

@@ -220,7 +220,8 @@ def test_coverage_matches_the_thermal_silhouette():
     np.testing.assert_allclose((image - t_app[wall]) / (t_app[hot] - t_app[wall]), cov, atol=1e-9)
 
 
-def test_tiled_caster_equals_plain_raycast():
+def test_shadow_segments_match_plain_raycast():
+    """The culled shadow test answers "blocked before max_t?" exactly as a plain cast over all primitives."""
     rng = np.random.default_rng(3)
     scene, wall, hot = _scene()
     scene.add_rect([4.0, 0.0, 0.0], [1, 0, 0], [0, 1, 0], 5.0, 5.0, wall, owner="floor")
@@ -229,18 +230,14 @@ def test_tiled_caster_equals_plain_raycast():
         scene.add_disk(rng.uniform([2, -1.5, 0.2], [7, 1.5, 2.0]), rng.normal(size=3), rng.uniform(0.03, 0.3), hot)
     scene.add_cylinder([3.0, 0.5, 0.0], [0, 0, 1], 0.2, 1.5, hot)
     scene.add_box([3.5, -0.8, 0.4], np.eye(3), [0.3, 0.2, 0.4], wall)
-    origin = np.array([0.0, 0.0, 1.0])
-    dirs = rng.normal([1, 0, 0], 0.3, size=(20000, 3))
+    light = np.array([0.5, 1.0, 3.0])
+    dirs = rng.normal([1, 0, -0.3], 0.3, size=(20000, 3))
     tiles = rng.integers(0, 50, size=len(dirs))
-    plain = scene.raycast(origin, dirs)
-    tiled = render._raycast_tiled(scene, origin, dirs, tiles)
-    np.testing.assert_array_equal(tiled.prim, plain.prim)
-    np.testing.assert_array_equal(tiled.material, plain.material)
-    np.testing.assert_allclose(tiled.t, plain.t, rtol=1e-12, atol=0)     # both normalise the rays: last bits
-    # segments (shadow rays): the answer to "blocked before max_t?" is unchanged by the extra culling
+    plain = scene.raycast(light, dirs)
     max_t = np.where(np.isfinite(plain.t), plain.t, 10.0) * rng.uniform(0.5, 1.5, size=len(dirs))
-    seg = render._raycast_tiled(scene, origin, dirs, tiles, max_t=max_t)
-    np.testing.assert_array_equal(seg.t < max_t, plain.t < max_t)
+    blocked = render._blocked(scene, light, dirs, max_t, tiles)
+    np.testing.assert_array_equal(blocked, plain.t < max_t)
+    assert 0.2 < blocked.mean() < 0.8                                # both answers occur
 
 
 # --- thermal radiometry -------------------------------------------------------------------------------------------

@@ -15,6 +15,7 @@ from lasercal.geometry.pose import T_from_R_t, invert, transform_points
 from lasercal.sim.scanfiles import write_e57, write_ply
 from lasercal.sim.scanner import ScannerOptions, grid_shape, range_sigma, simulate_scan
 from lasercal.sim.scene import Scene
+from lasercal.sim.layout import materials
 
 SIGMA_M = 0.002  # injected range noise at normal incidence, 2 mm
 
@@ -212,7 +213,7 @@ def test_e57_round_trip_georeferenced(tmp_path):
         r, c = raw["rowIndex"].astype(int), raw["columnIndex"].astype(int)
         assert sorted(zip(r, c)) == [(a, b) for a in range(scan.rows) for b in range(scan.cols)]
         assert np.array_equal(raw["cartesianInvalidState"] != 0, scan.invalid[r, c])
-        assert set(np.unique(raw["cartesianInvalidState"])) <= {0, 1}
+        assert set(np.unique(raw["cartesianInvalidState"])) <= {0, 2}  # 2: no return, the zero vector has no direction
         local = np.c_[raw["cartesianX"], raw["cartesianY"], raw["cartesianZ"]]
         assert np.array_equal(local, scan.xyz[r, c])  # float64, bit exact
         assert np.array_equal(raw["sphericalRange"], scan.range_m[r, c])
@@ -253,3 +254,25 @@ def test_writers_reject_bad_input(tmp_path):
     with pytest.raises(ValueError, match="OrganisedScan"):
         write_e57(tmp_path / "x.e57", [("a", np.zeros((3, 3)), np.eye(4))])
     assert os.listdir(tmp_path) == []
+
+
+def test_e57_compact_forms_round_trip(tmp_path):
+    """Cartesian-only and scaled-integer (0.1 mm step) E57 files read back through lasercal's reader: float64 at
+    UTM scale, within half a step per axis (0.05 mm, rotated into the file frame: < 0.09 mm), same grid."""
+    from lasercal.scan.read import read_scan
+
+    scene = Scene()
+    mats = materials(scene)
+    scene.add_sphere([5, 0, 0], 0.0725, mats["sphere"])
+    scene.add_rect([8, 0, 0], [0, 1, 0], [0, 0, 1], 4, 4, mats["wall"])
+    scan = simulate_scan(scene, np.eye(4), ScannerOptions(step_deg=0.2, azimuth_deg=(-20, 20),
+                                                          elevation_deg=(-15, 15)), np.random.default_rng(0))
+    T = T_from_R_t(Rotation.from_rotvec([0, 0, 0.7]).as_matrix(), [531234.5, 4571234.25, 12.0])
+    full, compact = tmp_path / "full.e57", tmp_path / "compact.e57"
+    write_e57(full, [("a", scan, T)])
+    write_e57(compact, [("a", scan, T)], spherical=False, coordinate_step_m=1e-4)
+    assert compact.stat().st_size < full.stat().st_size / 3
+    a, b = read_scan(full), read_scan(compact)
+    assert a.points.dtype == b.points.dtype == np.float64 and len(a.points) == len(b.points) == scan.n_valid
+    assert np.abs(a.points - b.points).max() < 9e-5
+    assert b.parts[0].grid == (scan.rows, scan.cols)

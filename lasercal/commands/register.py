@@ -11,7 +11,8 @@ schema_version, generated {time, lasercal_version, command}, robot, body_frame, 
 quat_xyzw} (maps scan points into the body frame), sigma {x_m, y_m, z_m, roll_rad, pitch_rad, yaw_rad}
 (FORMATS.md deviation: its translation is where the scan origin lies, kilometres away for a georeferenced scan),
 sigma_at_fiducials (the same with the translation at the fiducials' centroid), cov (6x6, same order as sigma),
-rms_m, worst, residuals_m {fiducial: m}, matches {fiducial: target id}, unmatched_fiducials, warnings.
+centroid_body_m and cov_at_fiducials (6x6 at that centroid: use it to propagate at UTM scale), rms_m, worst,
+residuals_m {fiducial: m}, matches {fiducial: target id}, unmatched_fiducials, warnings.
 --json prints that document as one JSON object instead of the summary.
 """
 
@@ -56,7 +57,8 @@ def read_targets_csv(path):
     try:
         text = path.read_bytes().decode("utf-8-sig")
     except FileNotFoundError:
-        raise InputError("file not found", path=str(path), fix="give the CSV written by 'lasercal scan-targets'") from None
+        raise InputError("file not found", path=str(path),
+                         fix="give the CSV written by 'lasercal scan-targets'") from None
     except IsADirectoryError:
         raise InputError("is a folder, expected a CSV file", path=str(path), fix="give the file inside it") from None
     except UnicodeDecodeError:
@@ -129,6 +131,8 @@ def registration_document(reg, robot, targets_path, target_ids, command: str, ti
         "sigma": deviation_dict(reg.sigma),
         "sigma_at_fiducials": deviation_dict(reg.sigma_at_fiducials),
         "cov": [[float(v) for v in row] for row in reg.cov],
+        "centroid_body_m": [float(v) for v in reg.centroid_body],
+        "cov_at_fiducials": [[float(v) for v in row] for row in reg.cov_at_fiducials],
         "rms_m": float(reg.rms_m),
         "worst": {"fiducial": reg.worst[0], "residual_m": float(reg.worst[1])},
         "chi2_per_dof": float(reg.chi2_per_dof),

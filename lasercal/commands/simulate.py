@@ -36,6 +36,12 @@ def register(sub) -> None:
     p.add_argument("--jitter-rad", type=float, default=0.0003, help="pan-tilt per-move repeatability (std)")
     p.add_argument("--encoder-noise-rad", type=float, default=0.0002, help="encoder noise (units with encoders)")
     p.add_argument("--netd-k", type=float, default=0.05, help="thermal noise, kelvin (default 0.05)")
+    p.add_argument("--fixed-every", type=int, default=1, metavar="N",
+                   help="image body-mounted cameras in every N-th capture only (default 1: every capture)")
+    p.add_argument("--cartesian-only", action="store_true",
+                   help="E57 without the spherical fields (half the size)")
+    p.add_argument("--e57-step-m", type=float, default=None, metavar="M",
+                   help="store E57 coordinates as scaled integers of this step (e.g. 0.0001), as scanners do")
     p.add_argument("--no-ply", action="store_true", help="do not write scan.ply beside scan.e57")
     p.add_argument("--quiet", action="store_true", help="no progress messages")
     p.set_defaults(func=run)
@@ -60,7 +66,9 @@ def run(args) -> int:
         georeferenced=not args.local_frame, mounting_error=tuple(args.mounting_error),
         pan_tilt=PanTiltOptions(jitter_rad=args.jitter_rad, encoder_noise_rad=args.encoder_noise_rad,
                                 zero_offset_rad=tuple(args.zero_offset_rad)),
-        site=SiteOptions(n_targets=args.targets), thermal_netd_k=args.netd_k, write_ply=not args.no_ply)
+        site=SiteOptions(n_targets=args.targets), thermal_netd_k=args.netd_k, write_ply=not args.no_ply,
+        fixed_camera_every=args.fixed_every, e57_spherical=not args.cartesian_only,
+        e57_coordinate_step_m=args.e57_step_m)
     t0 = time.perf_counter()
 
     def progress(msg):

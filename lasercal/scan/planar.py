@@ -38,6 +38,7 @@ class FlatFit:
     rms_intensity : RMS of the intensity model; contrast : |A| or |a - b|, intensity units
     incidence_deg : angle between the beam to the centre and the normal
     quadrant_counts : (4,) points per quadrant (checkerboard), or (n_inside, n_outside) (disk)
+    background_spread : disk only: robust spread (1.4826 MAD) of the intensity of the board around the disk
     """
 
     center: np.ndarray
@@ -49,6 +50,7 @@ class FlatFit:
     contrast: float
     incidence_deg: float
     quadrant_counts: tuple
+    background_spread: float = float("nan")
 
 
 # --- plane ---------------------------------------------------------------------------------------------------------
@@ -143,6 +145,7 @@ def fit_checkerboard(points, intensity, size_m: float, center0, origin=None, dia
     pc, n, rms_plane, plane_in = plane
     n = _facing(n, pc, origin)
     e1, e2 = _plane_axes(n, diagonal0)
+    center0 = _on_plane(center0[None], pc, n, origin)[0]
     # all points onto the plane, along their rays; the fit uses a disk inside the two-by-two square
     on = _on_plane(points, pc, n, origin)
     rel = on - center0
@@ -153,20 +156,30 @@ def fit_checkerboard(points, intensity, size_m: float, center0, origin=None, dia
         return None
     x, y, I = x[use], y[use], intensity[use]
     theta0 = np.pi / 4 if diagonal0 is not None else 0.0  # e1 runs along a diagonal: the edges are at 45 deg
+    # coarse to fine: a wide blur first (a smooth cost that pulls in from size/8 away), then the blur free
+    w_coarse = np.log(max(2 * spacing_m, 0.04 * size_m))
+    w_lo = np.log(max(0.3 * spacing_m, 2e-4))
+    lim = 0.2 * size_m
     best = None
     for th in (theta0, theta0 + np.pi / 8, theta0 - np.pi / 8):
-        p0 = np.array([0.0, 0.0, th, np.mean(I), -(np.ptp(I) / 2), np.log(max(spacing_m, 1e-3))])
-        w_lo = np.log(max(0.25 * spacing_m, 2e-4))
+        p0 = np.array([0.0, 0.0, th, np.mean(I), -(np.ptp(I) / 2)])
         try:
-            res = least_squares(_saddle_residuals, p0, args=(x, y, I), method="trf",
-                                bounds=([-0.15 * size_m, -0.15 * size_m, -np.inf, -np.inf, -np.inf, w_lo],
-                                        [0.15 * size_m, 0.15 * size_m, np.inf, np.inf, np.inf, np.log(0.05)]),
-                                x_scale=[0.01, 0.01, 0.1, 0.1, 0.1, 1.0])
+            res = least_squares(lambda p: _saddle_residuals(np.append(p, w_coarse), x, y, I), p0, method="trf",
+                                bounds=([-lim, -lim, -np.inf, -np.inf, -np.inf], [lim, lim, np.inf, np.inf, np.inf]),
+                                x_scale=[0.01, 0.01, 0.1, 0.1, 0.1])
         except ValueError:
             continue
         if best is None or res.cost < best.cost:
             best = res
     if best is None:
+        return None
+    p1 = np.append(best.x, max(w_coarse - 1.0, w_lo + 1e-6))
+    try:
+        best = least_squares(_saddle_residuals, p1, args=(x, y, I), method="trf",
+                             bounds=([-lim, -lim, -np.inf, -np.inf, -np.inf, w_lo],
+                                     [lim, lim, np.inf, np.inf, np.inf, np.log(0.05)]),
+                             x_scale=[0.01, 0.01, 0.1, 0.1, 0.1, 1.0])
+    except ValueError:
         return None
     x0, y0, th, m, A, logw = best.x
     resid = best.fun
@@ -175,20 +188,45 @@ def fit_checkerboard(points, intensity, size_m: float, center0, origin=None, dia
     cov_p = _param_cov(best.jac, sigma_I)
     if cov_p is None:
         return None
-    center = center0 + x0 * e1 + y0 * e2
     # points per quadrant, in the fitted edge frame
-    xr = np.cos(th) * (x - x0) + np.sin(th) * (y - y0)
-    yr = -np.sin(th) * (x - x0) + np.cos(th) * (y - y0)
+    d1 = np.array([np.cos(th), np.sin(th)])
+    d2 = np.array([-np.sin(th), np.cos(th)])
+    xr = d1[0] * (x - x0) + d1[1] * (y - y0)
+    yr = d2[0] * (x - x0) + d2[1] * (y - y0)
     counts = tuple(int(np.count_nonzero((np.sign(xr) == sx) & (np.sign(yr) == sy)))
                    for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1)))
+    # Sampling limit: a sharp edge lies somewhere between the last point seen on one side and the first on the
+    # other. Where the edges run along the scan lines every line has the same phase, and the data cannot place
+    # the edge better than that interval (uniform: std W / sqrt(12)); the fit's J^T J alone does not know it.
+    side = np.sign(A) * np.sign(I - m)
+    mid1, W1 = _edge_interval(xr, yr, side, size_m)
+    mid2, W2 = _edge_interval(yr, xr, side, size_m)
+    shift = mid1 * d1 + mid2 * d2
+    x0, y0 = x0 + shift[0], y0 + shift[1]
+    center = center0 + x0 * e1 + y0 * e2
+    D1, D2 = d1[0] * e1 + d1[1] * e2, d2[0] * e1 + d2[1] * e2
+    quant = (W1 ** 2 / 12) * np.outer(D1, D1) + (W2 ** 2 / 12) * np.outer(D2, D2)
     E = np.column_stack([e1, e2])
-    cov = E @ cov_p[:2, :2] @ E.T
+    cov = E @ cov_p[:2, :2] @ E.T + quant
     sigma_offset = max(rms_plane, range_sigma_m * 0.5) / np.sqrt(np.count_nonzero(plane_in))
     cov = cov + _offset_cov(center, n, origin, sigma_offset)
     return FlatFit(center=center, cov=cov, normal=n, n_points=int(len(x)), rms_m=rms_plane, rms_intensity=sigma_I,
                    contrast=float(abs(A)), incidence_deg=_incidence_deg(center, n, origin), quadrant_counts=counts)
 
 
+def _edge_interval(across, along, side, size_m):
+    """(midpoint, width) of the interval, across the edge line ``across = 0``, that separates the points seen on
+    its two sides. ``side`` (N,) is +1/-1 from the intensity; the side of ``across`` it implies flips with ``along``."""
+    near = (np.abs(along) > 0.05 * size_m) & (np.abs(across) < 0.1 * size_m)
+    implied = side[near] * np.sign(along[near])
+    a = across[near]
+    pos, neg = a[implied > 0], a[implied < 0]
+    if len(pos) == 0 or len(neg) == 0:
+        return 0.0, 0.0
+    lo, hi = np.max(neg), np.min(pos)
+    if hi <= lo:  # mixed or misread points on the edge: the fit alone places it
+        return 0.0, 0.0
+    return float((lo + hi) / 2), float(hi - lo)
 def _saddle_residuals(p, x, y, I):
     x0, y0, th, m, A, logw = p
     w = np.exp(logw)
@@ -230,12 +268,14 @@ def fit_disk(points, intensity, diameter_m: float, center0, origin=None, spacing
     if np.count_nonzero(ring) < 5:
         return None
     I_board = np.median(intensity[ring])
+    spread = float(1.4826 * np.median(np.abs(intensity[ring] - I_board)))
     plane = fit_plane(points[core])
     if plane is None:
         return None
     pc, n, rms_plane, plane_in = plane
     n = _facing(n, pc, origin)
     e1, e2 = _plane_axes(n)
+    center0 = _on_plane(center0[None], pc, n, origin)[0]
     on = _on_plane(points, pc, n, origin)
     rel = on - center0
     x, y = rel @ e1, rel @ e2
@@ -274,7 +314,8 @@ def fit_disk(points, intensity, diameter_m: float, center0, origin=None, spacing
     sigma_offset = max(rms_plane, range_sigma_m * 0.5) / np.sqrt(np.count_nonzero(plane_in))
     cov = cov + _offset_cov(center, n, origin, sigma_offset)
     return FlatFit(center=center, cov=cov, normal=n, n_points=int(len(x)), rms_m=rms_plane, rms_intensity=sigma_I,
-                   contrast=float(abs(a - b)), incidence_deg=_incidence_deg(center, n, origin), quadrant_counts=counts)
+                   contrast=float(abs(a - b)), incidence_deg=_incidence_deg(center, n, origin), quadrant_counts=counts,
+                   background_spread=spread)
 
 
 def _disk_residuals(p, x, y, I, R):

@@ -56,7 +56,7 @@ NEAR_MISS_M = 0.10
 """An unmatched fiducial with a scan target this close to its predicted place is reported (moved? wrong CAD?)."""
 
 
-# --- helpers -----------------------------------------------------------------------------------------------------------
+# --- helpers ----------------------------------------------------------------------------------------------------------
 
 def _points(a, name: str) -> np.ndarray:
     p = np.asarray(a, dtype=np.float64)
@@ -119,7 +119,7 @@ def _ids(fiducial_ids, m: int) -> list[str]:
     return ids
 
 
-# --- matching ----------------------------------------------------------------------------------------------------------
+# --- matching ---------------------------------------------------------------------------------------------------------
 
 @dataclass(frozen=True, eq=False)
 class FiducialMatch:
@@ -395,7 +395,7 @@ def _ambiguity_error(best: _Hypothesis, rivals: list[_Hypothesis], fb: np.ndarra
     return DegenerateError(msg, fix=fix)
 
 
-# --- weighted fit ------------------------------------------------------------------------------------------------------
+# --- weighted fit -----------------------------------------------------------------------------------------------------
 
 @dataclass(frozen=True, eq=False)
 class RigidFit:
@@ -548,8 +548,8 @@ class Registration:
     with the translation taken at the matched fiducials' centroid ``centroid_body`` (3,). At UTM scale use these
     to propagate: the FORMATS.md translation is the rotation error times a lever arm of kilometres, whose
     second-order term (|drot|^2 |lever| / 2, metres) swamps the millimetre-thin direction of ``cov``, so ``cov``
-    is right axis by axis but its Mahalanobis norm is not meaningful there. ``matches`` {fiducial id: scan target index}; ``residuals_m`` {fiducial id: norm of
-    ``T_body_scan @ p_scan - p_body`` (m)}; ``rms_m``; ``worst`` (fiducial id, residual m);
+    is right axis by axis but its Mahalanobis norm is not meaningful there. ``matches`` {fiducial id: scan
+    target index}; ``residuals_m`` {fiducial id: norm of ``T_body_scan @ p_scan - p_body`` (m)}; ``rms_m``; ``worst`` (fiducial id, residual m);
     ``unmatched_fiducials`` ids not found; ``warnings``: messages for a person; ``chi2_per_dof``: the weighted
     residual against the stated noise (~1 when the noise model is right; 3 fiducials leave 3 degrees of
     freedom); ``tol_m`` the matching tolerance used; ``fit`` the full :class:`RigidFit`.

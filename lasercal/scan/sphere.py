@@ -239,8 +239,9 @@ def sphere_seeds_grid(range_img, cos_el_img_fn, step_row_rad: float, step_col_ra
 
     # outer ring: background (no return, or farther than the sphere's middle)
     outer, outer_in = sample(1.45, _RING_ANGLES)
-    background = (~np.isfinite(outer) & outer_in) | (outer > d[:, None] + 0.5 * radius)
-    ok = np.count_nonzero(background, axis=1) >= 12
+    # (outside the window counts as background; a sphere beside a wall or a hull still has most of its ring free)
+    background = ~np.isfinite(outer) | (outer > d[:, None] + 0.5 * radius)
+    ok = np.count_nonzero(background, axis=1) >= 9
     # inner ring: on the sphere (valid, between the front and the middle)
     inner, _ = sample(0.5, _INNER_ANGLES)
     on = np.isfinite(inner) & (inner > d[:, None] - 0.02) & (inner < d[:, None] + 0.5 * radius)

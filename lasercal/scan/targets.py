@@ -450,7 +450,9 @@ def _check_checkerboard(f, c0, size, opt) -> bool:
 
 
 def _check_disk(f, c0, size, opt) -> bool:
-    return _check_flat(f, c0, size, opt) and f.quadrant_counts[0] >= opt.min_quadrant_points * 2
+    # the board around a disk is uniform (a quadrant of a checkerboard, the other pattern of the same size, is not)
+    return (_check_flat(f, c0, size, opt) and f.quadrant_counts[0] >= opt.min_quadrant_points * 2
+            and f.background_spread < 0.15 * f.contrast)
 
 
 def _neighbourhood(ctx: _PartContext, center_local, reach: float, pix=None) -> np.ndarray:

@@ -118,7 +118,7 @@ class RenderTruth:
     supersampled: np.ndarray
 
 
-# A shader maps the hits of unit rays and their tile labels (N,) (see :func:`_raycast_tiled`) to
+# A shader maps the hits of unit rays and their tile labels (N,) (see :meth:`Scene.raycast_from`) to
 # (values (N,), edge keys (N,) int64).
 Shader = Callable[[Hits, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
@@ -205,11 +205,10 @@ def render_visible_clean(scene: Scene, camera: CameraModel, T_body_cam, options:
         # normals face the camera ray, so cos < 0 means the light is behind the surface as seen from the camera
         lit = cos > 0
         if options.shadows and np.any(lit):
-            # Shadow rays are cast from the light towards the hits (one common origin, so the tiled caster can
-            # cull primitives): the hit is lit when the first surface met is the hit itself.
+            # Shadow rays are cast from the light towards the hits (one common origin, so primitives can be culled
+            # per group of rays); the hit is lit when nothing lies before it (1 um margin for the hit surface).
             idx = np.flatnonzero(lit)
-            first = _raycast_tiled(scene, light, -to_light[idx], tiles[hit][idx], max_t=d[idx])
-            lit[idx] = first.t >= d[idx] * (1.0 - 1e-9) - 1e-6
+            lit[idx] = ~_blocked(scene, light, -to_light[idx], d[idx] * (1.0 - 1e-9) - 1e-6, tiles[hit][idx])
         irradiance = options.ambient + options.light_power * np.where(lit, cos, 0.0) / d2
         value[hit] = 255.0 * albedo[hits.material[hit]] * irradiance
         key = 2 * _material_key(scene, hits)
@@ -275,11 +274,19 @@ def _render(scene: Scene, camera: CameraModel, T_body_cam, shade: Shader, supers
     tiles_x = -(-W // _TILE_PX)
     tile = (v_pix // _TILE_PX) * tiles_x + u_pix // _TILE_PX          # (n,) tile label of each pixel
 
-    # pass 1: one ray per pixel centre
-    dirs = _pixel_center_rays(camera) @ R_body_cam.T
-    hits = _raycast_tiled(scene, origin, dirs, tile)
-    value, key = shade(hits, tile)
-    value = np.array(value, dtype=np.float64)
+    # pass 1: one ray per pixel centre, in blocks of whole tile rows (bounded memory)
+    rays_cam = _pixel_center_rays(camera)
+    value = np.empty(n)
+    key = np.empty(n, dtype=np.int64)
+    prim = np.empty(n, dtype=np.int32)
+    material = np.empty(n, dtype=np.int32)
+    range_m = np.empty(n)
+    block = W * _TILE_PX * max(1, _CHUNK_RAYS // (W * _TILE_PX))
+    for s in range(0, n, block):
+        sl = slice(s, min(n, s + block))
+        hits = scene.raycast_from(origin, rays_cam[sl] @ R_body_cam.T, tile[sl])
+        value[sl], key[sl] = shade(hits, tile[sl])
+        prim[sl], material[sl], range_m[sl] = hits.prim, hits.material, hits.t
 
     # pass 2: S x S sub-pixel rays where the 3x3 neighbourhood is not one surface
     key = key.reshape(H, W)
@@ -296,53 +303,29 @@ def _render(scene: Scene, camera: CameraModel, T_body_cam, shade: Shader, supers
             uv_sub = (uv[:, None, :] + sub[sl]).reshape(-1, 2)
             dirs_sub = _unit_rows(camera.unproject(uv_sub) @ R_body_cam.T)
             tile_sub = np.repeat(tile[ids], S * S)
-            v, _ = shade(_raycast_tiled(scene, origin, dirs_sub, tile_sub), tile_sub)
+            v, _ = shade(scene.raycast_from(origin, dirs_sub, tile_sub), tile_sub)
             value[ids] = v.reshape(len(ids), S * S).mean(axis=1)
 
-    truth = RenderTruth(prim=hits.prim.reshape(H, W), material=hits.material.reshape(H, W),
-                        range_m=hits.t.reshape(H, W), supersampled=edge)
+    truth = RenderTruth(prim=prim.reshape(H, W), material=material.reshape(H, W), range_m=range_m.reshape(H, W),
+                        supersampled=edge)
     return value.reshape(H, W), truth
 
 
-def _bounding_spheres(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
-    """(n_prims, 3) centres and (n_prims,) radii of spheres that enclose each primitive."""
-    centers, radii = [], []
-    for p in scene.primitives:
-        if p.kind == "rect":
-            c, r = p.center, float(np.hypot(*p.half))
-        elif p.kind in ("sphere", "disk"):
-            c, r = p.center, p.radius
-        elif p.kind == "cylinder":
-            c, r = p.center + 0.5 * p.height * p.axis, float(np.hypot(p.radius, 0.5 * p.height))
-        else:
-            raise ValueError(f"unknown primitive kind {p.kind!r}")
-        centers.append(np.asarray(c, dtype=np.float64))
-        radii.append(r)
-    return np.array(centers).reshape(-1, 3), np.array(radii, dtype=np.float64)
+def _blocked(scene: Scene, origin: np.ndarray, dirs: np.ndarray, max_t: np.ndarray, tiles: np.ndarray) -> np.ndarray:
+    """(N,) bool: the segment from ``origin`` along ``dirs`` (N, 3) meets a surface before ``max_t`` (N,).
 
-
-def _raycast_tiled(scene: Scene, origin: np.ndarray, dirs: np.ndarray, tiles: np.ndarray,
-                   max_t: np.ndarray | None = None) -> Hits:
-    """``scene.raycast(origin, dirs)`` for rays from one origin, faster: rays are grouped by ``tiles`` (N,) labels
-    and each group is cast only against the primitives whose bounding sphere meets the group's cone of directions.
-    With ``max_t`` (N,) (segments, e.g. shadow rays), primitives that no segment of the group can reach before its
-    end are skipped too (beyond every end, or a plane with every end on the origin's side); hits beyond ``max_t``
-    may then be missing, so only use the result to ask "is there a hit before ``max_t``?".
-
-    Written here rather than in the scene because the culling needs a common origin (a camera or a light). Culling
-    only skips primitives that no ray of the group can hit, so the hits are those of the plain cast.
+    Shadow rays, cast from the light. Like :meth:`Scene.raycast_from`, rays are grouped by ``tiles`` and each group
+    is cast only against primitives whose bounding sphere meets its cone of directions; segments also skip
+    primitives beyond every segment end, and planes (rect, disk) with every segment end on the origin's side, which
+    removes the surface being lit itself (a lit point on a plane, sphere or disk cannot shadow itself).
     """
     origin = np.asarray(origin, dtype=np.float64).reshape(3)
     dirs = _unit_rows(np.asarray(dirs, dtype=np.float64).reshape(-1, 3))
     n = len(dirs)
-    t = np.full(n, np.inf)
-    prim = np.full(n, -1, dtype=np.int32)
-    point = np.full((n, 3), np.nan)
-    normal = np.zeros((n, 3))
-    material = np.full(n, -1, dtype=np.int32)
+    first_t = np.full(n, np.inf)
     if n == 0 or not scene.primitives:
-        return Hits(t=t, prim=prim, point=point, normal=normal, material=material)
-    centers, radii = _bounding_spheres(scene)
+        return np.zeros(n, dtype=bool)
+    centers, radii = scene.bounding_spheres()
     w = centers - origin
     dist = np.linalg.norm(w, axis=1)
     inside = dist <= radii
@@ -351,41 +334,32 @@ def _raycast_tiled(scene: Scene, origin: np.ndarray, dirs: np.ndarray, tiles: np
     planar = [k for k, p in enumerate(scene.primitives) if p.kind in ("rect", "disk")]
     plane_n = np.array([scene.primitives[k].normal for k in planar]).reshape(-1, 3)
     plane_side = np.einsum("ij,ij->i", -w[planar], plane_n)                      # signed height of the origin
-    # work in tile order so that every group is a contiguous slice; undo the permutation once at the end
+    # work in tile order so that every group is a contiguous slice; undo the permutation at the end
     order = np.argsort(tiles, kind="stable")
     dirs_sorted = dirs[order]
-    t_end_sorted = None if max_t is None else np.asarray(max_t, dtype=np.float64)[order]
+    t_end_sorted = np.asarray(max_t, dtype=np.float64)[order]
     starts = np.concatenate([[0], np.flatnonzero(np.diff(tiles[order])) + 1, [n]])
     for a, b in zip(starts[:-1], starts[1:]):
         d = dirs_sorted[a:b]
+        t_end = t_end_sorted[a:b]
         axis = d.sum(axis=0)
         axis /= np.linalg.norm(axis)
         half = np.arccos(np.clip((d @ axis).min(), -1.0, 1.0))
         angle = np.arccos(np.clip(w_unit @ axis, -1.0, 1.0))
-        candidate = inside | (angle <= half + beta + 1e-9)
-        if t_end_sorted is not None:
-            t_end = t_end_sorted[a:b]
-            candidate &= dist - radii <= t_end.max() + 1e-6
-            if planar:
-                # signed height of each segment end over each plane, relative to the origin's side
-                h_end = plane_side[:, None] + ((d * t_end[:, None]) @ plane_n.T).T       # (n_planar, n_group)
-                crosses = (np.abs(plane_side) < 1e-12) | np.any(h_end * np.sign(plane_side)[:, None] < -1e-9, axis=1)
-                candidate[planar] &= crosses
+        candidate = (inside | (angle <= half + beta + 1e-9)) & (dist - radii <= t_end.max() + 1e-6)
+        if planar:
+            # signed height of each segment end over each plane, relative to the origin's side
+            h_end = plane_side[:, None] + ((d * t_end[:, None]) @ plane_n.T).T           # (n_planar, n_group)
+            crosses = (np.abs(plane_side) < 1e-12) | np.any(h_end * np.sign(plane_side)[:, None] < -1e-9, axis=1)
+            candidate[planar] &= crosses
         keep = np.flatnonzero(candidate)
-        if keep.size == 0:
-            continue
-        sub = Scene(materials=scene.materials, primitives=[scene.primitives[k] for k in keep],
-                    ambient_c=scene.ambient_c)
-        h = sub.raycast(origin, d)
-        t[a:b] = h.t
-        prim[a:b] = np.where(h.prim >= 0, keep[np.maximum(h.prim, 0)], -1)
-        point[a:b] = h.point
-        normal[a:b] = h.normal
-        material[a:b] = h.material
-    inverse = np.empty(n, dtype=np.int64)
-    inverse[order] = np.arange(n)
-    t, prim, point, normal, material = t[inverse], prim[inverse], point[inverse], normal[inverse], material[inverse]
-    return Hits(t=t, prim=prim, point=point, normal=normal, material=material)
+        if keep.size:
+            sub = Scene(materials=scene.materials, primitives=[scene.primitives[k] for k in keep],
+                        ambient_c=scene.ambient_c)
+            first_t[a:b] = sub.raycast(origin, d).t
+    blocked = np.empty(n, dtype=bool)
+    blocked[order] = first_t < t_end_sorted
+    return blocked
 
 
 _N_PATTERNS = 1024

@@ -61,7 +61,8 @@ def e57_pose_from_T(T_file_scan) -> tuple[np.ndarray, np.ndarray]:
     return quat_wxyz_from_xyzw(quat_xyzw), T_file_scan[:3, 3].copy()
 
 
-def write_e57(path, scans: Sequence[tuple[str, OrganisedScan, np.ndarray]]) -> None:
+def write_e57(path, scans: Sequence[tuple[str, OrganisedScan, np.ndarray]], spherical: bool = True,
+              coordinate_step_m: float | None = None) -> None:
     """Write organised scans to one E57 file, one ``data3D`` entry each.
 
     Parameters
@@ -72,8 +73,11 @@ def write_e57(path, scans: Sequence[tuple[str, OrganisedScan, np.ndarray]]) -> N
 
     Each scan holds, per grid cell (invalid cells included, with zero coordinates and range): cartesianX/Y/Z and
     sphericalRange/Azimuth/Elevation (float64, scanner-local frame, azimuth wrapped to [-pi, pi)), intensity
-    (float32), rowIndex, columnIndex, cartesianInvalidState and sphericalInvalidState (0 valid, 1 invalid; for the
-    spherical state 1 means "direction valid, no range", which is what a no-return is).
+    (float32), rowIndex, columnIndex, cartesianInvalidState (0 valid, 2 = no return: the zero vector carries no
+    direction) and sphericalInvalidState (0 valid, 1 = "direction valid, no range", which is what a no-return is).
+    ``spherical=False`` leaves the spherical fields out (half the file size; most exports carry one of the two).
+    ``coordinate_step_m`` (e.g. 1e-4) stores cartesianX/Y/Z as E57 scaled integers of that step, as scanner
+    exports do (a third of the size; 0.1 mm steps are far below the 2 mm range noise); readers get float64 back.
     """
     import pye57  # heavy import kept local so that importing lasercal.sim stays quick
 
@@ -91,7 +95,7 @@ def write_e57(path, scans: Sequence[tuple[str, OrganisedScan, np.ndarray]]) -> N
     with _atomic_target(path) as tmp:
         with pye57.E57(tmp, mode="w") as e57:
             for name, scan, T_file_scan in checked:
-                _write_scan(e57, pye57.libe57, name, scan, T_file_scan)
+                _write_scan(e57, pye57.libe57, name, scan, T_file_scan, spherical, coordinate_step_m)
 
 
 def _float_node(lib, imf, value, minimum=None, maximum=None, single=False):
@@ -109,7 +113,8 @@ def _structure(lib, imf, **children):
     return node
 
 
-def _write_scan(e57, lib, name: str, scan: OrganisedScan, T_file_scan: np.ndarray) -> None:
+def _write_scan(e57, lib, name: str, scan: OrganisedScan, T_file_scan: np.ndarray, spherical: bool = True,
+                coordinate_step_m: float | None = None) -> None:
     imf = e57.image_file
     rows, cols = int(scan.rows), int(scan.cols)
     invalid = np.asarray(scan.invalid, dtype=bool)
@@ -153,19 +158,26 @@ def _write_scan(e57, lib, name: str, scan: OrganisedScan, T_file_scan: np.ndarra
     xyz_lo = np.minimum(scan.xyz.reshape(-1, 3).min(axis=0), 0.0) if rows * cols else np.zeros(3)
     xyz_hi = np.maximum(scan.xyz.reshape(-1, 3).max(axis=0), 0.0) if rows * cols else np.zeros(3)
     range_hi = max(float(np.max(scan.range_m, initial=0.0)), 0.0)
-    proto = _structure(
-        lib, imf,
-        cartesianX=_float_node(lib, imf, 0.0, xyz_lo[0], xyz_hi[0]),
-        cartesianY=_float_node(lib, imf, 0.0, xyz_lo[1], xyz_hi[1]),
-        cartesianZ=_float_node(lib, imf, 0.0, xyz_lo[2], xyz_hi[2]),
-        sphericalRange=_float_node(lib, imf, 0.0, 0.0, range_hi),
-        sphericalAzimuth=_float_node(lib, imf, 0.0, -np.pi, np.pi),
-        sphericalElevation=_float_node(lib, imf, 0.0, -np.pi / 2, np.pi / 2),
+    if coordinate_step_m:
+        step = float(coordinate_step_m)
+        record = {f"cartesian{a}": lib.ScaledIntegerNode(imf, 0, int(np.floor(xyz_lo[k] / step)) - 1,
+                                                        int(np.ceil(xyz_hi[k] / step)) + 1, step, 0.0)
+                  for k, a in enumerate("XYZ")}
+    else:
+        record = {f"cartesian{a}": _float_node(lib, imf, 0.0, xyz_lo[k], xyz_hi[k]) for k, a in enumerate("XYZ")}
+    if spherical:
+        record.update(
+            sphericalRange=_float_node(lib, imf, 0.0, 0.0, range_hi),
+            sphericalAzimuth=_float_node(lib, imf, 0.0, -np.pi, np.pi),
+            sphericalElevation=_float_node(lib, imf, 0.0, -np.pi / 2, np.pi / 2))
+    record.update(
         intensity=_float_node(lib, imf, 0.0, 0.0, 1.0, single=True),
         rowIndex=lib.IntegerNode(imf, 0, 0, max(rows - 1, 0)),
         columnIndex=lib.IntegerNode(imf, 0, 0, max(cols - 1, 0)),
-        cartesianInvalidState=lib.IntegerNode(imf, 0, 0, 2),
-        sphericalInvalidState=lib.IntegerNode(imf, 0, 0, 2))
+        cartesianInvalidState=lib.IntegerNode(imf, 0, 0, 2))
+    if spherical:
+        record.update(sphericalInvalidState=lib.IntegerNode(imf, 0, 0, 2))
+    proto = _structure(lib, imf, **record)
     points = lib.CompressedVectorNode(imf, proto, lib.VectorNode(imf, True))
     node.set("points", points)
 
@@ -186,6 +198,9 @@ def _write_scan(e57, lib, name: str, scan: OrganisedScan, T_file_scan: np.ndarra
         "intensity": np.float32, "rowIndex": _E57_INT, "columnIndex": _E57_INT,
         "cartesianInvalidState": np.int8, "sphericalInvalidState": np.int8,
     }
+    if not spherical:
+        for k in ("sphericalRange", "sphericalAzimuth", "sphericalElevation", "sphericalInvalidState"):
+            del fields[k]
     cols_per_chunk = max(1, _E57_CHUNK_POINTS // max(rows, 1))
     capacity = cols_per_chunk * rows
     buffers_np = {k: np.zeros(capacity, dtype=t) for k, t in fields.items()}
@@ -207,14 +222,15 @@ def _write_scan(e57, lib, name: str, scan: OrganisedScan, T_file_scan: np.ndarra
             buffers_np["cartesianX"][:m] = xyz[:, 0]
             buffers_np["cartesianY"][:m] = xyz[:, 1]
             buffers_np["cartesianZ"][:m] = xyz[:, 2]
-            buffers_np["sphericalRange"][:m] = column_major(scan.range_m)
-            buffers_np["sphericalAzimuth"][:m] = column_major(azimuth_wrapped)
-            buffers_np["sphericalElevation"][:m] = column_major(scan.elevation_rad)
+            if spherical:
+                buffers_np["sphericalRange"][:m] = column_major(scan.range_m)
+                buffers_np["sphericalAzimuth"][:m] = column_major(azimuth_wrapped)
+                buffers_np["sphericalElevation"][:m] = column_major(scan.elevation_rad)
+                buffers_np["sphericalInvalidState"][:m] = inv
             buffers_np["intensity"][:m] = column_major(scan.intensity)
             buffers_np["rowIndex"][:m] = np.tile(row_index, c1 - c0)
             buffers_np["columnIndex"][:m] = np.repeat(np.arange(c0, c1, dtype=_E57_INT), rows)
-            buffers_np["cartesianInvalidState"][:m] = inv
-            buffers_np["sphericalInvalidState"][:m] = inv
+            buffers_np["cartesianInvalidState"][:m] = 2 * inv
             writer.write(m)
     finally:
         writer.close()

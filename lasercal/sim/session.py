@@ -49,6 +49,10 @@ class SimOptions:
     georeferenced : the E57 file frame is UTM-like (eastings of 500 km) instead of a local site frame
     mounting_error : (deg, m) standard deviation of the true mounting around the drawing nominals
     write_ply : also write the scan as PLY (file frame, float64)
+    e57_spherical : also store sphericalRange/Azimuth/Elevation in the E57 (twice the size)
+    e57_coordinate_step_m : store E57 coordinates as scaled integers of this step (None: float64)
+    fixed_camera_every : body-mounted cameras are imaged in every N-th capture only (they see the same scene each
+        time; a small demo keeps a few of their images)
     """
 
     seed: int = 0
@@ -66,6 +70,9 @@ class SimOptions:
     thermal_netd_k: float = 0.05
     visible_noise: float = 2.0
     write_ply: bool = True
+    fixed_camera_every: int = 1
+    e57_spherical: bool = True
+    e57_coordinate_step_m: float | None = None
 
 
 def _true_pose(nominal: np.ndarray, rng, deg: float, m: float) -> np.ndarray:
@@ -113,6 +120,16 @@ def visible_targets(scene, camera: CameraModel, T_body_cam, margin_px: float = 4
         if oki and owner == t.id:
             out[t.id] = (float(uvi[0]), float(uvi[1]))
     return out
+
+
+def _apply_umask(root: Path) -> None:
+    """Give the session the permissions a plain mkdir/open would (mkdtemp and temp files are private)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    for dirpath, _, files in os.walk(root):
+        os.chmod(dirpath, 0o777 & ~umask)
+        for f in files:
+            os.chmod(os.path.join(dirpath, f), 0o666 & ~umask)
 
 
 def _iso(seconds: float) -> str:
@@ -166,6 +183,7 @@ def simulate_session(robot, out_dir, options: SimOptions = SimOptions(),
         if out_dir.exists():
             out_dir.rmdir()  # empty (checked above)
         os.replace(tmp, out_dir)
+        _apply_umask(out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -199,7 +217,8 @@ def _render_all(robot, scene, options, rng, tmp, out_dir, true_cam, true_chain, 
                                                 if i.startswith(("S", "F")) or i in {f.id for f in
                                                                                      robot.fiducials}}})
     say(f"writing scan.e57 ({sum(int((~s.invalid).sum()) for _, s, _ in scans):,} valid points)")
-    write_e57(tmp / "scan.e57", scans)
+    write_e57(tmp / "scan.e57", scans, spherical=options.e57_spherical,
+              coordinate_step_m=options.e57_coordinate_step_m)
     if options.write_ply:
         pts, inten = [], []
         for _, s, T in scans:
@@ -263,6 +282,8 @@ def _render_all(robot, scene, options, rng, tmp, out_dir, true_cam, true_chain, 
                     "excursion_rad": list(pc.excursion) if pc.excursion else None}
         entry["images"] = {}
         for name, cam in cams.items():
+            if cam.mount == "body" and k % max(options.fixed_camera_every, 1):
+                continue
             T_body_cam = true_cam[name] if cam.mount == "body" else moves[cam.mount]["T_body_cam"]
             rel = f"images/{name}/{pc.id}.png"
             if cam.modality == "thermal":

@@ -1,0 +1,270 @@
+"""Calibration boards: the ``--board`` spec, their object points, and their detection in 8-bit images.
+
+Board specs (sizes in metres):
+
+- ``chessboard:COLSxROWS:SQUARE_M`` — COLSxROWS are *inner corners* per row and column, OpenCV's ``patternSize``
+  (a board of 10 x 7 squares is ``9x6``).
+- ``circles:COLSxROWS:SPACING_M`` — symmetric grid of COLS circles per row, ROWS rows, centre spacing.
+- ``acircles:COLSxROWS:SPACING_M`` — OpenCV's asymmetric grid (``4x11`` for the OpenCV sample): point (i, j) at
+  ``((2 i + j % 2) * SPACING_M, j * SPACING_M)``.
+- ``charuco:COLSxROWS:SQUARE_M:MARKER_M[:DICT]`` — COLSxROWS are *squares* (OpenCV's CharucoBoard size), DICT an
+  OpenCV ArUco dictionary name (default ``DICT_5X5_100``); the interior corners are the points.
+
+Object points are in the board frame: z = 0 on the board surface, x along a row, y along a column, metres, in
+OpenCV's point order. Image points are pixels, centre of the top-left pixel at (0, 0).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..errors import InputError
+
+KINDS = ("chessboard", "circles", "acircles", "charuco")
+_SPEC_HELP = ("use chessboard:COLSxROWS:SQUARE_M (inner corners, e.g. chessboard:9x6:0.05), circles:COLSxROWS:SPACING_M, "
+              "acircles:COLSxROWS:SPACING_M (circles may add :DIAMETER_M) or charuco:COLSxROWS:SQUARE_M:MARKER_M[:DICT]")
+
+
+@dataclass(frozen=True)
+class BoardSpec:
+    """A planar calibration board.
+
+    kind : "chessboard" | "circles" | "acircles" | "charuco"
+    cols, rows : points per row and rows (chessboard: inner corners; charuco: squares)
+    pitch_m : square side (chessboard, charuco) or circle spacing (circles, acircles), metres
+    marker_m : ArUco marker side (charuco only), metres
+    dictionary : ArUco dictionary name (charuco only)
+    diameter_m : circle diameter (circles, acircles; optional, used to correct the perspective bias of blob centres)
+    """
+
+    kind: str
+    cols: int
+    rows: int
+    pitch_m: float
+    marker_m: float = 0.0
+    dictionary: str = "DICT_5X5_100"
+    diameter_m: float = 0.0
+
+    @property
+    def pattern_size(self) -> tuple[int, int]:
+        """OpenCV's patternSize (points per row, points per column)."""
+        return (self.cols, self.rows)
+
+    @property
+    def n_points(self) -> int:
+        if self.kind == "charuco":
+            return (self.cols - 1) * (self.rows - 1)
+        return self.cols * self.rows
+
+    @property
+    def is_circles(self) -> bool:
+        return self.kind in ("circles", "acircles")
+
+    def object_points(self) -> np.ndarray:
+        """(n_points, 3) float64 board-frame points in OpenCV's detection order, metres."""
+        p = self.pitch_m
+        if self.kind in ("chessboard", "circles"):
+            j, i = np.mgrid[0:self.rows, 0:self.cols]
+            xy = np.column_stack([i.ravel() * p, j.ravel() * p])
+        elif self.kind == "acircles":
+            j, i = np.mgrid[0:self.rows, 0:self.cols]
+            xy = np.column_stack([(2 * i.ravel() + j.ravel() % 2) * p, j.ravel() * p])
+        else:
+            return np.asarray(self.charuco_board().getChessboardCorners(), dtype=np.float64).reshape(-1, 3)
+        return np.column_stack([xy, np.zeros(len(xy))]).astype(np.float64)
+
+    def charuco_board(self):
+        """The ``cv2.aruco.CharucoBoard`` of a charuco spec."""
+        aruco = _aruco()
+        dictionary = aruco.getPredefinedDictionary(getattr(aruco, self.dictionary))
+        return aruco.CharucoBoard((self.cols, self.rows), self.pitch_m, self.marker_m, dictionary)
+
+    def __str__(self) -> str:
+        extra = f":{self.marker_m:g}:{self.dictionary}" if self.kind == "charuco" else ""
+        return f"{self.kind}:{self.cols}x{self.rows}:{self.pitch_m:g}{extra}"
+
+
+def parse_board(spec: str, key: str = "--board") -> BoardSpec:
+    """Parse a board spec string (see the module docstring). Raises :class:`InputError` naming the bad part."""
+    text = str(spec).strip()
+    parts = text.split(":")
+    kind = parts[0].lower()
+    if kind not in KINDS:
+        raise InputError(f"unknown board kind {parts[0]!r} in {text!r}", key=key, fix=_SPEC_HELP)
+    # fields after the kind: size, then numbers (pitch; charuco: square, marker; circles: spacing[, diameter])
+    n_min, n_max = {"chessboard": (2, 2), "circles": (2, 3), "acircles": (2, 3), "charuco": (3, 4)}[kind]
+    if not n_min <= len(parts) - 1 <= n_max:
+        raise InputError(f"{text!r} has {len(parts) - 1} fields after '{kind}:'", key=key, fix=_SPEC_HELP)
+    m = re.fullmatch(r"(\d+)[xX](\d+)", parts[1])
+    if not m:
+        raise InputError(f"{parts[1]!r} is not COLSxROWS (two integers, e.g. 9x6) in {text!r}", key=key,
+                         fix=_SPEC_HELP)
+    cols, rows = int(m.group(1)), int(m.group(2))
+    if cols < 2 or rows < 2 or (kind == "charuco" and min(cols, rows) < 3):
+        raise InputError(f"board {cols}x{rows} is too small in {text!r}", key=key,
+                         fix="give at least 2 points per row and column (3x3 squares for charuco)")
+    numbers = parts[2:4] if kind == "charuco" else parts[2:]
+    sizes = []
+    for s in numbers:
+        try:
+            v = float(s)
+        except ValueError:
+            raise InputError(f"size {s!r} is not a number in {text!r}", key=key,
+                             fix="give sizes in metres, e.g. 0.05 for a 50 mm square") from None
+        if not np.isfinite(v) or v <= 0:
+            raise InputError(f"size {s!r} must be positive in {text!r}", key=key, fix="give sizes in metres")
+        if v > 2.0:
+            raise InputError(f"size {v:g} m is implausible for a board in {text!r}", key=key,
+                             fix="sizes are in metres: 50 mm is 0.05")
+        sizes.append(v)
+    if kind == "chessboard":
+        return BoardSpec(kind, cols, rows, sizes[0])
+    if kind != "charuco":
+        diameter = sizes[1] if len(sizes) > 1 else 0.0
+        if diameter and diameter >= sizes[0] * (2 if kind == "acircles" else 1):
+            raise InputError(f"circle diameter {diameter:g} m does not fit the spacing {sizes[0]:g} m in {text!r}",
+                             key=key, fix="circles:COLSxROWS:SPACING_M[:DIAMETER_M]")
+        return BoardSpec(kind, cols, rows, sizes[0], diameter_m=diameter)
+    dictionary = parts[4].upper() if len(parts) > 4 else "DICT_5X5_100"
+    aruco = _aruco()
+    if not dictionary.startswith("DICT_") or not hasattr(aruco, dictionary):
+        names = ", ".join(n for n in dir(aruco) if n.startswith("DICT_") and n.upper() == n)
+        raise InputError(f"unknown ArUco dictionary {dictionary!r} in {text!r}", key=key, fix=f"use one of {names}")
+    if sizes[1] >= sizes[0]:
+        raise InputError(f"marker {sizes[1]:g} m must be smaller than the square {sizes[0]:g} m in {text!r}", key=key,
+                         fix="charuco:COLSxROWS:SQUARE_M:MARKER_M, e.g. charuco:8x6:0.04:0.03")
+    return BoardSpec(kind, cols, rows, sizes[0], marker_m=sizes[1], dictionary=dictionary)
+
+
+def _aruco():
+    aruco = getattr(cv2, "aruco", None)
+    if aruco is None or not hasattr(aruco, "CharucoDetector"):
+        raise InputError(f"this OpenCV ({cv2.__version__}) has no cv2.aruco.CharucoDetector", key="--board",
+                         fix="install opencv-python(-headless) >= 4.7, or use a chessboard or circle grid")
+    return aruco
+
+
+# --- detection ---------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Detection:
+    """Board points found in one image.
+
+    image_points : (N, 2) float64 pixels
+    object_points : (N, 3) float64 board-frame points, metres (same order)
+    method : which detector found them (e.g. "findChessboardCornersSB")
+    """
+
+    image_points: np.ndarray
+    object_points: np.ndarray
+    method: str
+
+
+@dataclass(frozen=True)
+class DetectOptions:
+    """Detector settings.
+
+    chessboard_method : "auto" (findChessboardCornersSB, then findChessboardCorners + cornerSubPix), "sb" or
+        "classic"
+    blob_color : circles: 0 dark circles on light, 255 light (hot) circles on dark, None tries both
+    min_blob_area_px : smallest circle area accepted, pixels (low for 320 x 240 thermal)
+    """
+
+    chessboard_method: str = "auto"
+    blob_color: int | None = None
+    min_blob_area_px: float = 8.0
+
+
+def detect_board(gray_u8: np.ndarray, board: BoardSpec, options: DetectOptions | None = None) -> Detection | None:
+    """Find ``board`` in an 8-bit image (see :func:`lasercal.image.load.to_detection_u8`); None when not found.
+
+    Chessboards: ``findChessboardCornersSB`` (sub-pixel by design; more reliable on blurred, low-contrast thermal
+    images), else ``findChessboardCorners`` refined by ``cornerSubPix``. Circle grids: ``findCirclesGrid`` with a
+    :class:`cv2.SimpleBlobDetector` looking for dark or light blobs. ChArUco: ``cv2.aruco.CharucoDetector``.
+    """
+    options = options or DetectOptions()
+    img = np.asarray(gray_u8)
+    if img.dtype != np.uint8 or img.ndim != 2:
+        raise ValueError(f"{img.dtype=}, {img.shape=} but expected (H, W) uint8; use to_detection_u8")
+    if board.kind == "chessboard":
+        return _detect_chessboard(img, board, options)
+    if board.is_circles:
+        return _detect_circles(img, board, options)
+    return _detect_charuco(img, board)
+
+
+def _detect_chessboard(img, board, options) -> Detection | None:
+    size = board.pattern_size
+    obj = board.object_points()
+    if options.chessboard_method in ("auto", "sb"):
+        flags = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
+        ok, corners = cv2.findChessboardCornersSB(img, size, flags=flags)
+        if ok and corners is not None and len(corners) == len(obj):
+            return Detection(corners.reshape(-1, 2).astype(np.float64), obj, "findChessboardCornersSB")
+        if options.chessboard_method == "sb":
+            return None
+    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+    ok, corners = cv2.findChessboardCorners(img, size, flags=flags)
+    if not ok or corners is None or len(corners) != len(obj):
+        return None
+    corners = corners.reshape(-1, 1, 2).astype(np.float32)
+    # the search window must stay inside one square: half the smallest corner spacing, at least 2 px
+    grid = corners.reshape(board.rows, board.cols, 2)
+    spacing = min(np.linalg.norm(np.diff(grid, axis=0), axis=2).min(), np.linalg.norm(np.diff(grid, axis=1), axis=2).min())
+    win = int(np.clip(spacing * 0.4, 2, 11))
+    criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-3)
+    corners = cv2.cornerSubPix(img, corners, (win, win), (-1, -1), criteria)
+    return Detection(corners.reshape(-1, 2).astype(np.float64), obj, "findChessboardCorners+cornerSubPix")
+
+
+def blob_detector(blob_color: int, min_area_px: float = 8.0, max_area_px: float = 1e6):
+    """A SimpleBlobDetector for circle-grid dots: ``blob_color`` 0 finds dark dots, 255 light (hot) ones."""
+    p = cv2.SimpleBlobDetector_Params()
+    p.filterByColor = True
+    p.blobColor = int(blob_color)
+    p.filterByArea = True
+    p.minArea = float(min_area_px)
+    p.maxArea = float(max_area_px)
+    p.filterByCircularity = False
+    p.filterByConvexity = True
+    p.minConvexity = 0.8
+    p.filterByInertia = True
+    p.minInertiaRatio = 0.1          # circles seen at up to ~80 deg incidence
+    p.minThreshold, p.maxThreshold, p.thresholdStep = 20.0, 235.0, 10.0
+    p.minRepeatability = 2
+    p.minDistBetweenBlobs = 2.0
+    return cv2.SimpleBlobDetector.create(p)
+
+
+def _detect_circles(img, board, options) -> Detection | None:
+    flags = cv2.CALIB_CB_ASYMMETRIC_GRID if board.kind == "acircles" else cv2.CALIB_CB_SYMMETRIC_GRID
+    h, w = img.shape
+    colors = (0, 255) if options.blob_color is None else (int(options.blob_color),)
+    obj = board.object_points()
+    for color in colors:
+        detector = blob_detector(color, options.min_blob_area_px, max_area_px=0.25 * h * w)
+        for extra in (0, cv2.CALIB_CB_CLUSTERING):
+            ok, centers = cv2.findCirclesGrid(img, board.pattern_size, flags=flags | extra, blobDetector=detector)
+            if ok and centers is not None and len(centers) == len(obj):
+                name = f"findCirclesGrid({'light' if color == 255 else 'dark'} blobs)"
+                return Detection(centers.reshape(-1, 2).astype(np.float64), obj, name)
+    return None
+
+
+def _detect_charuco(img, board) -> Detection | None:
+    aruco = _aruco()
+    cb = board.charuco_board()
+    detector = aruco.CharucoDetector(cb)
+    corners, ids, _, _ = detector.detectBoard(img)
+    if corners is None or ids is None or len(ids) < 6:
+        return None
+    ids = ids.ravel().astype(np.int64)
+    if cb.checkCharucoCornersCollinear(ids.reshape(-1, 1).astype(np.int32)):
+        return None
+    obj = np.asarray(cb.getChessboardCorners(), dtype=np.float64).reshape(-1, 3)[ids]
+    return Detection(corners.reshape(-1, 2).astype(np.float64), obj, "CharucoDetector")
