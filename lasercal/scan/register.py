@@ -282,10 +282,14 @@ def match_fiducials(points_scan, fiducials_body, tol_m: float = DEFAULT_TOL_M,
     scan_triples = np.concatenate(scan_triples)
 
     # One rigid hypothesis per triangle match; loose first assignment (a small triangle extrapolates badly).
-    R, t = _kabsch_batch(q[scan_triples], fb[fid_triples])
-    pred = np.einsum("hmj,hji->hmi", fb[None] - t[:, None], R)        # R^T (fb - t): fiducials in local scan
-    d = np.linalg.norm(pred[:, :, None, :] - q[None, None], axis=3)   # (H, M, N)
-    nearest = np.where(d.min(axis=2) < 2 * tol, d.argmin(axis=2), -1)
+    nearest = []
+    chunk = max(1, 2_000_000 // (m * n))                             # bound the (H, M, N) distance block
+    for h0 in range(0, len(fid_triples), chunk):
+        R, t = _kabsch_batch(q[scan_triples[h0:h0 + chunk]], fb[fid_triples[h0:h0 + chunk]])
+        pred = np.einsum("hmj,hji->hmi", fb[None] - t[:, None], R)    # R^T (fb - t): fiducials in local scan
+        d = np.linalg.norm(pred[:, :, None, :] - q[None, None], axis=3)
+        nearest.append(np.where(d.min(axis=2) < 2 * tol, d.argmin(axis=2), -1))
+    nearest = np.concatenate(nearest)
     seeds = {}
     for row in np.unique(nearest, axis=0):
         matches = {f: int(s) for f, s in enumerate(row) if s >= 0}
