@@ -73,8 +73,9 @@ class BoardSpec:
         elif self.kind == "acircles":
             j, i = np.mgrid[0:self.rows, 0:self.cols]
             xy = np.column_stack([(2 * i.ravel() + j.ravel() % 2) * p, j.ravel() * p])
-        else:
-            return np.asarray(self.charuco_board().getChessboardCorners(), dtype=np.float64).reshape(-1, 3)
+        else:  # charuco interior corner k (OpenCV's id) at ((k % (cols-1) + 1) p, (k // (cols-1) + 1) p), in float64
+            k = np.arange((self.cols - 1) * (self.rows - 1))
+            xy = np.column_stack([(k % (self.cols - 1) + 1) * p, (k // (self.cols - 1) + 1) * p])
         return np.column_stack([xy, np.zeros(len(xy))]).astype(np.float64)
 
     def charuco_board(self):
@@ -169,8 +170,8 @@ class Detection:
 class DetectOptions:
     """Detector settings.
 
-    chessboard_method : "auto" (findChessboardCornersSB, then findChessboardCorners + cornerSubPix), "sb" or
-        "classic"
+    chessboard_method : "auto" (findChessboardCornersSB, else findChessboardCorners; both refined by cornerSubPix),
+        "sb" or "classic"
     blob_color : circles: 0 dark circles on light, 255 light (hot) circles on dark, None tries both
     min_blob_area_px : smallest circle area accepted, pixels (low for 320 x 240 thermal)
     """
@@ -183,8 +184,8 @@ class DetectOptions:
 def detect_board(gray_u8: np.ndarray, board: BoardSpec, options: DetectOptions | None = None) -> Detection | None:
     """Find ``board`` in an 8-bit image (see :func:`lasercal.image.load.to_detection_u8`); None when not found.
 
-    Chessboards: ``findChessboardCornersSB`` (sub-pixel by design; more reliable on blurred, low-contrast thermal
-    images), else ``findChessboardCorners`` refined by ``cornerSubPix``. Circle grids: ``findCirclesGrid`` with a
+    Chessboards: ``findChessboardCornersSB`` (finds more blurred, low-contrast thermal boards), else
+    ``findChessboardCorners``; the corners of either are refined by ``cornerSubPix``. Circle grids: ``findCirclesGrid`` with a
     :class:`cv2.SimpleBlobDetector` looking for dark or light blobs. ChArUco: ``cv2.aruco.CharucoDetector``.
     """
     options = options or DetectOptions()
@@ -199,27 +200,37 @@ def detect_board(gray_u8: np.ndarray, board: BoardSpec, options: DetectOptions |
 
 
 def _detect_chessboard(img, board, options) -> Detection | None:
+    # Measured on rendered boards with known corners (tests/test_intrinsics.py): findChessboardCornersSB finds more
+    # blurred thermal boards, but its corners are 0.1-0.4 px off on them (0.1 px on sharp visible ones) even with
+    # CALIB_CB_ACCURACY; cornerSubPix on its output brings both down to 0.05-0.08 px. So SB locates, cornerSubPix
+    # refines. The classic detector is the fallback (fast when it succeeds, slow when it fails on large images).
     size = board.pattern_size
     obj = board.object_points()
+    corners, method = None, ""
     if options.chessboard_method in ("auto", "sb"):
-        flags = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
-        ok, corners = cv2.findChessboardCornersSB(img, size, flags=flags)
-        if ok and corners is not None and len(corners) == len(obj):
-            return Detection(corners.reshape(-1, 2).astype(np.float64), obj, "findChessboardCornersSB")
-        if options.chessboard_method == "sb":
-            return None
-    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
-    ok, corners = cv2.findChessboardCorners(img, size, flags=flags)
-    if not ok or corners is None or len(corners) != len(obj):
+        ok, c = cv2.findChessboardCornersSB(img, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE)
+        if ok and c is not None and len(c) == len(obj):
+            corners, method = c, "findChessboardCornersSB+cornerSubPix"
+    if corners is None and options.chessboard_method in ("auto", "classic"):
+        ok, c = cv2.findChessboardCorners(img, size, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+        if ok and c is not None and len(c) == len(obj):
+            corners, method = c, "findChessboardCorners+cornerSubPix"
+    if corners is None:
         return None
-    corners = corners.reshape(-1, 1, 2).astype(np.float32)
-    # the search window must stay inside one square: half the smallest corner spacing, at least 2 px
-    grid = corners.reshape(board.rows, board.cols, 2)
-    spacing = min(np.linalg.norm(np.diff(grid, axis=0), axis=2).min(), np.linalg.norm(np.diff(grid, axis=1), axis=2).min())
-    win = int(np.clip(spacing * 0.4, 2, 11))
+    return Detection(refine_corners(img, corners, board), obj, method)
+
+
+def refine_corners(img: np.ndarray, corners, board: BoardSpec) -> np.ndarray:
+    """(N, 2) chessboard corners refined by ``cornerSubPix``; the search window stays inside one square (about a
+    third of the smallest corner spacing, 2 to 10 px half-width)."""
+    c = np.asarray(corners, dtype=np.float32).reshape(-1, 1, 2)
+    grid = c.reshape(board.rows, board.cols, 2)
+    spacing = min(np.linalg.norm(np.diff(grid, axis=0), axis=2).min(),
+                  np.linalg.norm(np.diff(grid, axis=1), axis=2).min())
+    win = int(np.clip(round(0.35 * spacing), 2, 10))
     criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-3)
-    corners = cv2.cornerSubPix(img, corners, (win, win), (-1, -1), criteria)
-    return Detection(corners.reshape(-1, 2).astype(np.float64), obj, "findChessboardCorners+cornerSubPix")
+    c = cv2.cornerSubPix(img, c, (win, win), (-1, -1), criteria)
+    return c.reshape(-1, 2).astype(np.float64)
 
 
 def blob_detector(blob_color: int, min_area_px: float = 8.0, max_area_px: float = 1e6):
@@ -266,5 +277,5 @@ def _detect_charuco(img, board) -> Detection | None:
     ids = ids.ravel().astype(np.int64)
     if cb.checkCharucoCornersCollinear(ids.reshape(-1, 1).astype(np.int32)):
         return None
-    obj = np.asarray(cb.getChessboardCorners(), dtype=np.float64).reshape(-1, 3)[ids]
+    obj = board.object_points()[ids]
     return Detection(corners.reshape(-1, 2).astype(np.float64), obj, "CharucoDetector")

@@ -310,7 +310,13 @@ def fit_disk(points, intensity, diameter_m: float, center0, origin=None, spacing
     if fit_radius:
         counts = counts + (float(radius * 1000),)
     E = np.column_stack([e1, e2])
-    cov = E @ cov_p[:2, :2] @ E.T
+    # Sampling limit: each scan line places the sharp edge only to within one point spacing h (uniform, h/sqrt(12));
+    # along a circle the phases of the ~2R/h crossings of each axis vary, so they average, but not as independent
+    # noise (the fit's J^T J assumes that): counted as 2R/h crossings per axis. h grows on a tilted plane.
+    inc = _incidence_deg(center, n, origin)
+    h = spacing_m / np.sqrt(max(np.cos(np.radians(inc)), 0.3)) if np.isfinite(inc) else spacing_m
+    quant_var = h ** 2 / 12 / max(2 * radius / h, 1.0)
+    cov = E @ (cov_p[:2, :2] + quant_var * np.eye(2)) @ E.T
     sigma_offset = max(rms_plane, range_sigma_m * 0.5) / np.sqrt(np.count_nonzero(plane_in))
     cov = cov + _offset_cov(center, n, origin, sigma_offset)
     return FlatFit(center=center, cov=cov, normal=n, n_points=int(len(x)), rms_m=rms_plane, rms_intensity=sigma_I,

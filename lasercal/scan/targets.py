@@ -424,7 +424,7 @@ def _flat(ctx: _PartContext, kind: str, size: float, opt: DetectOptions) -> list
             ok = f is not None and _check_checkerboard(f, c0, size, opt)
         else:
             free = planar.fit_disk(pts, I, size, c0, ctx.origin, spacing, opt.range_sigma_m, fit_radius=True)
-            ok = free is not None and abs(free.quadrant_counts[2] / 1000 - size / 2) < 0.15 * size / 2
+            ok = free is not None and abs(free.quadrant_counts[2] / 1000 - size / 2) < 0.06 * size / 2
             f = planar.fit_disk(pts, I, size, free.center if ok else c0, ctx.origin, spacing,
                                 opt.range_sigma_m) if ok else None
             ok = ok and f is not None and _check_disk(f, c0, size, opt)
@@ -452,7 +452,7 @@ def _check_checkerboard(f, c0, size, opt) -> bool:
 def _check_disk(f, c0, size, opt) -> bool:
     # the board around a disk is uniform (a quadrant of a checkerboard, the other pattern of the same size, is not)
     return (_check_flat(f, c0, size, opt) and f.quadrant_counts[0] >= opt.min_quadrant_points * 2
-            and f.background_spread < 0.15 * f.contrast)
+            and f.background_spread < 0.15 * f.contrast and f.rms_intensity < 0.15 * f.contrast)
 
 
 def _neighbourhood(ctx: _PartContext, center_local, reach: float, pix=None) -> np.ndarray:

@@ -317,7 +317,7 @@ def _blocked(scene: Scene, origin: np.ndarray, dirs: np.ndarray, max_t: np.ndarr
     Shadow rays, cast from the light. Like :meth:`Scene.raycast_from`, rays are grouped by ``tiles`` and each group
     is cast only against primitives whose bounding sphere meets its cone of directions; segments also skip
     primitives beyond every segment end, and planes (rect, disk) with every segment end on the origin's side, which
-    removes the surface being lit itself (a lit point on a plane, sphere or disk cannot shadow itself).
+    removes a lit plane itself from its own shadow test (the segments end 1 um before the surface).
     """
     origin = np.asarray(origin, dtype=np.float64).reshape(3)
     dirs = _unit_rows(np.asarray(dirs, dtype=np.float64).reshape(-1, 3))

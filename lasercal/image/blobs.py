@@ -1,0 +1,546 @@
+"""Sub-pixel centres of round targets (spheres, flat disks) from their silhouette edges.
+
+Pipeline for one image (float, one channel, any unit; ``noise`` is the per-pixel noise in that unit):
+
+1. :func:`blob_candidates` -- white and black top-hat (a rectangular opening larger than the largest plausible
+   blob removes walls, floor and other extended structure), threshold far above the noise, connected components;
+   long thin components (stands, wall edges) are dropped here, every other component gives one seed per lobe of
+   its distance transform (two lobes: two touching targets, flagged ``merged`` later).
+2. :func:`fit_blob` -- edge-based refinement from a seed: a coarse circle from the strongest radial gradients,
+   then a few rounds of (a) per-sector fits of a blurred step ``a + b * Phi(-(d - delta) / s) + c * d`` to the
+   pixels near the current outline (``d`` is the radial distance of a pixel from the outline, ``s`` the edge
+   blur, shared by the blob), giving one sub-pixel edge point per sector with its standard deviation, and (b) a
+   fit of the 3D silhouette model to the undistorted edge directions (``camera.unproject``):
+
+   - sphere: the silhouette is the tangent cone, a circle on the unit sphere of directions; the cone axis is the
+     direction of the true 3D centre (exact for any position in the image and any lens distortion), and the
+     half-angle gives the range ``R / sin(alpha)`` from the known diameter;
+   - disk: a circle of known radius in a plane; its pose (centre, normal) is fitted to the edge rays by the
+     Sampson distance to the imaged conic. A conic has two poses (tilt +-tau about its major axis) that differ
+     in where the disk centre projects; without a prior on the normal the midpoint is reported and the half
+     difference enters the covariance (flag ``tilt_ambiguous``).
+
+   The image-space ellipse of the edge points (its centre is what a plain ellipse detector would report) is kept
+   for diagnostics: the difference to the cone axis is the perspective and distortion offset, largest in the
+   image corners.
+
+Sub-pixel edges instead of thresholded centroids: a lit sphere is brighter on one side, which moves an intensity
+or threshold centroid by up to half a pixel; the per-sector step fits have their own level and contrast, so
+shading only matters through the sectors it makes ambiguous (those are rejected by their contrast).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.special import ndtr
+
+from ..geometry.camera import CameraModel
+
+
+@dataclass(frozen=True)
+class BlobSeed:
+    """A connected component (or one lobe of it) worth fitting.
+
+    uv : (2,) seed centre, px; radius_px : seed radius, px; polarity : +1 brighter, -1 darker than around
+    label_mask : (h, w) bool mask of the component in its bounding box ``bbox = (x0, y0, w, h)``
+    n_lobes : lobes found in the component (> 1: touching targets)
+    """
+
+    uv: np.ndarray
+    radius_px: float
+    polarity: int
+    bbox: tuple[int, int, int, int]
+    label_mask: np.ndarray
+    n_lobes: int = 1
+    touches_border: bool = False
+
+
+@dataclass(frozen=True)
+class BlobFit:
+    """Result of :func:`fit_blob`.
+
+    uv : (2,) image of the 3D centre (cone axis for spheres, disk centre for disks), px
+    cov : (2, 2) covariance of ``uv``, px^2 (fit residuals and Jacobian)
+    uv_ellipse : (2,) centre of the image-space ellipse fitted to the edge points (no perspective correction), px
+    ellipse : ((cx, cy), (full_width, full_height), angle_deg) image-space ellipse (cv2 RotatedRect layout)
+    radius_px : mean radius of the image-space ellipse, px
+    range_m : distance of the 3D centre from the camera implied by the known size, metres
+    edges_uv : (n, 2) accepted sub-pixel edge points, px
+    edge_sigma_px : (n,) their standard deviations from the step fits
+    coverage : fraction of sectors (around the outline) with an accepted edge
+    rms_px : RMS distance of the accepted edge points from the fitted silhouette, px
+    contrast : median step height of the accepted sectors (image unit, signed: + bright blob)
+    blur_px : fitted edge blur s, px
+    model : "sphere" | "disk"
+    ok : the fit converged to a round outline
+    flags : reasons the fit is doubtful
+    """
+
+    uv: np.ndarray
+    cov: np.ndarray
+    uv_ellipse: np.ndarray
+    ellipse: tuple
+    radius_px: float
+    range_m: float
+    edges_uv: np.ndarray
+    edge_sigma_px: np.ndarray
+    coverage: float
+    rms_px: float
+    contrast: float
+    blur_px: float
+    model: str
+    ok: bool
+    flags: tuple[str, ...] = ()
+    extra: dict = field(default_factory=dict, compare=False)
+
+
+# --- candidates ---------------------------------------------------------------------------------------------------
+
+def blob_candidates(image: np.ndarray, noise: float, r_min_px: float, r_max_px: float,
+                    threshold_sigma: float = 8.0, max_elongation: float = 3.0) -> list[BlobSeed]:
+    """Seeds of round blobs of radius ``r_min_px .. r_max_px`` (both polarities).
+
+    image : (H, W) float; noise : per-pixel noise standard deviation in the image's unit.
+    """
+    img = np.asarray(image, dtype=np.float32)
+    H, W = img.shape
+    se = int(2 * np.ceil(1.3 * r_max_px) + 3)
+    se = min(se, (min(H, W) // 2) * 2 - 1)
+    kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (se, se))
+    smooth = cv2.GaussianBlur(img, (0, 0), 1.0)
+    # Gaussian(1 px) of white noise: sigma / (2 sqrt(pi)) = 0.28 sigma
+    thr = threshold_sigma * 0.28 * noise
+    seeds: list[BlobSeed] = []
+    for polarity, op in ((1, cv2.MORPH_TOPHAT), (-1, cv2.MORPH_BLACKHAT)):
+        hat = cv2.morphologyEx(smooth, op, kernel, borderType=cv2.BORDER_REPLICATE)
+        mask = (hat > thr).astype(np.uint8)
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        for k in range(1, n):
+            x0, y0, w, h, area = (int(v) for v in stats[k])
+            if area < max(5.0, 0.25 * np.pi * r_min_px ** 2) or area > 5.0 * np.pi * r_max_px ** 2:
+                continue
+            if max(w, h) > 5 * r_max_px:
+                continue
+            comp = labels[y0:y0 + h, x0:x0 + w] == k
+            # peak-relative re-threshold: the blob's own half-contrast outline (fainter fringe dropped)
+            peak = float(hat[y0:y0 + h, x0:x0 + w][comp].max())
+            comp_half = comp & (hat[y0:y0 + h, x0:x0 + w] > 0.3 * peak)
+            ys, xs = np.nonzero(comp_half)
+            if len(xs) < 5:
+                continue
+            cov = np.cov(np.vstack([xs, ys]).astype(float)) + np.eye(2) / 12
+            ev = np.linalg.eigvalsh(cov)
+            if np.sqrt(ev[1] / max(ev[0], 1e-9)) > max_elongation:
+                continue
+            touches = x0 <= 0 or y0 <= 0 or x0 + w >= W or y0 + h >= H
+            for (cx, cy), r in _lobes(comp_half):
+                seeds.append(BlobSeed(np.array([x0 + cx, y0 + cy], float), max(r, 1.5), polarity,
+                                      (x0, y0, w, h), comp, n_lobes=len(_lobes(comp_half)),
+                                      touches_border=touches))
+    return seeds
+
+
+def _lobes(mask: np.ndarray) -> list[tuple[tuple[float, float], float]]:
+    """Centres and radii of the round lobes of a binary mask (peaks of its distance transform)."""
+    m = np.pad(mask.astype(np.uint8), 1)
+    dt = cv2.distanceTransform(m, cv2.DIST_L2, 5)
+    dmax = float(dt.max())
+    if dmax <= 0:
+        return []
+    peaks = (dt >= cv2.dilate(dt, np.ones((3, 3), np.uint8))) & (dt >= 0.55 * dmax)
+    ys, xs = np.nonzero(peaks)
+    order = np.argsort(-dt[ys, xs])
+    lobes: list[tuple[tuple[float, float], float]] = []
+    for i in order:
+        x, y, r = float(xs[i] - 1), float(ys[i] - 1), float(dt[ys[i], xs[i]])
+        if all(np.hypot(x - c[0], y - c[1]) > 1.2 * max(r, rr) for c, rr in lobes):
+            # a lobe must be separated from the others by a neck (the mask thins between them)
+            if lobes:
+                c, rr = lobes[0]
+                n_s = 20
+                line = [dt[int(round(y + 1 + (c[1] - y) * t)), int(round(x + 1 + (c[0] - x) * t))]
+                        for t in np.linspace(0, 1, n_s)]
+                if min(line) > 0.75 * min(r, rr):
+                    continue
+            lobes.append(((x, y), r + 0.5))
+    return lobes
+
+
+# --- sub-pixel edges ----------------------------------------------------------------------------------------------
+
+def _bilinear(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    m = uv.astype(np.float32).reshape(-1, 1, 2)
+    return cv2.remap(img, m[..., 0], m[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel()
+
+
+def _coarse_circle(img: np.ndarray, uv0: np.ndarray, r0: float) -> tuple[np.ndarray, float] | None:
+    """Circle through the strongest radial gradients on 48 rays from ``uv0`` (robust to partial segmentation)."""
+    n_rays = 48
+    t = np.linspace(0, 2 * np.pi, n_rays, endpoint=False)
+    dirs = np.column_stack([np.cos(t), np.sin(t)])
+    radii = np.arange(0.5, 2.2 * r0 + 3, 0.25)
+    pts = uv0 + dirs[:, None, :] * radii[None, :, None]
+    prof = _bilinear(img, pts.reshape(-1, 2)).reshape(n_rays, len(radii))
+    g = np.abs(np.gradient(prof, axis=1))
+    k = np.argmax(g, axis=1)
+    strength = g[np.arange(n_rays), k]
+    good = strength > 0.25 * np.median(strength)
+    edge = uv0 + dirs * radii[k][:, None]
+    edge = edge[good]
+    if len(edge) < 6:
+        return None
+    c, r = _circle_fit(edge)
+    for _ in range(2):
+        res = np.hypot(*(edge - c).T) - r
+        keep = np.abs(res) < max(1.0, 2.5 * 1.4826 * np.median(np.abs(res)))
+        if keep.sum() < 6:
+            break
+        c, r = _circle_fit(edge[keep])
+    return c, r
+
+
+def _circle_fit(p: np.ndarray) -> tuple[np.ndarray, float]:
+    """Algebraic (Kasa) circle fit, (n, 2) -> centre, radius."""
+    m = p.mean(axis=0)
+    q = p - m
+    A = np.column_stack([2 * q, np.ones(len(q))])
+    b = (q ** 2).sum(axis=1)
+    sol, *_ = np.linalg.lstsq(A, b, rcond=None)
+    c = sol[:2]
+    return c + m, float(np.sqrt(max(sol[2] + c @ c, 1e-12)))
+
+
+def _sector_edges(img: np.ndarray, centre: np.ndarray, outline: np.ndarray, n_sectors: int, half_width: float,
+                  blur: float | None):
+    """Per-sector sub-pixel edge offsets from the current outline.
+
+    outline : (m, 2) closed polyline of the current silhouette model, px (around ``centre``)
+    Returns edge points (n_sectors, 2), their sigma (n_sectors,), step heights, accepted mask, blur s.
+    """
+    rel = outline - centre
+    ang_o = np.arctan2(rel[:, 1], rel[:, 0])
+    rad_o = np.hypot(rel[:, 0], rel[:, 1])
+    order = np.argsort(ang_o)
+    ang_o, rad_o = ang_o[order], rad_o[order]
+    r_max = rad_o.max() + half_width + 1
+    H, W = img.shape
+    x0, x1 = int(max(0, np.floor(centre[0] - r_max))), int(min(W - 1, np.ceil(centre[0] + r_max)))
+    y0, y1 = int(max(0, np.floor(centre[1] - r_max))), int(min(H - 1, np.ceil(centre[1] + r_max)))
+    ys, xs = np.mgrid[y0:y1 + 1, x0:x1 + 1]
+    du, dv = xs.ravel() - centre[0], ys.ravel() - centre[1]
+    ang = np.arctan2(dv, du)
+    rho = np.hypot(du, dv)
+    rho_b = np.interp(ang, ang_o, rad_o, period=2 * np.pi)
+    d = rho - rho_b
+    sel = np.abs(d) <= half_width
+    vals = img[ys.ravel()[sel], xs.ravel()[sel]].astype(np.float64)
+    d, ang = d[sel], ang[sel]
+    sector = np.floor((ang + np.pi) / (2 * np.pi) * n_sectors).astype(int) % n_sectors
+    counts = np.bincount(sector, minlength=n_sectors)
+    M = int(counts.max()) if counts.size else 0
+    if M < 4:
+        return None
+    # pad into (K, M) arrays
+    order = np.argsort(sector, kind="stable")
+    sector, d, vals = sector[order], d[order], vals[order]
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    slot = np.arange(len(sector)) - starts[sector]
+    D = np.zeros((n_sectors, M))
+    V = np.zeros((n_sectors, M))
+    Wm = np.zeros((n_sectors, M))
+    D[sector, slot], V[sector, slot], Wm[sector, slot] = d, vals, 1.0
+
+    step = 0.05
+    grid = np.arange(-half_width + 0.5, half_width - 0.5 + 1e-9, step)
+
+    def profile_sse(s):
+        # basis per (sector, grid, pixel): 1, Phi(-(d - delta) / s), d ; solve 3x3 normal equations
+        E = ndtr(-(D[:, None, :] - grid[None, :, None]) / s)                  # (K, G, M)
+        w = Wm[:, None, :]
+        one = w
+        dd = D[:, None, :] * w
+        Ew = E * w
+        shp = E.shape[:2]
+        S12 = Ew.sum(-1); S22 = (E * Ew).sum(-1); S23 = (E * dd).sum(-1)
+        S11 = np.broadcast_to(one.sum(-1), shp); S13 = np.broadcast_to(dd.sum(-1), shp)
+        S33 = np.broadcast_to((D[:, None, :] * dd).sum(-1), shp)
+        y = V[:, None, :] * w
+        b2 = (E * y).sum(-1)
+        b1 = np.broadcast_to(y.sum(-1), shp); b3 = np.broadcast_to((D[:, None, :] * y).sum(-1), shp)
+        A = np.stack([np.stack([S11, S12, S13], -1), np.stack([S12, S22, S23], -1),
+                      np.stack([S13, S23, S33], -1)], -2)
+        bb = np.stack([b1, b2, b3], -1)
+        A = A + np.eye(3) * 1e-9
+        coef = np.linalg.solve(A, bb[..., None])[..., 0]                      # (K, G, 3)
+        yy = (V * V * Wm).sum(-1)[:, None]
+        sse = yy - (coef * bb).sum(-1)
+        return np.maximum(sse, 0.0), coef
+
+    if blur is None:
+        cands = np.array([0.35, 0.5, 0.65, 0.8, 1.0, 1.3])
+        tot = []
+        for s in cands:
+            sse, _ = profile_sse(s)
+            tot.append(np.sum(np.sort(sse.min(axis=1))[: max(3, int(0.7 * n_sectors))]))
+        i = int(np.argmin(tot))
+        blur = float(cands[i])
+        if 0 < i < len(cands) - 1:  # parabola through the three best
+            a_, b_, c_ = np.polyfit(cands[i - 1:i + 2], tot[i - 1:i + 2], 2)
+            if a_ > 0:
+                blur = float(np.clip(-b_ / (2 * a_), cands[i - 1], cands[i + 1]))
+    sse, coef = profile_sse(blur)
+    K = n_sectors
+    j = np.argmin(sse, axis=1)
+    jj = np.clip(j, 1, len(grid) - 2)
+    y0_, y1_, y2_ = sse[np.arange(K), jj - 1], sse[np.arange(K), jj], sse[np.arange(K), jj + 1]
+    curv = (y0_ - 2 * y1_ + y2_) / step ** 2 / 2                                   # SSE ~ c2 (delta - d*)^2
+    shift = np.where(curv > 0, (y0_ - y2_) / (4 * curv * step + 1e-300), 0.0)   # parabola vertex
+    shift = np.clip(shift, -step, step)
+    delta = grid[jj] + shift
+    n_px = counts.astype(float)
+    dof = np.maximum(n_px - 4, 1)
+    sse_min = y1_ - curv * shift ** 2
+    var = np.maximum(sse_min, 1e-30) / dof
+    sigma = np.sqrt(var / np.maximum(curv, 1e-30))
+    b = coef[np.arange(K), jj, 1]
+    mid = (np.arange(K) + 0.5) / K * 2 * np.pi - np.pi
+    rho_mid = np.interp(mid, ang_o, rad_o, period=2 * np.pi)
+    # a blurred convex outline crosses its half level inside the true one by ~ s^2 / (2 R)
+    R_mean = max(float(rad_o.mean()), 1.0)
+    rho_e = rho_mid + delta + blur ** 2 / (2 * R_mean)
+    pts = centre + np.column_stack([np.cos(mid), np.sin(mid)]) * rho_e[:, None]
+    interior = (j > 0) & (j < len(grid) - 1)
+    ok = interior & (counts >= 5) & (curv > 0) & np.isfinite(sigma) & (np.abs(b) > 6 * np.sqrt(var))
+    return pts, sigma, b, ok, blur
+
+
+# --- 3D silhouette models -----------------------------------------------------------------------------------------
+
+def _unit(v):
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def _basis(a):
+    """Two unit vectors orthogonal to the unit vector a (and to each other)."""
+    h = np.array([1.0, 0, 0]) if abs(a[0]) < 0.9 else np.array([0, 1.0, 0])
+    p = _unit(np.cross(a, h))
+    return p, np.cross(a, p)
+
+
+def _angular_scale(camera: CameraModel, e: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """(n,) px per radian of moving the rays e radially away from the direction a (through the lens)."""
+    t = e * (e @ a)[:, None] - a
+    t = _unit(t + 1e-15)
+    eps = 1e-5
+    uv0 = camera.project(e)
+    uv1 = camera.project(_unit(e + eps * t))
+    return np.hypot(*(uv1 - uv0).T) / eps
+
+
+def fit_cone(camera: CameraModel, edges_uv: np.ndarray, sigma_px: np.ndarray):
+    """Right circular cone (axis a, half-angle alpha) through the edge rays, robustly.
+
+    Returns (a (3,), alpha, cov of the 2 axis tangent parameters and alpha (3, 3), residuals px, inlier mask,
+    tangent basis (p, q)).
+    """
+    e = _unit(camera.unproject(edges_uv))
+    a0 = _unit(e.mean(axis=0))
+    p, q = _basis(a0)
+    inl = np.ones(len(e), bool)
+    x = np.array([0.0, 0.0, float(np.mean(np.arccos(np.clip(e @ a0, -1, 1))))])
+    for _ in range(3):
+        scale = _angular_scale(camera, e, _unit(a0 + x[0] * p + x[1] * q))
+        s_ang = sigma_px / scale
+
+        def fun(x, idx=np.flatnonzero(inl)):
+            a = _unit(a0 + x[0] * p + x[1] * q)
+            ang = np.arctan2(np.linalg.norm(np.cross(e[idx], a), axis=1), e[idx] @ a)
+            return (ang - x[2]) / s_ang[idx]
+        sol = least_squares(fun, x, method="lm", x_scale=[1e-3, 1e-3, 1e-3])
+        x = sol.x
+        a = _unit(a0 + x[0] * p + x[1] * q)
+        ang = np.arctan2(np.linalg.norm(np.cross(e, a), axis=1), e @ a)
+        res_px = (ang - x[2]) * scale
+        z = res_px / sigma_px
+        mad = 1.4826 * np.median(np.abs(z[inl]))
+        new = np.abs(z) <= max(3.5 * mad, 3.5)
+        if new.sum() < 6 or np.array_equal(new, inl):
+            break
+        inl = new
+    J = sol.jac
+    n, k = J.shape
+    chi2 = float(sol.fun @ sol.fun) / max(n - k, 1)
+    cov = np.linalg.pinv(J.T @ J) * chi2
+    return a, float(x[2]), cov, res_px, inl, (a0, p, q), x
+
+
+def cone_outline(camera: CameraModel, a: np.ndarray, alpha: float, n: int = 180) -> np.ndarray:
+    p, q = _basis(a)
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    d = a[None] * np.cos(alpha) + np.sin(alpha) * (np.cos(t)[:, None] * p + np.sin(t)[:, None] * q)
+    return camera.project(d)
+
+
+def _disk_conic(C, n, r):
+    """Conic (3x3) in normalised coordinates (x, y, 1) of the circle (centre C, unit normal n, radius r)."""
+    u, v = _basis(n)
+    Hm = np.column_stack([u, v, C])
+    Hi = np.linalg.inv(Hm)
+    return Hi.T @ np.diag([1.0, 1.0, -r * r]) @ Hi
+
+
+def _disk_params(x, frame):
+    """x = (cx, cy, log depth, tilt_x, tilt_y) in the looking-at frame -> centre C, normal n (camera frame)."""
+    R = frame
+    C_l = np.exp(x[2]) * np.array([x[0], x[1], 1.0])
+    n_l = _unit(np.array([x[3], x[4], -1.0]))
+    return R @ C_l, R @ n_l
+
+
+def fit_disk(camera: CameraModel, edges_uv: np.ndarray, sigma_px: np.ndarray, radius_m: float):
+    """Pose of a circle of known radius through the edge rays: both solutions of the tilt ambiguity.
+
+    Returns list of (cost, C (3,), n (3,), cov of C's projection (2, 2) px^2, residuals px) sorted by cost.
+    """
+    e = _unit(camera.unproject(edges_uv))
+    z = _unit(e.mean(axis=0))
+    p, q = _basis(z)
+    frame = np.column_stack([p, q, z])          # looking-at frame: columns are its axes in the camera frame
+    el = e @ frame
+    xy = el[:, :2] / el[:, 2:3]
+    # ellipse in the looking-at gnomonic plane for the initial guesses
+    sc = 1.0 / max(np.ptp(xy), 1e-9)
+    (ex, ey), (w, h), ang = cv2.fitEllipseDirect((xy * sc * 1000).astype(np.float32))
+    ex, ey, w, h = ex / sc / 1000, ey / sc / 1000, w / sc / 1000, h / sc / 1000
+    A, B = max(w, h) / 2, min(w, h) / 2
+    major = np.radians(ang) + (0 if w >= h else np.pi / 2)
+    m_dir = np.array([np.cos(major), np.sin(major)])
+    tau = np.arccos(np.clip(B / A, 0, 1))
+    depth0 = radius_m / A
+    fpx = 0.5 * (camera.fx + camera.fy)
+    scale = _angular_scale(camera, e, z)
+    w_i = 1.0 / (sigma_px / scale * fpx)
+
+    def fun(x):
+        C, nrm = _disk_params(x, frame)
+        Q = _disk_conic(C @ frame, nrm @ frame, radius_m)  # in the looking-at frame
+        X = np.column_stack([xy, np.ones(len(xy))])
+        g = X @ Q
+        alg = np.einsum("ij,ij->i", g, X)
+        grad = 2 * np.hypot(g[:, 0], g[:, 1])
+        return alg / grad * fpx * w_i
+
+    sols = []
+    perp = np.array([-m_dir[1], m_dir[0]])
+    for sign in (1.0, -1.0):
+        t = sign * np.tan(tau) * perp
+        x0 = np.array([ex, ey, np.log(depth0), t[0], t[1]])
+        sol = least_squares(fun, x0, method="lm")
+        C, nrm = _disk_params(sol.x, frame)
+        J = sol.jac
+        chi2 = float(sol.fun @ sol.fun) / max(len(sol.fun) - 5, 1)
+        cov_x = np.linalg.pinv(J.T @ J) * chi2
+        # Jacobian of the projected centre with respect to x
+        uv0 = camera.project(C[None])[0]
+        Juv = np.zeros((2, 5))
+        for k in range(5):
+            dx = np.zeros(5); dx[k] = 1e-6
+            Ck, _ = _disk_params(sol.x + dx, frame)
+            Juv[:, k] = (camera.project(Ck[None])[0] - uv0) / 1e-6
+        cov_uv = Juv @ cov_x @ Juv.T
+        sols.append((float(sol.cost), C, nrm, cov_uv, sol.fun / w_i, uv0))
+    sols.sort(key=lambda s: s[0])
+    return sols
+
+
+def disk_outline(camera: CameraModel, C, n, r, m: int = 180) -> np.ndarray:
+    u, v = _basis(n)
+    t = np.linspace(0, 2 * np.pi, m, endpoint=False)
+    pts = C[None] + r * (np.cos(t)[:, None] * u + np.sin(t)[:, None] * v)
+    return camera.project(pts)
+
+
+# --- the whole fit ------------------------------------------------------------------------------------------------
+
+def fit_blob(image: np.ndarray, camera: CameraModel, seed_uv, seed_radius_px: float, model: str,
+             size_m: float, noise: float, n_rounds: int = 3) -> BlobFit | None:
+    """Edge-based fit of a round target's silhouette from a seed; None when no outline is found.
+
+    image : (H, W) float image; camera : its model; model : "sphere" (diameter ``size_m``) or "disk" (diameter
+    ``size_m``); noise : per-pixel noise, image unit (only used for the contrast test).
+    """
+    img = np.ascontiguousarray(image, dtype=np.float32)
+    coarse = _coarse_circle(img, np.asarray(seed_uv, float), float(seed_radius_px))
+    if coarse is None:
+        return None
+    c, r = coarse
+    if not (np.isfinite(r) and 1.0 < r < 4 * seed_radius_px + 5):
+        return None
+    t = np.linspace(0, 2 * np.pi, 180, endpoint=False)
+    outline = c + r * np.column_stack([np.cos(t), np.sin(t)])
+    blur = None
+    flags: list[str] = []
+    result = None
+    for rnd in range(n_rounds):
+        n_sectors = int(np.clip(round(2 * np.pi * r / 1.5), 12, 96))
+        half_width = float(np.clip(0.6 * r, 1.6, 3.5 if rnd else 4.5))
+        se = _sector_edges(img, c, outline, n_sectors, half_width, blur)
+        if se is None:
+            return None
+        pts, sig, b, ok, blur = se
+        # consistent polarity: the majority sign of the step heights
+        sgn = np.sign(np.median(b[ok])) if ok.any() else 1.0
+        ok &= np.sign(b) == sgn
+        if ok.sum() < max(6, 0.4 * n_sectors):
+            return None
+        E, S = pts[ok], np.maximum(sig[ok], 0.01)
+        if model == "sphere":
+            a, alpha, cov3, res_px, inl, (a0, p, q), x = fit_cone(camera, E, S)
+            uv = camera.project(a[None])[0]
+            Juv = np.zeros((2, 2))
+            for k, dvec in enumerate((p, q)):
+                uv1 = camera.project(_unit(a0 + (x[0] + (k == 0) * 1e-7) * p + (x[1] + (k == 1) * 1e-7) * q)[None])[0]
+                Juv[:, k] = (uv1 - uv) / 1e-7
+            cov = Juv @ cov3[:2, :2] @ Juv.T
+            outline = cone_outline(camera, a, alpha)
+            rng_m = (size_m / 2) / np.sin(max(alpha, 1e-9))
+            extra = {"axis": a, "alpha_rad": alpha}
+        else:
+            sols = fit_disk(camera, E, S, size_m / 2)
+            cost0, C, nrm, cov, res_px, uv_a = sols[0]
+            _, C2, nrm2, cov2, _, uv_b = sols[1]
+            if abs(sols[1][0] - cost0) < 0.25 * max(cost0, 1e-9) + 2.0:
+                # both tilts fit: report the midpoint; half the split enters the covariance
+                uv = 0.5 * (uv_a + uv_b)
+                half = 0.5 * (uv_a - uv_b)
+                cov = 0.5 * (cov + cov2) + np.outer(half, half)
+                amb = float(np.hypot(*half))
+            else:
+                uv, amb = uv_a, 0.0
+            inl = np.abs(res_px / S) <= max(3.5 * 1.4826 * np.median(np.abs(res_px / S)), 3.5)
+            outline = disk_outline(camera, C, nrm, size_m / 2)
+            rng_m = float(np.linalg.norm(C))
+            extra = {"center_cam": C, "normal_cam": nrm, "tilt_split_px": 2 * amb,
+                     "alternatives_uv": (uv_a, uv_b)}
+        c = outline.mean(axis=0)
+        r = float(np.mean(np.hypot(*(outline - c).T)))
+        result = (uv, cov, E, S, res_px, inl, ok, b, rng_m, extra, n_sectors)
+    uv, cov, E, S, res_px, inl, ok, b, rng_m, extra, n_sectors = result
+    Ein = E[inl]
+    if len(Ein) < 6:
+        return None
+    (ex, ey), (w, h), ang = cv2.fitEllipseDirect(Ein.astype(np.float32))
+    ellipse = ((float(ex), float(ey)), (float(w), float(h)), float(ang))
+    coverage = float(inl.sum()) / n_sectors
+    rms = float(np.sqrt(np.mean(res_px[inl] ** 2)))
+    if model == "disk" and extra.get("tilt_split_px", 0) > 0.02:
+        flags.append("tilt_ambiguous")
+    good = coverage >= 0.5 and rms < max(0.08 * r, 0.35) and np.all(np.isfinite(cov))
+    return BlobFit(uv=np.asarray(uv, float), cov=np.asarray(cov, float), uv_ellipse=np.array([ex, ey], float),
+                   ellipse=ellipse, radius_px=float(0.25 * (w + h)), range_m=float(rng_m), edges_uv=Ein,
+                   edge_sigma_px=S[inl], coverage=coverage, rms_px=rms, contrast=float(np.median(b[ok])),
+                   blur_px=float(blur), model=model, ok=bool(good), flags=tuple(flags), extra=extra)
