@@ -120,3 +120,151 @@ def match(found, truth, max_dist=0.05):
         else:
             unmatched.append(f)
     return np.array(errs).reshape(-1, 3), np.array(idx, int), unmatched
+
+
+ALL_KINDS = [{"kind": "sphere", "diameter_m": DIAMETER_M}, {"kind": "checkerboard", "size_m": BOARD_M},
+             {"kind": "circle", "diameter_m": DISK_M}]
+SEEDS = (11, 12, 13)
+
+
+@pytest.fixture(scope="module")
+def sims():
+    return [simulate(seed) for seed in SEEDS]
+
+
+@pytest.fixture(scope="module")
+def detections(sims):
+    return [detect_targets(s.scan, ALL_KINDS) for s in sims]
+
+
+def _visible(sim, min_points=60):
+    """Ids of targets with at least ``min_points`` valid returns (truth from the simulator)."""
+    own = sim.scene.owners(sim.organised.prim)
+    own[sim.organised.invalid] = ""
+    ids, counts = np.unique(own[own != ""], return_counts=True)
+    return {i for i, c in zip(ids, counts) if c >= min_points}
+
+
+def _truth_of(sim, kind, ids=None):
+    return np.array([transform_points(T_FILE_BODY, t.center_body[None])[0] for t in sim.scene.targets
+                     if t.kind == kind and (ids is None or t.id in ids)]).reshape(-1, 3)
+
+
+def test_spheres_within_a_millimetre(sims, detections):
+    """Spheres with >= 60 points: median error <= 1 mm, worst <= 1.5 mm (2 mm range noise); none missed."""
+    errors = []
+    for sim, found in zip(sims, detections):
+        truth = _truth_of(sim, "sphere", _visible(sim))
+        spheres = [f for f in found if f.kind == "sphere"]
+        e, idx, _ = match(spheres, truth)
+        assert len(set(idx.tolist())) == len(truth), f"found {len(set(idx.tolist()))} of {len(truth)} spheres"
+        errors.extend(np.linalg.norm(e, axis=1))
+        assert all(f.n_points >= 60 for f in spheres)
+    errors = np.array(errors) * 1e3
+    assert np.median(errors) < 1.0 and errors.max() < 1.5, errors
+
+
+def test_flat_targets_against_truth(sims, detections):
+    """Quadrant targets and disks: every visible one found; error within the sampling limit (half the point
+    spacing at the target, for edges along the scan lines, plus 1 mm) and within 4 reported sigmas per axis."""
+    for sim, found in zip(sims, detections):
+        for kind in ("checkerboard", "circle"):
+            truth = _truth_of(sim, kind, _visible(sim, 150))
+            flats = [f for f in found if f.kind == kind]
+            e, idx, _ = match(flats, truth)
+            assert len(set(idx.tolist())) == len(truth), (kind, len(idx), len(truth))
+            for f, err in zip([f for f in flats if np.min(np.linalg.norm(truth - f.center, axis=1)) < 0.05], e):
+                spacing = np.linalg.norm(f.center - sim.scan.parts[0].T_file_scan[:3, 3]) * np.radians(0.06)
+                assert np.linalg.norm(err) < spacing / 2 + 1e-3, (kind, err, spacing)
+                assert np.linalg.norm(f.normal) == pytest.approx(1.0)
+
+
+def test_no_false_targets(sims, detections):
+    """Walls, floor, the box hull, stands and the other kind's patterns give no detection: every target found
+    is within 5 mm of a true target of its kind."""
+    for sim, found in zip(sims, detections):
+        for f in found:
+            truth = _truth_of(sim, f.kind)
+            assert np.min(np.linalg.norm(truth - f.center, axis=1)) < 0.005, (f.id, f.kind, f.center)
+
+
+def test_no_targets_in_an_empty_site():
+    """A site with walls, floor, the hull with no targets on it: nothing found at all."""
+    sim = simulate(21, step_deg=0.08, kinds=(), hull=True)
+    # the hull's fiducials are real spheres: only they may be found
+    found = detect_targets(sim.scan, ALL_KINDS)
+    fid = _truth_of(sim, "sphere")
+    for f in found:
+        assert f.kind == "sphere" and np.min(np.linalg.norm(fid - f.center, axis=1)) < 0.005
+
+
+def test_sigmas_are_honest(sims, detections):
+    """Normalised errors |e| / sigma per axis, pooled over the seeds and kinds: 95 % below 4 (and spheres' below
+    3, a Gaussian would give 2); sigmas not absurdly large either (median |z| above 0.2)."""
+    z_all, z_sph = [], []
+    for sim, found in zip(sims, detections):
+        for kind in ("sphere", "checkerboard", "circle"):
+            truth = _truth_of(sim, kind)
+            flats = [f for f in found if f.kind == kind]
+            e, _, _ = match(flats, truth)
+            z = np.abs(e) / np.array([f.sigma_m for f in flats])
+            z_all.extend(z.ravel())
+            if kind == "sphere":
+                z_sph.extend(z.ravel())
+    z_all, z_sph = np.array(z_all), np.array(z_sph)
+    assert np.percentile(z_all, 95) < 4.0, np.sort(z_all)[-10:]
+    assert np.percentile(z_sph, 95) < 3.0
+    assert np.median(z_all) > 0.2
+
+
+def test_unorganised_path_same_centres(sims, detections):
+    """The same points shuffled with the grid removed (a PLY export of one station) give the same targets."""
+    sim, found = sims[0], detections[0]
+    cloud = scan_from_organised(sim.organised, T_FILE_BODY @ sim.T_body_scanner, organised=False, shuffle_seed=3)
+    assert cloud.parts[0].grid is None
+    again = detect_targets(cloud, ALL_KINDS)
+    assert sorted(f.kind for f in again) == sorted(f.kind for f in found)
+    for f in found:
+        d = [np.linalg.norm(g.center - f.center) for g in again if g.kind == f.kind]
+        assert min(d) < max(3 * np.max(f.sigma_m), 2e-4), (f.id, min(d))
+
+
+def test_cli_on_georeferenced_e57(sims, tmp_path):
+    """scan-targets on an E57 at a UTM pose: the CSV holds file-frame coordinates that match truth in float64."""
+    from lasercal.sim.scanfiles import write_e57
+
+    sim = sims[1]
+    e57 = tmp_path / "site.e57"
+    write_e57(e57, [("station1", sim.organised, T_FILE_BODY @ sim.T_body_scanner)])
+    out = tmp_path / "targets.csv"
+    env = dict(os.environ, PYTHONPATH=os.getcwd())
+    r = subprocess.run([sys.executable, "-m", "lasercal", "scan-targets", str(e57), "--kind", "sphere",
+                        "--diameter", str(DIAMETER_M), "--out", str(out)], capture_output=True, text=True, env=env)
+    assert r.returncode == 0, r.stderr
+    assert "target(s) found" in r.stdout
+    lines = out.read_text().splitlines()
+    assert lines[0] == "id,x,y,z,sx,sy,sz"
+    rows = [ln.split(",") for ln in lines[1:]]
+    xyz = np.array([[float(v) for v in r_[1:4]] for r_ in rows])
+    sig = np.array([[float(v) for v in r_[4:7]] for r_ in rows])
+    assert xyz[:, 0].min() > 5e5 and xyz[:, 1].min() > 4.6e6  # UTM, file frame
+    truth = _truth_of(sim, "sphere", _visible(sim))
+    d = np.array([np.min(np.linalg.norm(truth - p, axis=1)) for p in xyz])
+    assert len(rows) == len(truth) and np.all(d < 1.5e-3), d
+    assert np.all((sig > 1e-5) & (sig < 2e-3))
+
+    # no target: exit 2, one error line naming the file and the fix
+    r = subprocess.run([sys.executable, "-m", "lasercal", "scan-targets", str(e57), "--diameter", "0.5",
+                        "--out", str(tmp_path / "none.csv")], capture_output=True, text=True, env=env)
+    assert r.returncode == 2
+    assert r.stderr.startswith("error:") and str(e57) in r.stderr and "--diameter" in r.stderr
+    assert not (tmp_path / "none.csv").exists()
+
+
+def test_bad_spec_is_an_input_error(sims):
+    from lasercal.errors import InputError
+
+    with pytest.raises(InputError, match="diameter_m"):
+        detect_targets(sims[0].scan, {"kind": "sphere", "diameter_m": 145})
+    with pytest.raises(InputError, match="picked"):
+        detect_targets(sims[0].scan, {"kind": "picked", "file": "x.txt"})

@@ -4,6 +4,7 @@ One small ROAZ II session (coarse scan, few captures) is simulated once per test
 """
 
 import filecmp
+from dataclasses import replace
 import hashlib
 
 import cv2
@@ -16,7 +17,10 @@ from lasercal.geometry.pose import T_from_pose_dict, invert, transform_points
 from lasercal.model import load_robot, load_session
 from lasercal.sim.session import SimOptions, simulate_session
 
-ROBOT = "robots/roaz2.yaml"
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+ROBOT = str(REPO / "robots" / "roaz2.yaml")
 OPTS = SimOptions(seed=3, n_captures=3, scan_step_deg=0.08, write_ply=True)
 
 
@@ -179,17 +183,24 @@ def test_streams_have_nuc_gaps(session_dir, truth):
     assert (gaps > 1.4).sum() == len(inside) >= 1
 
 
-def test_deterministic_for_a_seed(session_dir, tmp_path):
-    """Same seed, same options: the same images, truth and scan points."""
-    out = tmp_path / "again"
-    simulate_session(load_robot(ROBOT), out, OPTS)
-    for rel in ["images/thermal/c001.png", "images/visible/c002.png", "streams/thermal.csv"]:
-        assert filecmp.cmp(session_dir / rel, out / rel, shallow=False), rel
-    a = yaml.safe_load((session_dir / "truth.yaml").read_text())
-    b = yaml.safe_load((out / "truth.yaml").read_text())
+def test_deterministic_for_a_seed(tmp_path):
+    """Same seed, same options: the same images, streams, truth and scan points (a small session, twice)."""
+    tiny = SimOptions(seed=11, n_captures=2, scan_step_deg=0.3, write_ply=True)
+    a_dir, b_dir = tmp_path / "a", tmp_path / "b"
+    for out in (a_dir, b_dir):
+        simulate_session(load_robot(ROBOT), out, tiny)
+    for rel in ["images/thermal/c001.png", "images/thermal/c002.png", "images/visible/c002.png",
+                "streams/thermal.csv", "streams/visible.csv", "session.yaml"]:
+        assert filecmp.cmp(a_dir / rel, b_dir / rel, shallow=False), rel
+    a = yaml.safe_load((a_dir / "truth.yaml").read_text())
+    b = yaml.safe_load((b_dir / "truth.yaml").read_text())
     assert a == b
-    h = [hashlib.sha256((d / "scan.ply").read_bytes()).hexdigest() for d in (session_dir, out)]
+    h = [hashlib.sha256((d / "scan.ply").read_bytes()).hexdigest() for d in (a_dir, b_dir)]
     assert h[0] == h[1]
+    # and a different seed gives a different session
+    simulate_session(load_robot(ROBOT), tmp_path / "c", replace(tiny, seed=12))
+    assert not filecmp.cmp(a_dir / "images/thermal/c001.png", tmp_path / "c/images/thermal/c001.png",
+                           shallow=False)
 
 
 def test_existing_session_is_never_overwritten(session_dir, capsys):
@@ -204,3 +215,10 @@ def test_validate_command(session_dir, capsys):
     assert main(["validate", str(session_dir)]) == 0
     out = capsys.readouterr().out
     assert "3 captures" in out and "6 images ok" in out
+
+
+def test_bundled_demo_session_validates(capsys):
+    """The demo session under scans/ is complete: every image there and readable, the scan loads."""
+    assert main(["validate", str(REPO / "scans" / "roaz2_demo")]) == 0
+    out = capsys.readouterr().out
+    assert "8 captures" in out and "11 images ok" in out and "174,011 valid points" in out

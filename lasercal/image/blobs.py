@@ -121,7 +121,7 @@ def blob_candidates(image: np.ndarray, noise: float, r_min_px: float, r_max_px: 
         n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
         for k in range(1, n):
             x0, y0, w, h, area = (int(v) for v in stats[k])
-            if area < max(5.0, 0.25 * np.pi * r_min_px ** 2) or area > 5.0 * np.pi * r_max_px ** 2:
+            if area < max(5.0, 0.5 * np.pi * (0.6 * r_min_px) ** 2) or area > 5.0 * np.pi * r_max_px ** 2:
                 continue
             if max(w, h) > 5 * r_max_px:
                 continue
@@ -137,9 +137,10 @@ def blob_candidates(image: np.ndarray, noise: float, r_min_px: float, r_max_px: 
             if np.sqrt(ev[1] / max(ev[0], 1e-9)) > max_elongation:
                 continue
             touches = x0 <= 0 or y0 <= 0 or x0 + w >= W or y0 + h >= H
-            for (cx, cy), r in _lobes(comp_half):
+            lobes = [lb for lb in _lobes(comp_half) if lb[1] >= 0.6 * r_min_px]
+            for (cx, cy), r in lobes:
                 seeds.append(BlobSeed(np.array([x0 + cx, y0 + cy], float), max(r, 1.5), polarity,
-                                      (x0, y0, w, h), comp, n_lobes=len(_lobes(comp_half)),
+                                      (x0, y0, w, h), comp, n_lobes=len(lobes),
                                       touches_border=touches))
     return seeds
 
@@ -214,8 +215,20 @@ def _circle_fit(p: np.ndarray) -> tuple[np.ndarray, float]:
     return c + m, float(np.sqrt(max(sol[2] + c @ c, 1e-12)))
 
 
+_LIMB_X = np.linspace(-8.0, 12.0, 2001)
+_LIMB_Z = np.linspace(-6.0, 6.0, 481)
+_LIMB_W = np.exp(-0.5 * _LIMB_Z ** 2)
+_LIMB_G = (np.sqrt(np.maximum(_LIMB_X[:, None] + _LIMB_Z[None, :], 0.0)) @ _LIMB_W) / _LIMB_W.sum()
+
+
+def _limb(x: np.ndarray) -> np.ndarray:
+    """G(x) = E[sqrt(max(x + Z, 0))], Z ~ N(0, 1): a sqrt(u) limb profile blurred by a unit Gaussian."""
+    return np.interp(x, _LIMB_X, _LIMB_G, right=np.nan) if False else np.where(
+        x > _LIMB_X[-1], np.sqrt(np.maximum(x, 0.0)), np.interp(x, _LIMB_X, _LIMB_G))
+
+
 def _sector_edges(img: np.ndarray, centre: np.ndarray, outline: np.ndarray, n_sectors: int, half_width: float,
-                  blur: float | None):
+                  blur: float | None, noise: float, limb: bool = False):
     """Per-sector sub-pixel edge offsets from the current outline.
 
     outline : (m, 2) closed polyline of the current silhouette model, px (around ``centre``)
@@ -258,24 +271,24 @@ def _sector_edges(img: np.ndarray, centre: np.ndarray, outline: np.ndarray, n_se
     grid = np.arange(-half_width + 0.5, half_width - 0.5 + 1e-9, step)
 
     def profile_sse(s):
-        # basis per (sector, grid, pixel): 1, Phi(-(d - delta) / s), d ; solve 3x3 normal equations
-        E = ndtr(-(D[:, None, :] - grid[None, :, None]) / s)                  # (K, G, M)
-        w = Wm[:, None, :]
-        one = w
-        dd = D[:, None, :] * w
-        Ew = E * w
-        shp = E.shape[:2]
-        S12 = Ew.sum(-1); S22 = (E * Ew).sum(-1); S23 = (E * dd).sum(-1)
-        S11 = np.broadcast_to(one.sum(-1), shp); S13 = np.broadcast_to(dd.sum(-1), shp)
-        S33 = np.broadcast_to((D[:, None, :] * dd).sum(-1), shp)
-        y = V[:, None, :] * w
-        b2 = (E * y).sum(-1)
-        b1 = np.broadcast_to(y.sum(-1), shp); b3 = np.broadcast_to((D[:, None, :] * y).sum(-1), shp)
-        A = np.stack([np.stack([S11, S12, S13], -1), np.stack([S12, S22, S23], -1),
-                      np.stack([S13, S23, S33], -1)], -2)
-        bb = np.stack([b1, b2, b3], -1)
-        A = A + np.eye(3) * 1e-9
-        coef = np.linalg.solve(A, bb[..., None])[..., 0]                      # (K, G, 3)
+        # basis per (sector, grid, pixel) with u = delta - d (> 0 inside): 1, Phi(u / s) (the step),
+        # sqrt(s) G(u / s) (a Lambertian limb: the surface brightness grows like sqrt(R - rho) inside the outline),
+        # d (shading, vignetting); the linear coefficients are solved per sector and grid offset
+        U = (grid[None, :, None] - D[:, None, :]) / s                         # (K, G, M)
+        basis = [np.broadcast_to(Wm[:, None, :], U.shape), ndtr(U) * Wm[:, None, :],
+                 np.broadcast_to((D * Wm)[:, None, :], U.shape)]
+        if limb:
+            basis.append(np.sqrt(s) * _limb(U) * Wm[:, None, :])
+        nb = len(basis)
+        A = np.empty(U.shape[:2] + (nb, nb))
+        bb = np.empty(U.shape[:2] + (nb,))
+        y = (V * Wm)[:, None, :]
+        for i in range(nb):
+            bb[..., i] = (basis[i] * y).sum(-1)
+            for j in range(i, nb):
+                A[..., i, j] = A[..., j, i] = (basis[i] * basis[j]).sum(-1)
+        A = A + np.eye(nb) * 1e-9
+        coef = np.linalg.solve(A, bb[..., None])[..., 0]                      # (K, G, nb)
         yy = (V * V * Wm).sum(-1)[:, None]
         sse = yy - (coef * bb).sum(-1)
         return np.maximum(sse, 0.0), coef
@@ -302,7 +315,7 @@ def _sector_edges(img: np.ndarray, centre: np.ndarray, outline: np.ndarray, n_se
     shift = np.clip(shift, -step, step)
     delta = grid[jj] + shift
     n_px = counts.astype(float)
-    dof = np.maximum(n_px - 4, 1)
+    dof = np.maximum(n_px - (5 if limb else 4), 1)
     sse_min = y1_ - curv * shift ** 2
     var = np.maximum(sse_min, 1e-30) / dof
     sigma = np.sqrt(var / np.maximum(curv, 1e-30))
@@ -314,7 +327,10 @@ def _sector_edges(img: np.ndarray, centre: np.ndarray, outline: np.ndarray, n_se
     rho_e = rho_mid + delta + blur ** 2 / (2 * R_mean)
     pts = centre + np.column_stack([np.cos(mid), np.sin(mid)]) * rho_e[:, None]
     interior = (j > 0) & (j < len(grid) - 1)
-    ok = interior & (counts >= 5) & (curv > 0) & np.isfinite(sigma) & (np.abs(b) > 6 * np.sqrt(var))
+    # a sector is an edge when a sharp step explains it to the noise level (smooth shading fails this: a step of
+    # the blob's blur fitted to a ramp leaves residuals far above the pixel noise)
+    fits_step = var < (1.5 * noise) ** 2 + (0.03 * b) ** 2
+    ok = interior & (counts >= 5) & (curv > 0) & np.isfinite(sigma) & (np.abs(b) > 8 * noise) & fits_step
     return pts, sigma, b, ok, blur
 
 
@@ -351,8 +367,8 @@ def fit_cone(camera: CameraModel, edges_uv: np.ndarray, sigma_px: np.ndarray):
     a0 = _unit(e.mean(axis=0))
     p, q = _basis(a0)
     inl = np.ones(len(e), bool)
-    x = np.array([0.0, 0.0, float(np.mean(np.arccos(np.clip(e @ a0, -1, 1))))])
-    for _ in range(3):
+    x = np.array([0.0, 0.0, float(np.median(np.arccos(np.clip(e @ a0, -1, 1))))])
+    for it in range(4):
         scale = _angular_scale(camera, e, _unit(a0 + x[0] * p + x[1] * q))
         s_ang = sigma_px / scale
 
@@ -360,17 +376,28 @@ def fit_cone(camera: CameraModel, edges_uv: np.ndarray, sigma_px: np.ndarray):
             a = _unit(a0 + x[0] * p + x[1] * q)
             ang = np.arctan2(np.linalg.norm(np.cross(e[idx], a), axis=1), e[idx] @ a)
             return (ang - x[2]) / s_ang[idx]
-        sol = least_squares(fun, x, method="lm", x_scale=[1e-3, 1e-3, 1e-3])
+        if it == 0:   # robust start: edges on a shaded or occluded part of the outline are outliers
+            sol = least_squares(fun, x, loss="cauchy", f_scale=3.0, x_scale=[1e-3, 1e-3, 1e-3])
+        else:
+            sol = least_squares(fun, x, method="lm", x_scale=[1e-3, 1e-3, 1e-3])
         x = sol.x
         a = _unit(a0 + x[0] * p + x[1] * q)
         ang = np.arctan2(np.linalg.norm(np.cross(e, a), axis=1), e @ a)
         res_px = (ang - x[2]) * scale
         z = res_px / sigma_px
         mad = 1.4826 * np.median(np.abs(z[inl]))
-        new = np.abs(z) <= max(3.5 * mad, 3.5)
-        if new.sum() < 6 or np.array_equal(new, inl):
+        new = np.abs(z) <= 3.5 * max(mad, 1.0)
+        if new.sum() < 6:
+            break
+        if it > 0 and np.array_equal(new, inl):
             break
         inl = new
+    idx = np.flatnonzero(inl)
+    sol = least_squares(lambda x: fun(x, idx), x, method="lm", x_scale=[1e-3, 1e-3, 1e-3])
+    x = sol.x
+    a = _unit(a0 + x[0] * p + x[1] * q)
+    ang = np.arctan2(np.linalg.norm(np.cross(e, a), axis=1), e @ a)
+    res_px = (ang - x[2]) * scale
     J = sol.jac
     n, k = J.shape
     chi2 = float(sol.fun @ sol.fun) / max(n - k, 1)
@@ -467,18 +494,20 @@ def disk_outline(camera: CameraModel, C, n, r, m: int = 180) -> np.ndarray:
 # --- the whole fit ------------------------------------------------------------------------------------------------
 
 def fit_blob(image: np.ndarray, camera: CameraModel, seed_uv, seed_radius_px: float, model: str,
-             size_m: float, noise: float, n_rounds: int = 3) -> BlobFit | None:
+             size_m: float, noise: float, n_rounds: int = 3, limb: bool = False,
+             r_min_px: float = 1.5) -> BlobFit | None:
     """Edge-based fit of a round target's silhouette from a seed; None when no outline is found.
 
     image : (H, W) float image; camera : its model; model : "sphere" (diameter ``size_m``) or "disk" (diameter
-    ``size_m``); noise : per-pixel noise, image unit (only used for the contrast test).
+    ``size_m``); noise : per-pixel noise, image unit (contrast and step tests); limb : model the Lambertian limb of a
+    lit sphere (visible images); r_min_px : smallest plausible radius (early rejection).
     """
     img = np.ascontiguousarray(image, dtype=np.float32)
     coarse = _coarse_circle(img, np.asarray(seed_uv, float), float(seed_radius_px))
     if coarse is None:
         return None
     c, r = coarse
-    if not (np.isfinite(r) and 1.0 < r < 4 * seed_radius_px + 5):
+    if not (np.isfinite(r) and max(1.0, 0.6 * r_min_px) < r < 4 * seed_radius_px + 5):
         return None
     t = np.linspace(0, 2 * np.pi, 180, endpoint=False)
     outline = c + r * np.column_stack([np.cos(t), np.sin(t)])
@@ -488,13 +517,14 @@ def fit_blob(image: np.ndarray, camera: CameraModel, seed_uv, seed_radius_px: fl
     for rnd in range(n_rounds):
         n_sectors = int(np.clip(round(2 * np.pi * r / 1.5), 12, 96))
         half_width = float(np.clip(0.6 * r, 1.6, 3.5 if rnd else 4.5))
-        se = _sector_edges(img, c, outline, n_sectors, half_width, blur)
+        se = _sector_edges(img, c, outline, n_sectors, half_width, blur, noise, limb)
         if se is None:
             return None
         pts, sig, b, ok, blur = se
         # consistent polarity: the majority sign of the step heights
         sgn = np.sign(np.median(b[ok])) if ok.any() else 1.0
-        ok &= np.sign(b) == sgn
+        if not limb:   # a lit sphere may be brighter than the background on one side and darker on the other
+            ok &= np.sign(b) == sgn
         if ok.sum() < max(6, 0.4 * n_sectors):
             return None
         E, S = pts[ok], np.maximum(sig[ok], 0.01)
@@ -525,7 +555,8 @@ def fit_blob(image: np.ndarray, camera: CameraModel, seed_uv, seed_radius_px: fl
             outline = disk_outline(camera, C, nrm, size_m / 2)
             rng_m = float(np.linalg.norm(C))
             extra = {"center_cam": C, "normal_cam": nrm, "tilt_split_px": 2 * amb,
-                     "alternatives_uv": (uv_a, uv_b)}
+                     "alternatives": [{"uv": uv_a, "cov": sols[0][3], "normal_cam": nrm},
+                                      {"uv": uv_b, "cov": cov2, "normal_cam": nrm2}]}
         c = outline.mean(axis=0)
         r = float(np.mean(np.hypot(*(outline - c).T)))
         result = (uv, cov, E, S, res_px, inl, ok, b, rng_m, extra, n_sectors)
@@ -539,7 +570,8 @@ def fit_blob(image: np.ndarray, camera: CameraModel, seed_uv, seed_radius_px: fl
     rms = float(np.sqrt(np.mean(res_px[inl] ** 2)))
     if model == "disk" and extra.get("tilt_split_px", 0) > 0.02:
         flags.append("tilt_ambiguous")
-    good = coverage >= 0.5 and rms < max(0.08 * r, 0.35) and np.all(np.isfinite(cov))
+    rms_max = (0.25 + 0.04 * r) if limb else (0.1 + 0.03 * r)
+    good = coverage >= (0.45 if limb else 0.6) and rms < rms_max and np.all(np.isfinite(cov))
     return BlobFit(uv=np.asarray(uv, float), cov=np.asarray(cov, float), uv_ellipse=np.array([ex, ey], float),
                    ellipse=ellipse, radius_px=float(0.25 * (w + h)), range_m=float(rng_m), edges_uv=Ein,
                    edge_sigma_px=S[inl], coverage=coverage, rms_px=rms, contrast=float(np.median(b[ok])),

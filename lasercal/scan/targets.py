@@ -192,9 +192,16 @@ class _PartContext:
         self.local = points - self.local_origin
         self.intensity = part.intensity
         self.grid = None
-        if part.is_organised and self.n >= 16:
-            self._build_grid()
         self._tree = None
+        self._rc = None
+        self._regions = None
+        if part.is_organised and self.n >= 16:
+            self._build_grid(part.row, part.col, tuple(int(v) for v in part.grid))
+        elif self.origin is not None and self.n >= 16:
+            # unorganised but from one known station: re-grid it by beam angles and take the fast path
+            virtual = self._virtual_grid()
+            if virtual is not None:
+                self._build_grid(*virtual)
 
     # local frame -> scanner frame directions
     def scanner_xyz(self, local):
@@ -206,19 +213,42 @@ class _PartContext:
         s = self.scanner_xyz(center_local[None])[0]
         return float(np.arctan2(s[1], s[0]))
 
-    def _build_grid(self):
-        part = self.part
+    def _virtual_grid(self):
+        """(row, col, shape) of a spherical grid for an unorganised single-station cloud, or None."""
+        from scipy.spatial import cKDTree
+
+        s = self.scanner_xyz(self.local)
+        rng = np.linalg.norm(s, axis=1)
+        if np.median(rng) > 5000:
+            return None
+        az = np.arctan2(s[:, 1], s[:, 0])
+        el = np.arcsin(np.clip(s[:, 2] / np.maximum(rng, 1e-9), -1, 1))
+        dirs = s / np.maximum(rng, 1e-9)[:, None]
+        sample = np.random.default_rng(0).choice(self.n, size=min(self.n, 4000), replace=False)
+        dist, _ = cKDTree(dirs).query(dirs[sample], k=2)
+        step = float(np.median(dist[:, 1]))  # nearest-neighbour angle on a regular grid: the step
+        if not step > 0:
+            return None
+        cos_el = np.maximum(np.cos(el), 0.05)
+        row = np.rint((el.max() - el) / step).astype(np.int64)
+        col = np.rint((az - az.min()) / step).astype(np.int64)
+        del cos_el
+        shape = (int(row.max()) + 1, int(col.max()) + 1)
+        if shape[0] * shape[1] > 4 * self.n + 10_000_000:  # sparse or merged cloud: not one station's grid
+            return None
+        return row.astype(np.int32), col.astype(np.int32), shape
+
+    def _build_grid(self, row, col, shape):
         s = self.scanner_xyz(self.local)
         rng = np.linalg.norm(s, axis=1)
         if np.median(rng) > 5000:  # the grid's scanner is not at the pose: treat as unorganised
             return
-        row, col = part.row, part.col
-        shape = tuple(int(v) for v in part.grid)
         el = np.arcsin(np.clip(s[:, 2] / np.maximum(rng, 1e-9), -1, 1))
         # rows must follow elevation (FARO); a transposed grid is turned round
         sub = slice(None, None, max(1, self.n // 200000))
         if _axis_change(row[sub], col[sub], el[sub]) == 1:
             row, col, shape = col, row, shape[::-1]
+        rc = np.column_stack([row, col]).astype(np.int32)
         idx = np.full(shape, -1, dtype=np.int32)
         idx[row, col] = np.arange(self.n, dtype=np.int32)
         range_img = np.full(shape, np.nan, dtype=np.float32)
@@ -232,7 +262,7 @@ class _PartContext:
         if self.intensity is not None:
             intensity_img = np.full(shape, np.nan, dtype=np.float32)
             intensity_img[row, col] = self.intensity
-        self.grid = {"idx": idx, "range": range_img, "intensity": intensity_img, "step_row": step_row,
+        self.grid = {"rc": rc, "idx": idx, "range": range_img, "intensity": intensity_img, "step_row": step_row,
                      "step_col": step_col, "cos_el": np.cos(el)}
 
     def tree(self):
@@ -252,13 +282,7 @@ class _PartContext:
 
     def rc(self) -> np.ndarray:
         """(N, 2) int32 (row, col) of every point in the (possibly transposed) grid."""
-        if getattr(self, "_rc", None) is None:
-            g = self.grid
-            rr, cc = np.nonzero(g["idx"] >= 0)
-            rc = np.empty((self.n, 2), dtype=np.int32)
-            rc[g["idx"][rr, cc]] = np.column_stack([rr, cc])
-            self._rc = rc
-        return self._rc
+        return self.grid["rc"]
 
 def _axis_change(row, col, el) -> int:
     """Which grid axis (0 rows, 1 cols) elevation changes along the most, from a sample of points."""
@@ -345,6 +369,9 @@ def _fit_and_check_sphere(ctx, nbhd, radius, c0, opt: DetectOptions, grid: bool)
         sup = sphere.sphere_support(nbhd, fit.center, radius, ctx.origin, fit.sigma0_m)
         if sup["violations"] > max(2, 0.05 * sup["support"]):
             return None
+        # most beams through the silhouette end on the sphere (a sphere hidden behind a surface is no target)
+        if sup["support"] < 0.5 * (sup["support"] + sup["occluded"] + sup["violations"]):
+            return None
         if grid:
             g = ctx.grid
             dist = np.linalg.norm(fit.center - ctx.origin)
@@ -355,10 +382,9 @@ def _fit_and_check_sphere(ctx, nbhd, radius, c0, opt: DetectOptions, grid: bool)
                                                                                      * cos_el)
             if fit.n_points + sup["occluded"] < opt.min_coverage * expected:
                 return None
-    else:
-        normals = (pts[fit.inliers] - fit.center) / radius
-        if np.linalg.norm(normals.mean(axis=0)) > 0.93:  # a cap narrower than ~40 deg: a bump on a surface
-            return None
+    normals = (pts[fit.inliers] - fit.center) / radius
+    if np.linalg.norm(normals.mean(axis=0)) > 0.93:  # a cap narrower than ~40 deg: a bump on a surface
+        return None
     return _Found("sphere", fit.center, fit.cov, fit.n_points, fit.rms_m)
 
 

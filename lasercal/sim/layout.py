@@ -106,8 +106,10 @@ def add_sphere_target(scene: Scene, mats, target_id: str, centre, diameter_m: fl
         scene.add_cylinder([centre[0], centre[1], ground_z], [0, 0, 1], 0.012, centre[2] - r * 0.9 - ground_z,
                            mats["stand"], owner="stand")
     elif post_axis is not None:
-        base = centre - r * 0.9 * np.asarray(post_axis) - 0.10 * np.asarray(post_axis)
-        scene.add_cylinder(base, post_axis, 0.008, 0.10, mats["stand"], owner="stand")
+        # post_axis points from the sphere towards its mount: a 10 cm post from the mount up into the sphere
+        toward_mount = np.asarray(post_axis, float) / np.linalg.norm(post_axis)
+        base = centre + (r * 0.9 + 0.10) * toward_mount
+        scene.add_cylinder(base, -toward_mount, 0.008, 0.10, mats["stand"], owner="stand")
     scene.targets.append(Target(target_id, "sphere", centre, np.zeros(3), diameter_m, heated, fiducial))
 
 
