@@ -310,6 +310,18 @@ def test_session_loads(robot_dir):
     assert ("c002", "visible", c2.images["visible"]) not in s.missing_images()
 
 
+def test_session_target_list(robot_dir):
+    """scan.targets may list several kinds (a site with spheres, quadrant targets and heated disks)."""
+    def kinds(d):
+        d["scan"]["targets"] = [{"kind": "sphere", "diameter_m": 0.145}, {"kind": "checkerboard", "size_m": 0.2},
+                                {"kind": "circle", "diameter_m": 0.1}]
+
+    s = load_session(session_file(robot_dir, kinds))
+    assert [t.kind for t in s.scan_target_specs] == ["sphere", "checkerboard", "circle"]
+    assert s.scan_targets.kind == "sphere" and s.scan_target_specs[2].diameter_m == 0.1
+    assert [t.kind for t in load_session(session_file(robot_dir)).scan_target_specs] == ["sphere"]
+
+
 def test_session_stamps(robot_dir):
     def stamps(d):
         d["captures"][0]["stamp"] = dt.datetime(2026, 12, 12, 11, 0, 0, 250000,
@@ -330,6 +342,12 @@ SESSION_ERRORS = [
     (lambda d: d["scan"].update(file="scan.foo"), "scan.file", ["unknown scan format", ".e57"]),
     (lambda d: d["scan"].update(file="missing.e57"), "scan.file", ["not found"]),
     (lambda d: d["scan"]["targets"].update(diameter_m=145.0), "scan.targets.diameter_m", ["millimetres?"]),
+    (lambda d: d["scan"].update(targets=[{"kind": "sphere", "diameter_m": 0.145},
+                                         {"kind": "sphere", "diameter_m": 0.2}]), "scan.targets", ["kind twice"]),
+    (lambda d: d["scan"].update(targets=[{"kind": "sphere", "diameter_m": 0.145},
+                                         {"kind": "circle", "diameter_m": 100}]), "scan.targets[1].diameter_m",
+     ["millimetres?"]),
+    (lambda d: d["scan"].update(targets="sphere"), "scan.targets", ["target spec or a list"]),
     (lambda d: d.update(captures=[]), "captures", ["no captures"]),
     (lambda d: d["captures"][1].update(id="c001"), "captures[1].id", ["duplicate capture id 'c001'"]),
     (lambda d: d["captures"][1]["images"].update(thermo="x.png"), "captures[1].images.thermo",

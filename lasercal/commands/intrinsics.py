@@ -164,15 +164,14 @@ def _detect_all(paths, board, options, args) -> list[dict]:
 
     import cv2
 
-    from ..image.boards import detect_board
+    from ..image.boards import find_board
     from ..image.intrinsics import BoardView
-    from ..image.load import read_image, to_detection_u8
+    from ..image.load import read_image
 
     def one(path):
         img = read_image(path, expect="u16" if args.thermal else None)
         stretch = tuple(args.percentiles) if (img.dtype != "uint8" or args.thermal) else None
-        gray = to_detection_u8(img, percentiles=stretch, clahe=args.clahe, invert=args.invert)
-        det = detect_board(gray, board, options)
+        det = find_board(img, board, percentiles=stretch, invert=args.invert, clahe=args.clahe, options=options)
         label = str(path)
         if det is None:
             view = BoardView(label)

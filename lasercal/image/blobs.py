@@ -57,6 +57,7 @@ class BlobSeed:
     label_mask: np.ndarray
     n_lobes: int = 1
     touches_border: bool = False
+    strength: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -101,7 +102,7 @@ class BlobFit:
 # --- candidates ---------------------------------------------------------------------------------------------------
 
 def blob_candidates(image: np.ndarray, noise: float, r_min_px: float, r_max_px: float,
-                    threshold_sigma: float = 8.0, max_elongation: float = 3.0) -> list[BlobSeed]:
+                    threshold_sigma: float = 12.0, max_elongation: float = 3.0, max_seeds: int = 60) -> list[BlobSeed]:
     """Seeds of round blobs of radius ``r_min_px .. r_max_px`` (both polarities).
 
     image : (H, W) float; noise : per-pixel noise standard deviation in the image's unit.
@@ -117,18 +118,30 @@ def blob_candidates(image: np.ndarray, noise: float, r_min_px: float, r_max_px: 
     seeds: list[BlobSeed] = []
     for polarity, op in ((1, cv2.MORPH_TOPHAT), (-1, cv2.MORPH_BLACKHAT)):
         hat = cv2.morphologyEx(smooth, op, kernel, borderType=cv2.BORDER_REPLICATE)
-        mask = (hat > thr).astype(np.uint8)
+        # seeds far above the background of the top-hat itself (vignetting, curved horizons leave some)
+        hat_bg = 1.4826 * float(np.median(np.abs(hat - np.median(hat))))
+        mask = (hat > max(thr, 8.0 * hat_bg)).astype(np.uint8)
         n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
         for k in range(1, n):
             x0, y0, w, h, area = (int(v) for v in stats[k])
-            if area < max(5.0, 0.5 * np.pi * (0.6 * r_min_px) ** 2) or area > 5.0 * np.pi * r_max_px ** 2:
-                continue
             if max(w, h) > 5 * r_max_px:
                 continue
-            comp = labels[y0:y0 + h, x0:x0 + w] == k
-            # peak-relative re-threshold: the blob's own half-contrast outline (fainter fringe dropped)
-            peak = float(hat[y0:y0 + h, x0:x0 + w][comp].max())
-            comp_half = comp & (hat[y0:y0 + h, x0:x0 + w] > 0.3 * peak)
+            # the blob's own region: above 30 % of its peak, around the seed component
+            g = int(np.ceil(r_max_px))
+            bx0, by0 = max(0, x0 - g), max(0, y0 - g)
+            bx1, by1 = min(W, x0 + w + g), min(H, y0 + h + g)
+            sub = hat[by0:by1, bx0:bx1]
+            seed_m = labels[by0:by1, bx0:bx1] == k
+            peak = float(sub[seed_m].max())
+            n2, lab2 = cv2.connectedComponents((sub > 0.3 * peak).astype(np.uint8), connectivity=8)
+            ids = np.unique(lab2[seed_m & (sub > 0.3 * peak)])
+            comp_half = np.isin(lab2, ids[ids > 0])
+            area = int(comp_half.sum())
+            if area < max(5.0, 0.5 * np.pi * (0.6 * r_min_px) ** 2) or area > 5.0 * np.pi * r_max_px ** 2:
+                continue
+            x0, y0 = bx0, by0
+            w, h = bx1 - bx0, by1 - by0
+            comp = comp_half
             ys, xs = np.nonzero(comp_half)
             if len(xs) < 5:
                 continue
@@ -136,13 +149,15 @@ def blob_candidates(image: np.ndarray, noise: float, r_min_px: float, r_max_px: 
             ev = np.linalg.eigvalsh(cov)
             if np.sqrt(ev[1] / max(ev[0], 1e-9)) > max_elongation:
                 continue
-            touches = x0 <= 0 or y0 <= 0 or x0 + w >= W or y0 + h >= H
+            touches = bool(xs.min() + x0 <= 0 or ys.min() + y0 <= 0 or xs.max() + x0 >= W - 1 or
+                           ys.max() + y0 >= H - 1)
             lobes = [lb for lb in _lobes(comp_half) if lb[1] >= 0.6 * r_min_px]
             for (cx, cy), r in lobes:
                 seeds.append(BlobSeed(np.array([x0 + cx, y0 + cy], float), max(r, 1.5), polarity,
                                       (x0, y0, w, h), comp, n_lobes=len(lobes),
-                                      touches_border=touches))
-    return seeds
+                                      touches_border=touches, strength=peak * area))
+    seeds.sort(key=lambda s: -s.strength)
+    return seeds[:max_seeds]
 
 
 def _lobes(mask: np.ndarray) -> list[tuple[tuple[float, float], float]]:
@@ -557,6 +572,8 @@ def fit_blob(image: np.ndarray, camera: CameraModel, seed_uv, seed_radius_px: fl
             extra = {"center_cam": C, "normal_cam": nrm, "tilt_split_px": 2 * amb,
                      "alternatives": [{"uv": uv_a, "cov": sols[0][3], "normal_cam": nrm},
                                       {"uv": uv_b, "cov": cov2, "normal_cam": nrm2}]}
+        if not np.all(np.isfinite(outline)):
+            return None
         c = outline.mean(axis=0)
         r = float(np.mean(np.hypot(*(outline - c).T)))
         result = (uv, cov, E, S, res_px, inl, ok, b, rng_m, extra, n_sectors)

@@ -174,60 +174,92 @@ class DetectOptions:
         "sb" or "classic"
     blob_color : circles: 0 dark circles on light, 255 light (hot) circles on dark, None tries both
     min_blob_area_px : smallest circle area accepted, pixels (low for 320 x 240 thermal)
+    upscale_below_px : images narrower than this are also searched at 2x and 3x
     """
 
     chessboard_method: str = "auto"
     blob_color: int | None = None
     min_blob_area_px: float = 8.0
+    upscale_below_px: int = 800
 
 
-def detect_board(gray_u8: np.ndarray, board: BoardSpec, options: DetectOptions | None = None) -> Detection | None:
+def detect_board(gray_u8: np.ndarray, board: BoardSpec, options: DetectOptions | None = None,
+                 refine_u8: np.ndarray | None = None, use_sb: bool = True) -> Detection | None:
     """Find ``board`` in an 8-bit image (see :func:`lasercal.image.load.to_detection_u8`); None when not found.
 
     Chessboards: ``findChessboardCornersSB`` (finds more blurred, low-contrast thermal boards), else
-    ``findChessboardCorners``; the corners of either are refined by ``cornerSubPix``. Circle grids: ``findCirclesGrid`` with a
-    :class:`cv2.SimpleBlobDetector` looking for dark or light blobs. ChArUco: ``cv2.aruco.CharucoDetector``.
+    ``findChessboardCorners``; the corners of either are refined by ``cornerSubPix`` on ``refine_u8`` (default: the
+    detection image; give a plain percentile stretch when detecting on a CLAHE image: CLAHE's local tone mapping
+    moves corners by ~0.1 px). Small images (< ``options.upscale_below_px`` wide) are also searched at 2x and 3x
+    (cubic) when not found at 1x, by the classic detector only (OpenCV's detectors need squares of more than ~10 px;
+    SB is slow on upscaled images and found no extra board there in our tests). ``use_sb`` False skips SB. Circles:
+    ``findCirclesGrid`` with a :class:`cv2.SimpleBlobDetector` looking for dark or light blobs. ChArUco:
+    ``cv2.aruco.CharucoDetector``.
     """
     options = options or DetectOptions()
     img = np.asarray(gray_u8)
     if img.dtype != np.uint8 or img.ndim != 2:
         raise ValueError(f"{img.dtype=}, {img.shape=} but expected (H, W) uint8; use to_detection_u8")
-    if board.kind == "chessboard":
-        return _detect_chessboard(img, board, options)
-    if board.is_circles:
-        return _detect_circles(img, board, options)
-    return _detect_charuco(img, board)
+    refine = img if refine_u8 is None else np.asarray(refine_u8)
+    if refine.shape != img.shape:
+        raise ValueError(f"{refine.shape=} but the detection image is {img.shape}")
+    scales = (1, 2, 3) if img.shape[1] < options.upscale_below_px else (1,)
+    for scale in scales:
+        big = img if scale == 1 else cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_CUBIC)
+        if board.kind == "chessboard":
+            found = _find_chessboard(big, board, options, use_sb=use_sb and scale == 1)
+        elif board.is_circles:
+            found = _find_circles(big, board, options)
+        else:
+            found = _find_charuco(big, board)
+        if found is None:
+            continue
+        uv, obj, method = found
+        if scale != 1:   # pixel centres: u_big = scale * (u + 1/2) - 1/2
+            uv = (uv + 0.5) / scale - 0.5
+            method += f" at {scale}x"
+        if board.kind == "chessboard":
+            uv = refine_corners(refine, uv, board)
+        elif board.kind == "charuco":
+            uv = _refine_points(refine, uv)
+        return Detection(uv, obj, method)
+    return None
 
 
-def _detect_chessboard(img, board, options) -> Detection | None:
-    # Measured on rendered boards with known corners (tests/test_intrinsics.py): findChessboardCornersSB finds more
-    # blurred thermal boards, but its corners are 0.1-0.4 px off on them (0.1 px on sharp visible ones) even with
-    # CALIB_CB_ACCURACY; cornerSubPix on its output brings both down to 0.05-0.08 px. So SB locates, cornerSubPix
+def _find_chessboard(img, board, options, use_sb: bool = True):
+    # Measured on rendered boards with known corners (tests/test_intrinsics.py): findChessboardCornersSB's corners
+    # are 0.1-0.4 px off on blurred thermal boards (0.1 px on sharp visible ones) even with CALIB_CB_ACCURACY;
+    # cornerSubPix on either detector's output brings them to 0.05-0.1 px. So the detectors locate, cornerSubPix
     # refines. The classic detector is the fallback (fast when it succeeds, slow when it fails on large images).
-    size = board.pattern_size
-    obj = board.object_points()
-    corners, method = None, ""
-    if options.chessboard_method in ("auto", "sb"):
-        ok, c = cv2.findChessboardCornersSB(img, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE)
-        if ok and c is not None and len(c) == len(obj):
-            corners, method = c, "findChessboardCornersSB+cornerSubPix"
-    if corners is None and options.chessboard_method in ("auto", "classic"):
-        ok, c = cv2.findChessboardCorners(img, size, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
-        if ok and c is not None and len(c) == len(obj):
-            corners, method = c, "findChessboardCorners+cornerSubPix"
-    if corners is None:
-        return None
-    return Detection(refine_corners(img, corners, board), obj, method)
+    n = board.n_points
+    if options.chessboard_method in ("auto", "sb") and (use_sb or options.chessboard_method == "sb"):
+        ok, c = cv2.findChessboardCornersSB(img, board.pattern_size,
+                                            flags=cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE)
+        if ok and c is not None and len(c) == n:
+            return c.reshape(-1, 2).astype(np.float64), board.object_points(), "findChessboardCornersSB+cornerSubPix"
+    if options.chessboard_method in ("auto", "classic"):
+        ok, c = cv2.findChessboardCorners(img, board.pattern_size,
+                                          flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+        if ok and c is not None and len(c) == n:
+            return c.reshape(-1, 2).astype(np.float64), board.object_points(), "findChessboardCorners+cornerSubPix"
+    return None
+
+
+def _refine_points(img, uv, win: int = 3) -> np.ndarray:
+    c = np.asarray(uv, dtype=np.float32).reshape(-1, 1, 2)
+    criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-3)
+    return cv2.cornerSubPix(img, c, (win, win), (-1, -1), criteria).reshape(-1, 2).astype(np.float64)
 
 
 def refine_corners(img: np.ndarray, corners, board: BoardSpec) -> np.ndarray:
-    """(N, 2) chessboard corners refined by ``cornerSubPix``; the search window stays inside one square (about a
-    third of the smallest corner spacing, 2 to 10 px half-width)."""
+    """(N, 2) chessboard corners refined by ``cornerSubPix``. Half-window 0.55 x the smallest corner spacing (2 to
+    12 px): measured best on rendered blurred thermal boards (larger windows reach the neighbouring corners, smaller
+    ones see too little of the blurred edges)."""
     c = np.asarray(corners, dtype=np.float32).reshape(-1, 1, 2)
     grid = c.reshape(board.rows, board.cols, 2)
     spacing = min(np.linalg.norm(np.diff(grid, axis=0), axis=2).min(),
                   np.linalg.norm(np.diff(grid, axis=1), axis=2).min())
-    win = int(np.clip(round(0.35 * spacing), 2, 10))
+    win = int(np.clip(round(0.55 * spacing), 2, 12))
     criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-3)
     c = cv2.cornerSubPix(img, c, (win, win), (-1, -1), criteria)
     return c.reshape(-1, 2).astype(np.float64)
@@ -252,7 +284,7 @@ def blob_detector(blob_color: int, min_area_px: float = 8.0, max_area_px: float 
     return cv2.SimpleBlobDetector.create(p)
 
 
-def _detect_circles(img, board, options) -> Detection | None:
+def _find_circles(img, board, options):
     flags = cv2.CALIB_CB_ASYMMETRIC_GRID if board.kind == "acircles" else cv2.CALIB_CB_SYMMETRIC_GRID
     h, w = img.shape
     colors = (0, 255) if options.blob_color is None else (int(options.blob_color),)
@@ -263,11 +295,11 @@ def _detect_circles(img, board, options) -> Detection | None:
             ok, centers = cv2.findCirclesGrid(img, board.pattern_size, flags=flags | extra, blobDetector=detector)
             if ok and centers is not None and len(centers) == len(obj):
                 name = f"findCirclesGrid({'light' if color == 255 else 'dark'} blobs)"
-                return Detection(centers.reshape(-1, 2).astype(np.float64), obj, name)
+                return centers.reshape(-1, 2).astype(np.float64), obj, name
     return None
 
 
-def _detect_charuco(img, board) -> Detection | None:
+def _find_charuco(img, board):
     aruco = _aruco()
     cb = board.charuco_board()
     detector = aruco.CharucoDetector(cb)
@@ -278,4 +310,40 @@ def _detect_charuco(img, board) -> Detection | None:
     if cb.checkCharucoCornersCollinear(ids.reshape(-1, 1).astype(np.int32)):
         return None
     obj = board.object_points()[ids]
-    return Detection(corners.reshape(-1, 2).astype(np.float64), obj, "CharucoDetector")
+    return corners.reshape(-1, 2).astype(np.float64), obj, "CharucoDetector"
+
+
+def find_board(image: np.ndarray, board: BoardSpec, *, percentiles=(1.0, 99.0), invert: bool = False,
+               clahe: bool = False, options: DetectOptions | None = None, try_variants: bool | None = None):
+    """Find ``board`` in a raw image (8- or 16-bit, (H, W)): preprocess with
+    :func:`lasercal.image.load.to_detection_u8` and :func:`detect_board`.
+
+    With ``try_variants`` (default: for images narrower than ``options.upscale_below_px``, where each attempt is
+    cheap), a board not found with the given ``invert`` / ``clahe`` is searched again with CLAHE and with the
+    opposite polarity: a heated board with cold (low-emissivity) squares on a cold border needs the inversion that
+    gives OpenCV's detectors their light border, and a low-contrast board under vignetting needs CLAHE. Corners are
+    always refined on the plain stretch (no CLAHE). Returns a :class:`Detection` (``method`` names the variant) or
+    None.
+    """
+    from .load import to_detection_u8
+
+    options = options or DetectOptions()
+    img = np.asarray(image)
+    if try_variants is None:
+        try_variants = img.shape[1] < options.upscale_below_px
+    refine = to_detection_u8(img, percentiles=percentiles)
+    variants = [(invert, clahe)]
+    if try_variants:
+        variants += [(invert, True), (not invert, clahe), (not invert, True)]
+    seen = set()
+    for inv, cl in variants:
+        if (inv, cl) in seen:
+            continue
+        seen.add((inv, cl))
+        gray = to_detection_u8(img, percentiles=percentiles, clahe=cl, invert=inv)
+        det = detect_board(gray, board, options, refine_u8=refine, use_sb=len(seen) == 1)   # SB: first variant
+        if det is not None:
+            tags = [t for t, on in (("inverted", inv), ("CLAHE", cl)) if on]
+            method = det.method + (f" ({', '.join(tags)})" if tags else "")
+            return Detection(det.image_points, det.object_points, method)
+    return None

@@ -178,7 +178,7 @@ def _detect_blobs(img, sat, camera, modality, blob_kinds, sizes, noise, exp, ran
                          limb=(modality == "visible"), r_min_px=r_lo) if "sphere" in blob_kinds else None
         base = fit_s
         fit_d = None
-        if "circle" in blob_kinds and (base is None or base.ok):
+        if "circle" in blob_kinds and ("sphere" not in blob_kinds or (base is not None and base.ok)):
             fit_d = fit_blob(img, camera, seed.uv, seed.radius_px, "disk", sizes["circle"], noise, r_min_px=r_lo)
         cands = [f for f in (fit_s, fit_d) if f is not None]
         if not cands:

@@ -66,8 +66,26 @@ def saddle_candidates(image: np.ndarray, noise: float, radius_px: float = 3.0, t
     noise_resp = noise * float(np.sqrt((k0.astype(np.float64) ** 2).sum()))
     peak = (resp >= cv2.dilate(resp, np.ones((5, 5), np.uint8))) & (resp > threshold_sigma * noise_resp)
     ys, xs = np.nonzero(peak)
-    order = np.argsort(-resp[ys, xs])[:max_candidates]
-    return [np.array([xs[i], ys[i]], float) for i in order]
+    order = np.argsort(-resp[ys, xs])
+    out = []
+    H, W = img.shape
+    ring_r = 1.8 * radius_px
+    t = np.arange(16) * (2 * np.pi / 16) + np.pi / 16
+    for i in order:
+        if len(out) >= max_candidates:
+            break
+        x, y = xs[i], ys[i]
+        pts = np.column_stack([x + ring_r * np.cos(t), y + ring_r * np.sin(t)])
+        if pts.min() < 0 or pts[:, 0].max() > W - 1 or pts[:, 1].max() > H - 1:
+            continue
+        m = pts.astype(np.float32).reshape(-1, 1, 2)
+        ring = cv2.remap(img, m[..., 0], m[..., 1], cv2.INTER_LINEAR).ravel()
+        # four alternating quadrants: the ring correlates with the 4-cycle cos(2 t - phi), not with cos(t)
+        c2 = np.abs(np.sum(ring * np.exp(-2j * t)))
+        c1 = np.abs(np.sum(ring * np.exp(-1j * t)))
+        if c2 > 2.0 * c1 and c2 > 6 * noise * np.sqrt(len(t)):
+            out.append(np.array([x, y], float))
+    return out
 
 
 def _model(x, X, Y):

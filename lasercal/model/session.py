@@ -42,6 +42,9 @@ class Session:
     scan_targets: TargetSpec
     captures: tuple[Capture, ...]
     description: str | None = None
+    scan_target_specs: tuple[TargetSpec, ...] = ()
+    """Every target kind in the scene: ``scan.targets`` may be one spec (FORMATS.md) or a list of specs (a site
+    with spheres, quadrant targets and heated disks); ``scan_targets`` is the first."""
 
     def capture(self, capture_id: str) -> Capture:
         """The capture with this id (KeyError if absent)."""
@@ -114,7 +117,21 @@ def session_from_dict(data, path) -> Session:
     robot = load_robot(robot_path)
     s = f.sub("scan")
     scan_file = resolve(path, s.req("file", str))
-    targets = parse_target_spec(s.req("targets", dict), path, s.key("targets"))
+    raw_targets = s.req("targets", lambda v, p, k: v)
+    if isinstance(raw_targets, dict):
+        specs = (parse_target_spec(raw_targets, path, s.key("targets")),)
+    elif isinstance(raw_targets, list) and raw_targets and all(isinstance(t, dict) for t in raw_targets):
+        specs = tuple(parse_target_spec(t, path, f"{s.key('targets')}[{i}]") for i, t in enumerate(raw_targets))
+    else:
+        raise s.error("targets", f"must be a target spec or a list of them, not {raw_targets!r}",
+                      fix="e.g. targets: {kind: sphere, diameter_m: 0.145}")
+    kinds = [t.kind for t in specs]
+    if "picked" in kinds and len(specs) > 1:
+        raise s.error("targets", "a picked-points file cannot be combined with detected kinds",
+                      fix="give either {kind: picked, file: ...} or the detected kinds")
+    if len(set(kinds)) != len(kinds):
+        raise s.error("targets", f"lists a kind twice ({', '.join(kinds)})", fix="give each kind once")
+    targets = specs[0]
     s.done()
     if scan_file.suffix.lower() not in SCAN_EXTENSIONS:
         raise s.error("file", f"unknown scan format '{scan_file.suffix}' of {scan_file.name}",
@@ -133,7 +150,7 @@ def session_from_dict(data, path) -> Session:
                           fix="give every capture a unique id")
         seen[c.id] = i
         captures.append(c)
-    return Session(path, path.parent, robot_path, robot, scan_file, targets, tuple(captures), description)
+    return Session(path, path.parent, robot_path, robot, scan_file, targets, tuple(captures), description, specs)
 
 
 def load_session(path_or_dir) -> Session:

@@ -122,6 +122,18 @@ def visible_targets(scene, camera: CameraModel, T_body_cam, margin_px: float = 4
     return out
 
 
+def _target_specs(scene, site: SiteOptions):
+    """The session's ``scan.targets``: one spec per kind of scene target (FORMATS.md target spec)."""
+    size = {"sphere": ("diameter_m", site.sphere_diameter_m), "circle": ("diameter_m", site.disk_diameter_m),
+            "checkerboard": ("size_m", site.checkerboard_size_m)}
+    kinds = []
+    for t in scene.targets:
+        if not t.fiducial and t.kind not in kinds:
+            kinds.append(t.kind)
+    specs = [{"kind": k, size[k][0]: size[k][1]} for k in kinds]
+    return specs[0] if len(specs) == 1 else specs
+
+
 def _apply_umask(root: Path) -> None:
     """Give the session the permissions a plain mkdir/open would (mkdtemp and temp files are private)."""
     umask = os.umask(0)
@@ -307,8 +319,7 @@ def _render_all(robot, scene, options, rng, tmp, out_dir, true_cam, true_chain, 
 
     robot_rel = os.path.relpath(Path(robot.path).resolve(), Path(out_dir).resolve().parent / out_dir.name)
     session = {"schema_version": 1, "robot": robot_rel,
-               "scan": {"file": "scan.e57", "targets": {"kind": "sphere",
-                                                        "diameter_m": options.site.sphere_diameter_m}},
+               "scan": {"file": "scan.e57", "targets": _target_specs(scene, options.site)},
                "captures": captures_yaml}
     header = [f"lasercal simulated session, seed {options.seed}, plan {options.plan}",
               "ground truth is in truth.yaml (not read by the calibration)"]
