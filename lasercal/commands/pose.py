@@ -1,0 +1,60 @@
+"""lasercal pose: T_body_cam of a calibrated camera; for a camera on a pan-tilt unit, at the given angles.
+
+Angles are as the unit reports them (radians). With --json prints one object {"xyz_m": [...], "quat_xyzw": [...]}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def register(sub) -> None:
+    p = sub.add_parser("pose", help="T_body_cam of a calibrated camera (pan-tilt cameras at any angles)",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("calibration", help="OUT_DIR/calibration.yaml")
+    p.add_argument("--camera", required=True, help="camera name in the calibration")
+    p.add_argument("--pan-rad", type=float, default=None, help="pan angle as reported by the unit (radians)")
+    p.add_argument("--tilt-rad", type=float, default=None, help="tilt angle as reported by the unit (radians)")
+    p.add_argument("--json", action="store_true", help="print {xyz_m, quat_xyzw} as JSON")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    import math
+
+    from ..errors import InputError
+    from ..geometry.pose import pose_dict, xyz_rpy_from_T
+    from ..model import load_calibration
+
+    cal = load_calibration(args.calibration)
+    if args.camera not in cal.cameras:
+        raise InputError(f"has no camera '{args.camera}'", path=args.calibration, key="--camera",
+                         fix=f"use one of: {', '.join(cal.cameras)}")
+    mount = cal.cameras[args.camera].mount
+    for name in ("pan_rad", "tilt_rad"):
+        v = getattr(args, name)
+        if v is not None and not math.isfinite(v):
+            raise InputError(f"--{name.replace('_', '-')} {v} is not a finite angle", fix="give radians")
+    if mount == "body":
+        if args.pan_rad is not None or args.tilt_rad is not None:
+            raise InputError(f"camera '{args.camera}' is fixed to the body; it has no pan or tilt",
+                             path=args.calibration, key="--pan-rad/--tilt-rad", fix="leave them out")
+        pan = tilt = 0.0
+    else:
+        if args.pan_rad is None or args.tilt_rad is None:
+            raise InputError(f"camera '{args.camera}' is on pan-tilt '{mount}'", key="--pan-rad/--tilt-rad",
+                             fix="give both angles, as the unit reports them, in radians")
+        pan, tilt = args.pan_rad, args.tilt_rad
+    T = cal.T_body_cam(args.camera, pan, tilt)
+    d = pose_dict(T)
+    if args.json:
+        print(json.dumps(d))
+    else:
+        xyz, rpy = xyz_rpy_from_T(T)
+        where = "" if mount == "body" else f" at pan {pan:.6f} rad, tilt {tilt:.6f} rad"
+        print(f"T_{cal.body_frame}_{cal.cameras[args.camera].frame}{where}:")
+        print("  xyz_m:     [" + ", ".join(f"{v:.6f}" for v in d["xyz_m"]) + "]")
+        print("  quat_xyzw: [" + ", ".join(f"{v:.9f}" for v in d["quat_xyzw"]) + "]")
+        print("  rpy_rad:   [" + ", ".join(f"{v:.9f}" for v in rpy) + "]  (URDF fixed axes x, y, z)")
+    return 0
