@@ -25,8 +25,12 @@ if [ ! -x .venv/bin/python ]; then
 fi
 # Reinstall when the dependency list changed since the last install.
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
-    echo "setup: installing lasercal and its dependencies into .venv (first time: a few minutes)"
-    .venv/bin/python -m pip install -q --upgrade pip
-    .venv/bin/python -m pip install -q -e ".[test]"
+    echo "setup: installing lasercal and its dependencies into .venv (first time: a few minutes; log in .venv/pip.log)"
+    if ! { .venv/bin/python -m pip install --upgrade pip && .venv/bin/python -m pip install -e ".[test]"; } \
+            > .venv/pip.log 2>&1; then
+        tail -n 30 .venv/pip.log >&2
+        echo "setup: pip install failed; the whole log is .venv/pip.log" >&2
+        exit 1
+    fi
     touch "$stamp"
 fi

@@ -222,8 +222,28 @@ def detect_board(gray_u8: np.ndarray, board: BoardSpec, options: DetectOptions |
             uv = refine_corners(refine, uv, board)
         elif board.kind == "charuco":
             uv = _refine_points(refine, uv)
+        if board.kind != "charuco" and not grid_consistent(uv, obj):
+            continue          # a corner refined onto the wrong feature: try the next scale / variant
         return Detection(uv, obj, method)
     return None
+
+
+def grid_consistent(uv: np.ndarray, object_points: np.ndarray) -> bool:
+    """False when some point of a full grid is off the smooth image of the board.
+
+    A cubic polynomial from board to image coordinates absorbs perspective and lens distortion over one board
+    (residuals <= 0.25 px on rendered thermal and visible boards); a corner that cornerSubPix pulled onto a
+    neighbouring edge is off by pixels (3-4 px residuals seen). Threshold: max(1 px, 8 x median residual).
+    """
+    xy = np.asarray(object_points, dtype=np.float64)[:, :2]
+    span = np.ptp(xy, axis=0)
+    if np.any(span <= 0) or len(xy) < 16:
+        return True
+    x, y = (2 * (xy - xy.min(axis=0)) / span - 1).T
+    A = np.column_stack([x ** a * y ** b for a in range(4) for b in range(4) if a + b <= 3])
+    coef, *_ = np.linalg.lstsq(A, uv, rcond=None)
+    r = np.linalg.norm(uv - A @ coef, axis=1)
+    return bool(r.max() <= max(1.0, 8.0 * float(np.median(r))))
 
 
 def _find_chessboard(img, board, options, use_sb: bool = True):

@@ -1,0 +1,590 @@
+"""Match one image's target detections to the body-frame scan targets, and estimate the camera pose from them.
+
+Two ways in, one way out:
+
+- ``"nominal"``: the camera's nominal pose (FORMATS.md: within about 5 deg / 0.2 m) predicts every target's pixel.
+  The gate around each prediction is that nominal error projected, ``f * (rot * (1 + r^2) + trans / z)`` (r the
+  normalised image radius, z the depth): about 100 px on the 752 px thermal camera, 150 px on the visible one.
+  Inside it, pairs of (detection, target) candidates give rotation corrections of the nominal (the dominant error;
+  a 2-ray Kabsch fit, scored in one vectorised pass), which leave only the translation-sized gate ``f * trans / z``.
+  From the best few distinct corrections: assign (``scipy.optimize.linear_sum_assignment``, a dummy per detection so
+  that any detection may stay unmatched), verify with robust PnP, re-predict with the new pose, re-assign in the
+  tight gate (a few px), until the pairs stop changing.
+- ``"p3p"``: without a nominal, or when the nominal path fails: triples of detections (large triangles first, seeded
+  order) against every ordered triple of kind-compatible targets through ``cv2.solveP3P`` (SOLVEPNP_P3P, Ding et al.
+  2023); every pose is verified at once by projecting all targets in front of the camera and counting the detections
+  that have one within a few pixels. The best hypothesis of a detection triple goes through the same assign-PnP
+  loop; the search stops at a pose that explains almost all detections and predicted targets.
+
+Ambiguity is reported, never resolved silently: two hypotheses that explain the same number of detections with
+different correspondences and clearly different poses (repeated or symmetric layouts), and, at the final pose, a
+detection with two targets in its gate (or a target with two detections), are listed in ``MatchResult.ambiguous``
+with the detection indices and target ids; the ambiguous pairs are left out of ``pairs`` and of the pose.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import cv2
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial.transform import Rotation
+
+from ..errors import DegenerateError
+from ..geometry.camera import CameraModel
+from ..geometry.pose import T_from_R_t, deviation, invert
+from .pnp import PnPResult, default_threshold_px, pixel_jacobian, solve_pnp, undistorted_pixels
+
+NOMINAL_ROT_RAD = np.radians(5.0)
+"""Stated accuracy of a nominal pose, rotation (FORMATS.md: 'within about 5 deg / 0.2 m')."""
+NOMINAL_TRANS_M = 0.2
+"""Stated accuracy of a nominal pose, translation."""
+
+_FORBIDDEN = 1e18
+
+
+@dataclass(frozen=True)
+class MatchResult:
+    """Correspondences of one image's detections with the scan targets, and the pose they give.
+
+    Attributes
+    ----------
+    pairs : list of (detection index, target index), sorted by detection
+    unmatched_detections : detection indices left unmatched (spurious, or ambiguous)
+    unmatched_targets_in_view : targets that project into the image at the final pose but were not matched
+    pnp : PnPResult of the pairs (the pose of the camera in the body frame, covariance, residuals)
+    method : "nominal" (from the nominal pose) or "p3p" (search without one)
+    ambiguous : messages naming the detections and targets whose correspondence is not unique; empty when clean
+    iterations : assign-PnP rounds of the accepted solution
+    notes : what else happened (nominal path rejected and why, search statistics)
+    """
+
+    pairs: list
+    unmatched_detections: list
+    unmatched_targets_in_view: list
+    pnp: PnPResult
+    method: str
+    ambiguous: list
+    iterations: int
+    notes: list = field(default_factory=list)
+
+    @property
+    def T_body_cam(self) -> np.ndarray:
+        return self.pnp.T_body_cam
+
+    @property
+    def ok(self) -> bool:
+        """No ambiguity was found."""
+        return not self.ambiguous
+
+
+@dataclass
+class _Problem:
+    """Inputs shared by every stage, validated once."""
+
+    uv: np.ndarray                    # (M, 2)
+    uv_und: np.ndarray                # (M, 2) undistorted pinhole pixels
+    rays: np.ndarray                  # (M, 3) unit bearing vectors of the detections
+    points_body: np.ndarray           # (N, 3)
+    camera: CameraModel
+    allowed: np.ndarray               # (M, N) kind compatibility
+    uv_cov: np.ndarray | None
+    points_cov: np.ndarray | None
+    threshold_px: float
+    tight_px: float                   # gate at a verified pose
+    r_max: float                      # largest normalised radius inside the image
+    ids: list
+    min_matches: int
+    max_iterations: int
+    seed: int
+
+
+@dataclass
+class _State:
+    T_body_cam: np.ndarray
+    pnp: PnPResult
+    pairs: list
+    iterations: int
+
+
+# --- helpers ------------------------------------------------------------------------------------------------------
+
+def _kinds_mask(detection_kinds, target_kinds, M, N) -> np.ndarray:
+    if detection_kinds is None or target_kinds is None:
+        return np.ones((M, N), dtype=bool)
+    if len(detection_kinds) != M:
+        raise ValueError(f"len(detection_kinds)={len(detection_kinds)} but there are {M} detections")
+    if len(target_kinds) != N:
+        raise ValueError(f"len(target_kinds)={len(target_kinds)} but there are {N} targets")
+    dk = np.array([None if k is None else str(k) for k in detection_kinds], dtype=object)
+    tk = np.array([None if k is None else str(k) for k in target_kinds], dtype=object)
+    return (dk[:, None] == tk[None, :]) | (dk[:, None] == None) | (tk[None, :] == None)  # noqa: E711
+
+
+def _p_cam(T_body_cam, points_body):
+    T = np.asarray(T_body_cam)
+    return (points_body - T[:3, 3]) @ T[:3, :3]
+
+
+def _image_r_max(camera: CameraModel) -> float:
+    """Largest normalised (undistorted) radius of the image border."""
+    w, h = camera.width - 0.5, camera.height - 0.5
+    s = np.linspace(0, 1, 33)
+    border = np.concatenate([np.column_stack([s * w, np.full_like(s, -0.5)]),
+                             np.column_stack([s * w, np.full_like(s, h)]),
+                             np.column_stack([np.full_like(s, -0.5), s * h]),
+                             np.column_stack([np.full_like(s, w), s * h])])
+    return float(np.linalg.norm(camera.unproject(border)[:, :2], axis=1).max())
+
+
+def _predict(prob: _Problem, T_body_cam, margin_px=0.0):
+    """Pixels of all targets at a pose, and which are in view (in front, inside the image grown by margin_px).
+
+    Targets beyond the lens model's valid radius are out of view (a polynomial lens folds them back in)."""
+    p = _p_cam(T_body_cam, prob.points_body)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.linalg.norm(p[:, :2], axis=1) / p[:, 2]
+    front = (p[:, 2] > 1e-6) & (r < 1.2 * prob.r_max)
+    uv = np.full((len(p), 2), np.nan)
+    uv[front] = prob.camera.project(p[front])
+    margin = np.broadcast_to(np.asarray(margin_px, dtype=np.float64), (len(p),))
+    view = front.copy()
+    cam = prob.camera
+    with np.errstate(invalid="ignore"):
+        view &= (uv[:, 0] >= -0.5 - margin) & (uv[:, 0] <= cam.width - 0.5 + margin)
+        view &= (uv[:, 1] >= -0.5 - margin) & (uv[:, 1] <= cam.height - 0.5 + margin)
+    return uv, view, p
+
+
+def _assign(prob: _Problem, uv_pred, view, gate_px) -> list:
+    """One-to-one assignment inside the gate (linear_sum_assignment with one dummy column per detection)."""
+    M, N = prob.allowed.shape
+    gate = np.broadcast_to(np.asarray(gate_px, dtype=np.float64), (N,))
+    d2 = ((prob.uv[:, None, :] - uv_pred[None, :, :]) ** 2).sum(axis=2)
+    ok = prob.allowed & view[None, :] & np.isfinite(d2)
+    with np.errstate(invalid="ignore"):
+        ok &= d2 < gate[None, :] ** 2
+    if not ok.any():
+        return []
+    # normalise by the gate so that a wide and a narrow target gate compete fairly; dummy cost 1 = the gate edge
+    cost = np.full((M, N + M), _FORBIDDEN)
+    cost[:, :N] = np.where(ok, d2 / np.maximum(gate[None, :] ** 2, 1e-12), _FORBIDDEN)
+    cost[np.arange(M), N + np.arange(M)] = 1.0
+    rows, cols = linear_sum_assignment(cost)
+    return sorted((int(i), int(j)) for i, j in zip(rows, cols) if j < N and ok[i, j])
+
+
+def _pnp(prob: _Problem, pairs, T_guess=None) -> PnPResult:
+    di = np.array([p[0] for p in pairs])
+    tj = np.array([p[1] for p in pairs])
+    return solve_pnp(prob.points_body[tj], prob.uv[di], prob.camera,
+                     uv_cov=None if prob.uv_cov is None else prob.uv_cov[di],
+                     T_body_cam_guess=T_guess, ransac=True, threshold_px=prob.threshold_px,
+                     points_cov=None if prob.points_cov is None else prob.points_cov[tj], seed=prob.seed)
+
+
+def _tight_gate(prob: _Problem, pnp: PnPResult) -> np.ndarray:
+    """(N,) gate at a verified pose: the tight gate plus 3 sigma of each predicted pixel."""
+    p = _p_cam(pnp.T_body_cam, prob.points_body)
+    front = p[:, 2] > 1e-6
+    gate = np.full(len(p), prob.tight_px)
+    if front.any():
+        _, J, _ = pixel_jacobian(prob.camera, pnp.T_body_cam, prob.points_body[front])
+        S = J @ pnp.cov @ np.transpose(J, (0, 2, 1))
+        gate[front] += 3.0 * np.sqrt(np.clip(np.linalg.eigvalsh(S)[:, -1], 0, None))
+    return gate
+
+
+def _refine(prob: _Problem, T_start, gate0) -> _State | None:
+    """Assign, verify by robust PnP, re-predict, re-assign in the tight gate, until the pairs stop changing."""
+    T, gate, previous = T_start, gate0, None
+    pnp = None
+    for iteration in range(1, prob.max_iterations + 1):
+        uv_pred, view, _ = _predict(prob, T, margin_px=gate)
+        pairs = _assign(prob, uv_pred, view, gate)
+        if len(pairs) < 4:
+            return None
+        try:
+            pnp = _pnp(prob, pairs, T_guess=T)
+        except DegenerateError:
+            return None
+        kept = [pr for pr, ok in zip(pairs, pnp.inliers) if ok]
+        T = pnp.T_body_cam
+        if kept == previous and len(kept) == len(pairs):
+            return _State(T, pnp, kept, iteration)
+        previous = kept
+        gate = _tight_gate(prob, pnp)
+    return _State(T, pnp, previous, prob.max_iterations) if pnp is not None else None
+
+
+def _distinct(a: _State, b: _State) -> bool:
+    """Different correspondences and poses that differ by more than 10 sigma on some axis."""
+    if set(a.pairs) == set(b.pairs):
+        return False
+    dev = deviation(b.T_body_cam, a.T_body_cam)
+    sigma = np.maximum(a.pnp.sigma, 1e-9)
+    return bool(np.any(np.abs(dev) > 10.0 * sigma))
+
+
+def _name(prob: _Problem, j: int) -> str:
+    return str(prob.ids[j])
+
+
+def _describe(prob: _Problem, s: _State) -> str:
+    return ", ".join(f"d{i}->{_name(prob, j)}" for i, j in s.pairs)
+
+
+# --- nominal path -----------------------------------------------------------------------------------------------------
+
+def _kabsch_two(a1, a2, b1, b2) -> np.ndarray:
+    """(H, 3) unit rays -> (H, 3, 3) rotations R minimising |R b - a| over both pairs."""
+    H = a1[:, :, None] * b1[:, None, :] + a2[:, :, None] * b2[:, None, :]
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(U @ Vt))
+    D = np.ones((len(H), 3))
+    D[:, 2] = d
+    return (U * D[:, None, :]) @ Vt
+
+
+def _nominal_starts(prob: _Problem, T_nominal, rot_rad, trans_m, max_starts=6):
+    """Rotation corrections of the nominal from pairs of gated candidates, best first, mutually distinct.
+
+    Returns [(score, T_body_cam_start)], the residual (translation-sized) gate (N,), and the candidate count."""
+    cam = prob.camera
+    f = max(cam.fx, cam.fy)
+    p = _p_cam(T_nominal, prob.points_body)
+    z = np.maximum(p[:, 2], 1e-6)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r2 = (p[:, :2] ** 2).sum(axis=1) / z ** 2
+    front = (p[:, 2] > 1e-6) & (np.sqrt(r2) < 1.2 * prob.r_max + rot_rad + trans_m / z)
+    gate_res = 1.25 * f * trans_m * np.sqrt(1 + r2) / z + 2 * prob.threshold_px
+    gate_wide = 1.25 * f * rot_rad * (1 + r2) + gate_res
+    upred = p[:, :2] / z[:, None] * [cam.fx, cam.fy] + [cam.cx, cam.cy]   # undistorted pinhole pixels
+    d = np.linalg.norm(prob.uv_und[:, None, :] - upred[None, :, :], axis=2)
+    cand = prob.allowed & front[None, :] & (d < gate_wide[None, :])
+    ci, cj = np.nonzero(cand)
+    if len(ci) < 2:
+        return [], gate_res, len(ci)
+    b = p / np.linalg.norm(p, axis=1, keepdims=True)
+    k1, k2 = np.triu_indices(len(ci), 1)
+    keep = (ci[k1] != ci[k2]) & (cj[k1] != cj[k2])
+    k1, k2 = k1[keep], k2[keep]
+    a1, a2 = prob.rays[ci[k1]], prob.rays[ci[k2]]
+    b1, b2 = b[cj[k1]], b[cj[k2]]
+    # the angle between two rays is unchanged by the rotation error; the translation changes it by ~trans / z
+    ang_a = np.arccos(np.clip((a1 * a2).sum(axis=1), -1, 1))
+    ang_b = np.arccos(np.clip((b1 * b2).sum(axis=1), -1, 1))
+    zmin = np.minimum(z[cj[k1]], z[cj[k2]])
+    tol = 2.5 * trans_m / zmin + 4 * prob.threshold_px / f
+    keep = np.abs(ang_a - ang_b) < tol
+    if not keep.any():
+        return [], gate_res, len(ci)
+    R = _kabsch_two(a1[keep], a2[keep], b1[keep], b2[keep])
+    angle = Rotation.from_matrix(R).magnitude()
+    limit = 1.5 * (rot_rad + trans_m / zmin[keep])
+    R = R[angle < limit]
+    if len(R) == 0:
+        return [], gate_res, len(ci)
+    # score: soft count of detections that land within the residual gate of some rotated prediction
+    q = np.einsum("hij,nj->hni", R, p)                       # (H, N, 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uq = q[:, :, :2] / q[:, :, 2:3] * [cam.fx, cam.fy] + [cam.cx, cam.cy]
+    dist = np.linalg.norm(prob.uv_und[None, :, None, :] - uq[:, None, :, :], axis=3) / gate_res[None, None, :]
+    dist = np.where(prob.allowed[None] & front[None, None, :] & np.isfinite(dist), dist, np.inf)
+    score = np.clip(1.0 - dist.min(axis=2) ** 2, 0.0, None).sum(axis=1)
+    order = np.argsort(-score, kind="stable")
+    starts, chosen = [], []
+    separation = trans_m / z[front].max() if front.any() else trans_m
+    T_cam_nominal = invert(T_nominal)
+    for h in order:
+        if len(starts) == max_starts or score[h] < 0.5 * score[order[0]]:
+            break
+        if any(Rotation.from_matrix(R[h] @ Rc.T).magnitude() < separation for Rc in chosen):
+            continue
+        chosen.append(R[h])
+        starts.append((float(score[h]), invert(T_from_R_t(R[h], np.zeros(3)) @ T_cam_nominal)))
+    return starts, gate_res, len(ci)
+
+
+def _match_nominal(prob: _Problem, T_nominal, rot_rad, trans_m):
+    """Returns (best state or None, alternatives with equal support, note)."""
+    starts, gate_res, n_cand = _nominal_starts(prob, T_nominal, rot_rad, trans_m)
+    if not starts:
+        return None, [], (f"nominal: {n_cand} detection-target candidate(s) within the nominal gate, no consistent "
+                          "rotation correction")
+    states = []
+    for _, T_start in starts:
+        s = _refine(prob, T_start, gate_res)
+        if s is None:
+            continue
+        dev = deviation(s.T_body_cam, T_nominal)
+        if np.linalg.norm(dev[3:]) > 2 * rot_rad or np.linalg.norm(dev[:3]) > 2 * trans_m:
+            continue                                              # not the camera the nominal describes
+        if not any(set(s.pairs) == set(o.pairs) for o in states):
+            states.append(s)
+    if not states:
+        return None, [], "nominal: no pose within twice the nominal accuracy explains 4 or more detections"
+    states.sort(key=lambda s: (-len(s.pairs), s.pnp.rms_px))
+    best = states[0]
+    if len(best.pairs) < prob.min_matches:
+        return None, [], (f"nominal: best pose explains {len(best.pairs)} detection(s), fewer than "
+                          f"min_matches={prob.min_matches}")
+    ties = [s for s in states[1:] if len(s.pairs) >= len(best.pairs) and _distinct(best, s)]
+    return best, ties, f"nominal: {len(starts)} start(s) from {n_cand} candidate(s), {len(states)} distinct solution(s)"
+
+
+# --- P3P path --------------------------------------------------------------------------------------------------------
+
+def _detection_triples(prob: _Problem, rng) -> list:
+    """Detection triples with a well-conditioned triangle, large ones first in a seeded random order."""
+    M = len(prob.uv)
+    tri = np.array(list(itertools.combinations(range(M), 3)))
+    u = prob.uv_und[tri]
+    area = 0.5 * np.abs(np.cross(u[:, 1] - u[:, 0], u[:, 2] - u[:, 0]))
+    min_area = (2 * prob.tight_px) ** 2
+    tri, area = tri[area > min_area], area[area > min_area]
+    if len(tri) == 0:
+        return []
+    perm = rng.permutation(len(tri))
+    tri, area = tri[perm], area[perm]
+    good = area >= 0.25 * area.max()
+    return [tuple(t) for t in np.concatenate([tri[good], tri[~good]])]
+
+
+def _score_poses(prob: _Problem, R_cam_body, t_cam_body, gate_px, chunk=4096) -> np.ndarray:
+    """(H,) number of detections with a kind-compatible target in front within gate_px (undistorted pixels)."""
+    cam = prob.camera
+    out = np.empty(len(R_cam_body), dtype=np.int64)
+    X = prob.points_body
+    for s in range(0, len(R_cam_body), chunk):
+        R, t = R_cam_body[s:s + chunk], t_cam_body[s:s + chunk]
+        q = np.einsum("hij,nj->hni", R, X) + t[:, None, :]
+        z = q[:, :, 2:3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xy = q[:, :, :2] / z
+            ok = (z[:, :, 0] > 1e-6) & (np.linalg.norm(xy, axis=2) < 1.2 * prob.r_max)
+        u = xy * [cam.fx, cam.fy] + [cam.cx, cam.cy]
+        d2 = ((prob.uv_und[None, :, None, :] - u[:, None, :, :]) ** 2).sum(axis=3)
+        d2 = np.where(prob.allowed[None] & ok[:, None, :], d2, np.inf)
+        out[s:s + chunk] = (d2.min(axis=2) < gate_px ** 2).sum(axis=1)
+    return out
+
+
+def _p3p_poses(prob: _Problem, det, target_triples):
+    """All cv2.solveP3P solutions of one detection triple against many target triples: (R (H,3,3), t (H,3), k)."""
+    xy = np.ascontiguousarray(prob.rays[list(det)][:, :2] / prob.rays[list(det)][:, 2:3])
+    I3 = np.eye(3)
+    rvecs, tvecs, which = [], [], []
+    X = prob.points_body
+    for k, tt in enumerate(target_triples):
+        n, rv, tv = cv2.solveP3P(np.ascontiguousarray(X[list(tt)]), xy, I3, None, flags=cv2.SOLVEPNP_P3P)
+        for r, t in zip(rv[:n], tv[:n]):
+            rvecs.append(r.ravel())
+            tvecs.append(t.ravel())
+            which.append(k)
+    if not rvecs:
+        return np.empty((0, 3, 3)), np.empty((0, 3)), np.empty(0, dtype=int)
+    R = Rotation.from_rotvec(np.array(rvecs)).as_matrix()
+    return R, np.array(tvecs), np.array(which)
+
+
+def _match_p3p(prob: _Problem, min_support: int, accept_fraction: float, time_budget_s: float, max_triples: int):
+    """Returns (best state or None, ties, note)."""
+    M, N = prob.allowed.shape
+    if M < min_support:
+        return None, [], f"p3p: {M} detections, fewer than the {min_support} a search without a nominal needs"
+    rng = np.random.default_rng(prob.seed)
+    det_triples = _detection_triples(prob, rng)
+    all_target_triples = np.array(list(itertools.permutations(range(N), 3)))
+    verify_px = max(prob.tight_px, 0.01 * np.hypot(prob.camera.width, prob.camera.height))
+    t0 = time.perf_counter()
+    best, best_ties, tried = None, [], 0
+    for det in det_triples[:max_triples]:
+        if time.perf_counter() - t0 > time_budget_s:
+            break
+        tried += 1
+        mask = np.ones(len(all_target_triples), dtype=bool)
+        for pos, i in enumerate(det):
+            mask &= prob.allowed[i, all_target_triples[:, pos]]
+        R, t, _ = _p3p_poses(prob, det, all_target_triples[mask])
+        if len(R) == 0:
+            continue
+        score = _score_poses(prob, R, t, verify_px)
+        top = int(score.max())
+        if top < min_support:
+            continue
+        # refine the best few distinct hypotheses of this triple (ties are the repeated-pattern case)
+        states = []
+        for h in np.argsort(-score, kind="stable")[:32]:
+            if score[h] < top - 1 or len(states) >= 6:
+                break
+            T_start = invert(T_from_R_t(R[h], t[h]))
+            if any(np.linalg.norm(deviation(T_start, s.T_body_cam)[3:]) < 1e-3 for s in states):
+                continue
+            s = _refine(prob, T_start, np.full(N, verify_px))
+            if s is not None and not any(set(s.pairs) == set(o.pairs) for o in states):
+                states.append(s)
+        if not states:
+            continue
+        states.sort(key=lambda s: (-len(s.pairs), s.pnp.rms_px))
+        cand = states[0]
+        ties = [s for s in states[1:] if len(s.pairs) >= len(cand.pairs) and _distinct(cand, s)]
+        if best is None or len(cand.pairs) > len(best.pairs):
+            best, best_ties = cand, ties
+        elif len(cand.pairs) == len(best.pairs) and _distinct(best, cand):
+            best_ties = best_ties + [cand]
+        _, view, _ = _predict(prob, best.T_body_cam)
+        if len(best.pairs) >= max(min_support, accept_fraction * min(M, int(view.sum()))):
+            break
+    elapsed = time.perf_counter() - t0
+    note = f"p3p: {tried} detection triple(s) tried in {elapsed:.2f} s"
+    if best is None or len(best.pairs) < min_support:
+        return None, [], note + f", no pose explains {min_support} or more detections"
+    return best, best_ties, note
+
+
+# --- final checks -----------------------------------------------------------------------------------------------------
+
+def _gate_ambiguities(prob: _Problem, state: _State):
+    """Detections with two targets in their gate and targets with two detections in theirs, at the final pose."""
+    gate = _tight_gate(prob, state.pnp)
+    uv_pred, view, _ = _predict(prob, state.T_body_cam, margin_px=gate)
+    d = np.linalg.norm(prob.uv[:, None, :] - uv_pred[None, :, :], axis=2)
+    with np.errstate(invalid="ignore"):
+        inside = prob.allowed & view[None, :] & (d < gate[None, :])
+    messages, bad_det, bad_tgt = [], set(), set()
+    for i in np.flatnonzero(inside.sum(axis=1) >= 2):
+        js = np.flatnonzero(inside[i])
+        messages.append(f"detection {i} at ({prob.uv[i, 0]:.1f}, {prob.uv[i, 1]:.1f}) px has targets "
+                        f"{', '.join(_name(prob, j) for j in js)} within {gate[js].max():.2g} px")
+        bad_det.add(int(i))
+    for j in np.flatnonzero(inside.sum(axis=0) >= 2):
+        ii = np.flatnonzero(inside[:, j])
+        messages.append(f"target {_name(prob, j)} has detections {', '.join(map(str, ii))} within "
+                        f"{gate[j]:.2g} px")
+        bad_tgt.add(int(j))
+    return messages, bad_det, bad_tgt
+
+
+def _finish(prob: _Problem, state: _State, ties, method, notes) -> MatchResult:
+    ambiguous = []
+    for s in ties:
+        dev = deviation(s.T_body_cam, state.T_body_cam)
+        ambiguous.append(f"{method}: two poses explain {len(state.pairs)} detections with different targets "
+                         f"(repeated or symmetric layout; they differ by {np.degrees(np.linalg.norm(dev[3:])):.2g} "
+                         f"deg, {np.linalg.norm(dev[:3]):.3g} m): [{_describe(prob, state)}] or "
+                         f"[{_describe(prob, s)}]")
+    messages, bad_det, bad_tgt = _gate_ambiguities(prob, state)
+    ambiguous += messages
+    if bad_det or bad_tgt:
+        kept = [p for p in state.pairs if p[0] not in bad_det and p[1] not in bad_tgt]
+        if len(kept) < len(state.pairs):
+            try:
+                pnp = _pnp(prob, kept, T_guess=state.T_body_cam)
+                state = _State(pnp.T_body_cam, pnp, [p for p, ok in zip(kept, pnp.inliers) if ok], state.iterations)
+            except DegenerateError as err:
+                ambiguous.append(f"without the ambiguous pairs the pose is not determined: {err}")
+    matched_det = {i for i, _ in state.pairs}
+    matched_tgt = {j for _, j in state.pairs}
+    _, view, _ = _predict(prob, state.T_body_cam)
+    return MatchResult(
+        pairs=sorted(state.pairs),
+        unmatched_detections=[i for i in range(len(prob.uv)) if i not in matched_det],
+        unmatched_targets_in_view=[int(j) for j in np.flatnonzero(view) if j not in matched_tgt],
+        pnp=state.pnp, method=method, ambiguous=ambiguous, iterations=state.iterations, notes=notes)
+
+
+# --- public -----------------------------------------------------------------------------------------------------------
+
+def match_detections(uv, points_body, camera: CameraModel, T_body_cam_nominal=None, *, uv_cov=None,
+                     detection_kinds: Sequence | None = None, target_kinds: Sequence | None = None,
+                     target_ids: Sequence | None = None, points_cov=None,
+                     nominal_rot_rad: float = NOMINAL_ROT_RAD, nominal_trans_m: float = NOMINAL_TRANS_M,
+                     threshold_px: float | None = None, min_matches: int = 5, p3p_min_matches: int = 6,
+                     accept_fraction: float = 0.8, max_iterations: int = 10, p3p_time_budget_s: float = 10.0,
+                     p3p_max_triples: int = 60, use_p3p: bool = True, seed: int = 0) -> MatchResult:
+    """Match one image's detections to the body-frame scan targets of one camera, and solve its pose.
+
+    Parameters
+    ----------
+    uv : (M, 2) float, detected target centres, pixels (OpenCV convention, distorted image)
+    points_body : (N, 3) float, scan target centres in the body frame, metres
+    camera : the camera's intrinsics
+    T_body_cam_nominal : (4, 4) or None, nominal camera pose (maps optical-frame points into the body frame),
+        good to about ``nominal_rot_rad`` / ``nominal_trans_m``. None: P3P search only.
+    uv_cov : (M, 2, 2) or None, detection covariances (px^2), passed to :func:`lasercal.solve.pnp.solve_pnp`
+    detection_kinds, target_kinds : (M,), (N,) sequences of str or None (e.g. "sphere", "circle"); a detection only
+        matches a target of the same kind (None matches anything)
+    target_ids : (N,) names used in messages (default the indices)
+    points_cov : (N, 3, 3) or None, target position covariances (m^2), propagated into the pose weights
+    nominal_rot_rad, nominal_trans_m : stated accuracy of the nominal; the first gate is derived from them
+    threshold_px : inlier threshold of the PnP (default :func:`lasercal.solve.pnp.default_threshold_px`); the
+        tight gate is twice that, plus 3 sigma of the predicted pixel
+    min_matches : fewest pairs accepted from the nominal path
+    p3p_min_matches : fewest pairs accepted from the search (and fewest detections to attempt it)
+    accept_fraction : the search stops at a pose matching this fraction of min(detections, targets in view)
+    max_iterations : assign-PnP rounds
+    p3p_time_budget_s, p3p_max_triples : limits of the search
+    use_p3p : allow the search (as the fallback when a nominal is given)
+    seed : seeds the search order and RANSAC: results are reproducible
+
+    Returns
+    -------
+    MatchResult. Check ``result.ambiguous`` (``result.ok``) before trusting ``pairs``.
+
+    Raises
+    ------
+    DegenerateError : too few detections or targets, or no pose explains enough of them.
+    """
+    uv = np.asarray(uv, dtype=np.float64)
+    points_body = np.asarray(points_body, dtype=np.float64)
+    if uv.ndim != 2 or uv.shape[1] != 2:
+        raise ValueError(f"{uv.shape=} but expected (M, 2)")
+    if points_body.ndim != 2 or points_body.shape[1] != 3:
+        raise ValueError(f"{points_body.shape=} but expected (N, 3)")
+    if not (np.isfinite(uv).all() and np.isfinite(points_body).all()):
+        raise ValueError("uv and points_body must be finite")
+    M, N = len(uv), len(points_body)
+    if uv_cov is not None:
+        uv_cov = np.asarray(uv_cov, dtype=np.float64)
+        if uv_cov.shape != (M, 2, 2):
+            raise ValueError(f"{uv_cov.shape=} but expected ({M}, 2, 2)")
+    if points_cov is not None:
+        points_cov = np.asarray(points_cov, dtype=np.float64)
+        if points_cov.shape != (N, 3, 3):
+            raise ValueError(f"{points_cov.shape=} but expected ({N}, 3, 3)")
+    if target_ids is not None and len(target_ids) != N:
+        raise ValueError(f"len(target_ids)={len(target_ids)} but there are {N} targets")
+    if M < 4 or N < 4:
+        raise DegenerateError(f"matching: {M} detection(s) and {N} target(s), but a camera pose needs 4 or more "
+                              "of each", fix="capture from where more targets are in view, or add targets")
+    thr = float(threshold_px) if threshold_px is not None else default_threshold_px(uv_cov)
+    rays = camera.unproject(uv)
+    prob = _Problem(uv=uv, uv_und=undistorted_pixels(camera, uv),
+                    rays=rays / np.linalg.norm(rays, axis=1, keepdims=True), points_body=points_body,
+                    camera=camera, allowed=_kinds_mask(detection_kinds, target_kinds, M, N), uv_cov=uv_cov,
+                    points_cov=points_cov, threshold_px=thr, tight_px=2.0 * thr, r_max=_image_r_max(camera),
+                    ids=list(target_ids) if target_ids is not None else list(range(N)),
+                    min_matches=int(min_matches), max_iterations=int(max_iterations), seed=int(seed))
+    notes = []
+    if T_body_cam_nominal is not None:
+        T_nominal = np.asarray(T_body_cam_nominal, dtype=np.float64)
+        best, ties, note = _match_nominal(prob, T_nominal, float(nominal_rot_rad), float(nominal_trans_m))
+        notes.append(note)
+        if best is not None:
+            return _finish(prob, best, ties, "nominal", notes)
+        if not use_p3p:
+            raise DegenerateError(f"matching: {note}",
+                                  fix="check the nominal pose and the intrinsics, or allow the search (use_p3p)")
+    best, ties, note = _match_p3p(prob, int(p3p_min_matches), float(accept_fraction), float(p3p_time_budget_s),
+                                  int(p3p_max_triples))
+    notes.append(note)
+    if best is None:
+        raise DegenerateError("matching: " + "; ".join(notes),
+                              fix="give a nominal pose within about 5 deg / 0.2 m, or capture where 6 or more "
+                                  "targets are in view")
+    return _finish(prob, best, ties, "p3p", notes)

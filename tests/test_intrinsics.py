@@ -1,0 +1,284 @@
+"""lasercal intrinsics: boards rendered by the simulator (thermal 16-bit low-contrast blurred, visible 8-bit) with
+known cameras; the recovered intrinsics must agree with the truth within ~3 reported standard deviations.
+
+Rendered sets are small and cached at module scope; frame selection and outlier tests use exact projections of the
+board with Gaussian pixel noise (no rendering), so the whole file runs in well under 90 s.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from lasercal.cli import main
+from lasercal.geometry.camera import CameraModel
+from lasercal.geometry.pose import T_from_R_t, look_at
+from lasercal.image.boards import find_board, parse_board
+from lasercal.image.intrinsics import BoardView, calibrate
+from lasercal.image.load import read_image, to_detection_u8
+from lasercal.sim.render import (ThermalOptions, VisibleOptions, render_thermal_clean, render_visible_clean,
+                                 thermal_counts, visible_gray)
+from lasercal.sim.scene import Scene
+
+cv2 = pytest.importorskip("cv2")
+
+# THERMAL-EYE-like 320 x 240, 24 x 18 deg, strong barrel distortion; Basler-like 1278 x 958 visible camera
+FX_T, FY_T = 160 / np.tan(np.radians(12)), 120 / np.tan(np.radians(9))
+THERMAL = CameraModel(320, 240, [[FX_T, 0, 161.3], [0, FY_T, 118.2], [0, 0, 1]], [-0.28, 0.12, 0.0009, -0.0006, 0.0])
+VISIBLE = CameraModel(1278, 958, [[1105.0, 0, 641.7], [0, 1103.2, 476.4], [0, 0, 1]],
+                      [-0.21, 0.09, 0.0004, -0.0007, 0.0])
+T_BODY_CAM = look_at([0.1, -0.05, 1.0], [7.0, 0.6, 1.3])
+BOARD = parse_board("chessboard:9x6:0.05")
+SIGMA_LIMIT = 3.5      # |error| / reported sigma allowed (a 3-sigma test with a little room for render bias)
+
+
+def _T_cam_board(rng, camera, half_w, half_h, fill=(0.55, 0.85), tilt_deg=35.0) -> np.ndarray:
+    """A random board-centre pose in the camera frame with the whole board (half sizes, m) in view."""
+    for _ in range(500):
+        d = camera.fx * 2 * half_w / (rng.uniform(*fill) * camera.width)
+        R = Rotation.from_euler("xyz", [rng.uniform(-tilt_deg, tilt_deg), rng.uniform(-tilt_deg, tilt_deg),
+                                        rng.uniform(-30, 30)], degrees=True).as_matrix()
+        c = camera.unproject([[rng.uniform(0.2, 0.8) * camera.width, rng.uniform(0.2, 0.8) * camera.height]])[0] * d
+        corners = np.array([[sx * half_w, sy * half_h, 0.0] for sx in (-1, 1) for sy in (-1, 1)])
+        if camera.in_image(camera.project(corners @ R.T + c), margin_px=0.02 * camera.width).all():
+            return T_from_R_t(R, c)
+    raise RuntimeError("no board pose found")
+
+
+def _render_chessboard(camera, modality, T_cam_center, rng, *, contrast_k=2.0, blur_px=1.0, noise=0.05, S=4):
+    """One rendered view of BOARD; returns (image, truth (54, 2) pixels in OpenCV corner order of BOARD)."""
+    scene = Scene(ambient_c=15.0)
+    a = scene.ambient_c
+    if modality == "thermal":   # heated board (e 0.95) with low-emissivity foil squares and border
+        t_board = a + contrast_k / 0.7
+        m1 = scene.material("heated", reflectance=0.5, albedo=0.1, temperature_c=t_board, emissivity=0.95)
+        m2 = scene.material("foil", reflectance=0.9, albedo=0.9, temperature_c=t_board, emissivity=0.25)
+    else:
+        m1 = scene.material("black", reflectance=0.1, albedo=0.06, temperature_c=a, emissivity=0.95)
+        m2 = scene.material("white", reflectance=0.9, albedo=0.9, temperature_c=a, emissivity=0.95)
+    wall = scene.material("wall", reflectance=0.5, albedo=0.35, temperature_c=a + 0.5, emissivity=0.93)
+    sq, nu, nv = BOARD.pitch_m, BOARD.cols + 1, BOARD.rows + 1
+    T_body_center = T_BODY_CAM @ T_cam_center
+    R, c = T_body_center[:3, :3], T_body_center[:3, 3]
+    scene.add_rect(c, R[:, 0], R[:, 1], (nu / 2 + 0.8) * sq, (nv / 2 + 0.8) * sq, m1, owner="board",
+                   pattern="checker", material2=m2, pattern_params=(nu, nv, sq))
+    back = T_BODY_CAM[:3, :3] @ [0, 0, 3 * T_cam_center[2, 3] + 2] + T_BODY_CAM[:3, 3]
+    scene.add_rect(back, T_BODY_CAM[:3, 0], T_BODY_CAM[:3, 1], 60, 60, wall, owner="wall")
+    origin = np.array([-(nu / 2 - 1) * sq, -(nv / 2 - 1) * sq, 0.0])     # first inner corner, centre coordinates
+    truth = camera.project((BOARD.object_points() + origin) @ T_cam_center[:3, :3].T + T_cam_center[:3, 3])
+    if modality == "thermal":
+        opt = ThermalOptions(blur_sigma_px=blur_px, netd_k=noise, supersample=S)
+        img = thermal_counts(render_thermal_clean(scene, camera, T_BODY_CAM, opt), rng, opt)
+    else:
+        opt = VisibleOptions(light_power=0.0, ambient=0.85, shadows=False, blur_sigma_px=blur_px, noise_sigma=noise,
+                             supersample=S, vignetting=0.1)
+        img = visible_gray(render_visible_clean(scene, camera, T_BODY_CAM, opt), rng, opt)
+    return img, truth
+
+
+_CACHE: dict = {}
+
+
+def _views(modality: str):
+    """Cached rendered views: thermal 12 (16-bit, 2 K contrast, PSF 1 px, NETD 50 mK), visible 7 (8-bit)."""
+    if modality not in _CACHE:
+        rng = np.random.default_rng({"thermal": 21, "visible": 22}[modality])
+        camera = THERMAL if modality == "thermal" else VISIBLE
+        n = 12 if modality == "thermal" else 7
+        half = ((BOARD.cols + 1) / 2 + 0.8) * BOARD.pitch_m, ((BOARD.rows + 1) / 2 + 0.8) * BOARD.pitch_m
+        out = []
+        for _ in range(n):
+            T = _T_cam_board(rng, camera, *half)
+            if modality == "thermal":
+                out.append(_render_chessboard(camera, modality, T, rng))
+            else:
+                out.append(_render_chessboard(camera, modality, T, rng, blur_px=0.7, noise=2.0, S=3))
+        _CACHE[modality] = out
+    return _CACHE[modality]
+
+
+def _check_within_sigma(result, camera, label):
+    for key, true in (("fx", camera.fx), ("fy", camera.fy), ("cx", camera.cx), ("cy", camera.cy)):
+        est = getattr(result.camera, key)
+        err, sigma = est - true, result.std[key]
+        print(f"{label} {key}: error {err:+.3f} px, sigma {sigma:.3f} px ({abs(err) / sigma:.1f} sigma)")
+        assert abs(err) <= SIGMA_LIMIT * sigma, f"{label} {key}: error {err:+.3f} px > {SIGMA_LIMIT} x {sigma:.3f}"
+
+
+# --- preprocessing -------------------------------------------------------------------------------------------------
+
+def test_to_detection_u8_stretches_low_contrast_without_moving_pixels():
+    rng = np.random.default_rng(0)
+    raw = (29000 + rng.normal(0, 5, (60, 80))).astype(np.uint16)
+    raw[20:40, 30:50] += 200                                  # a 2 K warm square
+    out = to_detection_u8(raw)
+    assert out.dtype == np.uint8 and out.shape == raw.shape
+    assert out[25:35, 35:45].mean() > 200 and out[:10, :10].mean() < 60
+    inv = to_detection_u8(raw, invert=True)
+    assert np.array_equal(inv, 255 - out)
+    naive = (raw >> 8).astype(np.uint8)                       # what a plain 16 -> 8 bit conversion shows
+    assert np.ptp(naive[15:45, 25:55]) <= 1
+    assert to_detection_u8(raw, clahe=True).shape == raw.shape
+
+
+def test_board_spec_errors():
+    from lasercal.errors import InputError
+
+    assert parse_board("acircles:4x11:0.02").object_points()[4].tolist() == [0.02, 0.02, 0.0]
+    for bad in ("chess:9x6:0.05", "chessboard:9x6", "chessboard:9*6:0.05", "chessboard:9x6:50"):
+        with pytest.raises(InputError):
+            parse_board(bad)
+
+
+# --- rendered boards -----------------------------------------------------------------------------------------------
+
+def test_thermal_corners_detected_and_accurate():
+    found, errs = 0, []
+    for img, truth in _views("thermal"):
+        assert img.dtype == np.uint16 and np.ptp(img) < 600     # low contrast: a few hundred counts
+        det = find_board(img, BOARD)
+        if det is None:
+            continue
+        found += 1
+        d = np.linalg.norm(det.image_points[:, None] - truth[None], axis=2)
+        errs.append(d.min(axis=1))
+    all_err = np.concatenate(errs)
+    print(f"thermal: {found}/{len(_views('thermal'))} boards found, corner RMS {np.sqrt((all_err ** 2).mean()):.3f} px,"
+          f" max {all_err.max():.3f} px")
+    assert found >= 10
+    assert np.sqrt((all_err ** 2).mean()) < 0.15 and all_err.max() < 0.5
+
+
+@pytest.mark.parametrize("modality", ["thermal", "visible"])
+def test_intrinsics_recovered_within_sigma(modality):
+    camera = THERMAL if modality == "thermal" else VISIBLE
+    views = []
+    for k, (img, _) in enumerate(_views(modality)):
+        det = find_board(img, BOARD, percentiles=(1, 99) if modality == "thermal" else None)
+        views.append(BoardView(f"{modality}_{k:02d}", *(det.image_points, det.object_points) if det else (None, None)))
+    result = calibrate(views, BOARD, (camera.width, camera.height))
+    print(f"{modality}: RMS {result.rms_px:.3f} px, {len(result.used)} views, rejected {result.rejected_counts()}")
+    assert result.rms_px < 0.2
+    _check_within_sigma(result, camera, modality)
+
+
+def test_cli_thermal(tmp_path, capsys):
+    from lasercal.model.intrinsics import load_camera_info
+
+    paths = []
+    for k, (img, _) in enumerate(_views("thermal")):
+        p = tmp_path / f"th_{k:02d}.png"
+        assert cv2.imwrite(str(p), img)
+        paths.append(str(p))
+    out, ocv, cov = tmp_path / "thermal.yaml", tmp_path / "thermal_cv.yaml", tmp_path / "coverage.png"
+    rc = main(["intrinsics", *paths, "--board", "chessboard:9x6:0.05", "--out", str(out), "--opencv", str(ocv),
+               "--coverage", str(cov), "--thermal", "--invert", "--clahe"])
+    text = capsys.readouterr().out
+    print(text)
+    assert rc == 0
+    assert text.startswith("RMS reprojection error") and "views used" in text and "fx " in text and " ± " in text
+    cam = load_camera_info(out)
+    assert cam.width == 320 and abs(cam.fx - FX_T) < 10
+    fs = cv2.FileStorage(str(ocv), cv2.FILE_STORAGE_READ)
+    assert np.allclose(fs.getNode("camera_matrix").mat(), cam.K)
+    assert fs.getNode("distortion_coefficients").mat().size == 5
+    assert fs.getNode("image_width").real() == 320
+    fs.release()
+    assert cov.stat().st_size > 10_000 and cov.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+# --- bad input -----------------------------------------------------------------------------------------------------
+
+def test_cli_board_never_found(tmp_path, capsys):
+    img, _ = _views("thermal")[0]
+    paths = []
+    for k in range(3):
+        p = tmp_path / f"t{k}.png"
+        cv2.imwrite(str(p), img)
+        paths.append(str(p))
+    rc = main(["intrinsics", *paths, "--board", "chessboard:10x7:0.05", "--out", str(tmp_path / "c.yaml"),
+               "--thermal"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("error: ") and len(err.strip().splitlines()) == 1
+    assert "t0.png" in err and "COLSxROWS" in err and "--invert" in err
+    assert not (tmp_path / "c.yaml").exists()
+
+
+def test_cli_bad_files(tmp_path, capsys):
+    good = tmp_path / "a.png"
+    cv2.imwrite(str(good), np.full((240, 320), 29000, np.uint16))
+    odd = tmp_path / "odd.png"
+    cv2.imwrite(str(odd), np.full((480, 640), 29000, np.uint16))
+    eight = tmp_path / "eight.png"
+    cv2.imwrite(str(eight), np.full((240, 320), 100, np.uint8))
+    broken = tmp_path / "broken.png"
+    broken.write_bytes(b"\x89PNG\r\n\x1a\n not really")
+    base = ["--board", "chessboard:9x6:0.05", "--out", str(tmp_path / "c.yaml")]
+    cases = [([good, good.with_name("b.png"), odd], "odd.png", "640x480"),
+             ([good, eight], "eight.png", "16-bit"),
+             ([good, broken], "broken.png", "not a readable image"),
+             ([good, tmp_path / "missing.png"], "missing.png", "not found")]
+    cv2.imwrite(str(good.with_name("b.png")), np.full((240, 320), 29000, np.uint16))
+    for files, name, words in cases:
+        rc = main(["intrinsics", *map(str, files), *base, "--thermal"])
+        err = capsys.readouterr().err
+        assert rc == 2, err
+        assert err.startswith("error: ") and name in err and words in err, err
+
+
+# --- solver on exact projections -------------------------------------------------------------------------------------
+
+def _synthetic_views(n, rng, sigma_px=0.1, camera=THERMAL):
+    obj = BOARD.object_points()
+    half = (np.ptp(obj[:, 0]) / 2, np.ptp(obj[:, 1]) / 2)
+    views = []
+    for k in range(n):
+        T = _T_cam_board(rng, camera, *half, fill=(0.4, 0.9), tilt_deg=45)
+        p = (obj - obj.mean(axis=0)) @ T[:3, :3].T + T[:3, 3]
+        uv = camera.project(p) + rng.normal(0, sigma_px, (len(obj), 2))
+        views.append(BoardView(f"f{k:03d}", uv, obj))
+    return views
+
+
+def test_outlier_view_rejected():
+    rng = np.random.default_rng(3)
+    views = _synthetic_views(15, rng)
+    bad = views[4]
+    views[4] = BoardView(bad.name, bad.image_points + rng.normal(0, 1.5, bad.image_points.shape), bad.object_points)
+    views.append(BoardView("blank"))
+    result = calibrate(views, BOARD, (320, 240))
+    assert {r.name: r.reason for r in result.rejected} == {"f004": "outlier", "blank": "board not found"}
+    _check_within_sigma(result, THERMAL, "outlier test")
+
+
+def test_frame_selection_within_noise_of_all():
+    rng = np.random.default_rng(4)
+    views = _synthetic_views(300, rng)
+    full = calibrate(views, BOARD, (320, 240))
+    sel = calibrate(views, BOARD, (320, 240), max_views=30)
+    s = sel.selection
+    print(f"selection: {s.n_selected} of {s.n_candidates} in {s.seconds:.2f} s (calibrate total {sel.seconds:.2f} s, "
+          f"all 300: {full.seconds:.2f} s), log det ratio {s.logdet_ratio:.2f}")
+    assert s.n_selected == 30 and len(sel.used) <= 30 and s.seconds < 10
+    for key in ("fx", "fy", "cx", "cy"):
+        diff = getattr(sel.camera, key) - getattr(full.camera, key)
+        print(f"  {key}: selected - all = {diff:+.3f} px, sigma(selected) {sel.std[key]:.3f}, "
+              f"sigma(all) {full.std[key]:.3f}")
+        assert abs(diff) < 3 * sel.std[key]
+    # D-optimal beats the same number of evenly spaced views on the determinant of the covariance
+    even = calibrate(views[::10], BOARD, (320, 240))
+    assert np.linalg.slogdet(sel.covariance)[1] < np.linalg.slogdet(even.covariance)[1]
+    _check_within_sigma(sel, THERMAL, "selected")
+
+
+def test_std_matches_own_jacobian_and_equidistant_runs():
+    rng = np.random.default_rng(5)
+    views = _synthetic_views(20, rng)
+    r = calibrate(views, BOARD, (320, 240))
+    own = np.sqrt(np.diag(r.covariance))
+    opencv = np.array([r.std[k] for k in r.param_names])
+    assert np.allclose(own, opencv, rtol=0.05), (own, opencv)
+    fish = CameraModel(320, 240, THERMAL.K, [0.02, -0.01, 0.003, 0.0], "equidistant")
+    rf = calibrate(_synthetic_views(20, rng, camera=fish), BOARD, (320, 240), model="equidistant")
+    _check_within_sigma(rf, fish, "equidistant")
