@@ -49,8 +49,13 @@ def make_scene(rng, camera, noise_px, n_targets=20, n_missing=2, n_spurious=2, o
     T_body_cam = random_T_body_cam(rng)
     w, h = camera.width, camera.height
     n_out = int(round(out_of_view * n_targets))
-    # in view: pixels spread over the image (margin 4 px), then unprojected to 5-10 m
-    uv_in = np.column_stack([rng.uniform(4, w - 5, n_targets - n_out), rng.uniform(4, h - 5, n_targets - n_out)])
+    # in view: pixels spread over the image (margin 4 px), at least 8 px apart (a 0.145 m sphere at 10 m is 11 px
+    # wide on the thermal camera: closer ones merge into one blob), then unprojected to 5-10 m
+    uv_in = np.empty((0, 2))
+    while len(uv_in) < n_targets - n_out:
+        c = [rng.uniform(4, w - 5), rng.uniform(4, h - 5)]
+        if len(uv_in) == 0 or np.linalg.norm(uv_in - c, axis=1).min() > 8.0:
+            uv_in = np.vstack([uv_in, c])
     rays = camera.unproject(uv_in)
     # out of view: 1.2-2 image half-widths from the centre in the undistorted plane (within the lens' valid range)
     ang = rng.uniform(0, 2 * np.pi, n_out)
@@ -65,8 +70,12 @@ def make_scene(rng, camera, noise_px, n_targets=20, n_missing=2, n_spurious=2, o
     seen = np.flatnonzero(in_view)
     seen = rng.permutation(seen)[n_missing:]
     uv_det = uv[seen] + rng.normal(scale=noise_px, size=(len(seen), 2))
-    spurious = np.column_stack([rng.uniform(0, w - 1, n_spurious), rng.uniform(0, h - 1, n_spurious)])
-    uv_det = np.vstack([uv_det, spurious])
+    for _ in range(n_spurious):                        # spurious blobs, apart from the others (else they merge)
+        while True:
+            c = [rng.uniform(0, w - 1), rng.uniform(0, h - 1)]
+            if np.linalg.norm(uv_det - c, axis=1).min() > 8.0:
+                uv_det = np.vstack([uv_det, c])
+                break
     truth = np.concatenate([seen, np.full(n_spurious, -1)])
     order = rng.permutation(len(uv_det))
     perm_targets = rng.permutation(n_targets)          # targets in arbitrary order too
@@ -144,7 +153,7 @@ def test_pnp_refuses_degenerate_input(cameras):
         X = P.transform_points(T, np.outer(np.linspace(0, 1, 6), [0.3, 0.2, 2.0]) + [0, 0, 6])
         solve_pnp(X, cam.project(P.transform_points(P.invert(T), X)), cam)
     with pytest.raises(DegenerateError, match="one pixel"):
-        X = P.transform_points(T, [[0, 0, 8], [2e-3, 0, 8], [0, 2e-3, 8], [0, 0, 8.002]]  # 2 mm at 8 m: 0.2 px)
+        X = P.transform_points(T, [[0, 0, 8], [2e-3, 0, 8], [0, 2e-3, 8], [0, 0, 8.002]])  # 2 mm at 8 m: 0.2 px
         solve_pnp(X, cam.project(P.transform_points(P.invert(T), X)), cam)
 
 

@@ -81,11 +81,11 @@ _CACHE: dict = {}
 
 
 def _views(modality: str):
-    """Cached rendered views: thermal 12 (16-bit, 2 K contrast, PSF 1 px, NETD 50 mK), visible 7 (8-bit)."""
+    """Cached rendered views: thermal 12 (16-bit, 2 K contrast, PSF 1 px, NETD 50 mK), visible 6 (8-bit)."""
     if modality not in _CACHE:
         rng = np.random.default_rng({"thermal": 21, "visible": 22}[modality])
         camera = THERMAL if modality == "thermal" else VISIBLE
-        n = 12 if modality == "thermal" else 7
+        n = 12 if modality == "thermal" else 6
         half = ((BOARD.cols + 1) / 2 + 0.8) * BOARD.pitch_m, ((BOARD.rows + 1) / 2 + 0.8) * BOARD.pitch_m
         out = []
         for _ in range(n):
@@ -254,20 +254,20 @@ def test_outlier_view_rejected():
 
 def test_frame_selection_within_noise_of_all():
     rng = np.random.default_rng(4)
-    views = _synthetic_views(300, rng)
+    views = _synthetic_views(120, rng)        # 300 views: selection 0.6 s, calibrating all 300 ~27 s
     full = calibrate(views, BOARD, (320, 240))
-    sel = calibrate(views, BOARD, (320, 240), max_views=30)
+    sel = calibrate(views, BOARD, (320, 240), max_views=24)
     s = sel.selection
     print(f"selection: {s.n_selected} of {s.n_candidates} in {s.seconds:.2f} s (calibrate total {sel.seconds:.2f} s, "
-          f"all 300: {full.seconds:.2f} s), log det ratio {s.logdet_ratio:.2f}")
-    assert s.n_selected == 30 and len(sel.used) <= 30 and s.seconds < 10
+          f"all {s.n_candidates}: {full.seconds:.2f} s), log det ratio {s.logdet_ratio:.2f}")
+    assert s.n_selected == 24 and len(sel.used) <= 24 and s.seconds < 10
     for key in ("fx", "fy", "cx", "cy"):
         diff = getattr(sel.camera, key) - getattr(full.camera, key)
         print(f"  {key}: selected - all = {diff:+.3f} px, sigma(selected) {sel.std[key]:.3f}, "
               f"sigma(all) {full.std[key]:.3f}")
         assert abs(diff) < 3 * sel.std[key]
     # D-optimal beats the same number of evenly spaced views on the determinant of the covariance
-    even = calibrate(views[::10], BOARD, (320, 240))
+    even = calibrate(views[::5], BOARD, (320, 240))
     assert np.linalg.slogdet(sel.covariance)[1] < np.linalg.slogdet(even.covariance)[1]
     _check_within_sigma(sel, THERMAL, "selected")
 

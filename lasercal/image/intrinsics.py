@@ -507,4 +507,4 @@ def _counts_text(rejected) -> str:
     counts: dict[str, int] = {}
     for r in rejected:
         counts[r.reason] = counts.get(r.reason, 0) + 1
-    return ", ".join(f"{k}: {n}" for k, n in counts.items()) or "none rejected"
+    return ", ".join(f"{k}: {n}" for k, n in counts.items()) or "no view was rejected"

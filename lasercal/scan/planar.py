@@ -365,32 +365,65 @@ def blob_kind(eigval, expected_std_m: float, tol: float = 0.4, flat_m: float = 0
     return (s[:, 0] < flat_m) & (s[:, 1] > lo) & (s[:, 2] < hi) & (s[:, 1] > 0.6 * s[:, 2])
 
 
+def blob_max_area(expected_std_m: float, tol: float = 0.4) -> float:
+    """The largest area (m^2) of a flat region that :func:`blob_kind` can accept.
+
+    For a plane set of area A the disk has the least second moment, so ``var_1 + var_2 >= A / (2 pi)``;
+    blob_kind caps both in-plane standard deviations at ``hi = expected (1 + tol / 2)``: ``A <= 4 pi hi^2``.
+    """
+    hi = expected_std_m * (1 + tol * 0.5)
+    return float(4 * np.pi * hi * hi)
+
+
 def edge_free_mask_grid(intensity_img, range_img, rel_contrast: float = 0.2, noise_sigmas: float = 5.0,
                         range_jump_m: float = 0.02):
     """(rows, cols) bool: valid pixels with no strong intensity edge or range jump to any 4-neighbour.
 
     An intensity edge between a and b: ``|Ia - Ib| > rel_contrast * max(Ia, Ib)`` and ``> noise_sigmas * sigma_I``,
-    sigma_I estimated from the whole image (robust). A range jump: ``|ra - rb| > range_jump_m + 2 * r * step``.
+    sigma_I estimated from the whole image (robust). A range jump: ``|ra - rb| > range_jump_m``.
+    The image is walked in blocks of rows (temporaries of a few MB whatever the scan size).
     """
     I = intensity_img
-    valid = np.isfinite(I) & np.isfinite(range_img)
-    dh = np.abs(np.diff(I, axis=1))
-    sample = dh[np.isfinite(dh)]
-    if sample.size > 2_000_000:
-        sample = sample[:: sample.size // 1_000_000]
+    rows, cols = I.shape
+    blocks = _row_blocks(rows, cols)
+    # sigma_I from horizontal neighbour differences: every one, or every stride-th of them (row-major) over 2 M
+    counts = [int(np.count_nonzero(np.isfinite(np.diff(I[r0:r1], axis=1)))) for r0, r1 in blocks]
+    total = sum(counts)
+    stride = total // 1_000_000 if total > 2_000_000 else 1
+    sample, offset = [], 0
+    for (r0, r1), n in zip(blocks, counts):
+        if n:
+            dh = np.abs(np.diff(I[r0:r1], axis=1))
+            sample.append(dh[np.isfinite(dh)][(-offset) % stride::stride])
+        offset += n
+    sample = np.concatenate(sample) if sample else np.zeros(0, dtype=I.dtype)
     sigma_I = 1.4826 * np.median(sample) / np.sqrt(2) if sample.size else 0.01
     sigma_I = max(float(sigma_I), 1e-3)
-    free = valid.copy()
-    for axis in (0, 1):
-        a = [slice(None), slice(None)]
-        b = [slice(None), slice(None)]
-        a[axis], b[axis] = slice(None, -1), slice(1, None)
-        Ia, Ib = I[tuple(a)], I[tuple(b)]
+    free = np.isfinite(I) & np.isfinite(range_img)
+
+    def edges(Ia, Ib, ra, rb):
         dI = np.abs(Ia - Ib)
         edge = (dI > rel_contrast * np.fmax(Ia, Ib)) & (dI > noise_sigmas * sigma_I)
-        dr = np.abs(range_img[tuple(a)] - range_img[tuple(b)])
+        dr = np.abs(ra - rb)
         edge |= dr > range_jump_m
         edge |= ~(np.isfinite(dI) & np.isfinite(dr))
-        free[tuple(a)] &= ~edge
-        free[tuple(b)] &= ~edge
+        return ~edge
+
+    for r0, r1 in blocks:
+        # along the rows (column neighbours) ...
+        keep = edges(I[r0:r1, :-1], I[r0:r1, 1:], range_img[r0:r1, :-1], range_img[r0:r1, 1:])
+        free[r0:r1, :-1] &= keep
+        free[r0:r1, 1:] &= keep
+        # ... and across them (row r with row r + 1)
+        r1b = min(r1, rows - 1)
+        if r1b > r0:
+            keep = edges(I[r0:r1b], I[r0 + 1:r1b + 1], range_img[r0:r1b], range_img[r0 + 1:r1b + 1])
+            free[r0:r1b] &= keep
+            free[r0 + 1:r1b + 1] &= keep
     return free, sigma_I
+
+
+def _row_blocks(rows: int, cols: int, cells: int = 1 << 20):
+    """(start, stop) row ranges of about ``cells`` image cells."""
+    step = max(1, cells // max(cols, 1))
+    return [(a, min(a + step, rows)) for a in range(0, rows, step)]

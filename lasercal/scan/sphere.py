@@ -54,15 +54,21 @@ class SphereFit:
         return int(np.count_nonzero(self.inliers))
 
 
-def _ray_model(points, center, radius, origin):
+def _rays(points, origin):
+    """(rho (N,), u (N, 3)): range and unit direction of each point from ``origin``."""
+    rel = points - origin
+    rho = np.linalg.norm(rel, axis=1)
+    return rho, rel / rho[:, None]
+
+
+def _ray_model(points, center, radius, origin, rays=None):
     """Range residuals of points along their rays from ``origin`` to the sphere (center, radius).
 
+    ``rays``: :func:`_rays` of the points, when already computed (they do not depend on the centre).
     Returns ``(r, J, cos_inc, hit)``: (N,) residual measured - predicted range, (N, 3) d r / d center,
     (N,) cosine of the incidence at the predicted hit, (N,) bool ray meets the sphere.
     """
-    rel = points - origin
-    rho = np.linalg.norm(rel, axis=1)
-    u = rel / rho[:, None]
+    rho, u = _rays(points, origin) if rays is None else rays
     q = center - origin
     b = u @ q
     disc = b * b - (q @ q - radius * radius)
@@ -108,13 +114,14 @@ def fit_sphere(points, radius: float, center0, origin=None, *, range_sigma_m: fl
     if n < 6:
         return None
     gate = radius / 3 if gate_m is None else gate_m
+    rays = _rays(points, origin) if origin is not None else None  # fixed for the whole fit
     sel = np.ones(n, dtype=bool)
     scale = None
     converged = False
     for outer in range(max_outer):
         # inner Gauss-Newton on a fixed selection
         for _ in range(max_iter):
-            r, J, g, ok = _residuals(points, c, radius, origin, grazing_exponent)
+            r, J, g, ok = _residuals(points, c, radius, origin, grazing_exponent, rays)
             use = sel & ok
             if np.count_nonzero(use) < 6:
                 return None
@@ -131,7 +138,7 @@ def fit_sphere(points, radius: float, center0, origin=None, *, range_sigma_m: fl
             converged = step_norm < 1e-6
             if converged:
                 break
-        r, J, g, ok = _residuals(points, c, radius, origin, grazing_exponent)
+        r, J, g, ok = _residuals(points, c, radius, origin, grazing_exponent, rays)
         z = r * g  # residuals in units of sigma0 (sigma0 not yet known)
         inl = ok & (np.abs(z) < (gate if scale is None else trim_sigmas * scale))
         if np.count_nonzero(inl) < 6:
@@ -141,7 +148,7 @@ def fit_sphere(points, radius: float, center0, origin=None, *, range_sigma_m: fl
         if outer > 0 and np.array_equal(new_sel, sel):
             break
         sel = new_sel
-    r, J, g, ok = _residuals(points, c, radius, origin, grazing_exponent)
+    r, J, g, ok = _residuals(points, c, radius, origin, grazing_exponent, rays)
     use = sel & ok
     m = int(np.count_nonzero(use))
     if m < 6:
@@ -158,12 +165,12 @@ def fit_sphere(points, radius: float, center0, origin=None, *, range_sigma_m: fl
     return SphereFit(center=c, cov=cov, inliers=use, rms_m=rms, sigma0_m=sigma0, converged=converged)
 
 
-def _residuals(points, c, radius, origin, grazing_exponent):
+def _residuals(points, c, radius, origin, grazing_exponent, rays=None):
     """(r, J, g, ok): residuals, Jacobian, weights 1/sigma_i (sigma0 = 1) and usable flags."""
     if origin is None:
         r, J = _surface_model(points, c, radius)
         return r, J, np.ones(len(r)), np.ones(len(r), dtype=bool)
-    r, J, cos_inc, hit = _ray_model(points, c, radius, origin)
+    r, J, cos_inc, hit = _ray_model(points, c, radius, origin, rays)
     ok = hit & (cos_inc >= MIN_COS_INCIDENCE)
     g = np.maximum(cos_inc, 0.1) ** grazing_exponent
     return r, J, g, ok
@@ -216,12 +223,20 @@ def sphere_seeds_grid(range_img, cos_el_img_fn, step_row_rad: float, step_col_ra
     (K, 2) int64 ``(row, col)`` of the seeds, nearest first, one per sphere-sized neighbourhood.
     """
     rows, cols = range_img.shape
-    rng = np.where(np.isfinite(range_img), range_img, np.inf).astype(np.float32)
-    local_min = (rng == ndimage.minimum_filter(rng, size=5, mode="nearest")) & np.isfinite(rng)
-    ri, ci = np.nonzero(local_min)
+    # local minima of the range, in blocks of rows with a 2-row halo (the 5 x 5 filter sees the same pixels)
+    ri, ci = [], []
+    for r0 in range(0, rows, max(1, (1 << 20) // max(cols, 1))):
+        r1 = min(r0 + max(1, (1 << 20) // max(cols, 1)), rows)
+        h0, h1 = max(r0 - 2, 0), min(r1 + 2, rows)
+        rng = np.where(np.isfinite(range_img[h0:h1]), range_img[h0:h1], np.inf).astype(np.float32)
+        local_min = (rng == ndimage.minimum_filter(rng, size=5, mode="nearest")) & np.isfinite(rng)
+        r, c = np.nonzero(local_min[r0 - h0:r1 - h0])
+        ri.append(r + r0)
+        ci.append(c)
+    ri, ci = np.concatenate(ri), np.concatenate(ci)
     if len(ri) == 0:
         return np.zeros((0, 2), dtype=np.int64)
-    d = rng[ri, ci].astype(np.float64)
+    d = range_img[ri, ci].astype(np.float64)
     alpha = np.arcsin(np.clip(radius / (d + radius), 0, 1))  # angular radius of the silhouette
     cos_el = np.maximum(cos_el_img_fn(ri, ci), 0.05)
     a_row = alpha / step_row_rad
@@ -229,23 +244,30 @@ def sphere_seeds_grid(range_img, cos_el_img_fn, step_row_rad: float, step_col_ra
     keep = np.minimum(a_row, a_col) >= min_radius_px
     ri, ci, d, a_row, a_col = ri[keep], ci[keep], d[keep], a_row[keep], a_col[keep]
 
-    def sample(frac, angles):
-        rr = np.rint(ri[:, None] + frac * a_row[:, None] * np.sin(angles)[None]).astype(np.int64)
-        cc = np.rint(ci[:, None] + frac * a_col[:, None] * np.cos(angles)[None]).astype(np.int64)
+    def sample(sl, frac, angles):
+        rr = np.rint(ri[sl, None] + frac * a_row[sl, None] * np.sin(angles)[None]).astype(np.int64)
+        cc = np.rint(ci[sl, None] + frac * a_col[sl, None] * np.cos(angles)[None]).astype(np.int64)
         inside = (rr >= 0) & (rr < rows) & (cc >= 0) & (cc < cols)
         vals = np.full(rr.shape, np.nan, dtype=np.float32)
         vals[inside] = range_img[rr[inside], cc[inside]]
         return vals, inside
 
-    # outer ring: background (no return, or farther than the sphere's middle)
-    outer, outer_in = sample(1.45, _RING_ANGLES)
-    # (outside the window counts as background; a sphere beside a wall or a hull still has most of its ring free)
-    background = ~np.isfinite(outer) | (outer > d[:, None] + 0.5 * radius)
-    ok = np.count_nonzero(background, axis=1) >= 9
-    # inner ring: on the sphere (valid, between the front and the middle)
-    inner, _ = sample(0.5, _INNER_ANGLES)
-    on = np.isfinite(inner) & (inner > d[:, None] - 0.02) & (inner < d[:, None] + 0.5 * radius)
-    ok &= np.count_nonzero(on, axis=1) >= 6
+    # in chunks of minima (a noisy range image has a local minimum every few pixels: millions in a full scan)
+    ok = np.zeros(len(ri), dtype=bool)
+    for a in range(0, len(ri), 1 << 16):
+        sl = slice(a, a + (1 << 16))
+        # inner ring: on the sphere (valid, between the front and the middle); the cheaper test, first
+        inner, _ = sample(sl, 0.5, _INNER_ANGLES)
+        dd = d[sl, None]
+        on = np.isfinite(inner) & (inner > dd - 0.02) & (inner < dd + 0.5 * radius)
+        cand = np.flatnonzero(np.count_nonzero(on, axis=1) >= 6) + a
+        if len(cand) == 0:
+            continue
+        # outer ring: background (no return, or farther than the sphere's middle); outside the window counts as
+        # background (a sphere beside a wall or a hull still has most of its ring free)
+        outer, _ = sample(cand, 1.45, _RING_ANGLES)
+        background = ~np.isfinite(outer) | (outer > d[cand, None] + 0.5 * radius)
+        ok[cand[np.count_nonzero(background, axis=1) >= 9]] = True
     ri, ci, d, a_row, a_col = ri[ok], ci[ok], d[ok], a_row[ok], a_col[ok]
     # non-maximum suppression: nearest first, one seed per silhouette
     order = np.argsort(d)

@@ -174,11 +174,17 @@ def detect_targets(scan, spec, progress: Progress | None = None,
 # --- one part ----------------------------------------------------------------------------------------------------
 
 class _PartContext:
-    """A part's points in a local frame, its scanner origin and (when organised) its range / intensity images."""
+    """A part's points in a local frame, its scanner origin and (when organised) its range / intensity images.
+
+    Memory (organised parts, N points on a grid of C cells): the images are 12 C bytes (point index, range,
+    intensity); no per-point array is copied: local coordinates, elevations and azimuths are computed for the
+    points asked for (:meth:`pts`, :meth:`cos_el`), and whole-cloud passes go chunk by chunk.
+    """
 
     def __init__(self, part):
         self.part = part
         points = part.points
+        self.points = points
         self.n = len(points)
         T = np.asarray(part.T_file_scan, dtype=np.float64)
         has_pose = not np.allclose(T, np.eye(4))
@@ -189,7 +195,7 @@ class _PartContext:
         else:
             self.local_origin = np.round(np.median(points, axis=0), 0) if self.n else np.zeros(3)
             self.origin = None
-        self.local = points - self.local_origin
+        self._local = None
         self.intensity = part.intensity
         self.grid = None
         self._tree = None
@@ -203,9 +209,33 @@ class _PartContext:
             if virtual is not None:
                 self._build_grid(*virtual)
 
+    @property
+    def local(self) -> np.ndarray:
+        """(N, 3) every point in the local frame (a copy, made on first use: the unorganised paths need it)."""
+        if self._local is None:
+            self._local = self.points - self.local_origin
+        return self._local
+
+    def pts(self, idx) -> np.ndarray:
+        """(K, 3) points ``idx`` (indices or a mask) in the local frame."""
+        if self._local is not None:
+            return self._local[idx]
+        return self.points[idx] - self.local_origin
+
     # local frame -> scanner frame directions
     def scanner_xyz(self, local):
         return (np.asarray(local) - self.origin) @ self.R_file_scan
+
+    def _range_el_az(self, idx):
+        """(range, elevation, azimuth) (K,) float64 of points ``idx`` seen from the scanner."""
+        s = self.scanner_xyz(self.pts(idx))
+        rng = np.linalg.norm(s, axis=1)
+        el = np.arcsin(np.clip(s[:, 2] / np.maximum(rng, 1e-9), -1, 1))
+        return rng, el, np.arctan2(s[:, 1], s[:, 0])
+
+    def cos_el(self, idx) -> np.ndarray:
+        """cos(elevation) of points ``idx`` in the scanner frame."""
+        return np.cos(self._range_el_az(np.atleast_1d(idx))[1])
 
     def azimuth(self, center_local) -> float:
         if self.origin is None:
@@ -229,41 +259,40 @@ class _PartContext:
         step = float(np.median(dist[:, 1]))  # nearest-neighbour angle on a regular grid: the step
         if not step > 0:
             return None
-        cos_el = np.maximum(np.cos(el), 0.05)
         row = np.rint((el.max() - el) / step).astype(np.int64)
         col = np.rint((az - az.min()) / step).astype(np.int64)
-        del cos_el
         shape = (int(row.max()) + 1, int(col.max()) + 1)
         if shape[0] * shape[1] > 4 * self.n + 10_000_000:  # sparse or merged cloud: not one station's grid
             return None
         return row.astype(np.int32), col.astype(np.int32), shape
 
     def _build_grid(self, row, col, shape):
-        s = self.scanner_xyz(self.local)
-        rng = np.linalg.norm(s, axis=1)
-        if np.median(rng) > 5000:  # the grid's scanner is not at the pose: treat as unorganised
+        # the checks need a sample only (every n / 200000-th point)
+        sub = np.arange(0, self.n, max(1, self.n // 200000))
+        rng_sub, el_sub, _ = self._range_el_az(sub)
+        if np.median(rng_sub) > 5000:  # the grid's scanner is not at the pose: treat as unorganised
             return
-        el = np.arcsin(np.clip(s[:, 2] / np.maximum(rng, 1e-9), -1, 1))
         # rows must follow elevation (FARO); a transposed grid is turned round
-        sub = slice(None, None, max(1, self.n // 200000))
-        if _axis_change(row[sub], col[sub], el[sub]) == 1:
+        if _axis_change(row[sub], col[sub], el_sub) == 1:
             row, col, shape = col, row, shape[::-1]
-        rc = np.column_stack([row, col]).astype(np.int32)
         idx = np.full(shape, -1, dtype=np.int32)
         idx[row, col] = np.arange(self.n, dtype=np.int32)
         range_img = np.full(shape, np.nan, dtype=np.float32)
-        range_img[row, col] = rng
-        az = np.arctan2(s[:, 1], s[:, 0])
-        step_row = _median_step(idx, el, axis=0)
-        step_col = _median_step(idx, az, axis=1, wrap=True)
+        for a in range(0, self.n, _CHUNK):
+            b = min(a + _CHUNK, self.n)
+            s = self.scanner_xyz(self.points[a:b] - self.local_origin)
+            range_img[row[a:b], col[a:b]] = np.linalg.norm(s, axis=1)
+        step_row = _median_step(idx, lambda k: self._range_el_az(k)[1], axis=0)
+        step_col = _median_step(idx, lambda k: self._range_el_az(k)[2], axis=1, wrap=True)
         if not (step_row > 0 and step_col > 0):
             return
         intensity_img = None
         if self.intensity is not None:
             intensity_img = np.full(shape, np.nan, dtype=np.float32)
             intensity_img[row, col] = self.intensity
-        self.grid = {"rc": rc, "idx": idx, "range": range_img, "intensity": intensity_img, "step_row": step_row,
-                     "step_col": step_col, "cos_el": np.cos(el)}
+        self._row, self._col = row, col
+        self.grid = {"idx": idx, "range": range_img, "intensity": intensity_img, "step_row": step_row,
+                     "step_col": step_col}
 
     def tree(self):
         if self._tree is None:
@@ -282,7 +311,20 @@ class _PartContext:
 
     def rc(self) -> np.ndarray:
         """(N, 2) int32 (row, col) of every point in the (possibly transposed) grid."""
-        return self.grid["rc"]
+        if self._rc is None:
+            self._rc = np.column_stack([self._row, self._col]).astype(np.int32)
+        return self._rc
+
+
+_CHUNK = 1 << 20
+"""Points or image cells per step of a whole-scan pass: bounds the temporaries (~10 MB each) at any scan size."""
+
+
+def _row_blocks(rows: int, cols: int):
+    """(start, stop) row ranges of about _CHUNK cells."""
+    step = max(1, _CHUNK // max(cols, 1))
+    return [(a, min(a + step, rows)) for a in range(0, rows, step)]
+
 
 def _axis_change(row, col, el) -> int:
     """Which grid axis (0 rows, 1 cols) elevation changes along the most, from a sample of points."""
@@ -291,17 +333,39 @@ def _axis_change(row, col, el) -> int:
     return 0 if abs(coef[0]) >= abs(coef[1]) else 1
 
 
-def _median_step(idx, angle, axis: int, wrap: bool = False) -> float:
-    a = idx[:-1, :] if axis == 0 else idx[:, :-1]
-    b = idx[1:, :] if axis == 0 else idx[:, 1:]
-    ok = (a >= 0) & (b >= 0)
-    aa, bb = a[ok], b[ok]
-    if aa.size > 2_000_000:
-        stride = aa.size // 1_000_000
-        aa, bb = aa[::stride], bb[::stride]
-    if aa.size == 0:
+def _median_step(idx, angle_of, axis: int, wrap: bool = False) -> float:
+    """Median |angle difference| between neighbouring points along ``axis`` of the index image.
+
+    ``angle_of(k)`` gives the angle of points ``k``. Over a million pairs, every stride-th pair (row-major) is used,
+    the stride chosen from the number of pairs; the image is walked in row blocks (no image-sized temporary).
+    """
+    rows, cols = idx.shape
+    n_rows = rows - 1 if axis == 0 else rows
+
+    def pairs(r0, r1):
+        if axis == 0:
+            a, b = idx[r0:r1], idx[r0 + 1:r1 + 1]
+        else:
+            a, b = idx[r0:r1, :-1], idx[r0:r1, 1:]
+        ok = (a >= 0) & (b >= 0)
+        return a, b, ok
+
+    blocks = _row_blocks(n_rows, cols)
+    counts = [int(np.count_nonzero(pairs(r0, r1)[2])) for r0, r1 in blocks]
+    total = sum(counts)
+    if total == 0:
         return float("nan")
-    d = angle[bb] - angle[aa]
+    stride = total // 1_000_000 if total > 2_000_000 else 1
+    aa, bb, offset = [], [], 0
+    for (r0, r1), n in zip(blocks, counts):
+        if n:
+            a, b, ok = pairs(r0, r1)
+            first = (-offset) % stride
+            aa.append(a[ok][first::stride])
+            bb.append(b[ok][first::stride])
+        offset += n
+    aa, bb = np.concatenate(aa), np.concatenate(bb)
+    d = angle_of(bb) - angle_of(aa)
     if wrap:
         d = np.angle(np.exp(1j * d))
     return float(np.median(np.abs(d)))
@@ -315,20 +379,19 @@ def _spheres(ctx: _PartContext, radius: float, opt: DetectOptions) -> list[_Foun
         g = ctx.grid
 
         def cos_el_of(ri, ci):
-            k = g["idx"][ri, ci]
-            return g["cos_el"][k]
+            return ctx.cos_el(g["idx"][ri, ci])
 
         seeds = sphere.sphere_seeds_grid(g["range"], cos_el_of, g["step_row"], g["step_col"], radius)
         for ri, ci in seeds:
             k = g["idx"][ri, ci]
-            p = ctx.local[k]
+            p = ctx.pts(k)
             u = (p - ctx.origin) / np.linalg.norm(p - ctx.origin)
             d = float(g["range"][ri, ci])
             c0 = ctx.origin + u * (d + radius)
             alpha = np.arcsin(min(radius / (d + radius), 1.0))
-            cos_el = max(g["cos_el"][k], 0.05)
+            cos_el = max(ctx.cos_el(k)[0], 0.05)
             w = ctx.window(ri, ci, 1.7 * alpha / g["step_row"], 1.7 * alpha / (g["step_col"] * cos_el))
-            f = _fit_and_check_sphere(ctx, ctx.local[w], radius, c0, opt, grid=True)
+            f = _fit_and_check_sphere(ctx, ctx.pts(w), radius, c0, opt, grid=True)
             if f is not None:
                 fits.append(f)
     else:
@@ -402,39 +465,40 @@ def _dedupe(fits: list[_Found], min_sep: float) -> list[_Found]:
 def _flat(ctx: _PartContext, kind: str, size: float, opt: DetectOptions) -> list[_Found]:
     if ctx.intensity is None:
         return []
-    labels, n_labels, spacing_of = _intensity_regions(ctx, size)
+    expected_std = (size / 2) / np.sqrt(12) if kind == "checkerboard" else (size / 2) / 2
+    min_count = opt.min_quadrant_points if kind == "checkerboard" else opt.min_points
+    if ctx.grid is not None:
+        labels, sel, pix_rc, n_labels, spacing_of = _grid_region_points(ctx, expected_std, min_count)
+    else:
+        all_labels, n_labels, spacing_of = _intensity_regions(ctx, size)
+        sel = all_labels > 0
+        labels, pix_rc = all_labels[sel], None
     if n_labels == 0:
         return []
-    sel = labels > 0
-    count, mean, eigval, eigvec = planar.region_stats(labels[sel], ctx.local[sel], n_labels)
-    inten = np.bincount(labels[sel], weights=ctx.intensity[sel], minlength=n_labels + 1) / np.maximum(count, 1)
-    if ctx.grid is not None:
-        rc = ctx.rc()[sel].astype(np.float64)
-        pix = np.column_stack([np.bincount(labels[sel], weights=rc[:, a], minlength=n_labels + 1)
+    count, mean, eigval, eigvec = planar.region_stats(labels, ctx.pts(sel), n_labels)
+    inten = np.bincount(labels, weights=ctx.intensity[sel], minlength=n_labels + 1) / np.maximum(count, 1)
+    if pix_rc is not None:
+        pix = np.column_stack([np.bincount(labels, weights=pix_rc[:, a], minlength=n_labels + 1)
                                for a in range(2)]) / np.maximum(count, 1)[:, None]
     else:
         pix = np.zeros((n_labels + 1, 2))
-    if kind == "checkerboard":
-        blob = planar.blob_kind(eigval, (size / 2) / np.sqrt(12)) & (count >= opt.min_quadrant_points)
-    else:
-        blob = planar.blob_kind(eigval, (size / 2) / 2) & (count >= opt.min_points)
+    blob = planar.blob_kind(eigval, expected_std) & (count >= min_count)
     blob[0] = False
     ids = np.nonzero(blob)[0]
     candidates = []  # (center0, diagonal0)
     if kind == "checkerboard":
         diag = size / 2 * np.sqrt(2)
         nrm = eigvec[:, :, 0]
-        for a_i, a in enumerate(ids):
-            for b in ids[a_i + 1:]:
-                dvec = mean[b] - mean[a]
-                dist = np.linalg.norm(dvec)
-                if not 0.7 * diag < dist < 1.3 * diag:
-                    continue
-                if abs(nrm[a] @ nrm[b]) < 0.95 or abs(dvec @ nrm[a]) > 0.2 * dist:
-                    continue
-                if not 0.6 < (inten[a] + 1e-6) / (inten[b] + 1e-6) < 1.6:
-                    continue
-                candidates.append(((mean[a] + mean[b]) / 2, dvec / dist, (pix[a] + pix[b]) / 2))
+        for a, b in _pairs_within(mean[ids], 1.3 * diag, ids):
+            dvec = mean[b] - mean[a]
+            dist = np.linalg.norm(dvec)
+            if not 0.7 * diag < dist < 1.3 * diag:
+                continue
+            if abs(nrm[a] @ nrm[b]) < 0.95 or abs(dvec @ nrm[a]) > 0.2 * dist:
+                continue
+            if not 0.6 < (inten[a] + 1e-6) / (inten[b] + 1e-6) < 1.6:
+                continue
+            candidates.append(((mean[a] + mean[b]) / 2, dvec / dist, (pix[a] + pix[b]) / 2))
     else:
         candidates = [(mean[i], None, pix[i]) for i in ids]
     found = []
@@ -443,7 +507,7 @@ def _flat(ctx: _PartContext, kind: str, size: float, opt: DetectOptions) -> list
         w = _neighbourhood(ctx, c0, reach, pix0)
         if len(w) < 16:
             continue
-        pts, I = ctx.local[w], ctx.intensity[w].astype(np.float64)
+        pts, I = ctx.pts(w), ctx.intensity[w].astype(np.float64)
         spacing = spacing_of(c0)
         if kind == "checkerboard":
             f = planar.fit_checkerboard(pts, I, size, c0, ctx.origin, diag0, spacing, opt.range_sigma_m)
@@ -494,28 +558,99 @@ def _neighbourhood(ctx: _PartContext, center_local, reach: float, pix=None) -> n
     else:
         w = np.asarray(ctx.tree().query_ball_point(center_local, reach), dtype=np.int64)
     if len(w):
-        w = w[np.linalg.norm(ctx.local[w] - center_local, axis=1) < reach]
+        w = w[np.linalg.norm(ctx.pts(w) - center_local, axis=1) < reach]
     return w
 
 
+def _pairs_within(points, max_dist: float, ids) -> list[tuple[int, int]]:
+    """Pairs ``(ids[i], ids[j])``, i < j in lexicographic order, of points closer than about ``max_dist``
+    (a KD-tree pre-selection with 1 % slack: the caller applies the exact test)."""
+    if len(ids) < 2:
+        return []
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(points).query_pairs(1.01 * max_dist, output_type="ndarray")
+    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+    return [(ids[i], ids[j]) for i, j in pairs.tolist()]
+
+
+def _grid_regions(ctx: _PartContext) -> dict:
+    """Intensity regions of the grid, once per part: ``labels`` (rows, cols) int32 (0: edge / none), ``n``,
+    and per label ``count`` (pixels) and ``area_m2`` (sum of the pixels' footprints at normal incidence,
+    range^2 * step_row * step_col * cos(elevation): at most the region's true area)."""
+    g = ctx.grid
+    if "regions" not in g:
+        free, _ = planar.edge_free_mask_grid(g["intensity"], g["range"])
+        lab_img, n = ndimage.label(free)
+        del free
+        rows, cols = lab_img.shape
+        cos_el_rows = _row_cos_el(ctx)
+        count = np.zeros(n + 1)
+        area = np.zeros(n + 1)
+        for r0, r1 in _row_blocks(rows, cols):
+            lab = lab_img[r0:r1].ravel()
+            count += np.bincount(lab, minlength=n + 1)
+            rng = g["range"][r0:r1].astype(np.float64)
+            foot = (rng * rng * cos_el_rows[r0:r1, None]).ravel()
+            area += np.bincount(lab, weights=np.where(lab > 0, foot, 0.0), minlength=n + 1)
+        area *= g["step_row"] * g["step_col"]
+        g["regions"] = {"labels": lab_img, "n": int(n), "count": count, "area_m2": area}
+    return g["regions"]
+
+
+def _row_cos_el(ctx: _PartContext) -> np.ndarray:
+    """(rows,) cos(elevation) of each grid row (rows follow elevation), from one point of the row; 1 if empty."""
+    idx = ctx.grid["idx"]
+    rows, cols = idx.shape
+    first = np.full(rows, -1, dtype=np.int64)
+    for r0, r1 in _row_blocks(rows, cols):
+        has = idx[r0:r1] >= 0
+        j = np.argmax(has, axis=1)
+        k = idx[r0:r1][np.arange(r1 - r0), j]
+        first[r0:r1] = np.where(has[np.arange(r1 - r0), j], k, -1)
+    out = np.ones(rows)
+    ok = first >= 0
+    if np.any(ok):
+        out[ok] = ctx.cos_el(first[ok])
+    return out
+
+
+def _grid_region_points(ctx: _PartContext, expected_std_m: float, min_count: int):
+    """The points of the grid regions that can be a flat target of in-plane std ``expected_std_m``.
+
+    Regions are dropped before their moments are computed when they have fewer than ``min_count`` pixels, or
+    more than 64 pixels AND a footprint area above twice the largest area :func:`planar.blob_kind` accepts
+    (:func:`planar.blob_max_area`): the ground, walls and hulls, which hold most of the scan. Every region that
+    could pass blob_kind is kept whole, so the statistics of the kept regions are those of the full pass.
+
+    Returns ``(labels (M,) int64, point indices (M,) ascending, pixel (row, col) (M, 2) float64, n_labels,
+    spacing_of)``.
+    """
+    g = ctx.grid
+    reg = _grid_regions(ctx)
+    lab_img, n = reg["labels"], reg["n"]
+    possible = (reg["count"] >= min_count) & ((reg["count"] <= 64)
+                                             | (reg["area_m2"] <= 2 * planar.blob_max_area(expected_std_m)))
+    possible[0] = False
+    rows, cols = lab_img.shape
+    flat = np.concatenate([np.flatnonzero(possible[lab_img[r0:r1].ravel()]) + r0 * cols
+                           for r0, r1 in _row_blocks(rows, cols)] or [np.zeros(0, np.int64)])
+    pidx = g["idx"].ravel()[flat]
+    order = np.argsort(pidx, kind="stable")  # point order, as the whole-cloud pass summed them
+    pidx, flat = pidx[order], flat[order]
+    labels = lab_img.ravel()[flat].astype(np.int64)
+    pix_rc = np.column_stack([flat // cols, flat % cols]).astype(np.float64)
+    step = np.sqrt(g["step_row"] * g["step_col"])
+
+    def spacing_of(c):
+        return float(np.linalg.norm(c - ctx.origin) * step)
+
+    return labels, pidx, pix_rc, n, spacing_of
+
+
 def _intensity_regions(ctx: _PartContext, size: float):
-    """Labels (N,) int of intensity regions of the part's points (0: edge / none), their count, and a function
-    centre -> point spacing there."""
-    if ctx.grid is not None:
-        g = ctx.grid
-        if "labels" not in g:
-            free, _ = planar.edge_free_mask_grid(g["intensity"], g["range"])
-            lab_img, n = ndimage.label(free)
-            labels = np.zeros(ctx.n, dtype=np.int64)
-            ok = g["idx"] >= 0
-            labels[g["idx"][ok]] = lab_img[ok]
-            g["labels"], g["n_labels"] = labels, int(n)
-        step = np.sqrt(g["step_row"] * g["step_col"])
-
-        def spacing_of(c):
-            return float(np.linalg.norm(c - ctx.origin) * step)
-
-        return g["labels"], g["n_labels"], spacing_of
+    """Labels (N,) int of intensity regions of an unorganised part's points (0: edge / none), their count, and a
+    function centre -> point spacing there. (Organised parts: :func:`_grid_region_points`.)"""
     labels, n, spacing = _cloud_regions(ctx, size)
     return labels, n, lambda c: spacing
 

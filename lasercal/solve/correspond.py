@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import itertools
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Sequence
 
 import cv2
@@ -187,11 +187,11 @@ def _pnp(prob: _Problem, pairs, T_guess=None) -> PnPResult:
                      points_cov=None if prob.points_cov is None else prob.points_cov[tj], seed=prob.seed)
 
 
-def _tight_gate(prob: _Problem, pnp: PnPResult) -> np.ndarray:
-    """(N,) gate at a verified pose: the tight gate plus 3 sigma of each predicted pixel."""
+def _tight_gate(prob: _Problem, pnp: PnPResult, base_px: float | None = None) -> np.ndarray:
+    """(N,) gate at a verified pose: ``base_px`` (default the tight gate) plus 3 sigma of each predicted pixel."""
     p = _p_cam(pnp.T_body_cam, prob.points_body)
     front = p[:, 2] > 1e-6
-    gate = np.full(len(p), prob.tight_px)
+    gate = np.full(len(p), prob.tight_px if base_px is None else base_px)
     if front.any():
         _, J, _ = pixel_jacobian(prob.camera, pnp.T_body_cam, prob.points_body[front])
         S = J @ pnp.cov @ np.transpose(J, (0, 2, 1))
@@ -199,8 +199,10 @@ def _tight_gate(prob: _Problem, pnp: PnPResult) -> np.ndarray:
     return gate
 
 
-def _refine(prob: _Problem, T_start, gate0) -> _State | None:
-    """Assign, verify by robust PnP, re-predict, re-assign in the tight gate, until the pairs stop changing."""
+def _refine(prob: _Problem, T_start, gate0, seen: set | None = None) -> _State | None:
+    """Assign, verify by robust PnP, re-predict, re-assign in the tight gate, until the pairs stop changing.
+
+    ``seen`` collects the first assignments already refined: a start that gives one of them again is skipped."""
     T, gate, previous = T_start, gate0, None
     pnp = None
     for iteration in range(1, prob.max_iterations + 1):
@@ -208,17 +210,26 @@ def _refine(prob: _Problem, T_start, gate0) -> _State | None:
         pairs = _assign(prob, uv_pred, view, gate)
         if len(pairs) < 4:
             return None
+        if iteration == 1 and seen is not None:
+            if tuple(pairs) in seen:
+                return None
+            seen.add(tuple(pairs))
+        if pairs == previous:
+            # the last fit used exactly these pairs (its inliers): converged; keep its rows for these pairs only
+            return _State(T, _subset(pnp, pnp.inliers), pairs, iteration)
         try:
             pnp = _pnp(prob, pairs, T_guess=T)
         except DegenerateError:
             return None
-        kept = [pr for pr, ok in zip(pairs, pnp.inliers) if ok]
+        previous = [pr for pr, ok in zip(pairs, pnp.inliers) if ok]
         T = pnp.T_body_cam
-        if kept == previous and len(kept) == len(pairs):
-            return _State(T, pnp, kept, iteration)
-        previous = kept
         gate = _tight_gate(prob, pnp)
-    return _State(T, pnp, previous, prob.max_iterations) if pnp is not None else None
+    return _State(T, _subset(pnp, pnp.inliers), previous, prob.max_iterations) if pnp is not None else None
+
+
+def _subset(pnp: PnPResult, rows: np.ndarray) -> PnPResult:
+    """The same fit, reported for its inlier rows only (the fit used nothing else)."""
+    return replace(pnp, inliers=pnp.inliers[rows], residuals_px=pnp.residuals_px[rows])
 
 
 def _distinct(a: _State, b: _State) -> bool:
@@ -241,13 +252,18 @@ def _describe(prob: _Problem, s: _State) -> str:
 # --- nominal path -----------------------------------------------------------------------------------------------------
 
 def _kabsch_two(a1, a2, b1, b2) -> np.ndarray:
-    """(H, 3) unit rays -> (H, 3, 3) rotations R minimising |R b - a| over both pairs."""
-    H = a1[:, :, None] * b1[:, None, :] + a2[:, :, None] * b2[:, None, :]
-    U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(U @ Vt))
-    D = np.ones((len(H), 3))
-    D[:, 2] = d
-    return (U * D[:, None, :]) @ Vt
+    """(H, 3) unit rays -> (H, 3, 3) rotations R minimising |R b1 - a1|^2 + |R b2 - a2|^2.
+
+    Closed form of Kabsch for two unit pairs: sum and difference of unit vectors are orthogonal, and the cost is
+    minimal when R maps the sum and the difference directions of b onto those of a (no batched SVD needed)."""
+    def frame(v1, v2):
+        e1 = v1 + v2
+        e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+        e2 = v1 - v2
+        e2 /= np.maximum(np.linalg.norm(e2, axis=1, keepdims=True), 1e-300)
+        return np.stack([e1, e2, np.cross(e1, e2)], axis=2)           # columns e1 e2 e3
+    A, B = frame(a1, a2), frame(b1, b2)
+    return A @ np.transpose(B, (0, 2, 1))
 
 
 def _nominal_starts(prob: _Problem, T_nominal, rot_rad, trans_m, max_starts=6):
@@ -293,17 +309,20 @@ def _nominal_starts(prob: _Problem, T_nominal, rot_rad, trans_m, max_starts=6):
     q = np.einsum("hij,nj->hni", R, p)                       # (H, N, 3)
     with np.errstate(divide="ignore", invalid="ignore"):
         uq = q[:, :, :2] / q[:, :, 2:3] * [cam.fx, cam.fy] + [cam.cx, cam.cy]
-    dist = np.linalg.norm(prob.uv_und[None, :, None, :] - uq[:, None, :, :], axis=3) / gate_res[None, None, :]
-    dist = np.where(prob.allowed[None] & front[None, None, :] & np.isfinite(dist), dist, np.inf)
-    score = np.clip(1.0 - dist.min(axis=2) ** 2, 0.0, None).sum(axis=1)
+    diff = prob.uv_und[None, :, None, :] - uq[:, None, :, :]
+    d2 = (diff[..., 0] ** 2 + diff[..., 1] ** 2) / gate_res[None, None, :] ** 2
+    d2 = np.where(prob.allowed[None] & front[None, None, :] & np.isfinite(d2), d2, np.inf)
+    score = np.clip(1.0 - d2.min(axis=2), 0.0, None).sum(axis=1)
     order = np.argsort(-score, kind="stable")
     starts, chosen = [], []
     separation = trans_m / z[front].max() if front.any() else trans_m
     T_cam_nominal = invert(T_nominal)
+    cos_separation = np.cos(separation)
     for h in order:
         if len(starts) == max_starts or score[h] < 0.5 * score[order[0]]:
             break
-        if any(Rotation.from_matrix(R[h] @ Rc.T).magnitude() < separation for Rc in chosen):
+        # rotation angle between hypotheses from the trace: cos = (tr(R_h R_c^T) - 1) / 2
+        if chosen and np.max((np.einsum("ij,cij->c", R[h], np.array(chosen)) - 1) / 2) > cos_separation:
             continue
         chosen.append(R[h])
         starts.append((float(score[h]), invert(T_from_R_t(R[h], np.zeros(3)) @ T_cam_nominal)))
@@ -316,9 +335,9 @@ def _match_nominal(prob: _Problem, T_nominal, rot_rad, trans_m):
     if not starts:
         return None, [], (f"nominal: {n_cand} detection-target candidate(s) within the nominal gate, no consistent "
                           "rotation correction")
-    states = []
+    states, seen = [], set()
     for _, T_start in starts:
-        s = _refine(prob, T_start, gate_res)
+        s = _refine(prob, T_start, gate_res, seen)
         if s is None:
             continue
         dev = deviation(s.T_body_cam, T_nominal)
@@ -450,8 +469,11 @@ def _match_p3p(prob: _Problem, min_support: int, accept_fraction: float, time_bu
 # --- final checks -----------------------------------------------------------------------------------------------------
 
 def _gate_ambiguities(prob: _Problem, state: _State):
-    """Detections with two targets in their gate and targets with two detections in theirs, at the final pose."""
-    gate = _tight_gate(prob, state.pnp)
+    """Detections with two targets in their gate and targets with two detections in theirs, at the final pose.
+
+    The gate here is the PnP inlier threshold plus 3 sigma of the prediction: two candidates both that close
+    cannot be told apart by the residuals."""
+    gate = _tight_gate(prob, state.pnp, base_px=prob.threshold_px)
     uv_pred, view, _ = _predict(prob, state.T_body_cam, margin_px=gate)
     d = np.linalg.norm(prob.uv[:, None, :] - uv_pred[None, :, :], axis=2)
     with np.errstate(invalid="ignore"):

@@ -47,8 +47,8 @@ from ..errors import DegenerateError
 from ..geometry.camera import CameraModel
 from ..geometry.pantilt import PanTiltChain
 from ..geometry.pose import T_from_R_t, invert
-from .covariance import (CHAIN_FREE, E_Y, E_Z, ParameterCovariance, chain_components, chain_from_params, chain_prefixes,
-                         covariance_from_jacobian, sigma6, skew, so3_left_jacobian)
+from .covariance import (CHAIN_FREE, E_Y, E_Z, ParameterCovariance, chain_components, chain_from_params,
+                         chain_prefixes, covariance_from_jacobian, sigma6, skew, so3_left_jacobian)
 
 LOSSES = ("linear", "huber", "soft_l1", "cauchy")
 OUTLIER_THRESHOLD = 4.0
