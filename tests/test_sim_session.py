@@ -219,6 +219,8 @@ def test_validate_command(session_dir, capsys):
 
 def test_bundled_demo_session_validates(capsys):
     """The demo session under scans/ is complete: every image there and readable, the scan loads."""
-    assert main(["validate", str(REPO / "scans" / "roaz2_demo")]) == 0
+    demo = REPO / "scans" / "roaz2_demo"
+    assert main(["validate", str(demo)]) == 0
     out = capsys.readouterr().out
-    assert "8 captures" in out and "11 images ok" in out and "174,011 valid points" in out
+    n = yaml.safe_load((demo / "truth.yaml").read_text())["scans"][0]["valid_points"]
+    assert "8 captures" in out and "11 images ok" in out and f"{n:,} valid points" in out
