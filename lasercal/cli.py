@@ -17,7 +17,7 @@ import sys
 from . import __version__
 
 # Subcommand modules under lasercal/commands, in the order --help lists them.
-COMMANDS = ["simulate", "validate", "scan_info", "scan_targets", "register", "sync", "intrinsics", "calibrate", "pose"]
+COMMANDS = ["simulate", "validate", "scan_info", "scan_targets", "register", "sync", "intrinsics", "calibrate", "pose", "export"]
 
 
 def build_parser() -> argparse.ArgumentParser:

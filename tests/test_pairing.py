@@ -85,8 +85,8 @@ def test_pairing_makes_no_wrong_pair():
     assert n_wrong == 0
 
 
-@pytest.mark.xfail(reason="the 2-deg pose gate (~120 px) leaves most pairs ambiguous; needs a refinement of the "
-                          "relative rotation from the first unambiguous pairs (not done yet)", strict=False)
+
+
 def test_pairing_recall():
     n_right, _, _ = _run_pairing()
-    assert n_right >= 0.6 * 8 * 12
+    assert n_right == 8 * 12

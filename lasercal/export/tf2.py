@@ -30,7 +30,8 @@ from . import (T_LINK_OPTICAL, camera_link, num, pan_base, pan_link, select_came
                use_camera_link)
 
 PARTS = ("cmd", "params", "launch")
-FILE_NAMES = {"cmd": "static_transforms.sh", "params": "static_transforms.yaml", "launch": "static_transforms.launch.py"}
+FILE_NAMES = {"cmd": "static_transforms.sh", "params": "static_transforms.yaml",
+              "launch": "static_transforms.launch.py"}
 
 
 @dataclass(frozen=True, eq=False)

@@ -2,7 +2,8 @@
 
 Generated tree (all names from :mod:`lasercal.export`)::
 
-    body_frame ─ <cam>_joint (fixed, origin T_body_link) ─ <cam>_link ─ <cam>_optical_joint (rpy -pi/2 0 -pi/2) ─ frame
+    body_frame ─ <cam>_joint (fixed, origin T_body_link) ─ <cam>_link
+               ─ <cam>_optical_joint (fixed, rpy -pi/2 0 -pi/2) ─ frame
     body_frame ─ <ptu>_pan_joint (revolute, axis 0 0 1, origin T_body_pan) ─ <ptu>_pan_link
                ─ <ptu>_tilt_joint (revolute, axis 0 1 0, origin T_pan_tilt) ─ <ptu>_tilt_link
                ─ <cam>_joint (fixed, origin T_tilt_cam @ inv(T_link_optical)) ─ <cam>_link ─ ... ─ frame
@@ -429,7 +430,8 @@ def _axis_frame(axis, canonical: int) -> np.ndarray:
 
 @dataclass
 class MergeReport:
-    """What a merge changed: ``changes`` is ``[(joint, old xyz, old rpy, new xyz, new rpy)]``; ``notes`` are warnings."""
+    """What a merge changed: ``changes`` is ``[(joint, T_old (4, 4) or None if unreadable, T_new (4, 4))]``;
+    ``notes`` are warnings for the user."""
 
     changes: list = field(default_factory=list)
     notes: list = field(default_factory=list)
@@ -490,7 +492,8 @@ def merge_into_urdf(data: bytes, cal, *, cameras=None, joint_names: dict[str, st
         M_p, M_t = _axis_frame(jp.axis(path), 2), _axis_frame(jt.axis(path), 1)
         # Rot(axis_p, q) = M_p Rz(q) M_p^T, Rot(axis_t, q) = M_t Ry(q) M_t^T, so with gauges G_p (about/along z of
         # the pan frame) and G_t (y of the tilt frame) the file reproduces the chain when
-        #   A O_pan M_p = T_body_pan G_p,  M_p^T B O_tilt M_t = G_p^-1 T_pan_tilt G_t,  M_t^T C1 O_cam C2 = G_t^-1 T_tilt_cam
+        #   A O_pan M_p = T_body_pan G_p,  M_p^T B O_tilt M_t = G_p^-1 T_pan_tilt G_t,
+        #   M_t^T C1 O_cam C2 = G_t^-1 T_tilt_cam
         A, B = tree.fixed_product(p[:ip]), tree.fixed_product(p[ip + 1:it])
         tail = p[it + 1:]
         k = _pick_fixed_joint(tail, cam, joint_names.get(cam), path)
@@ -522,7 +525,7 @@ def merge_into_urdf(data: bytes, cal, *, cameras=None, joint_names: dict[str, st
     for name, T in new_origins.items():
         j = joints[name]
         xyz, rpy = xyz_rpy_text(T)
-        report.changes.append((name, j.xyz, j.rpy, xyz, rpy))
+        report.changes.append((name, old_T(j), T))
         edits += _origin_edits(data, j, xyz, rpy)
     out = data
     for begin, end, new in sorted(edits, key=lambda e: e[0], reverse=True):

@@ -160,6 +160,101 @@ def blob_candidates(image: np.ndarray, noise: float, r_min_px: float, r_max_px: 
     return seeds[:max_seeds]
 
 
+def dog_candidates(image: np.ndarray, noise: float, r_min_px: float, r_max_px: float,
+                   threshold_sigma: float = 10.0, scale_step: float = 1.25, max_candidates: int = 200,
+                   roi: np.ndarray | None = None) -> list[BlobSeed]:
+    """Seeds of round blobs of radius ``r_min_px .. r_max_px`` (both polarities) from a scale-normalised
+    difference-of-Gaussians stack (a uniform disk of radius r responds most at sigma = r / sqrt(2)).
+
+    Large scales are computed on a Gaussian pyramid (cv2.pyrDown) so that a visible image costs a few tens of ms.
+    A seed's strength is its DoG response over the response's own noise (measured per scale by the MAD);
+    ``roi`` : optional (H, W) bool mask of where seeds may lie.
+    """
+    img = np.asarray(image, dtype=np.float32)
+    H, W = img.shape
+    s_lo, s_hi = max(r_min_px / np.sqrt(2), 0.8), max(r_max_px / np.sqrt(2), 1.0)
+    sigmas = s_lo * scale_step ** np.arange(int(np.ceil(np.log(s_hi / s_lo) / np.log(scale_step))) + 1)
+    k = 1.3
+    pyr = [img]
+    while len(pyr) < 6 and min(pyr[-1].shape) > 40:
+        pyr.append(cv2.pyrDown(pyr[-1]))
+    found = []
+    for s in sigmas:
+        lev = int(np.clip(np.floor(np.log2(s / 1.6)), 0, len(pyr) - 1)) if s > 1.6 else 0
+        f = 2.0 ** lev
+        base = pyr[lev]
+        # pyrDown already blurred by ~1 px at its level: subtract that in quadrature
+        s_l = s / f
+        s0 = np.sqrt(max(s_l ** 2 - (1.0 if lev else 0.0), 0.25))
+        s1 = np.sqrt(max((k * s_l) ** 2 - (1.0 if lev else 0.0), 0.3))
+        g0 = cv2.GaussianBlur(base, (0, 0), s0)
+        g1 = cv2.GaussianBlur(base, (0, 0), s1)
+        dog = g0 - g1
+        mad = 1.4826 * float(np.median(np.abs(dog[::2, ::2] - np.median(dog[::2, ::2]))))
+        sd = max(mad, 1e-12)
+        for pol, resp in ((1, dog), (-1, -dog)):
+            dil = cv2.dilate(resp, np.ones((3, 3), np.uint8))
+            pk = (resp >= dil) & (resp > threshold_sigma * sd)
+            ys, xs = np.nonzero(pk)
+            u, v = (xs + 0.5) * f - 0.5, (ys + 0.5) * f - 0.5
+            if roi is not None:
+                inside = roi[np.clip(np.rint(v).astype(int), 0, H - 1), np.clip(np.rint(u).astype(int), 0, W - 1)]
+                xs, ys, u, v = xs[inside], ys[inside], u[inside], v[inside]
+            z = resp[ys, xs] / sd
+            top = np.argsort(-z)[:max_candidates]
+            found += [(float(z[i]), float(u[i]), float(v[i]), float(s * np.sqrt(2)), pol, 0.0) for i in top]
+    found.sort(key=lambda t: -t[0])
+    found = found[:4 * max_candidates]
+    seeds: list[BlobSeed] = []
+    kept = np.zeros((0, 4))   # u, v, r, polarity
+    for z, u, v, r, pol, val in found:
+        if len(kept):
+            rr = 0.7 * np.maximum(r, kept[:, 2])
+            if np.any((np.hypot(kept[:, 0] - u, kept[:, 1] - v) < rr) & (kept[:, 3] == pol)):
+                continue
+        kept = np.vstack([kept, [u, v, r, pol]])
+        seeds.append(BlobSeed(np.array([u, v]), r, pol, (0, 0, 0, 0), np.zeros((0, 0), bool), strength=z))
+        if len(seeds) >= max_candidates:
+            break
+    return seeds
+
+
+def quick_circle(image: np.ndarray, uv0, r0: float, noise: float, n_rays: int = 32):
+    """Cheap roundness test of a seed: the strongest radial step on ``n_rays`` rays, a robust circle through them.
+
+    Returns (centre (2,), radius px, fraction of rays that agree with the circle, signed median step) or None.
+    A round blob gives agreeing rays all around; a bar, an L-corner or a square quadrant does not.
+    """
+    img = np.asarray(image, dtype=np.float32)
+    uv0 = np.asarray(uv0, float)
+    t = np.linspace(0, 2 * np.pi, n_rays, endpoint=False)
+    dirs = np.column_stack([np.cos(t), np.sin(t)])
+    radii = np.arange(0.25 * r0, 1.9 * r0 + 2.5, 0.5)
+    pts = uv0 + dirs[:, None, :] * radii[None, :, None]
+    prof = _bilinear(img, pts.reshape(-1, 2)).reshape(n_rays, len(radii))
+    g = -np.gradient(prof, axis=1)           # > 0 for a bright blob
+    med = np.median(g)
+    pol = 1.0 if np.sum(np.max(g, axis=1)) >= np.sum(-np.min(g, axis=1)) else -1.0
+    gp = g * pol
+    k = np.argmax(gp, axis=1)
+    strength = gp[np.arange(n_rays), k]
+    good = strength > max(4 * noise, 0.3 * np.median(strength))
+    edge = uv0 + dirs * radii[k][:, None]
+    if good.sum() < 0.4 * n_rays:
+        return None
+    c, r = _circle_fit(edge[good])
+    for _ in range(2):
+        res = np.hypot(*(edge - c).T) - r
+        keep = good & (np.abs(res) < max(1.0, 0.12 * r))
+        if keep.sum() < 0.4 * n_rays:
+            return None
+        c, r = _circle_fit(edge[keep])
+    res = np.hypot(*(edge - c).T) - r
+    agree = good & (np.abs(res) < max(1.0, 0.12 * r))
+    step = float(np.median(strength[agree])) * pol * 0.5 * (radii[1] - radii[0]) * 4
+    return c, float(r), float(agree.mean()), step
+
+
 def _lobes(mask: np.ndarray) -> list[tuple[tuple[float, float], float]]:
     """Centres and radii of the round lobes of a binary mask (peaks of its distance transform)."""
     m = np.pad(mask.astype(np.uint8), 1)
@@ -282,14 +377,16 @@ def _sector_edges(img: np.ndarray, centre: np.ndarray, outline: np.ndarray, n_se
     Wm = np.zeros((n_sectors, M))
     D[sector, slot], V[sector, slot], Wm[sector, slot] = d, vals, 1.0
 
-    step = 0.05
-    grid = np.arange(-half_width + 0.5, half_width - 0.5 + 1e-9, step)
+    coarse_step, step = 0.25, 0.04
+    grid_c = np.arange(-half_width + 0.5, half_width - 0.5 + 1e-9, coarse_step)
 
-    def profile_sse(s):
+    def profile_sse(s, grid):
         # basis per (sector, grid, pixel) with u = delta - d (> 0 inside): 1, Phi(u / s) (the step),
         # sqrt(s) G(u / s) (a Lambertian limb: the surface brightness grows like sqrt(R - rho) inside the outline),
-        # d (shading, vignetting); the linear coefficients are solved per sector and grid offset
-        U = (grid[None, :, None] - D[:, None, :]) / s                         # (K, G, M)
+        # d (shading, vignetting); the linear coefficients are solved per sector and grid offset.
+        # grid : (G,) offsets shared by the sectors or (K, G) per sector
+        g = grid if grid.ndim == 2 else np.broadcast_to(grid, (n_sectors, len(grid)))
+        U = (g[:, :, None] - D[:, None, :]) / s                               # (K, G, M)
         basis = [np.broadcast_to(Wm[:, None, :], U.shape), ndtr(U) * Wm[:, None, :],
                  np.broadcast_to((D * Wm)[:, None, :], U.shape)]
         if limb:
@@ -309,10 +406,10 @@ def _sector_edges(img: np.ndarray, centre: np.ndarray, outline: np.ndarray, n_se
         return np.maximum(sse, 0.0), coef
 
     if blur is None:
-        cands = np.array([0.35, 0.5, 0.65, 0.8, 1.0, 1.3])
+        cands = np.array([0.4, 0.6, 0.85, 1.2])
         tot = []
         for s in cands:
-            sse, _ = profile_sse(s)
+            sse, _ = profile_sse(s, grid_c)
             tot.append(np.sum(np.sort(sse.min(axis=1))[: max(3, int(0.7 * n_sectors))]))
         i = int(np.argmin(tot))
         blur = float(cands[i])
@@ -320,28 +417,34 @@ def _sector_edges(img: np.ndarray, centre: np.ndarray, outline: np.ndarray, n_se
             a_, b_, c_ = np.polyfit(cands[i - 1:i + 2], tot[i - 1:i + 2], 2)
             if a_ > 0:
                 blur = float(np.clip(-b_ / (2 * a_), cands[i - 1], cands[i + 1]))
-    sse, coef = profile_sse(blur)
+    # coarse search of the edge offset per sector, then a fine grid around the coarse minimum
+    sse_c, _ = profile_sse(blur, grid_c)
+    jc = np.argmin(sse_c, axis=1)
+    fine = np.arange(-6, 7) * step
+    grid = np.clip(grid_c[jc][:, None] + fine[None, :], grid_c[0], grid_c[-1])
+    sse, coef = profile_sse(blur, grid)
     K = n_sectors
     j = np.argmin(sse, axis=1)
-    jj = np.clip(j, 1, len(grid) - 2)
-    y0_, y1_, y2_ = sse[np.arange(K), jj - 1], sse[np.arange(K), jj], sse[np.arange(K), jj + 1]
+    jj = np.clip(j, 1, grid.shape[1] - 2)
+    kk = np.arange(K)
+    y0_, y1_, y2_ = sse[kk, jj - 1], sse[kk, jj], sse[kk, jj + 1]
     curv = (y0_ - 2 * y1_ + y2_) / step ** 2 / 2                                   # SSE ~ c2 (delta - d*)^2
     shift = np.where(curv > 0, (y0_ - y2_) / (4 * curv * step + 1e-300), 0.0)   # parabola vertex
     shift = np.clip(shift, -step, step)
-    delta = grid[jj] + shift
+    delta = grid[kk, jj] + shift
     n_px = counts.astype(float)
     dof = np.maximum(n_px - (5 if limb else 4), 1)
     sse_min = y1_ - curv * shift ** 2
     var = np.maximum(sse_min, 1e-30) / dof
     sigma = np.sqrt(var / np.maximum(curv, 1e-30))
-    b = coef[np.arange(K), jj, 1]
+    b = coef[kk, jj, 1]
     mid = (np.arange(K) + 0.5) / K * 2 * np.pi - np.pi
     rho_mid = np.interp(mid, ang_o, rad_o, period=2 * np.pi)
     # a blurred convex outline crosses its half level inside the true one by ~ s^2 / (2 R)
     R_mean = max(float(rad_o.mean()), 1.0)
     rho_e = rho_mid + delta + blur ** 2 / (2 * R_mean)
     pts = centre + np.column_stack([np.cos(mid), np.sin(mid)]) * rho_e[:, None]
-    interior = (j > 0) & (j < len(grid) - 1)
+    interior = (jc > 0) & (jc < len(grid_c) - 1)
     # a sector is an edge when a sharp step explains it to the noise level (smooth shading fails this: a step of
     # the blob's blur fitted to a ramp leaves residuals far above the pixel noise)
     fits_step = var < (1.5 * noise) ** 2 + (0.03 * b) ** 2
@@ -508,14 +611,13 @@ def disk_outline(camera: CameraModel, C, n, r, m: int = 180) -> np.ndarray:
 
 # --- the whole fit ------------------------------------------------------------------------------------------------
 
-def fit_blob(image: np.ndarray, camera: CameraModel, seed_uv, seed_radius_px: float, model: str,
-             size_m: float, noise: float, n_rounds: int = 3, limb: bool = False,
-             r_min_px: float = 1.5) -> BlobFit | None:
-    """Edge-based fit of a round target's silhouette from a seed; None when no outline is found.
+def blob_edges(image: np.ndarray, seed_uv, seed_radius_px: float, noise: float, n_rounds: int = 3,
+               limb: bool = False, r_min_px: float = 1.5):
+    """Sub-pixel silhouette edge points of a round blob from a seed, or None when no outline is found.
 
-    image : (H, W) float image; camera : its model; model : "sphere" (diameter ``size_m``) or "disk" (diameter
-    ``size_m``); noise : per-pixel noise, image unit (contrast and step tests); limb : model the Lambertian limb of a
-    lit sphere (visible images); r_min_px : smallest plausible radius (early rejection).
+    Rounds of per-sector step fits (:func:`_sector_edges`) around an image-space ellipse that is refitted to the
+    edges each round. Returns a dict: edges_uv (n, 2) px, sigma_px (n,), step (n,) signed step heights, n_sectors,
+    blur_px, ellipse (cv2 RotatedRect layout) and radius_px of the image-space ellipse.
     """
     img = np.ascontiguousarray(image, dtype=np.float32)
     coarse = _coarse_circle(img, np.asarray(seed_uv, float), float(seed_radius_px))
@@ -524,14 +626,13 @@ def fit_blob(image: np.ndarray, camera: CameraModel, seed_uv, seed_radius_px: fl
     c, r = coarse
     if not (np.isfinite(r) and max(1.0, 0.6 * r_min_px) < r < 4 * seed_radius_px + 5):
         return None
-    t = np.linspace(0, 2 * np.pi, 180, endpoint=False)
+    t = np.linspace(0, 2 * np.pi, 120, endpoint=False)
     outline = c + r * np.column_stack([np.cos(t), np.sin(t)])
     blur = None
-    flags: list[str] = []
-    result = None
+    out = None
     for rnd in range(n_rounds):
-        n_sectors = int(np.clip(round(2 * np.pi * r / 1.5), 12, 96))
-        half_width = float(np.clip(0.6 * r, 1.6, 3.5 if rnd else 4.5))
+        n_sectors = int(np.clip(round(2 * np.pi * r / 1.5), 12, 48))
+        half_width = float(np.clip(0.6 * r, 1.6, 3.0 if rnd else 4.5))
         se = _sector_edges(img, c, outline, n_sectors, half_width, blur, noise, limb)
         if se is None:
             return None
@@ -540,20 +641,68 @@ def fit_blob(image: np.ndarray, camera: CameraModel, seed_uv, seed_radius_px: fl
         sgn = np.sign(np.median(b[ok])) if ok.any() else 1.0
         if not limb:   # a lit sphere may be brighter than the background on one side and darker on the other
             ok &= np.sign(b) == sgn
-        if ok.sum() < max(6, 0.4 * n_sectors):
+        if ok.sum() < max(6, (0.3 if limb else 0.4) * n_sectors):
             return None
         E, S = pts[ok], np.maximum(sig[ok], 0.01)
+        # image-space ellipse of the edges, robustly (occluders and shading leave outlying sectors)
+        keep = np.ones(len(E), bool)
+        for _ in range(2):
+            (ex, ey), (w, h), ang = cv2.fitEllipseDirect(E[keep].astype(np.float32))
+            if not (np.isfinite(w) and np.isfinite(h) and w > 0 and h > 0):
+                return None
+            res = _ellipse_residual(E, (ex, ey), (w, h), ang)
+            z = np.abs(res) / S
+            new = z <= max(3.5 * 1.4826 * np.median(z[keep]), 3.5)
+            if new.sum() < 6 or np.array_equal(new, keep):
+                break
+            keep = new
+        c = np.array([ex, ey])
+        a_, b_ = w / 2, h / 2
+        th = np.radians(ang)
+        outline = c + np.column_stack([a_ * np.cos(t), b_ * np.sin(t)]) @ np.array(
+            [[np.cos(th), np.sin(th)], [-np.sin(th), np.cos(th)]])
+        r = float(0.5 * (a_ + b_))
+        if not (np.isfinite(r) and r > 0.5):
+            return None
+        out = {"edges_uv": E, "sigma_px": S, "step": b[ok], "n_sectors": n_sectors, "blur_px": float(blur),
+               "ellipse": ((float(ex), float(ey)), (float(w), float(h)), float(ang)), "radius_px": r,
+               "ellipse_inliers": keep}
+    return out
+
+
+def _ellipse_residual(p, centre, size, angle_deg):
+    """Approximate signed distances (n,) of points from an ellipse (cv2 RotatedRect layout), px."""
+    th = np.radians(angle_deg)
+    q = p - np.asarray(centre)
+    x = q[:, 0] * np.cos(th) + q[:, 1] * np.sin(th)
+    y = -q[:, 0] * np.sin(th) + q[:, 1] * np.cos(th)
+    a, b = size[0] / 2, size[1] / 2
+    f = np.sqrt((x / a) ** 2 + (y / b) ** 2)
+    rho = np.hypot(x, y)
+    return rho - rho / np.maximum(f, 1e-12)
+
+
+def fit_models(camera: CameraModel, edges: dict, models: dict, limb: bool = False) -> dict:
+    """Fit the 3D silhouette models to the edges of :func:`blob_edges`.
+
+    models : {"sphere": diameter_m, "disk": diameter_m} (either or both)
+    Returns {model: BlobFit}.
+    """
+    E, S, b = edges["edges_uv"], edges["sigma_px"], edges["step"]
+    n_sectors = edges["n_sectors"]
+    out = {}
+    for model, size_m in models.items():
         if model == "sphere":
             a, alpha, cov3, res_px, inl, (a0, p, q), x = fit_cone(camera, E, S)
             uv = camera.project(a[None])[0]
             Juv = np.zeros((2, 2))
-            for k, dvec in enumerate((p, q)):
+            for k in range(2):
                 uv1 = camera.project(_unit(a0 + (x[0] + (k == 0) * 1e-7) * p + (x[1] + (k == 1) * 1e-7) * q)[None])[0]
                 Juv[:, k] = (uv1 - uv) / 1e-7
             cov = Juv @ cov3[:2, :2] @ Juv.T
-            outline = cone_outline(camera, a, alpha)
             rng_m = (size_m / 2) / np.sin(max(alpha, 1e-9))
             extra = {"axis": a, "alpha_rad": alpha}
+            flags = []
         else:
             sols = fit_disk(camera, E, S, size_m / 2)
             cost0, C, nrm, cov, res_px, uv_a = sols[0]
@@ -566,30 +715,40 @@ def fit_blob(image: np.ndarray, camera: CameraModel, seed_uv, seed_radius_px: fl
                 amb = float(np.hypot(*half))
             else:
                 uv, amb = uv_a, 0.0
-            inl = np.abs(res_px / S) <= max(3.5 * 1.4826 * np.median(np.abs(res_px / S)), 3.5)
-            outline = disk_outline(camera, C, nrm, size_m / 2)
+            zr = np.abs(res_px / S)
+            inl = zr <= max(3.5 * 1.4826 * np.median(zr), 3.5)
             rng_m = float(np.linalg.norm(C))
-            extra = {"center_cam": C, "normal_cam": nrm, "tilt_split_px": 2 * amb,
+            extra = {"center_cam": C, "normal_cam": nrm, "tilt_split_px": 2 * amb, "cost": cost0,
                      "alternatives": [{"uv": uv_a, "cov": sols[0][3], "normal_cam": nrm},
                                       {"uv": uv_b, "cov": cov2, "normal_cam": nrm2}]}
-        if not np.all(np.isfinite(outline)):
-            return None
-        c = outline.mean(axis=0)
-        r = float(np.mean(np.hypot(*(outline - c).T)))
-        result = (uv, cov, E, S, res_px, inl, ok, b, rng_m, extra, n_sectors)
-    uv, cov, E, S, res_px, inl, ok, b, rng_m, extra, n_sectors = result
-    Ein = E[inl]
-    if len(Ein) < 6:
+            flags = ["tilt_ambiguous"] if 2 * amb > 0.02 else []
+        Ein = E[inl]
+        if len(Ein) < 6:
+            continue
+        (ex, ey), (w, h), ang = cv2.fitEllipseDirect(Ein.astype(np.float32))
+        r = 0.25 * (w + h)
+        coverage = float(inl.sum()) / n_sectors
+        rms = float(np.sqrt(np.mean(res_px[inl] ** 2)))
+        chi2 = float(np.sum((res_px[inl] / S[inl]) ** 2))
+        extra["chi2"] = chi2
+        extra["n_edges"] = int(inl.sum())
+        rms_max = (0.25 + 0.04 * r) if limb else (0.1 + 0.03 * r)
+        good = coverage >= (0.45 if limb else 0.6) and rms < rms_max and bool(np.all(np.isfinite(cov)))
+        out[model] = BlobFit(uv=np.asarray(uv, float), cov=np.asarray(cov, float),
+                             uv_ellipse=np.array([ex, ey], float),
+                             ellipse=((float(ex), float(ey)), (float(w), float(h)), float(ang)), radius_px=float(r),
+                             range_m=float(rng_m), edges_uv=Ein, edge_sigma_px=S[inl], coverage=coverage, rms_px=rms,
+                             contrast=float(np.median(b)), blur_px=edges["blur_px"], model=model, ok=bool(good),
+                             flags=tuple(flags), extra=extra)
+    return out
+
+
+def fit_blob(image: np.ndarray, camera: CameraModel, seed_uv, seed_radius_px: float, model: str,
+             size_m: float, noise: float, n_rounds: int = 3, limb: bool = False,
+             r_min_px: float = 1.5) -> BlobFit | None:
+    """Edge-based fit of one silhouette model ("sphere" or "disk", diameter ``size_m``) from a seed; None when no
+    outline is found. See :func:`blob_edges` and :func:`fit_models`."""
+    edges = blob_edges(image, seed_uv, seed_radius_px, noise, n_rounds, limb, r_min_px)
+    if edges is None:
         return None
-    (ex, ey), (w, h), ang = cv2.fitEllipseDirect(Ein.astype(np.float32))
-    ellipse = ((float(ex), float(ey)), (float(w), float(h)), float(ang))
-    coverage = float(inl.sum()) / n_sectors
-    rms = float(np.sqrt(np.mean(res_px[inl] ** 2)))
-    if model == "disk" and extra.get("tilt_split_px", 0) > 0.02:
-        flags.append("tilt_ambiguous")
-    rms_max = (0.25 + 0.04 * r) if limb else (0.1 + 0.03 * r)
-    good = coverage >= (0.45 if limb else 0.6) and rms < rms_max and np.all(np.isfinite(cov))
-    return BlobFit(uv=np.asarray(uv, float), cov=np.asarray(cov, float), uv_ellipse=np.array([ex, ey], float),
-                   ellipse=ellipse, radius_px=float(0.25 * (w + h)), range_m=float(rng_m), edges_uv=Ein,
-                   edge_sigma_px=S[inl], coverage=coverage, rms_px=rms, contrast=float(np.median(b[ok])),
-                   blur_px=float(blur), model=model, ok=bool(good), flags=tuple(flags), extra=extra)
+    return fit_models(camera, edges, {model: size_m}, limb).get(model)

@@ -17,13 +17,15 @@ Rejections: a candidate that fits but must not be used is returned with ``flags`
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Iterable, Mapping, Sequence
 
+import cv2
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 
 from ..geometry.camera import CameraModel
-from .blobs import BlobFit, blob_candidates, fit_blob
+from .blobs import BlobFit, blob_edges, dog_candidates, fit_models, quick_circle
 from .saddle import fit_saddle, saddle_candidates
 
 KINDS = ("sphere", "circle", "checkerboard")
@@ -57,7 +59,7 @@ class Detection:
     range_m: float = float("nan")
     extra: dict = field(default_factory=dict, compare=False, repr=False)
 
-    REJECT = ("border", "merged", "saturated", "size", "not_round", "not_quadrant")
+    REJECT = ("border", "merged", "saturated", "size", "not_round", "not_quadrant", "no_board", "unexpected")
 
     @property
     def usable(self) -> bool:
@@ -104,9 +106,51 @@ def plausible_radius_px(camera: CameraModel, size_m: float, range_m: tuple[float
     return 0.7 * f * (size_m / 2) / range_m[1], 1.3 * f * (size_m / 2) / range_m[0]
 
 
+@dataclass(frozen=True)
+class ExpectedTarget:
+    """A target predicted in the image from a nominal camera pose.
+
+    uv : (2,) predicted image of the centre, px; radius_px : predicted radius (blobs) or half side (checkerboards);
+    kind : "sphere" | "circle" | "checkerboard" or None (any); normal_cam : (3,) unit normal of a disk in the
+    camera frame or None (resolves the disk tilt ambiguity); target_id : the caller's label, returned in
+    ``Detection.extra["target_id"]``.
+    """
+
+    uv: np.ndarray
+    radius_px: float
+    kind: str | None = None
+    normal_cam: np.ndarray | None = None
+    target_id: str | None = None
+
+
+def _coerce_expected(expected) -> list[ExpectedTarget]:
+    out = []
+    for k, e in enumerate(expected):
+        if isinstance(e, ExpectedTarget):
+            t = e
+        elif isinstance(e, Mapping):
+            t = ExpectedTarget(np.asarray(e["uv"], float), float(e["radius_px"]), e.get("kind"),
+                               None if e.get("normal_cam") is None else np.asarray(e["normal_cam"], float),
+                               e.get("target_id", e.get("id")))
+        else:
+            e = list(e)
+            if len(e) < 3:
+                raise ValueError(f"expected[{k}]={e!r} but expected (u, v, radius_px[, kind][, nx, ny, nz])")
+            kind, rest = None, e[3:]
+            if rest and isinstance(rest[0], str):
+                kind, rest = rest[0], rest[1:]
+            normal = np.asarray(rest[:3], float) if len(rest) >= 3 else None
+            t = ExpectedTarget(np.array([float(e[0]), float(e[1])]), float(e[2]), kind, normal)
+        if t.kind is not None and t.kind not in KINDS:
+            raise ValueError(f"expected[{k}].kind={t.kind!r}; use one of {KINDS}")
+        out.append(t)
+    return out
+
+
 def detect_targets(image: np.ndarray, camera: CameraModel, modality: str, kinds: Sequence[str] = KINDS,
                    sizes: Mapping[str, float] | None = None, expected: Iterable | None = None,
-                   keep_rejected: bool = False, range_m: tuple[float, float] = RANGE_M) -> list[Detection]:
+                   keep_rejected: bool = False, range_m: tuple[float, float] = RANGE_M,
+                   search_radius_px: float | None = None) -> list[Detection]:
     """Targets in one image.
 
     Parameters
@@ -116,11 +160,15 @@ def detect_targets(image: np.ndarray, camera: CameraModel, modality: str, kinds:
     modality : "thermal" | "visible"
     kinds : which target kinds to look for
     sizes : {kind: size_m}: sphere and circle diameters, checkerboard side (defaults :data:`DEFAULT_SIZES_M`)
-    expected : optional iterable of (u, v, radius_px) predicted from a nominal pose; detections far from every
-        prediction or of a different size are flagged ``size``. An optional 4th..6th element, the target's unit
-        normal in the camera frame, resolves the two-fold tilt ambiguity of disks.
+    expected : optional predictions from a nominal pose: :class:`ExpectedTarget`, mappings with its fields, or
+        tuples (u, v, radius_px[, kind][, nx, ny, nz]). Candidates are searched within ``search_radius_px`` of the
+        predictions; the common image motion of the predictions (shift, roll, scale of a pose error) is estimated
+        from the candidates by consensus, and each prediction then takes the candidate of its kind at its corrected
+        place. Detections carry ``extra["expected_index"]`` (and ``target_id``); candidates that match no
+        prediction are flagged ``unexpected``.
     keep_rejected : return rejected detections with their flags instead of dropping them
     range_m : plausible range (without ``expected``)
+    search_radius_px : how far a target may lie from its prediction, px (default: 5 deg of pose error, f * 0.087)
 
     Returns
     -------
@@ -136,165 +184,373 @@ def detect_targets(image: np.ndarray, camera: CameraModel, modality: str, kinds:
     if img.shape != (camera.height, camera.width):
         raise ValueError(f"image shape {img.shape} but the camera model is {camera.height}x{camera.width}")
     noise = image_noise(img)
-    exp = [np.asarray(e, float) for e in expected] if expected is not None else None
-    out: list[Detection] = []
-    blob_kinds = [k for k in ("sphere", "circle") if k in kinds]
-    if blob_kinds:
-        out += _detect_blobs(img, sat, camera, modality, blob_kinds, sizes, noise, exp, range_m)
-    if "checkerboard" in kinds:
-        out += _detect_saddles(img, camera, sizes["checkerboard"], noise, exp, range_m)
-    out = _resolve_overlaps(out)
+    # float32 once (24-bit mantissa: 1e-4 K on thermal counts, far below the noise); every fit samples this copy
+    ctx = _Context(np.ascontiguousarray(img, dtype=np.float32), sat, camera, modality, sizes, noise)
+    if expected is None:
+        out = _detect_blind(ctx, kinds, range_m)
+    else:
+        exp = [e for e in _coerce_expected(expected) if e.kind is None or e.kind in kinds]
+        gate = float(search_radius_px) if search_radius_px is not None else \
+            0.5 * (camera.fx + camera.fy) * np.radians(5.0)
+        out = _detect_expected(ctx, kinds, exp, gate)
     out.sort(key=lambda d: -d.score)
     return out if keep_rejected else [d for d in out if d.usable]
 
 
-# --- blobs --------------------------------------------------------------------------------------------------------
+@dataclass
+class _Context:
+    img: np.ndarray
+    sat: float
+    camera: CameraModel
+    modality: str
+    sizes: dict
+    noise: float
 
-def _kind_of(fit_s: BlobFit | None, fit_d: BlobFit | None, blob_kinds, modality, polarity) -> str:
-    if len(blob_kinds) == 1:
-        return blob_kinds[0]
-    # a disk seen at an angle is an ellipse on the sphere of directions; a sphere never is
-    if fit_d is not None:
-        (_, _), (w, h), _ = fit_d.ellipse
-        tilt_split = fit_d.extra.get("tilt_split_px", 0.0)
-        nrm = fit_d.extra.get("normal_cam")
-        C = fit_d.extra.get("center_cam")
-        if nrm is not None and C is not None:
-            cos_t = abs(float(nrm @ (C / np.linalg.norm(C))))
-            if cos_t < 0.9:
-                return "circle"
-    if modality == "visible" and polarity < 0 and fit_s is not None and fit_s.contrast < 0:
-        return "circle"   # dark round blob on a light board (heated plates are dark in the visible)
+
+# --- candidates ---------------------------------------------------------------------------------------------------
+
+def _blob_candidates(ctx: _Context, r_lo: float, r_hi: float, roi=None) -> list[tuple[np.ndarray, float, float]]:
+    """Round blobs that pass the cheap tests: (centre (2,), radius px, polarity) each.
+
+    DoG seeds (:func:`lasercal.image.blobs.dog_candidates`), then :func:`quick_circle`: most rays from the seed
+    must find a step on one circle; heated targets are brighter than their surroundings in the thermal image.
+    """
+    seeds = dog_candidates(ctx.img, ctx.noise, r_lo, r_hi, roi=roi, threshold_sigma=8.0)
+    out = []
+    for s in seeds:
+        q = quick_circle(ctx.img, s.uv, s.radius_px, ctx.noise)
+        if q is None:
+            continue
+        c, r, agree, step = q
+        # a lit sphere's shaded side fades into the background: fewer rays agree in the visible image
+        if agree < (0.5 if ctx.modality == "visible" else 0.75) or not (0.8 * r_lo <= r <= 1.25 * r_hi) or \
+                np.hypot(*(c - s.uv)) > 0.6 * r + 1:
+            continue
+        if ctx.modality == "thermal" and step < 0:
+            continue
+        if any(np.hypot(*(c - o[0])) < 0.5 * max(r, o[1]) for o in out):
+            continue
+        out.append((c, r, float(np.sign(step))))
+    return out
+
+
+def _saddle_candidates(ctx: _Context, half_lo: float, half_hi: float, roi=None) -> list[np.ndarray]:
+    seeds = saddle_candidates(ctx.img, ctx.noise, radius_px=float(np.clip(0.3 * half_lo, 1.5, 6.0)))
+    out = []
+    for s in seeds[:150]:
+        if roi is not None and not roi[int(s[1]), int(s[0])]:
+            continue
+        if any(np.hypot(*(s - o)) < 0.5 * half_lo for o in out):
+            continue
+        out.append(s)
+    return out
+
+
+# --- fits ---------------------------------------------------------------------------------------------------------
+
+def _fit_blob(ctx: _Context, uv, r, kind: str | None, blob_kinds, exp_t: ExpectedTarget | None = None):
+    """Full edge fit of a round candidate; (kind, BlobFit, fits) or None."""
+    limb = ctx.modality == "visible"
+    edges = blob_edges(ctx.img, uv, r, ctx.noise, limb=limb, r_min_px=max(1.5, 0.5 * r))
+    if edges is None:
+        return None
+    models = {}
+    if kind in (None, "sphere") and "sphere" in blob_kinds:
+        models["sphere"] = ctx.sizes["sphere"]
+    if kind in (None, "circle") and "circle" in blob_kinds:
+        models["disk"] = ctx.sizes["circle"]
+    fits = fit_models(ctx.camera, edges, models, limb=limb)
+    if not fits:
+        return None
+    k = kind if kind is not None else _blob_kind(ctx, fits, edges)
+    f = fits.get("sphere" if k == "sphere" else "disk")
+    if f is None:
+        return None
+    if k == "circle" and exp_t is not None and exp_t.normal_cam is not None:
+        f = _pick_disk_tilt(f, exp_t.normal_cam)
+    return k, f, fits
+
+
+def _blob_kind(ctx: _Context, fits, edges) -> str:
+    """Sphere or disk from the outline alone (no prediction).
+
+    A disk seen at an angle is an ellipse on the sphere of directions, a sphere never is: the disk model
+    (5 parameters) must explain the edges significantly better than the cone (3 parameters), an F-test on the
+    edge residuals. A nearly frontal disk is a circle either way; in the visible image the heated plates are dark
+    on a light board, which settles it there.
+    """
+    s, d = fits.get("sphere"), fits.get("disk")
+    if s is None or d is None:
+        return "sphere" if d is None else "circle"
+    n = min(s.extra["n_edges"], d.extra["n_edges"])
+    red_s = s.extra["chi2"] / max(s.extra["n_edges"] - 3, 1)
+    red_d = d.extra["chi2"] / max(d.extra["n_edges"] - 5, 1)
+    F = (red_s * (n - 3) - red_d * (n - 5)) / 2 / max(red_d, 1.0)
+    if F > 15.0 and d.ok:
+        return "circle"
+    if ctx.modality == "visible" and s.contrast < 0:
+        return "circle"
     return "sphere"
 
 
-def _detect_blobs(img, sat, camera, modality, blob_kinds, sizes, noise, exp, range_m) -> list[Detection]:
-    r_lo = min(plausible_radius_px(camera, sizes[k], range_m)[0] for k in blob_kinds)
-    r_hi = max(plausible_radius_px(camera, sizes[k], range_m)[1] for k in blob_kinds)
-    seeds = blob_candidates(img, noise, r_lo, r_hi)
-    fits = []
-    for seed in seeds:
-        fit_s = fit_blob(img, camera, seed.uv, seed.radius_px, "sphere", sizes.get("sphere", 0.145), noise,
-                         limb=(modality == "visible"), r_min_px=r_lo) if "sphere" in blob_kinds else None
-        base = fit_s
-        fit_d = None
-        if "circle" in blob_kinds and ("sphere" not in blob_kinds or (base is not None and base.ok)):
-            fit_d = fit_blob(img, camera, seed.uv, seed.radius_px, "disk", sizes["circle"], noise, r_min_px=r_lo)
-        cands = [f for f in (fit_s, fit_d) if f is not None]
-        if not cands:
-            continue
-        kind = _kind_of(fit_s, fit_d, blob_kinds, modality, seed.polarity)
-        fit = fit_s if kind == "sphere" else fit_d
-        if fit is None:
-            fit = cands[0]
-            kind = "sphere" if fit.model == "sphere" else "circle"
-        if not fit.ok and not (fit_s is not None and fit_s.ok) and not (fit_d is not None and fit_d.ok):
-            continue   # not a round target at all (box corner, wall edge, noise): no detection
-        if kind == "circle" and exp is not None and fit_d is not None:
-            fit = _pick_disk_tilt(fit, exp)
-        fits.append((fit, kind, seed))
-    # duplicates (both polarities of one lit sphere, two seeds of one blob): keep the best
-    fits.sort(key=lambda t: (not t[0].ok, t[0].rms_px / max(t[0].coverage, 1e-3)))
-    kept: list = []
-    for f, k, s in fits:
-        if any(np.hypot(*(f.uv - g.uv)) < 0.5 * max(f.radius_px, g.radius_px) for g, _, _ in kept):
-            continue
-        kept.append((f, k, s))
-    H, W = img.shape
-    dets = []
-    for f, kind, seed in kept:
-        flags = list(f.flags)
-        (cx, cy), (w, h), _ = f.ellipse
-        rr = 0.5 * max(w, h) + 2.0
-        if cx - rr < -0.5 or cy - rr < -0.5 or cx + rr > W - 0.5 or cy + rr > H - 0.5 or seed.touches_border:
-            flags.append("border")
-        if seed.n_lobes > 1 or any(
-                g is not f and np.hypot(*(f.uv - g.uv)) < f.radius_px + g.radius_px + 2.5 for g, _, _ in kept):
-            flags.append("merged")
-        if not f.ok:
-            flags.append("not_round")
-        if np.isfinite(sat):
-            yy, xx = np.mgrid[0:H, 0:W]
-            m = (xx - cx) ** 2 + (yy - cy) ** 2 <= (0.5 * min(w, h)) ** 2
-            if m.any() and np.mean(img[m] >= sat) > 0.02:
-                flags.append("saturated")
-        lo, hi = plausible_radius_px(camera, sizes[kind], range_m)
-        if exp is not None:
-            if not _matches_expected(f.uv, f.radius_px, exp):
-                flags.append("size")
-        elif not lo <= f.radius_px <= hi:
-            flags.append("size")
-        score = abs(f.contrast) / noise * f.coverage
-        dets.append(Detection(uv=f.uv, cov=f.cov, kind=kind, radius_px=f.radius_px, score=float(score),
-                              flags=tuple(dict.fromkeys(flags)), ellipse=f.ellipse, uv_ellipse=f.uv_ellipse,
-                              range_m=f.range_m, extra={"fit": f}))
-    return dets
+def _board_around(ctx: _Context, uv, r) -> bool:
+    """A dark disk on a light board: the ring just outside the disk is lighter than both the disk and the
+    surroundings beyond the board (the board extends 2.5 disk radii from the centre)."""
+    t = np.linspace(0, 2 * np.pi, 48, endpoint=False)
+
+    def ring(a, b):
+        rr = np.linspace(a, b, 4) * r
+        p = uv + np.stack([np.cos(t)[:, None] * rr[None], np.sin(t)[:, None] * rr[None]], -1).reshape(-1, 2)
+        H, W = ctx.img.shape
+        p = p[(p[:, 0] >= 0) & (p[:, 0] <= W - 1) & (p[:, 1] >= 0) & (p[:, 1] <= H - 1)]
+        if len(p) < 20:
+            return np.array([np.nan])
+        m = p.astype(np.float32).reshape(-1, 1, 2)
+        return cv2.remap(ctx.img, m[..., 0], m[..., 1], cv2.INTER_LINEAR).ravel()
+
+    inner = np.median(ring(0.0, 0.6))
+    board = ring(1.4, 2.2)
+    beyond = np.median(ring(4.0, 4.8))
+    contrast = np.median(board) - inner
+    if not np.isfinite(contrast) or contrast < 8 * ctx.noise:
+        return False
+    uniform = 1.4826 * np.median(np.abs(board - np.median(board))) < 0.2 * contrast + 3 * ctx.noise
+    return bool(uniform and np.isfinite(beyond) and abs(np.median(board) - beyond) > 0.15 * contrast)
 
 
-def _matches_expected(uv, radius_px, exp, pos_tol_px: float | None = None) -> bool:
+def _blob_detection(ctx: _Context, kind: str, f: BlobFit, others, r_pred: float | None, extra: dict) -> Detection:
+    H, W = ctx.img.shape
+    flags = list(f.flags)
+    (cx, cy), (w, h), _ = f.ellipse
+    rr = 0.5 * max(w, h) + 2.0
+    if cx - rr < -0.5 or cy - rr < -0.5 or cx + rr > W - 0.5 or cy + rr > H - 0.5:
+        flags.append("border")
+    pol = np.sign(f.contrast)
+    if any(np.hypot(*(f.uv - c)) > 0.5 * max(f.radius_px, rc) and
+           np.hypot(*(f.uv - c)) < f.radius_px + rc + 2.5 and (pc == pol or ctx.modality == "thermal")
+           for c, rc, pc in others):
+        flags.append("merged")
+    if not f.ok:
+        flags.append("not_round")
+    if np.isfinite(ctx.sat):
+        x0, x1 = int(max(cx - w / 2, 0)), int(min(cx + w / 2 + 1, W))
+        y0, y1 = int(max(cy - h / 2, 0)), int(min(cy + h / 2 + 1, H))
+        yy, xx = np.mgrid[y0:y1, x0:x1]
+        m = (xx - cx) ** 2 + (yy - cy) ** 2 <= (0.5 * min(w, h)) ** 2
+        if m.any() and np.mean(ctx.img[y0:y1, x0:x1][m] >= ctx.sat) > 0.02:
+            flags.append("saturated")
+    if r_pred is not None and not 0.7 * r_pred <= f.radius_px <= 1.4 * r_pred:
+        flags.append("size")
+    if ctx.modality == "visible" and kind == "circle" and not _board_around(ctx, f.uv, f.radius_px):
+        flags.append("no_board")   # a dark round blob without its board: a sphere's shadow, a hole
+    score = abs(f.contrast) / ctx.noise * f.coverage
+    return Detection(uv=f.uv, cov=f.cov, kind=kind, radius_px=f.radius_px, score=float(score),
+                     flags=tuple(dict.fromkeys(flags)), ellipse=f.ellipse, uv_ellipse=f.uv_ellipse,
+                     range_m=f.range_m, extra={"fit": f, **extra})
+
+
+def _fit_board(ctx: _Context, seed, half_lo, half_hi, half_pred=None):
+    window = float(np.clip(0.45 * (half_pred or half_lo), 3.0, 14.0))
+    fit = fit_saddle(ctx.img, seed, ctx.noise, window_px=window, half_size_range_px=(0.6 * half_lo, half_hi))
+    if fit is None or not fit.ok:
+        return None
+    window2 = float(np.clip(0.55 * fit.half_size_px, 3.0, 25.0))
+    if abs(window2 - window) > 1.0:
+        fit2 = fit_saddle(ctx.img, fit.uv, ctx.noise, window_px=window2, half_size_range_px=(0.6 * half_lo, half_hi))
+        if fit2 is not None and fit2.ok:
+            fit = fit2
+    return fit
+
+
+def _board_detection(ctx: _Context, fit, half_pred, extra) -> Detection:
+    H, W = ctx.img.shape
+    flags = list(fit.flags)
+    hs = fit.half_size_px
+    if fit.uv[0] - hs < 0 or fit.uv[1] - hs < 0 or fit.uv[0] + hs > W - 1 or fit.uv[1] + hs > H - 1:
+        flags.append("border")
+    if half_pred is not None and not 0.65 * half_pred <= hs <= 1.5 * half_pred:
+        flags.append("size")
+    return Detection(uv=fit.uv, cov=fit.cov, kind="checkerboard", radius_px=hs, score=float(abs(fit.contrast) / ctx.noise),
+                     flags=tuple(flags), extra={"fit": fit, **extra})
+
+
+# --- blind mode ---------------------------------------------------------------------------------------------------
+
+def _detect_blind(ctx: _Context, kinds, range_m) -> list[Detection]:
+    blob_kinds = [k for k in ("sphere", "circle") if k in kinds]
+    out: list[Detection] = []
+    boards = []
+    if "checkerboard" in kinds:
+        lo, hi = plausible_radius_px(ctx.camera, ctx.sizes["checkerboard"], range_m)
+        for s in _saddle_candidates(ctx, lo, hi):
+            if any(np.hypot(*(s - d.uv)) < 0.5 * lo for d in out):
+                continue
+            fit = _fit_board(ctx, s, lo, hi)
+            if fit is None or any(np.hypot(*(fit.uv - d.uv)) < 0.5 * lo for d in out):
+                continue
+            out.append(_board_detection(ctx, fit, None, {}))
+        boards = [d for d in out if d.usable]
+    if blob_kinds:
+        r_lo = min(plausible_radius_px(ctx.camera, ctx.sizes[k], range_m)[0] for k in blob_kinds)
+        r_hi = max(plausible_radius_px(ctx.camera, ctx.sizes[k], range_m)[1] for k in blob_kinds)
+        cands = _blob_candidates(ctx, r_lo, r_hi)
+        # a quadrant of a detected checkerboard is not a blob
+        cands = [c for c in cands if not any(np.hypot(*(c[0] - b.uv)) < 1.6 * b.radius_px for b in boards)]
+        others = list(cands)
+        for c, r, pol in cands:
+            res = _fit_blob(ctx, c, r, None, blob_kinds)
+            if res is None:
+                continue
+            kind, f, _ = res
+            if any(np.hypot(*(f.uv - d.uv)) < 0.5 * max(f.radius_px, d.radius_px) for d in out
+                   if d.kind != "checkerboard"):
+                continue
+            lo, hi = plausible_radius_px(ctx.camera, ctx.sizes[kind], range_m)
+            d = _blob_detection(ctx, kind, f, others, None, {})
+            if not lo <= f.radius_px <= hi:
+                d = replace(d, flags=d.flags + ("size",))
+            out.append(d)
+    return out
+
+
+# --- with predictions ---------------------------------------------------------------------------------------------
+
+def _family(kind):
+    return None if kind is None else ("board" if kind == "checkerboard" else "blob")
+
+
+def _similarity(P, C):
+    """Least-squares 2D similarity (scale-rotation A (2, 2), shift t (2,)) with C ~ P @ A.T + t."""
+    mp, mc = P.mean(0), C.mean(0)
+    p, c = P - mp, C - mc
+    a = np.sum(p * c) / max(np.sum(p * p), 1e-9)
+    b = np.sum(p[:, 0] * c[:, 1] - p[:, 1] * c[:, 0]) / max(np.sum(p * p), 1e-9)
+    A = np.array([[a, -b], [b, a]])
+    return A, mc - mp @ A.T
+
+
+def _detect_expected(ctx: _Context, kinds, exp: list[ExpectedTarget], gate: float) -> list[Detection]:
+    if not exp:
+        return []
+    H, W = ctx.img.shape
+    P = np.array([e.uv for e in exp])
+    R = np.array([e.radius_px for e in exp])
+    fam = [_family(e.kind) for e in exp]
+    blob_kinds = [k for k in ("sphere", "circle") if k in kinds]
+    roi = np.zeros((H, W), np.uint8)
     for e in exp:
-        tol = pos_tol_px if pos_tol_px is not None else max(8.0, 1.5 * e[2])
-        if np.hypot(uv[0] - e[0], uv[1] - e[1]) <= tol and 0.65 * e[2] <= radius_px <= 1.5 * e[2]:
-            return True
-    return False
+        cv2.circle(roi, (int(round(e.uv[0])), int(round(e.uv[1]))), int(gate + 1.5 * e.radius_px + 2), 1, -1)
+    roi = roi.astype(bool)
+    cands = []   # (uv, r, family)
+    rb = [e.radius_px for e, f in zip(exp, fam) if f in (None, "blob")]
+    if rb and blob_kinds:
+        blob_c = _blob_candidates(ctx, 0.6 * min(rb), 1.5 * max(rb), roi)
+        cands += [(c, r, "blob") for c, r, _ in blob_c]
+    rq = [e.radius_px for e, f in zip(exp, fam) if f in (None, "board")]
+    if rq and "checkerboard" in kinds:
+        cands += [(s, None, "board") for s in _saddle_candidates(ctx, 0.6 * min(rq), 1.5 * max(rq), roi)]
+    # quadrants of a checkerboard look like blobs to the DoG: a blob seed right next to a saddle is not a blob
+    sad = [c for c, _, f in cands if f == "board"]
+    cands = [c for c in cands if c[2] == "board" or not any(np.hypot(*(c[0] - s)) < 1.8 * c[1] for s in sad)]
+
+    def compatible(i, j):
+        c, r, f = cands[j]
+        if fam[i] is not None and fam[i] != f:
+            return False
+        return r is None or 0.6 * R[i] <= r <= 1.6 * R[i]
+
+    # consensus on the common motion: every compatible (prediction, candidate) pair proposes a shift
+    tol1 = max(6.0, 0.2 * gate)
+    C = np.array([c for c, _, _ in cands]) if cands else np.zeros((0, 2))
+    comp = np.array([[compatible(i, j) for j in range(len(cands))] for i in range(len(exp))], bool).reshape(
+        len(exp), len(cands))
+    best = None
+    for i in range(len(exp)):
+        for j in np.flatnonzero(comp[i]):
+            dv = C[j] - P[i]
+            if np.hypot(*dv) > gate:
+                continue
+            D = np.hypot(*(C[None, :, :] - (P + dv)[:, None, :]).transpose(2, 0, 1))
+            D = np.where(comp, D, np.inf)
+            dmin = D.min(axis=1) if len(cands) else np.full(len(exp), np.inf)
+            n_in = int(np.sum(dmin < tol1))
+            cost = float(np.sum(np.minimum(dmin, tol1)))
+            if best is None or (n_in, -cost) > (best[0], -best[1]):
+                best = (n_in, cost, dv)
+    A, t = np.eye(2), np.zeros(2)
+    if best is not None:
+        t = best[2]
+        tol = tol1
+        for it in range(3):
+            Q = P @ A.T + t
+            D = np.where(comp, np.hypot(*(C[None] - Q[:, None]).transpose(2, 0, 1)), np.inf)
+            ii, jj = linear_sum_assignment(np.minimum(D, 1e6))
+            m = D[ii, jj] < tol
+            ii, jj = ii[m], jj[m]
+            if len(ii) >= 3:
+                A, t = _similarity(P[ii], C[jj])
+                if abs(np.linalg.det(A) - 1) > 0.2:   # a degenerate fit; keep the shift
+                    A, t = np.eye(2), np.mean(C[jj] - P[ii], axis=0)
+            elif len(ii):
+                A, t = np.eye(2), np.mean(C[jj] - P[ii], axis=0)
+            tol = max(4.0, 0.1 * gate)
+    Q = P @ A.T + t
+    tol = max(4.0, 0.1 * gate) if best is not None else gate
+    if len(cands):
+        D = np.where(comp, np.hypot(*(C[None] - Q[:, None]).transpose(2, 0, 1)), np.inf)
+        ii, jj = linear_sum_assignment(np.minimum(D, 1e6))
+        match = {int(i): int(j) for i, j in zip(ii, jj) if D[i, j] < tol}
+    else:
+        match = {}
+    others = [o for o in blob_c] if rb and blob_kinds else []
+    out: list[Detection] = []
+    used = set(match.values())
+    for i, e in enumerate(exp):
+        extra = {"expected_index": i, "target_id": e.target_id}
+        j = match.get(i)
+        seed = C[j] if j is not None else Q[i]
+        if not (-e.radius_px <= seed[0] <= W - 1 + e.radius_px and -e.radius_px <= seed[1] <= H - 1 + e.radius_px):
+            continue
+        fi = fam[i] if fam[i] is not None else (cands[j][2] if j is not None else None)
+        if fi in (None, "blob") and blob_kinds:
+            r0 = cands[j][1] if j is not None else e.radius_px
+            if j is None:   # nothing found at the corrected prediction: a direct, cheap look there
+                q = quick_circle(ctx.img, seed, e.radius_px, ctx.noise)
+                if q is None or q[2] < (0.5 if ctx.modality == "visible" else 0.75) or \
+                        np.hypot(*(q[0] - seed)) > tol or \
+                        (ctx.modality == "thermal" and q[3] < 0):
+                    continue
+                seed, r0 = q[0], q[1]
+            res = _fit_blob(ctx, seed, r0, e.kind, blob_kinds, e)
+            if res is None:
+                continue
+            kind, f, _ = res
+            if np.hypot(*(f.uv - Q[i])) > tol + 2:
+                continue
+            out.append(_blob_detection(ctx, kind, f, others, e.radius_px * np.sqrt(abs(np.linalg.det(A))), extra))
+        elif fi == "board":
+            fit = _fit_board(ctx, seed, 0.6 * e.radius_px, 1.5 * e.radius_px, e.radius_px)
+            if fit is None or np.hypot(*(fit.uv - Q[i])) > tol + 2:
+                continue
+            out.append(_board_detection(ctx, fit, e.radius_px * np.sqrt(abs(np.linalg.det(A))), extra))
+    # one detection per image feature: two predictions on one blob keep the nearer one
+    out.sort(key=lambda d: np.hypot(*(d.uv - Q[d.extra["expected_index"]])))
+    kept = []
+    for d in out:
+        if any(np.hypot(*(d.uv - k.uv)) < 0.5 * max(d.radius_px, k.radius_px) for k in kept):
+            continue
+        kept.append(d)
+    return kept
 
 
-def _pick_disk_tilt(fit: BlobFit, exp) -> BlobFit:
-    """Use the expected normal (if given for the nearest prediction) to choose between the two disk poses."""
+def _pick_disk_tilt(fit: BlobFit, normal_cam) -> BlobFit:
+    """Use the expected normal to choose between the two disk poses."""
     alts = fit.extra.get("alternatives")
     if not alts:
         return fit
-    near = min(exp, key=lambda e: np.hypot(fit.uv[0] - e[0], fit.uv[1] - e[1]))
-    if len(near) < 6:
-        return fit
-    n_exp = near[3:6] / np.linalg.norm(near[3:6])
+    n_exp = np.asarray(normal_cam, float) / np.linalg.norm(normal_cam)
     best = max(alts, key=lambda a: abs(float(a["normal_cam"] @ n_exp)))
-    from dataclasses import replace
     flags = tuple(f for f in fit.flags if f != "tilt_ambiguous")
     return replace(fit, uv=best["uv"], cov=best["cov"], flags=flags)
 
 
-# --- checkerboards ------------------------------------------------------------------------------------------------
-
-def _detect_saddles(img, camera, size_m, noise, exp, range_m) -> list[Detection]:
-    lo, hi = plausible_radius_px(camera, size_m, range_m)
-    H, W = img.shape
-    dets = []
-    seeds = saddle_candidates(img, noise, radius_px=max(1.5, 0.35 * lo))
-    for seed in seeds:
-        if any(np.hypot(*(seed - d.uv)) < 0.5 * lo for d in dets):
-            continue
-        window = float(np.clip(0.7 * lo, 3.0, 12.0))
-        fit = fit_saddle(img, seed, noise, window_px=window, half_size_range_px=(0.6 * lo, hi))
-        if fit is None or not fit.ok:
-            continue
-        # second pass with a window matched to the measured size
-        window2 = float(np.clip(0.6 * fit.half_size_px, 3.0, 20.0))
-        if abs(window2 - window) > 1.0:
-            fit2 = fit_saddle(img, fit.uv, noise, window_px=window2, half_size_range_px=(0.6 * lo, hi))
-            if fit2 is not None and fit2.ok:
-                fit = fit2
-        if any(np.hypot(*(fit.uv - d.uv)) < 0.5 * lo for d in dets):
-            continue
-        flags = []
-        hs = fit.half_size_px
-        if fit.uv[0] - hs < 0 or fit.uv[1] - hs < 0 or fit.uv[0] + hs > W - 1 or fit.uv[1] + hs > H - 1:
-            flags.append("border")
-        if exp is not None and not _matches_expected(fit.uv, hs, exp):
-            flags.append("size")
-        score = abs(fit.contrast) / noise
-        dets.append(Detection(uv=fit.uv, cov=fit.cov, kind="checkerboard", radius_px=hs, score=float(score),
-                              flags=tuple(flags), extra={"fit": fit}))
-    return dets
-
-
-def _resolve_overlaps(dets: list[Detection]) -> list[Detection]:
-    """A saddle inside a blob or a blob on a checkerboard quadrant: keep the better-supported one."""
-    out = []
-    for d in dets:
-        clash = [e for e in dets if e is not d and e.kind != d.kind and
-                 np.hypot(*(d.uv - e.uv)) < max(d.radius_px, e.radius_px)]
-        if d.kind != "checkerboard" and any(e.kind == "checkerboard" and e.usable for e in clash):
-            continue   # a quadrant of a checkerboard mistaken for a blob
-        out.append(d)
-    return out

@@ -19,7 +19,8 @@ from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
+from scipy.optimize import least_squares, linear_sum_assignment
+from scipy.spatial.transform import Rotation
 
 from ..geometry.camera import CameraModel
 from ..geometry.pose import invert
@@ -83,8 +84,47 @@ def _triangulate_depths(ra, rb, T_b_a):
 def pair_detections(dets_a: Sequence, dets_b: Sequence, camera_a: CameraModel, camera_b: CameraModel,
                     T_body_a, T_body_b, rotation_sigma_rad: float = np.radians(3.0),
                     translation_sigma_m: float = 0.1, range_m: tuple[float, float] = (3.0, 15.0),
-                    k_sigma: float = 3.0, sizes: dict | None = None) -> PairingResult:
-    """Pair detections (objects with ``uv`` (2,), ``kind``, ``radius_px``, ``cov``) of camera a with camera b.
+                    k_sigma: float = 3.0, sizes: dict | None = None, refine: bool = True) -> PairingResult:
+    """Pair detections of camera a with camera b; see :func:`_pair_once` for the gate and the assignment.
+
+    With ``refine`` (default), the relative rotation of the two cameras is re-estimated from the first pass's
+    unambiguous pairs (at least 4: the Sampson distances are minimised over a rotation correction, scipy
+    least_squares), and the pairing is repeated with the gate set by the refined fit (k_sigma times its residual
+    RMS plus the detections' sigma and the translation term): far fewer candidates share a gate, so most pairs
+    that were ambiguous become unique. The refinement never adds a pair the first pass found wrong-kinded or
+    behind a camera (the same tests run).
+    """
+    first = _pair_once(dets_a, dets_b, camera_a, camera_b, T_body_a, T_body_b, rotation_sigma_rad,
+                       translation_sigma_m, range_m, k_sigma, sizes)
+    if not refine or len(first.pairs) < 4:
+        return first
+    T_body_a = np.asarray(T_body_a, float)
+    T_body_b = np.asarray(T_body_b, float)
+    ra = camera_a.unproject(np.array([dets_a[p.index_a].uv for p in first.pairs])) @ camera_a.K.T
+    rb = camera_b.unproject(np.array([dets_b[p.index_b].uv for p in first.pairs])) @ camera_b.K.T
+
+    def T_b_corrected(rv):
+        T = T_body_b.copy()
+        T[:3, :3] = T_body_b[:3, :3] @ Rotation.from_rotvec(rv).as_matrix()
+        return T
+
+    def fun(rv):
+        F = fundamental_from_poses(camera_a, camera_b, T_body_a, T_b_corrected(rv))
+        return np.diag(sampson(F, ra, rb))
+
+    sol = least_squares(fun, np.zeros(3), loss="soft_l1", f_scale=1.0, x_scale=1e-3)
+    rms = float(np.sqrt(np.mean(sol.fun ** 2)))
+    f = max(camera_a.fx, camera_b.fx)
+    # the residual rotation error after the fit is about rms / f; translation is not refined
+    rot_sigma = max(rms / f, np.radians(0.05))
+    second = _pair_once(dets_a, dets_b, camera_a, camera_b, T_body_a, T_b_corrected(sol.x), rot_sigma,
+                        translation_sigma_m, range_m, k_sigma, sizes)
+    return second if len(second.pairs) >= len(first.pairs) else first
+
+
+def _pair_once(dets_a, dets_b, camera_a, camera_b, T_body_a, T_body_b, rotation_sigma_rad, translation_sigma_m,
+               range_m, k_sigma, sizes) -> PairingResult:
+    """One pass: pair detections (objects with ``uv`` (2,), ``kind``, ``radius_px``, ``cov``) of camera a with b.
 
     T_body_a, T_body_b : (4, 4) rough poses of the cameras (optical frames) in the body frame
     rotation_sigma_rad, translation_sigma_m : 1-sigma uncertainty of each rough pose, per axis

@@ -69,21 +69,29 @@ def saddle_candidates(image: np.ndarray, noise: float, radius_px: float = 3.0, t
     order = np.argsort(-resp[ys, xs])
     out = []
     H, W = img.shape
-    ring_r = 1.8 * radius_px
-    t = np.arange(16) * (2 * np.pi / 16) + np.pi / 16
+    t = np.arange(24) * (2 * np.pi / 24) + np.pi / 24
     for i in order:
         if len(out) >= max_candidates:
             break
         x, y = xs[i], ys[i]
-        pts = np.column_stack([x + ring_r * np.cos(t), y + ring_r * np.sin(t)])
-        if pts.min() < 0 or pts[:, 0].max() > W - 1 or pts[:, 1].max() > H - 1:
-            continue
-        m = pts.astype(np.float32).reshape(-1, 1, 2)
-        ring = cv2.remap(img, m[..., 0], m[..., 1], cv2.INTER_LINEAR).ravel()
-        # four alternating quadrants: the ring correlates with the 4-cycle cos(2 t - phi), not with cos(t)
-        c2 = np.abs(np.sum(ring * np.exp(-2j * t)))
-        c1 = np.abs(np.sum(ring * np.exp(-1j * t)))
-        if c2 > 2.0 * c1 and c2 > 6 * noise * np.sqrt(len(t)):
+        ok = True
+        for ring_r in (1.6 * radius_px, 2.4 * radius_px):
+            pts = np.column_stack([x + ring_r * np.cos(t), y + ring_r * np.sin(t)])
+            if pts.min() < 0 or pts[:, 0].max() > W - 1 or pts[:, 1].max() > H - 1:
+                ok = False
+                break
+            m = pts.astype(np.float32).reshape(-1, 1, 2)
+            ring = cv2.remap(img, m[..., 0], m[..., 1], cv2.INTER_LINEAR).ravel()
+            # four alternating quadrants: the ring correlates with the 4-cycle cos(2 t - phi), not with cos(t);
+            # and the alternation fills the ring (a square wave: |c2| = (2 / pi) n std), where a thin bar through
+            # the point (a stand) gives two narrow dips only (|c2| ~ n std sqrt(w / (1 - w)) for a width w)
+            c2 = np.abs(np.sum(ring * np.exp(-2j * t)))
+            c1 = np.abs(np.sum(ring * np.exp(-1j * t)))
+            sd = float(np.std(ring))
+            if not (c2 > 2.0 * c1 and c2 > 6 * noise * np.sqrt(len(t)) and c2 > 0.5 * len(t) * sd):
+                ok = False
+                break
+        if ok:
             out.append(np.array([x, y], float))
     return out
 
@@ -100,7 +108,7 @@ def _model(x, X, Y):
 def fit_saddle(image: np.ndarray, seed_uv, noise: float, window_px: float = 5.0,
                half_size_range_px: tuple[float, float] = (3.0, 60.0)) -> SaddleFit | None:
     """Sub-pixel saddle centre near ``seed_uv`` from the pixels within ``window_px``; None if the fit fails."""
-    img = np.asarray(image, dtype=np.float64)
+    img = np.asarray(image)
     H, W = img.shape
     seed = np.asarray(seed_uv, float)
     r = float(window_px)
@@ -110,7 +118,7 @@ def fit_saddle(image: np.ndarray, seed_uv, noise: float, window_px: float = 5.0,
         return None
     Y, X = np.mgrid[y0:y1 + 1, x0:x1 + 1].astype(np.float64)
     sel = (X - seed[0]) ** 2 + (Y - seed[1]) ** 2 <= r * r
-    X, Y, V = X[sel], Y[sel], img[y0:y1 + 1, x0:x1 + 1][sel]
+    X, Y, V = X[sel], Y[sel], img[y0:y1 + 1, x0:x1 + 1][sel].astype(np.float64)
     # initial lines: axis-aligned or diagonal, whichever the quadrant means support better
     dx, dy = X - seed[0], Y - seed[1]
     best = None
@@ -143,7 +151,7 @@ def fit_saddle(image: np.ndarray, seed_uv, noise: float, window_px: float = 5.0,
     ang = np.array([x[2], x[3]])
     between = abs(np.sin(x[2] - x[3]))
     ok = (np.hypot(*(uv - seed)) < 0.6 * r and between > 0.5 and abs(x[6]) > 8 * noise and
-          rms < 2.0 * noise + 0.08 * abs(x[6]) and np.all(np.isfinite(cov)) and abs(x[4]) < 0.5 * r)
+          rms < 3.0 * noise + 0.1 * abs(x[6]) and np.all(np.isfinite(cov)) and abs(x[4]) < 0.5 * r)
     half = _half_size(img, uv, ang, x[6], x[5], half_size_range_px) if ok else None
     if ok and half is None:
         ok = False
@@ -167,7 +175,7 @@ def _half_size(img, uv, ang, b, a, rng_px) -> float | None:
         if inside.sum() < 3 or not np.all(np.isfinite(pts)):
             return None
         m = pts[inside].astype(np.float32).reshape(-1, 1, 2)
-        prof = cv2.remap(img.astype(np.float32), m[..., 0], m[..., 1], cv2.INTER_LINEAR).ravel()
+        prof = cv2.remap(np.asarray(img, np.float32), m[..., 0], m[..., 1], cv2.INTER_LINEAR).ravel()
         # expected quadrant level: sign of erf(d1) erf(d2) along the diagonal between the lines
         p0 = uv + 2.0 * diag
         sgn = np.sign(np.dot(p0 - uv, np.array([-d1[1], d1[0]])) * np.dot(p0 - uv, np.array([-d2[1], d2[0]])))
@@ -180,6 +188,11 @@ def _half_size(img, uv, ang, b, a, rng_px) -> float | None:
         end = start + int(np.argmin(good[start:])) if not good[start:].all() else len(good)
         ext.append(radii[min(end, len(radii) - 1)] / np.sqrt(2) * np.sqrt(1 + abs(np.dot(d1, d2))))
     ext = np.array(ext)
-    if ext.min() < rng_px[0] or np.median(ext) > rng_px[1] or ext.max() > 2.0 * ext.min() + 2:
+    # a quadrant whose level matches the backing board has no visible end (thermal: the low-emissivity squares
+    # mirror the surroundings): accept when one pair of opposite diagonals agrees and lies in range
+    pairs = [ext[[0, 2]], ext[[1, 3]]]
+    good = [p for p in pairs if p.max() <= 1.25 * p.min() + 1.0 and rng_px[0] <= p.mean() <= rng_px[1]]
+    if not good:
         return None
+    ext = np.concatenate(good)
     return float(np.mean(ext))

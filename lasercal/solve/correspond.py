@@ -44,6 +44,9 @@ NOMINAL_ROT_RAD = np.radians(5.0)
 NOMINAL_TRANS_M = 0.2
 """Stated accuracy of a nominal pose, translation."""
 
+CAMERA_WITHIN_M = 3.0
+"""Default bound of the search on the camera's distance from the body origin (or from the nominal position)."""
+
 _FORBIDDEN = 1e18
 
 
@@ -245,8 +248,13 @@ def _name(prob: _Problem, j: int) -> str:
     return str(prob.ids[j])
 
 
-def _describe(prob: _Problem, s: _State) -> str:
-    return ", ".join(f"d{i}->{_name(prob, j)}" for i, j in s.pairs)
+def _differences(prob: _Problem, a: _State, b: _State, limit: int = 6) -> str:
+    """The detections that the two solutions match differently, 'd3: T7 or T8', at most ``limit`` of them."""
+    pa, pb = dict(a.pairs), dict(b.pairs)
+    diff = [i for i in sorted(set(pa) | set(pb)) if pa.get(i) != pb.get(i)]
+    text = ", ".join(f"d{i}: {_name(prob, pa[i]) if i in pa else '-'} or {_name(prob, pb[i]) if i in pb else '-'}"
+                     for i in diff[:limit])
+    return text + (f", and {len(diff) - limit} more" if len(diff) > limit else "")
 
 
 # --- nominal path -----------------------------------------------------------------------------------------------------
@@ -266,7 +274,8 @@ def _kabsch_two(a1, a2, b1, b2) -> np.ndarray:
     return A @ np.transpose(B, (0, 2, 1))
 
 
-def _nominal_starts(prob: _Problem, T_nominal, rot_rad, trans_m, max_starts=6):
+def _nominal_starts(prob: _Problem, T_nominal, rot_rad, trans_m, max_starts=6, max_pairs=200_000,
+                    max_hypotheses=4_000):
     """Rotation corrections of the nominal from pairs of gated candidates, best first, mutually distinct.
 
     Returns [(score, T_body_cam_start)], the residual (translation-sized) gate (N,), and the candidate count."""
@@ -286,7 +295,12 @@ def _nominal_starts(prob: _Problem, T_nominal, rot_rad, trans_m, max_starts=6):
     if len(ci) < 2:
         return [], gate_res, len(ci)
     b = p / np.linalg.norm(p, axis=1, keepdims=True)
-    k1, k2 = np.triu_indices(len(ci), 1)
+    rng = np.random.default_rng(prob.seed)
+    n_pairs = len(ci) * (len(ci) - 1) // 2
+    if n_pairs <= max_pairs:
+        k1, k2 = np.triu_indices(len(ci), 1)
+    else:                                   # dense scenes: a seeded sample of the candidate pairs keeps memory bounded
+        k1, k2 = rng.integers(0, len(ci), max_pairs), rng.integers(0, len(ci), max_pairs)
     keep = (ci[k1] != ci[k2]) & (cj[k1] != cj[k2])
     k1, k2 = k1[keep], k2[keep]
     a1, a2 = prob.rays[ci[k1]], prob.rays[ci[k2]]
@@ -305,14 +319,21 @@ def _nominal_starts(prob: _Problem, T_nominal, rot_rad, trans_m, max_starts=6):
     R = R[angle < limit]
     if len(R) == 0:
         return [], gate_res, len(ci)
+    if len(R) > max_hypotheses:
+        R = R[rng.choice(len(R), max_hypotheses, replace=False)]
     # score: soft count of detections that land within the residual gate of some rotated prediction
-    q = np.einsum("hij,nj->hni", R, p)                       # (H, N, 3)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uq = q[:, :, :2] / q[:, :, 2:3] * [cam.fx, cam.fy] + [cam.cx, cam.cy]
-    diff = prob.uv_und[None, :, None, :] - uq[:, None, :, :]
-    d2 = (diff[..., 0] ** 2 + diff[..., 1] ** 2) / gate_res[None, None, :] ** 2
-    d2 = np.where(prob.allowed[None] & front[None, None, :] & np.isfinite(d2), d2, np.inf)
-    score = np.clip(1.0 - d2.min(axis=2), 0.0, None).sum(axis=1)
+    M, N = prob.allowed.shape
+    mask = prob.allowed & front[None, :]
+    score = np.empty(len(R))
+    chunk = max(1, int(4e6 // (M * N)))
+    for c in range(0, len(R), chunk):
+        q = np.einsum("hij,nj->hni", R[c:c + chunk], p)                       # (H, N, 3)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uq = q[:, :, :2] / q[:, :, 2:3] * [cam.fx, cam.fy] + [cam.cx, cam.cy]
+        diff = prob.uv_und[None, :, None, :] - uq[:, None, :, :]
+        d2 = (diff[..., 0] ** 2 + diff[..., 1] ** 2) / gate_res[None, None, :] ** 2
+        d2 = np.where(mask[None] & np.isfinite(d2), d2, np.inf)
+        score[c:c + chunk] = np.clip(1.0 - d2.min(axis=2), 0.0, None).sum(axis=1)
     order = np.argsort(-score, kind="stable")
     starts, chosen = [], []
     separation = trans_m / z[front].max() if front.any() else trans_m
@@ -359,11 +380,14 @@ def _match_nominal(prob: _Problem, T_nominal, rot_rad, trans_m):
 # --- P3P path --------------------------------------------------------------------------------------------------------
 
 def _detection_triples(prob: _Problem, rng) -> list:
-    """Detection triples with a well-conditioned triangle, large ones first in a seeded random order."""
+    """Detection triples with a well-conditioned triangle, in an order that spreads the detections.
+
+    Large triangles (at least a quarter of the largest) come first; the next triple is always one whose members
+    have been tried least often, so that one spurious detection cannot spoil a run of consecutive triples."""
     M = len(prob.uv)
     tri = np.array(list(itertools.combinations(range(M), 3)))
-    u = prob.uv_und[tri]
-    area = 0.5 * np.abs(np.cross(u[:, 1] - u[:, 0], u[:, 2] - u[:, 0]))
+    e1, e2 = prob.uv_und[tri[:, 1]] - prob.uv_und[tri[:, 0]], prob.uv_und[tri[:, 2]] - prob.uv_und[tri[:, 0]]
+    area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
     min_area = (2 * prob.tight_px) ** 2
     tri, area = tri[area > min_area], area[area > min_area]
     if len(tri) == 0:
@@ -371,25 +395,95 @@ def _detection_triples(prob: _Problem, rng) -> list:
     perm = rng.permutation(len(tri))
     tri, area = tri[perm], area[perm]
     good = area >= 0.25 * area.max()
-    return [tuple(t) for t in np.concatenate([tri[good], tri[~good]])]
+    tri = np.concatenate([tri[good], tri[~good]])
+    used = np.zeros(M, dtype=int)
+    order, left = [], np.ones(len(tri), dtype=bool)
+    for _ in range(len(tri)):
+        load = np.where(left, used[tri].max(axis=1) * 4 + used[tri].sum(axis=1), np.iinfo(int).max)
+        k = int(np.argmin(load))                      # first (largest-first, seeded) of the least used
+        left[k] = False
+        used[tri[k]] += 1
+        order.append(tuple(int(i) for i in tri[k]))
+    return order
 
 
-def _score_poses(prob: _Problem, R_cam_body, t_cam_body, gate_px, chunk=4096) -> np.ndarray:
-    """(H,) number of detections with a kind-compatible target in front within gate_px (undistorted pixels)."""
+def _range_bounds(prob: _Problem, centre_body, radius_m):
+    """(N,) lower and upper camera-to-target ranges when the camera is within radius_m of centre_body."""
+    d = np.linalg.norm(prob.points_body - centre_body, axis=1)
+    return np.maximum(d - radius_m, 0.0), d + radius_m
+
+
+def _pair_feasible(cos_theta: float, lo, hi, D2, rel_tol=0.05) -> np.ndarray:
+    """(N, N) bool: targets j, k at squared distance D2[j, k] can be seen at ray angle theta from ranges in [lo, hi].
+
+    ``D^2 = r1^2 + r2^2 - 2 r1 r2 cos(theta)`` is convex in (r1, r2): its maximum over the box is at a corner, its
+    minimum at a corner or where an edge meets ``r1 = r2 cos(theta)`` (or ``r2 = r1 cos(theta)``)."""
+    def f(r1, r2):
+        return r1 ** 2 + r2 ** 2 - 2 * r1 * r2 * cos_theta
+    a1, b1, a2, b2 = lo[:, None], hi[:, None], lo[None, :], hi[None, :]
+    corners = [f(a1, a2), f(a1, b2), f(b1, a2), f(b1, b2)]
+    edges = [f(np.clip(r2 * cos_theta, a1, b1), r2) for r2 in (a2, b2)]
+    edges += [f(r1, np.clip(r1 * cos_theta, a2, b2)) for r1 in (a1, b1)]
+    fmin = np.minimum.reduce(corners + edges)
+    fmax = np.maximum.reduce(corners)
+    return (D2 >= fmin * (1 - rel_tol) ** 2) & (D2 <= fmax * (1 + rel_tol) ** 2)
+
+
+class _DetectionLookup:
+    """Which detection (if any) lies within a gate of an undistorted pixel: a label image, one per kind class.
+
+    Scoring a pose then costs one lookup per projected target instead of a distance to every detection."""
+
+    def __init__(self, prob: _Problem, gate_px: float):
+        g = float(gate_px)
+        lo = np.floor(prob.uv_und.min(axis=0) - g - 1).astype(int)
+        hi = np.ceil(prob.uv_und.max(axis=0) + g + 1).astype(int)
+        self.origin, self.shape = lo, tuple((hi - lo + 1)[::-1])            # rows = v, cols = u
+        # detections whose kind sets are identical share a label image
+        keys = [tuple(row) for row in prob.allowed]
+        self.classes = {key: k for k, key in enumerate(dict.fromkeys(keys))}
+        self.class_of_target = {}
+        self.labels = np.full((len(self.classes),) + self.shape, -1, dtype=np.int32)
+        r = int(np.ceil(g))
+        du, dv = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1))
+        for i, key in enumerate(keys):
+            c = self.classes[key]
+            cu, cv = prob.uv_und[i] - lo
+            uu, vv = np.round(cu).astype(int) + du, np.round(cv).astype(int) + dv
+            inside = ((uu - cu) ** 2 + (vv - cv) ** 2 <= g ** 2)
+            self.labels[c, vv[inside], uu[inside]] = i
+        # for each target, the label images of the detections it may match
+        self.target_classes = np.array([[key[j] for key in self.classes] for j in range(prob.allowed.shape[1])])
+
+    def count(self, u: np.ndarray, ok: np.ndarray) -> np.ndarray:
+        """u (H, N, 2) undistorted pixels, ok (H, N) -> (H,) number of distinct detections hit."""
+        H, N = ok.shape
+        iu = np.round(np.nan_to_num(u[..., 0], nan=-1e9) - self.origin[0])
+        iv = np.round(np.nan_to_num(u[..., 1], nan=-1e9) - self.origin[1])
+        ok = ok & (iu >= 0) & (iu < self.shape[1]) & (iv >= 0) & (iv < self.shape[0])
+        iu, iv = np.where(ok, iu, 0).astype(np.intp), np.where(ok, iv, 0).astype(np.intp)
+        hit = np.full((H, N, len(self.classes)), -1, dtype=np.int32)
+        for c in range(len(self.classes)):
+            lab = self.labels[c][iv, iu]
+            hit[..., c] = np.where(ok & self.target_classes[None, :, c], lab, -1)
+        hit = np.sort(hit.reshape(H, -1), axis=1)
+        distinct = (hit[:, 1:] != hit[:, :-1]) & (hit[:, 1:] >= 0)
+        return distinct.sum(axis=1) + (hit[:, 0] >= 0)
+
+
+def _score_poses(prob: _Problem, lookup: _DetectionLookup, R_cam_body, t_cam_body, chunk=8192) -> np.ndarray:
+    """(H,) number of detections with a kind-compatible target in front within the lookup's gate."""
     cam = prob.camera
     out = np.empty(len(R_cam_body), dtype=np.int64)
     X = prob.points_body
     for s in range(0, len(R_cam_body), chunk):
         R, t = R_cam_body[s:s + chunk], t_cam_body[s:s + chunk]
         q = np.einsum("hij,nj->hni", R, X) + t[:, None, :]
-        z = q[:, :, 2:3]
+        z = q[:, :, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
-            xy = q[:, :, :2] / z
-            ok = (z[:, :, 0] > 1e-6) & (np.linalg.norm(xy, axis=2) < 1.2 * prob.r_max)
-        u = xy * [cam.fx, cam.fy] + [cam.cx, cam.cy]
-        d2 = ((prob.uv_und[None, :, None, :] - u[:, None, :, :]) ** 2).sum(axis=3)
-        d2 = np.where(prob.allowed[None] & ok[:, None, :], d2, np.inf)
-        out[s:s + chunk] = (d2.min(axis=2) < gate_px ** 2).sum(axis=1)
+            xy = q[:, :, :2] / z[:, :, None]
+            ok = (z > 1e-6) & ((xy ** 2).sum(axis=2) < (1.2 * prob.r_max) ** 2)
+        out[s:s + chunk] = lookup.count(xy * [cam.fx, cam.fy] + [cam.cx, cam.cy], ok)
     return out
 
 
@@ -411,7 +505,8 @@ def _p3p_poses(prob: _Problem, det, target_triples):
     return R, np.array(tvecs), np.array(which)
 
 
-def _match_p3p(prob: _Problem, min_support: int, accept_fraction: float, time_budget_s: float, max_triples: int):
+def _match_p3p(prob: _Problem, min_support: int, accept_fraction: float, time_budget_s: float, max_triples: int,
+               centre_body, radius_m):
     """Returns (best state or None, ties, note)."""
     M, N = prob.allowed.shape
     if M < min_support:
@@ -420,8 +515,12 @@ def _match_p3p(prob: _Problem, min_support: int, accept_fraction: float, time_bu
     det_triples = _detection_triples(prob, rng)
     all_target_triples = np.array(list(itertools.permutations(range(N), 3)))
     verify_px = max(prob.tight_px, 0.01 * np.hypot(prob.camera.width, prob.camera.height))
+    lookup = _DetectionLookup(prob, verify_px)
+    if radius_m is not None:
+        lo, hi = _range_bounds(prob, centre_body, radius_m)
+        D2 = ((prob.points_body[:, None, :] - prob.points_body[None, :, :]) ** 2).sum(axis=2)
     t0 = time.perf_counter()
-    best, best_ties, tried = None, [], 0
+    best, best_ties, tried, n_p3p = None, [], 0, 0
     for det in det_triples[:max_triples]:
         if time.perf_counter() - t0 > time_budget_s:
             break
@@ -429,10 +528,24 @@ def _match_p3p(prob: _Problem, min_support: int, accept_fraction: float, time_bu
         mask = np.ones(len(all_target_triples), dtype=bool)
         for pos, i in enumerate(det):
             mask &= prob.allowed[i, all_target_triples[:, pos]]
+        if radius_m is not None:
+            # prune: each target pair must be seeable at its detection pair's ray angle from the camera region
+            for a, b in ((0, 1), (0, 2), (1, 2)):
+                cos_theta = float(np.clip(prob.rays[det[a]] @ prob.rays[det[b]], -1, 1))
+                ok = _pair_feasible(cos_theta, lo, hi, D2)
+                mask &= ok[all_target_triples[:, a], all_target_triples[:, b]]
         R, t, _ = _p3p_poses(prob, det, all_target_triples[mask])
+        n_p3p += int(mask.sum())
         if len(R) == 0:
             continue
-        score = _score_poses(prob, R, t, verify_px)
+        if radius_m is not None:
+            # camera centre in the body frame, -R^T t, inside the region
+            centre = -np.einsum("hji,hj->hi", R, t)
+            inside = np.linalg.norm(centre - centre_body, axis=1) <= radius_m
+            R, t = R[inside], t[inside]
+            if len(R) == 0:
+                continue
+        score = _score_poses(prob, lookup, R, t)
         top = int(score.max())
         if top < min_support:
             continue
@@ -460,7 +573,7 @@ def _match_p3p(prob: _Problem, min_support: int, accept_fraction: float, time_bu
         if len(best.pairs) >= max(min_support, accept_fraction * min(M, int(view.sum()))):
             break
     elapsed = time.perf_counter() - t0
-    note = f"p3p: {tried} detection triple(s) tried in {elapsed:.2f} s"
+    note = f"p3p: {tried} detection triple(s), {n_p3p} P3P problems in {elapsed:.2f} s"
     if best is None or len(best.pairs) < min_support:
         return None, [], note + f", no pose explains {min_support} or more detections"
     return best, best_ties, note
@@ -498,8 +611,7 @@ def _finish(prob: _Problem, state: _State, ties, method, notes) -> MatchResult:
         dev = deviation(s.T_body_cam, state.T_body_cam)
         ambiguous.append(f"{method}: two poses explain {len(state.pairs)} detections with different targets "
                          f"(repeated or symmetric layout; they differ by {np.degrees(np.linalg.norm(dev[3:])):.2g} "
-                         f"deg, {np.linalg.norm(dev[:3]):.3g} m): [{_describe(prob, state)}] or "
-                         f"[{_describe(prob, s)}]")
+                         f"deg, {np.linalg.norm(dev[:3]):.3g} m): {_differences(prob, state, s)}")
     messages, bad_det, bad_tgt = _gate_ambiguities(prob, state)
     ambiguous += messages
     if bad_det or bad_tgt:
@@ -528,7 +640,8 @@ def match_detections(uv, points_body, camera: CameraModel, T_body_cam_nominal=No
                      nominal_rot_rad: float = NOMINAL_ROT_RAD, nominal_trans_m: float = NOMINAL_TRANS_M,
                      threshold_px: float | None = None, min_matches: int = 5, p3p_min_matches: int = 6,
                      accept_fraction: float = 0.8, max_iterations: int = 10, p3p_time_budget_s: float = 10.0,
-                     p3p_max_triples: int = 60, use_p3p: bool = True, seed: int = 0) -> MatchResult:
+                     p3p_max_triples: int = 60, camera_within_m: float | None = CAMERA_WITHIN_M,
+                     camera_centre_body=None, use_p3p: bool = True, seed: int = 0) -> MatchResult:
     """Match one image's detections to the body-frame scan targets of one camera, and solve its pose.
 
     Parameters
@@ -551,6 +664,10 @@ def match_detections(uv, points_body, camera: CameraModel, T_body_cam_nominal=No
     accept_fraction : the search stops at a pose matching this fraction of min(detections, targets in view)
     max_iterations : assign-PnP rounds
     p3p_time_budget_s, p3p_max_triples : limits of the search
+    camera_within_m, camera_centre_body : the search only considers camera centres within ``camera_within_m`` of
+        ``camera_centre_body`` (default: the nominal position if given, else the body origin): a camera on the
+        robot is within a few metres of its body frame. The bound prunes target triples before P3P (each target
+        pair must be seeable at its detection pair's ray angle from ranges the region allows). None: no bound.
     use_p3p : allow the search (as the fallback when a nominal is given)
     seed : seeds the search order and RANSAC: results are reproducible
 
@@ -602,8 +719,12 @@ def match_detections(uv, points_body, camera: CameraModel, T_body_cam_nominal=No
         if not use_p3p:
             raise DegenerateError(f"matching: {note}",
                                   fix="check the nominal pose and the intrinsics, or allow the search (use_p3p)")
+    if camera_centre_body is None:
+        camera_centre_body = np.zeros(3) if T_body_cam_nominal is None else T_nominal[:3, 3]
+    camera_centre_body = np.asarray(camera_centre_body, dtype=np.float64).reshape(3)
     best, ties, note = _match_p3p(prob, int(p3p_min_matches), float(accept_fraction), float(p3p_time_budget_s),
-                                  int(p3p_max_triples))
+                                  int(p3p_max_triples), camera_centre_body,
+                                  None if camera_within_m is None else float(camera_within_m))
     notes.append(note)
     if best is None:
         raise DegenerateError("matching: " + "; ".join(notes),

@@ -452,30 +452,40 @@ class _Model:
                 else:
                     C = self.epi_sigma_px ** 2 * np.eye(2)
                 Di = np.linalg.inv(D)
-                self.ray[i] = (xn, Di @ C @ Di.T, cam.fx, cam.fy)
+                self.ray[i] = (xn, Di @ C @ Di.T, np.array([cam.fx, cam.fy]))
 
     def epipolar_residuals(self, state: JointState, pairs) -> tuple[np.ndarray, np.ndarray]:
-        """Whitened generalised Sampson residual and the Sampson distance in undistorted pixels of each pair."""
+        """Whitened generalised Sampson residual and the Sampson distance in undistorted pixels of each pair.
+
+        For rays ``x_a``, ``x_b`` (normalised, z = 1) and ``E = [t_a_b]x R_a_b``: ``e = x_a^T E x_b`` divided by
+        its first-order sigma ``sqrt(g_a^T C_a g_a + g_b^T C_b g_b)``, ``g_a = (E x_b)[:2]``, ``g_b = (E^T x_a)[:2]``
+        and ``C`` the detections' covariances carried into normalised coordinates.
+        """
+        if not pairs:
+            return np.zeros(0), np.zeros(0)
         obs, mounts = self.pb.observations, self.pb.mounts
-        r = np.zeros(len(pairs))
-        d_px = np.zeros(len(pairs))
         poses = {}
-        for n, (a, b) in enumerate(pairs):
+        Ta, Tb = [], []
+        for a, b in pairs:
             k = obs[a].capture
-            for i in (a, b):
+            for i, dst in ((a, Ta), (b, Tb)):
                 key = (obs[i].camera, k)
                 if key not in poses:
                     poses[key] = state.T_body_cam(obs[i].camera, k, mounts)
-            T_a_b = invert(poses[(obs[a].camera, k)]) @ poses[(obs[b].camera, k)]
-            E = skew(T_a_b[:3, 3]) @ T_a_b[:3, :3]
-            x1, C1, fx1, fy1 = self.ray[a]
-            x2, C2, fx2, fy2 = self.ray[b]
-            alg = x1 @ E @ x2
-            g1 = (E @ x2)[:2]
-            g2 = (E.T @ x1)[:2]
-            r[n] = alg / np.sqrt(g1 @ C1 @ g1 + g2 @ C2 @ g2)
-            d_px[n] = alg / np.sqrt((g1[0] / fx1) ** 2 + (g1[1] / fy1) ** 2 + (g2[0] / fx2) ** 2
-                                    + (g2[1] / fy2) ** 2)
+                dst.append(poses[key])
+        Ta, Tb = np.array(Ta), np.array(Tb)
+        R_ab = np.einsum("nji,njk->nik", Ta[:, :3, :3], Tb[:, :3, :3])
+        t_ab = np.einsum("nji,nj->ni", Ta[:, :3, :3], Tb[:, :3, 3] - Ta[:, :3, 3])
+        E = skew(t_ab) @ R_ab
+        x1, C1, f1 = (np.array([self.ray[a][j] for a, _ in pairs]) for j in range(3))
+        x2, C2, f2 = (np.array([self.ray[b][j] for _, b in pairs]) for j in range(3))
+        Ex2 = np.einsum("nij,nj->ni", E, x2)
+        ETx1 = np.einsum("nji,nj->ni", E, x1)
+        alg = np.einsum("ni,ni->n", x1, Ex2)
+        g1, g2 = Ex2[:, :2], ETx1[:, :2]
+        var = np.einsum("ni,nij,nj->n", g1, C1, g1) + np.einsum("ni,nij,nj->n", g2, C2, g2)
+        r = alg / np.sqrt(var)
+        d_px = alg / np.sqrt(np.sum((g1 / f1) ** 2, axis=1) + np.sum((g2 / f2) ** 2, axis=1))
         return r, d_px
 
     def _epipolar_columns(self):
@@ -533,8 +543,10 @@ class _Model:
         return JointState(poses, chains, angles, targets)
 
     # --- evaluation -----------------------------------------------------------------------------------------------
-    def _evaluate(self, x: np.ndarray):
-        if self._cache_x is not None and np.array_equal(x, self._cache_x):
+    def _evaluate(self, x: np.ndarray, want_jac: bool = True):
+        """(residuals (n_res,), Jacobian csr (n_res, n_params) or None)."""
+        if self._cache_x is not None and np.array_equal(x, self._cache_x) and (self._cache[1] is not None
+                                                                              or not want_jac):
             return self._cache
         pb = self.pb
         targets = self.centre.targets_body + x[self.blocks["targets"]].reshape(-1, 3)
@@ -543,6 +555,8 @@ class _Model:
 
         def put(r0, c0, block):
             """Scatter (n, 2, k) blocks at residual rows r0 (n,) and parameter columns c0 (n, k) or (k,)."""
+            if not want_jac:
+                return
             n_, nr, k = block.shape
             rr = (r0[:, None] + np.arange(nr)[None, :])[:, :, None]
             cc = np.broadcast_to(c0, (n_, k)) if np.ndim(c0) == 1 else c0
@@ -614,7 +628,7 @@ class _Model:
             e0, _ = self.epipolar_residuals(self.state(x), self.epi_pairs)
             res[self.epi_start:self.tprior_start] = sw * e0
             er = np.arange(self.epi_start, self.tprior_start)
-            for col in self._epipolar_columns():
+            for col in (self._epipolar_columns() if want_jac else []):
                 h = 1e-6
                 xp, xm = x.copy(), x.copy()
                 xp[col] += h
@@ -637,18 +651,21 @@ class _Model:
             a = x[self.angle_start:self.angle_start + 2 * na]
             sig = np.repeat(self.angle_sigma, 2)
             res[self.aprior_start:] = (a - self.angle_prior.ravel()) / sig
-            rows.append(np.arange(self.aprior_start, self.n_res))
-            cols.append(np.arange(self.angle_start, self.angle_start + 2 * na))
-            vals.append(1.0 / sig)
+            if want_jac:
+                rows.append(np.arange(self.aprior_start, self.n_res))
+                cols.append(np.arange(self.angle_start, self.angle_start + 2 * na))
+                vals.append(1.0 / sig)
 
-        J = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                          shape=(self.n_res, self.n_params))
+        J = None
+        if want_jac:
+            J = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                              shape=(self.n_res, self.n_params))
         self._cache_x = x.copy()
         self._cache = (res, J)
         return self._cache
 
     def fun(self, x):
-        return self._evaluate(x)[0]
+        return self._evaluate(x, want_jac=False)[0]
 
     def jac(self, x):
         J = self._evaluate(x)[1]
