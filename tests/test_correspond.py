@@ -214,7 +214,7 @@ def test_thirty_percent_spurious(cameras, method):
     cam = cameras["thermal"]
     rng = np.random.default_rng(41)
     for _ in range(6 if method == "p3p" else 20):
-        sc = make_scene(rng, cam, NOISE_PX["thermal"], n_targets=20, out_of_view=0.2, n_missing=1, n_spurious=6)
+        sc = make_scene(rng, cam, NOISE_PX["thermal"], n_targets=20, out_of_view=0.2, n_missing=1, n_spurious=7)
         assert (sc["truth"] < 0).mean() >= 0.3
         T_nominal = P.perturb(sc["T_body_cam"], random_deviation(rng)) if method == "nominal" else None
         r = match_detections(sc["uv"], sc["points_body"], cam, T_nominal, uv_cov=sc["uv_cov"])

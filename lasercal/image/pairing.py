@@ -48,6 +48,7 @@ class PairingResult:
     gate_px: float
     F: np.ndarray
     sampson_px: np.ndarray = field(repr=False, default=None)
+    assigned: list[tuple[int, int]] = field(repr=False, default_factory=list)
 
 
 def _skew(t):
@@ -96,30 +97,56 @@ def pair_detections(dets_a: Sequence, dets_b: Sequence, camera_a: CameraModel, c
     """
     first = _pair_once(dets_a, dets_b, camera_a, camera_b, T_body_a, T_body_b, rotation_sigma_rad,
                        translation_sigma_m, range_m, k_sigma, sizes)
-    if not refine or len(first.pairs) < 4:
+    if not refine or len(first.assigned) < 4:
         return first
     T_body_a = np.asarray(T_body_a, float)
     T_body_b = np.asarray(T_body_b, float)
-    ra = camera_a.unproject(np.array([dets_a[p.index_a].uv for p in first.pairs])) @ camera_a.K.T
-    rb = camera_b.unproject(np.array([dets_b[p.index_b].uv for p in first.pairs])) @ camera_b.K.T
+    result = first
+    # the first pass's whole assignment (ambiguous pairs included: most are right, and the robust loss discounts
+    # the wrong ones) gives the relative pose; the final pairs come from a pass with the tighter gate
+    links = list(first.assigned)
+    for _ in range(3):
+        if len(links) < 4:
+            break
+        ra = camera_a.unproject(np.array([dets_a[i].uv for i, _ in links])) @ camera_a.K.T
+        rb = camera_b.unproject(np.array([dets_b[j].uv for _, j in links])) @ camera_b.K.T
+        base = T_body_b[:3, 3] - T_body_a[:3, 3]
+        n_base = float(np.linalg.norm(base))
 
-    def T_b_corrected(rv):
-        T = T_body_b.copy()
-        T[:3, :3] = T_body_b[:3, :3] @ Rotation.from_rotvec(rv).as_matrix()
-        return T
+        def T_b_corrected(x):
+            # rotation correction of b, and the direction of the baseline (its length is not observable)
+            T = T_body_b.copy()
+            T[:3, :3] = T_body_b[:3, :3] @ Rotation.from_rotvec(x[:3]).as_matrix()
+            d = base + x[3:]
+            T[:3, 3] = T_body_a[:3, 3] + d * (n_base / max(np.linalg.norm(d), 1e-12))
+            return T
 
-    def fun(rv):
-        F = fundamental_from_poses(camera_a, camera_b, T_body_a, T_b_corrected(rv))
-        return np.diag(sampson(F, ra, rb))
+        def fun(x):
+            F = fundamental_from_poses(camera_a, camera_b, T_body_a, T_b_corrected(x))
+            return np.diag(sampson(F, ra, rb))
 
-    sol = least_squares(fun, np.zeros(3), loss="soft_l1", f_scale=1.0, x_scale=1e-3)
-    rms = float(np.sqrt(np.mean(sol.fun ** 2)))
-    f = max(camera_a.fx, camera_b.fx)
-    # the residual rotation error after the fit is about rms / f; translation is not refined
-    rot_sigma = max(rms / f, np.radians(0.05))
-    second = _pair_once(dets_a, dets_b, camera_a, camera_b, T_body_a, T_b_corrected(sol.x), rot_sigma,
-                        translation_sigma_m, range_m, k_sigma, sizes)
-    return second if len(second.pairs) >= len(first.pairs) else first
+        x_scale = [1e-3] * 3 + [1e-2] * 3
+        n_par = 6 if len(links) >= 8 else 3
+        x0 = np.zeros(6)
+        sol = least_squares(lambda x: fun(np.concatenate([x, x0[n_par:]])), x0[:n_par], loss="cauchy",
+                            f_scale=2.0, x_scale=x_scale[:n_par])
+        x = np.concatenate([sol.x, x0[n_par:]])
+        res = np.abs(sol.fun)
+        inl = res <= max(3.0 * 1.4826 * np.median(res), 1.0)
+        rms = float(np.sqrt(np.mean(res[inl] ** 2)))
+        f = max(camera_a.fx, camera_b.fx)
+        # what is left after the fit: about rms / f in rotation; the baseline direction is fitted when there are
+        # enough pairs, otherwise the translation uncertainty stays as given
+        rot_sigma = max(2 * rms / f, np.radians(0.05))
+        t_sigma = max(2 * rms / f * range_m[0], 0.002) if n_par == 6 else translation_sigma_m
+        second = _pair_once(dets_a, dets_b, camera_a, camera_b, T_body_a, T_b_corrected(x), rot_sigma,
+                            t_sigma, range_m, k_sigma, sizes)
+        if len(second.pairs) < len(result.pairs):
+            break
+        result = second
+        T_body_b = T_b_corrected(x)
+        links = [(q.index_a, q.index_b) for q in second.pairs]
+    return result
 
 
 def _pair_once(dets_a, dets_b, camera_a, camera_b, T_body_a, T_body_b, rotation_sigma_rad, translation_sigma_m,
@@ -194,4 +221,5 @@ def _pair_once(dets_a, dets_b, camera_a, camera_b, T_body_a, T_body_b, rotation_
             continue
         za, zb = _triangulate_depths(ra[i], rb[j], T_b_a)
         pairs.append(Pair(int(i), int(j), float(S[i, j]), float(za), float(zb)))
-    return PairingResult(pairs, ambiguous, gate, F, S)
+    assigned = [(int(i), int(j)) for i, j in zip(rows, cols) if allowed[i, j]]
+    return PairingResult(pairs, ambiguous, gate, F, S, assigned)

@@ -119,10 +119,16 @@ def fit_sphere(points, radius: float, center0, origin=None, *, range_sigma_m: fl
     scale = None
     converged = False
     for outer in range(max_outer):
-        # inner Gauss-Newton on a fixed selection
+        # inner Gauss-Newton on a fixed selection: only the selected points are evaluated (the same sums as
+        # over all points with the others masked out, at the cost of the selection)
+        if outer == 0:
+            p_sel, rays_sel = points, rays
+        else:
+            p_sel = points[sel]
+            rays_sel = (rays[0][sel], rays[1][sel]) if rays is not None else None
         for _ in range(max_iter):
-            r, J, g, ok = _residuals(points, c, radius, origin, grazing_exponent, rays)
-            use = sel & ok
+            r, J, g, ok = _residuals(p_sel, c, radius, origin, grazing_exponent, rays_sel)
+            use = ok if outer > 0 else sel & ok
             if np.count_nonzero(use) < 6:
                 return None
             Jw, rw = J[use] * g[use, None], r[use] * g[use]
