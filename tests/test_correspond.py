@@ -157,7 +157,7 @@ def test_pnp_refuses_degenerate_input(cameras):
         solve_pnp(X, cam.project(P.transform_points(P.invert(T), X)), cam)
 
 
-# --- matching ----------------------------------------------------------------------------------------------------------
+# --- matching ------------------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("name", ["thermal", "visible"])
 def test_nominal_matching_is_correct_and_honest(cameras, name):

@@ -12,8 +12,11 @@ Two ways in, one way out:
   tight gate (a few px), until the pairs stop changing.
 - ``"p3p"``: without a nominal, or when the nominal path fails: triples of detections (large triangles first, seeded
   order) against every ordered triple of kind-compatible targets through ``cv2.solveP3P`` (SOLVEPNP_P3P, Ding et al.
-  2023); every pose is verified at once by projecting all targets in front of the camera and counting the detections
-  that have one within a few pixels. The best hypothesis of a detection triple goes through the same assign-PnP
+  2023). Target triples are pruned before P3P by the camera region (a camera on the robot is within a few metres of
+  the body origin, or of the nominal position: each target pair must be seeable at its detection pair's ray angle
+  from the ranges that allows) and poses after it by their centre; every pose is verified at once by projecting
+  all targets in front of the camera and counting, through a label image, the detections that have one within a
+  few pixels. The best hypothesis of a detection triple goes through the same assign-PnP
   loop; the search stops at a pose that explains almost all detections and predicted targets.
 
 Ambiguity is reported, never resolved silently: two hypotheses that explain the same number of detections with
@@ -619,7 +622,8 @@ def _finish(prob: _Problem, state: _State, ties, method, notes) -> MatchResult:
         if len(kept) < len(state.pairs):
             try:
                 pnp = _pnp(prob, kept, T_guess=state.T_body_cam)
-                state = _State(pnp.T_body_cam, pnp, [p for p, ok in zip(kept, pnp.inliers) if ok], state.iterations)
+                state = _State(pnp.T_body_cam, _subset(pnp, pnp.inliers),
+                               [p for p, ok in zip(kept, pnp.inliers) if ok], state.iterations)
             except DegenerateError as err:
                 ambiguous.append(f"without the ambiguous pairs the pose is not determined: {err}")
     matched_det = {i for i, _ in state.pairs}
