@@ -135,18 +135,22 @@ def chain_pose_jacobian(chain: PanTiltChain, pan_rad: float, tilt_rad: float):
 
 
 def covariance_from_jacobian(J, rcond: float = 1e-12):
-    """``(J^T J)^-1`` of a whitened Jacobian (m, n) by SVD.
+    """``(J^T J)^-1`` of a whitened Jacobian (m, n), dense or sparse.
 
-    Returns ``(cov (n, n), information (n, n), rank, singular_values)``. A rank-deficient problem (singular value
-    below ``rcond`` times the largest) gets the pseudo-inverse; its ``rank`` tells. Dense: the joint problems are a
-    few hundred parameters.
+    Returns ``(cov (n, n), information (n, n), rank, eigenvalues)``. The information matrix is scaled to unit
+    diagonal (so metres and radians do not set the conditioning) and inverted through its eigen-decomposition; a
+    rank-deficient problem (eigenvalue below ``rcond`` times the largest) gets the pseudo-inverse and its
+    ``rank`` tells. ``J^T J`` rather than an SVD of J: n x n instead of m x n, a few hundred parameters.
     """
-    J = J.toarray() if hasattr(J, "toarray") else np.asarray(J, dtype=np.float64)
-    _, s, Vt = np.linalg.svd(J, full_matrices=False)
-    keep = s > rcond * (s[0] if s.size else 1.0)
-    inv_s2 = np.where(keep, 1.0 / np.where(keep, s, 1.0) ** 2, 0.0)
-    cov = (Vt.T * inv_s2) @ Vt
-    return 0.5 * (cov + cov.T), J.T @ J, int(keep.sum()), s
+    info = J.T @ J
+    info = info.toarray() if hasattr(info, "toarray") else np.asarray(info, dtype=np.float64)
+    d = np.sqrt(np.diag(info))
+    d = np.where(d > 0, d, 1.0)
+    lam, V = np.linalg.eigh(info / np.outer(d, d))
+    keep = lam > rcond * max(lam.max(initial=0.0), 1e-300)
+    inv = np.where(keep, 1.0 / np.where(keep, lam, 1.0), 0.0)
+    cov = (V * inv) @ V.T / np.outer(d, d)
+    return 0.5 * (cov + cov.T), info, int(keep.sum()), lam
 
 
 def sigma6(cov6) -> np.ndarray:

@@ -33,6 +33,7 @@ what a repeatability test compares.
 
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
@@ -49,6 +50,11 @@ from ..geometry.pantilt import PanTiltChain
 from ..geometry.pose import T_from_R_t, invert
 from .covariance import (CHAIN_FREE, E_Y, E_Z, ParameterCovariance, chain_components, chain_from_params,
                          chain_prefixes, covariance_from_jacobian, sigma6, skew, so3_left_jacobian)
+
+try:  # optional: without it the solve is correct, but multi-threaded BLAS on a busy machine can be 10-50x slower
+    from threadpoolctl import threadpool_limits
+except ImportError:  # pragma: no cover
+    threadpool_limits = None
 
 LOSSES = ("linear", "huber", "soft_l1", "cauchy")
 OUTLIER_THRESHOLD = 4.0
@@ -733,12 +739,29 @@ class _Model:
 # Solve
 # ----------------------------------------------------------------------------------------------------------------
 
-def _run(model: _Model, x0: np.ndarray, loss, jacobian: str = "analytic"):
-    kw = dict(method="trf", loss=loss, x_scale="jac", ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=100)
+def _run(model: _Model, x0: np.ndarray, loss, jacobian: str = "analytic", fix_targets: bool = False):
+    """least_squares on the model from x0. ``fix_targets``: hold the targets at x0 (a cheap first stage: the
+    targets' 3 N columns are most of the problem but their priors keep them within millimetres of the scan)."""
+    kw = dict(method="trf", loss=loss, x_scale="jac", ftol=1e-10, xtol=1e-10, gtol=1e-10, max_nfev=200)
     if jacobian == "2-point":
         return least_squares(model.fun, x0, jac="2-point", jac_sparsity=model.sparsity(), tr_solver="lsmr", **kw)
-    model.dense = model.n_params <= 1500
-    return least_squares(model.fun, x0, jac=model.jac, tr_solver="exact" if model.dense else "lsmr", **kw)
+    # Dense "exact" trust-region steps: a few hundred parameters, and lsmr's inexact steps stall on the strongly
+    # correlated chain parameters (measured: no convergence in 200 evaluations).
+    model.dense = True
+    if not fix_targets:
+        return least_squares(model.fun, x0, jac=model.jac, tr_solver="exact", **kw)
+    free = np.ones(model.n_params, bool)
+    free[model.blocks["targets"]] = False
+
+    def embed(z):
+        x = x0.copy()
+        x[free] = z
+        return x
+
+    r = least_squares(lambda z: model.fun(embed(z)), x0[free], jac=lambda z: model.jac(embed(z))[:, free],
+                      tr_solver="exact", **kw)
+    r.x = embed(r.x)
+    return r
 
 
 def _stats(res_px, inliers, sel) -> ResidualStats:
@@ -750,12 +773,20 @@ def _stats(res_px, inliers, sel) -> ResidualStats:
     return ResidualStats(float(np.sqrt(np.mean(norms ** 2))), float(norms.max()), int(norms.size), n_out)
 
 
-def _fit(problem: JointProblem, start: JointState, active: np.ndarray, robust: bool, jacobian: str):
+def _fit(problem: JointProblem, start: JointState, active: np.ndarray, robust: bool, jacobian: str,
+         fix_targets: bool = False):
     """One least-squares run from ``start`` on the active observations. Returns (model, x, scipy result)."""
     model = _Model(problem, start, active)
     loss = model.loss(problem.loss) if robust and problem.loss != "linear" else "linear"
-    r = _run(model, model.x0(), loss, jacobian)
+    r = _run(model, model.x0(), loss, jacobian, fix_targets)
     return model, r.x, r
+
+
+def _single_thread_blas():
+    """Run the solve on one BLAS thread: its dense steps are a few hundred columns, where threads only add
+    synchronisation, and on a loaded machine spinning BLAS threads made each trust-region step up to 0.4 s instead
+    of 10 ms (measured, 2 cores)."""
+    return threadpool_limits(1, user_api="blas") if threadpool_limits else contextlib.nullcontext()
 
 
 def solve_joint(problem: JointProblem, *, start: JointState | None = None, exclude: Sequence[int] = (),
@@ -777,6 +808,11 @@ def solve_joint(problem: JointProblem, *, start: JointState | None = None, exclu
     ------
     DegenerateError : no observation of a parameterised target
     """
+    with _single_thread_blas():
+        return _solve_joint(problem, start, exclude, reject_outliers, own_estimates, max_outlier_rounds, jacobian)
+
+
+def _solve_joint(problem, start, exclude, reject_outliers, own_estimates, max_outlier_rounds, jacobian):
     t_start = time.perf_counter()
     obs = problem.observations
     n_obs = len(obs)
@@ -787,25 +823,38 @@ def solve_joint(problem: JointProblem, *, start: JointState | None = None, exclu
     active = usable.copy()
     active[list(exclude)] = False
     n_iter = 0
-    # 1. robust fit from the start
-    model, x, r = _fit(problem, start, active, robust=True, jacobian=jacobian)
+    # 1. robust fit from the start, targets held at the scan (a small dense problem: cheap and well conditioned)
+    model, x, r = _fit(problem, start, active, robust=True, jacobian=jacobian, fix_targets=True)
     n_iter += int(r.njev or 0)
     state = model.state(x)
-    # 2. outlier rejection: re-classify every detection against the current fit until stable
+    excluded = np.isin(np.arange(n_obs), list(exclude))
+
+    def classify(state):
+        _, norm = model.observation_residuals(state)
+        return usable & ~excluded & (norm <= problem.outlier_threshold)
+
+    # 2. outlier rejection: re-classify every detection against the current robust fit until the set is stable
     if reject_outliers:
         for _ in range(max_outlier_rounds):
-            _, norm = model.observation_residuals(state)
-            new = usable & ~np.isin(np.arange(n_obs), list(exclude)) & (norm <= problem.outlier_threshold)
+            new = classify(state)
             if np.array_equal(new, active):
                 break
             active = new
-            model, x, r = _fit(problem, state, active, robust=True, jacobian=jacobian)
+            model, x, r = _fit(problem, state, active, robust=True, jacobian=jacobian, fix_targets=True)
             n_iter += int(r.njev or 0)
             state = model.state(x)
-    # 3. final ordinary least squares on the inliers, whose (J^T J)^-1 is the covariance
-    model, x, r = _fit(problem, state, active, robust=False, jacobian=jacobian)
-    n_iter += int(r.njev or 0)
-    state = model.state(x)
+    # 3. ordinary least squares over everything on the inliers, whose (J^T J)^-1 is the covariance; one more
+    #    classification against it (targets now free), re-solved if that changes the inlier set
+    for _ in range(2):
+        model, x, r = _fit(problem, state, active, robust=False, jacobian=jacobian)
+        n_iter += int(r.njev or 0)
+        state = model.state(x)
+        if not reject_outliers:
+            break
+        new = classify(state)
+        if np.array_equal(new, active):
+            break
+        active = new
     # 4. relinearise at the solution: local coordinates, so the covariance blocks are per-axis deviations
     model = _Model(problem, state, active)
     res, J = model._evaluate(model.x0())
@@ -914,7 +963,8 @@ def crb(problem: JointProblem, true_params: JointState, inliers: np.ndarray | No
     active = np.ones(len(problem.observations), bool) if inliers is None else np.asarray(inliers, bool)
     model = _Model(problem, true_params, active)
     _, J = model._evaluate(model.x0())
-    cov, info, rank, _ = covariance_from_jacobian(J)
+    with _single_thread_blas():
+        cov, info, rank, _ = covariance_from_jacobian(J)
     return ParameterCovariance(cov, info, dict(model.blocks), dict(problem.mounts), dict(true_params.poses),
                                dict(true_params.chains), {k: dict(v) for k, v in true_params.angles.items()}, rank,
                                1.0, dict(problem.angle_sigma_rad))
