@@ -17,7 +17,8 @@ import sys
 from . import __version__
 
 # Subcommand modules under lasercal/commands, in the order --help lists them.
-COMMANDS = ["simulate", "validate", "scan_info", "scan_targets", "register", "sync", "intrinsics", "calibrate", "pose", "export"]
+COMMANDS = ["simulate", "validate", "scan_info", "scan_targets", "register", "sync", "intrinsics", "calibrate", "pose", "export",
+            "report"]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -27,7 +27,7 @@ import numpy as np
 
 from lasercal import __version__
 from lasercal.geometry.pantilt import PanTiltChain
-from lasercal.geometry.pose import AXES, T_from_pose_dict, deviation, deviation_dict, invert, perturb
+from lasercal.geometry.pose import T_from_pose_dict, deviation_dict, perturb, pose_dict
 from lasercal.model import (CameraResult, CaptureResult, Calibration, load_robot, load_session, read_yaml,
                             write_calibration)
 
@@ -66,8 +66,6 @@ def _sigma(sigma_m: float, sigma_rad: float, rng) -> dict:
 
 
 def _pose_json(T) -> dict:
-    from lasercal.geometry.pose import pose_dict
-
     return pose_dict(T)
 
 
@@ -218,6 +216,11 @@ def build_report_fixture(out_dir, session_dir=DEMO_SESSION, *, seed: int = 0, re
                  "scanners_body": scanners_body},
         "targets": targets, "cameras": cameras_json, "captures": captures_json,
         "diagnostics": {"warnings": warnings, "outliers": outliers,
+                        "skipped": [{"capture": skipped, "camera": "visible", "reason": "image saturated"}]
+                        if skipped else [],
+                        "chi2_reduced": 1.07,
+                        "degeneracy": [{"code": "weak_axis", "subject": "thermal",
+                                        "message": "roll is 3x less certain than pitch (few captures at tilt > 0)"}],
                         "loo_px": {tid: float(rng.uniform(0.08, 0.45)) for tid in targets}},
     }
     if repeatability:
@@ -237,7 +240,7 @@ def _fake_repeatability(rng) -> dict:
         for d in devs:
             k += 1
             per.append({"capture": f"r{k:03d}", "deviation": deviation_dict(d)})
-        groups.append({"pan_rad": pan, "tilt_rad": tilt, "n": len(devs), "std": deviation_dict(devs.std(axis=0, ddof=1)),
-                       "mean": deviation_dict(devs.mean(axis=0)), "max_abs": deviation_dict(np.abs(devs).max(axis=0)),
-                       "per_capture": per})
+        groups.append({"pan_rad": pan, "tilt_rad": tilt, "n": len(devs),
+                       "std": deviation_dict(devs.std(axis=0, ddof=1)), "mean": deviation_dict(devs.mean(axis=0)),
+                       "max_abs": deviation_dict(np.abs(devs).max(axis=0)), "per_capture": per})
     return {"camera": "thermal", "groups": groups}

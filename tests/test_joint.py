@@ -240,3 +240,163 @@ def test_gauge_full_rank_and_the_four_fixed_components_are_invisible(scene):
     assert np.abs(tilt_turn.T_body_cam(0.3, 0.1) - c.T_body_cam(0.3, 0.1)).max() < 1e-12
     # with all 18 components the Jacobian would lose exactly 4 ranks: the fixed ones are exactly those
     assert len(CHAIN_FREE) == 14 and sorted(set(range(18)) - set(CHAIN_FREE)) == [2, 5, 7, 10]
+
+
+def test_recovery_and_absolute_goals(solved):
+    """No pose return: errors within 4 reported sigmas per axis, and the absolute goals (mm, mrad)."""
+    problem, truth, result, elapsed = solved
+    E = pose_errors(result, truth)
+    for key, (e, s) in E.items():
+        assert np.all(np.abs(e / s) < 4.0), f"{key}: normalised errors {np.abs(e / s).max(axis=0)}"
+    e_vis, _ = E["visible"]
+    assert np.all(np.abs(e_vis[:, :3]) < 0.003) and np.all(np.abs(e_vis[:, 3:]) < 0.0005)
+    for key in ("capture_joint", "unseen"):
+        e, _ = E[key]
+        assert np.all(np.abs(e[:, :3]) < 0.005) and np.all(np.abs(e[:, 3:]) < 0.001), key
+    # each capture's own estimate: 9-10 thermal targets at 5-10 m give sigma_x ~ 4 mm, so 4 sigma (not 5 mm)
+    assert len(E["capture_own"][0]) >= len(problem.captures) - 2   # None below 4 inlier detections
+    assert result.chi2_reduced == pytest.approx(1.0, abs=0.15)
+    assert result.per_camera["thermal"].rms_px < 2 * SIGMA_THERMAL_PX * np.sqrt(2)
+    assert result.per_camera["visible"].rms_px < 2 * SIGMA_VISIBLE_PX * np.sqrt(2)
+    assert elapsed < 2.0, f"joint solve took {elapsed:.2f} s"
+    assert result.success and result.n_iterations > 0
+
+
+def test_encoder_mode(scene):
+    problem, truth, _ = make_problem(5, scene=scene, encoders=True)
+    result = solve_joint(problem)
+    for key, (e, s) in pose_errors(result, truth).items():
+        assert np.all(np.abs(e / s) < 4.0), key
+    e, _ = pose_errors(result, truth)["unseen"]
+    assert np.all(np.abs(e[:, :3]) < 0.005) and np.all(np.abs(e[:, 3:]) < 0.001)
+    # the angle nuisance follows the truth better than the readings do (the chain absorbs the zero offset)
+    k = problem.captures[0]
+    assert result.captures[k]["thermal"].angles is not None
+
+
+def test_pose_cov_at_angles_matches_crb_at_truth(solved):
+    problem, truth, result, _ = solved
+    bound = crb(problem, truth, inliers=result.inliers)
+    for pan, tilt in UNSEEN_ANGLES:
+        _, C_est = result.pose_cov("thermal", pan, tilt)
+        _, C_crb = bound.pose_cov("thermal", pan, tilt)
+        assert np.allclose(np.sqrt(np.diag(C_est)), np.sqrt(np.diag(C_crb)), rtol=0.05)
+    _, C_angle = result.pose_cov("thermal", 0.1, 0.0, include_angle_noise=True)
+    _, C_model = result.pose_cov("thermal", 0.1, 0.0)
+    assert np.all(np.diag(C_angle) >= np.diag(C_model))
+
+
+N_TRIALS = 25
+"""Covariance honesty trials per mode (no pose return, encoders). The RMS of N normal errors estimates sigma with a
+relative standard error of 1/sqrt(2 N): 14% for N = 25 per mode, 10% for the 50 trials of both modes pooled
+(normalised errors e / sigma, which have unit RMS in either mode). Pooled over both modes the tolerance is +-25%
+(2.5 standard errors) per axis and per pose group; each mode alone gets +-35% (2.5 standard errors). Measured over
+50 trials per mode: RMS(e) / mean(sigma) 0.84-1.12 (fixed camera), 0.84-1.15 (unseen angles, per pose), pooled
+0.94-1.09."""
+
+
+@pytest.mark.slow
+def test_covariance_honesty(scene):
+    z_all: dict = {}
+    for encoders in (False, True):
+        acc: dict = {}
+        for seed in range(1000, 1000 + N_TRIALS):
+            problem, truth, _ = make_problem(seed, scene=scene, encoders=encoders, init_angle_rad=np.radians(0.5),
+                                             init_dist_m=0.02)
+            result = solve_joint(problem)
+            for key, (e, s) in pose_errors(result, truth).items():
+                acc.setdefault(key, []).append(e / s)     # (poses, 6) normalised errors of one trial
+        for key, v in acc.items():
+            z = np.concatenate(v)                          # (trials x poses, 6); own estimates: variable count
+            rms = np.sqrt((z ** 2).mean(axis=0))
+            assert np.all(np.abs(rms - 1) < 0.35), f"{key} encoders={encoders}: RMS(e / sigma) {rms}"
+            z_all.setdefault(key, []).append(z)
+    for key, v in z_all.items():
+        rms = np.sqrt((np.concatenate(v) ** 2).mean(axis=0))
+        assert np.all(np.abs(rms - 1) < 0.25), f"{key} both modes: RMS(e / sigma) {rms}"
+
+
+def test_outliers_robust(scene):
+    """30% of the observations are wrong matches 1-30 px off: the robust fit finds them; the error stays within
+    1.2x of the clean solve's."""
+    worst_ratio = 0.0
+    for seed in (11, 12):
+        clean, truth, _ = make_problem(seed, scene=scene)
+        dirty, _, injected = make_problem(seed, scene=scene, outlier_fraction=0.3)
+        assert len(injected) / len(dirty.observations) == pytest.approx(0.3, abs=0.01)
+        r_clean, r_dirty = solve_joint(clean), solve_joint(dirty)
+        found = set(r_dirty.outliers)
+        assert len(found & set(injected)) >= 0.97 * len(injected)
+        assert len(found - set(injected)) <= 3
+        for key in ("visible", "unseen", "capture_joint"):
+            e_c = np.abs(pose_errors(r_clean, truth)[key][0])
+            e_d = np.abs(pose_errors(r_dirty, truth)[key][0])
+            for sl, floor in ((slice(0, 3), 1e-4), (slice(3, 6), 2e-5)):   # 0.1 mm, 0.02 mrad floors
+                worst_ratio = max(worst_ratio, (e_d[:, sl].max() + floor) / (e_c[:, sl].max() + floor))
+    assert worst_ratio < 1.2
+
+
+def test_linear_loss_and_finite_difference_mode_agree(scene):
+    problem, truth, _ = make_problem(21, scene=scene, init_angle_rad=np.radians(0.5), init_dist_m=0.02)
+    a = solve_joint(problem, own_estimates=False)
+    b = solve_joint(JointProblem(**{**problem.__dict__, "loss": "linear"}), own_estimates=False)
+    for pan, tilt in UNSEEN_ANGLES[:2]:
+        assert np.abs(deviation(a.T_body_cam("thermal", pan, tilt), b.T_body_cam("thermal", pan, tilt))).max() < 1e-6
+
+
+def test_epipolar_pairs_are_diagnostics_by_default(scene):
+    problem, truth, _ = make_problem(22, scene=scene, epipolar=True, init_angle_rad=np.radians(0.5),
+                                     init_dist_m=0.02)
+    assert problem.epipolar
+    r = solve_joint(problem, own_estimates=False)
+    assert len(r.epipolar_px) == len(problem.epipolar)
+    assert np.sqrt(np.mean(r.epipolar_px ** 2)) < 0.5      # consistent pairs: a fraction of a pixel
+    # weight 0 (default): the residual vector has no epipolar rows, so the covariance is not double counted
+    n_rows_default = r.n_residuals
+    few = problem.epipolar[:12]
+    r1 = solve_joint(JointProblem(**{**problem.__dict__, "epipolar": few, "epipolar_weight": 1.0}),
+                     own_estimates=False, reject_outliers=False)
+    assert r1.n_residuals == n_rows_default + len(few)
+    assert np.abs(deviation(r1.poses["visible"].T_body_cam, r.poses["visible"].T_body_cam)).max() < 1e-3
+
+
+def test_degeneracy_warnings(scene):
+    problem, truth, _ = make_problem(31, scene=scene)
+    assert diagnostics.check_degeneracy(problem, truth) == []
+    # all captures at one tilt
+    one_tilt = Scene(capture_angles=[(p, -0.05) for p in (-0.3, -0.15, 0.0, 0.15, 0.3)])
+    p1, t1, _ = make_problem(31, scene=one_tilt)
+    w = diagnostics.check_degeneracy(p1, t1)
+    msg = [x.message for x in w if x.code == "few_angles"]
+    assert msg and "add captures at tilt >=" in msg[0]
+    # a tiny tilt span
+    p2, t2, _ = make_problem(31, scene=Scene(capture_angles=[(p, t) for p in (-0.2, 0.0, 0.2) for t in (-0.05, -0.03)]))
+    assert any(x.code == "small_span" and "tilt" in x.message for x in diagnostics.check_degeneracy(p2, t2))
+    # the visible camera sees only a few targets in a corner of its image
+    keep = [i for i, o in enumerate(problem.observations) if o.camera == "thermal" or o.target in (0, 1, 2)]
+    p3 = JointProblem(**{**problem.__dict__, "observations": [problem.observations[i] for i in keep]})
+    codes = {(x.code, x.subject) for x in diagnostics.check_degeneracy(p3, truth)}
+    assert ("few_targets", "visible") in codes
+    # coplanar targets at the image centre, fronto-parallel
+    T = truth.poses["visible"]
+    grid = np.array([[x, y, 8.0] for x in (-0.3, 0.0, 0.3) for y in (-0.2, 0.0, 0.2)])
+    pts = grid @ T[:3, :3].T + T[:3, 3]
+    uv = VISIBLE.project(grid)
+    obs = [Observation("c001", "visible", j, uv[j], 0.15 ** 2 * np.eye(2)) for j in range(len(pts))]
+    p4 = JointProblem(cameras={"visible": VISIBLE}, mounts={"visible": "body"}, targets_body=pts,
+                      targets_cov=np.repeat((1e-6 * np.eye(3))[None], len(pts), 0), captures=["c001"], angles={},
+                      encoders={}, angle_sigma_rad={}, observations=obs, initial={"visible": T})
+    codes = {x.code for x in diagnostics.check_degeneracy(p4)}
+    assert {"coplanar_centred", "small_coverage"} <= codes
+
+
+def test_block_conditions_and_cross_validation(scene):
+    problem, truth, _ = make_problem(41, scene=scene, init_angle_rad=np.radians(0.5), init_dist_m=0.02)
+    result = solve_joint(problem, own_estimates=False)
+    conds = {c.name: c for c in diagnostics.block_conditions(result)}
+    assert {"camera/visible", "chain/ptu", "angles/ptu", "targets"} <= set(conds)
+    assert all(np.isfinite(c.conditional) and c.conditional >= 1 for c in conds.values())
+    loo = diagnostics.leave_one_target_out(problem, result, targets=[0, 5, 9])
+    assert loo
+    for t in loo:
+        assert t.rms_px < 1.0 and t.normalised_rms < 3.0

@@ -26,7 +26,7 @@ from ..errors import InputError
 from ..geometry.pantilt import PanTiltChain
 from ..geometry.pose import AXES, pose_dict
 from .yamlio import (Fields, check_schema_version, identifier, pose_field, read_pose, read_yaml, require_finite,
-                     write_yaml_atomic)
+                     write_bytes_atomic, yaml_bytes)
 
 CONTRACT_KEYS = ("schema_version", "robot", "body_frame", "generated", "T_body_scan", "cameras", "pan_tilts",
                  "captures")
@@ -217,12 +217,12 @@ def load_calibration(path) -> Calibration:
     return calibration_from_dict(read_yaml(path), path)
 
 
-def write_calibration(path, calibration: Calibration, command: str | Sequence[str] | None = None) -> Path:
-    """Write ``calibration`` atomically with a header of time, lasercal version and command.
+def calibration_yaml_bytes(calibration: Calibration, command: str | Sequence[str] | None = None,
+                           path="calibration.yaml") -> tuple[bytes, dict]:
+    """The calibration.yaml content (header of time, version and command) and its ``generated`` block.
 
     ``command``: the exact command line (a string or argv list); None keeps ``generated.command`` or uses sys.argv.
-    ``generated`` is refreshed with the time (UTC) and version. Raises :class:`ValidationError` naming the key if
-    any value is NaN / inf, or if the result would not load back; the previous file is then left untouched.
+    Raises :class:`ValidationError` naming the key if any value is NaN / inf or the result would not load back.
     """
     if command is None:
         command = calibration.generated.get("command") or shlex.join(["lasercal", *sys.argv[1:]])
@@ -235,4 +235,14 @@ def write_calibration(path, calibration: Calibration, command: str | Sequence[st
     calibration_from_dict(data, path)
     header = [f"lasercal calibration of robot '{calibration.robot}'", f"generated {now} by lasercal {__version__}",
               f"command: {command}"]
-    return write_yaml_atomic(path, data, header_lines=header)
+    return yaml_bytes(data, header), generated
+
+
+def write_calibration(path, calibration: Calibration, command: str | Sequence[str] | None = None) -> Path:
+    """Write ``calibration`` atomically with a header of time, lasercal version and command.
+
+    ``generated`` is refreshed with the time (UTC) and version. Raises :class:`ValidationError` naming the key if
+    any value is NaN / inf, or if the result would not load back; the previous file is then left untouched.
+    """
+    content, _ = calibration_yaml_bytes(calibration, command, path)
+    return write_bytes_atomic(path, content)

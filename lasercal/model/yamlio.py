@@ -411,6 +411,17 @@ def _write_atomic(path, write: Callable[[Any], None], binary: bool = False) -> P
     return path
 
 
+def yaml_bytes(data, header_lines: Iterable[str] = ()) -> bytes:
+    """The bytes :func:`write_yaml_atomic` would write (for a file that goes into a history version)."""
+    import io
+
+    buf = io.StringIO()
+    for line in header_lines:
+        buf.write(f"# {line}\n" if line else "#\n")
+    _dump_yaml(to_plain(data), buf)
+    return buf.getvalue().encode("utf-8")
+
+
 def write_yaml_atomic(path, data, header_lines: Iterable[str] = ()) -> Path:
     """Write ``data`` as YAML to ``path`` atomically, preceded by ``# line`` header comments.
 

@@ -41,6 +41,9 @@ class ScanSide:
     scene: tuple[int, ...]
     scene_body: np.ndarray
     scene_cov_body: np.ndarray
+    scan_poses: tuple = ()
+    """T_file_scan (4, 4) of every scan station in the file (empty for picked points)"""
+    n_points: int | None = None
 
     @property
     def scene_targets(self) -> list[ScanTarget]:
@@ -60,9 +63,10 @@ def picked_targets(spec: TargetSpec, sigma_m: float = PICK_SIGMA_M) -> list[Scan
                        rms_m=0.0, normal=np.zeros(3), part=0) for pid, xyz in picks]
 
 
-def locate_targets(session, progress: Callable | None = None) -> list[ScanTarget]:
+def locate_targets(session, progress: Callable | None = None, scan_out: list | None = None) -> list[ScanTarget]:
     """Every target of the session's scan, in the scan (file) frame: the scene's kinds plus the fiducials' kind,
-    or the picked points when ``scan.targets`` is ``{kind: picked}``."""
+    or the picked points when ``scan.targets`` is ``{kind: picked}``. ``scan_out``, when given, receives the Scan
+    that was read."""
     specs = list(session.scan_target_specs or (session.scan_targets,))
     if specs[0].kind == "picked":
         return picked_targets(specs[0])
@@ -73,6 +77,8 @@ def locate_targets(session, progress: Callable | None = None) -> list[ScanTarget
     from ..scan.read import read_scan
 
     scan = read_scan(session.scan_file, progress=progress)
+    if scan_out is not None:
+        scan_out.append(scan)
     kinds = [{"kind": s.kind, **({"diameter_m": s.diameter_m} if s.diameter_m else {}),
               **({"size_m": s.size_m} if s.size_m else {})} for s in specs]
     found = detect_targets(scan, kinds, progress=progress)
@@ -88,7 +94,8 @@ def register_session(session, progress: Callable | None = None, targets: list[Sc
     """Locate the targets (unless given) and register the scan to the body frame through the fiducials."""
     from ..scan.register import register_scan
 
-    targets = list(targets if targets is not None else locate_targets(session, progress))
+    read = []
+    targets = list(targets if targets is not None else locate_targets(session, progress, read))
     centers = np.array([t.center for t in targets])
     covs = np.array([t.cov for t in targets])
     reg = register_scan(centers, covs, session.robot.fiducials)
@@ -98,4 +105,6 @@ def register_session(session, progress: Callable | None = None, targets: list[Sc
     R = reg.T_body_scan[:3, :3]
     scene_body = transform_points(reg.T_body_scan, centers[list(scene)]) if scene else np.zeros((0, 3))
     scene_cov = np.array([R @ covs[i] @ R.T for i in scene]).reshape(-1, 3, 3)
-    return ScanSide(tuple(targets), reg, fid_index, scene, scene_body, scene_cov)
+    poses = tuple(p.T_file_scan for p in read[0].parts) if read else ()
+    n_points = int(len(read[0].points)) if read else None
+    return ScanSide(tuple(targets), reg, fid_index, scene, scene_body, scene_cov, poses, n_points)

@@ -300,7 +300,7 @@ def scene_png(scene: Scene, body_frame: str = "base_link", size_in=(12.0, 9.0)) 
     draw_scene(ax_top, scene, "xy")
     ax_top.set_title(f"Top view of the scene in the body frame '{body_frame}' (frustums: calibrated poses)",
                      fontsize=10)
-    ax_top.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
+    ax_top.legend(fontsize=9, loc="center left", bbox_to_anchor=(1.01, 0.5))
     draw_scene(ax_side, scene, "xz", labels=False)
     ax_side.set_title("Side view (x-z)", fontsize=10)
     return png_bytes(fig)
@@ -439,7 +439,7 @@ def annotated_image_png(path, marks: Marks, display_width: int = 640) -> bytes:
 
 def summary_png(title: str, verdict: str, pose_header: Sequence[str], pose_rows: Sequence[Sequence[str]],
                 captures: Sequence[str], rms_px: Mapping, joint_rms_px: Mapping, scene: Scene,
-                footer: str = "", size_in=(16.5, 11.7), dpi: float = 110) -> bytes:
+                footer: str = "", notes: Sequence[str] = (), size_in=(16.5, 11.7), dpi: float = 110) -> bytes:
     """The one-page PNG summary (A4 landscape proportions): title and verdict, the pose / sigma table, the RMS per
     capture, and the top view. ``pose_rows`` are already formatted strings (units included)."""
     fig = Figure(figsize=size_in)
@@ -447,14 +447,15 @@ def summary_png(title: str, verdict: str, pose_header: Sequence[str], pose_rows:
     fig.text(0.03, 0.925, verdict, fontsize=13, va="top", color="#1f4e79")
     if footer:
         fig.text(0.03, 0.012, footer, fontsize=8, color="#555555", va="bottom")
-    ax_tab = fig.add_axes([0.03, 0.63, 0.94, 0.27])
+    n_rows = max(len(pose_rows), 1) + 1
+    tab_h = min(0.045 * n_rows, 0.3)
+    ax_tab = fig.add_axes([0.03, 0.905 - tab_h, 0.94, tab_h])
     ax_tab.axis("off")
     if pose_rows:
-        table = ax_tab.table(cellText=[list(r) for r in pose_rows], colLabels=list(pose_header), loc="upper center",
+        table = ax_tab.table(cellText=[list(r) for r in pose_rows], colLabels=list(pose_header), bbox=[0, 0, 1, 1],
                              cellLoc="center")
         table.auto_set_font_size(False)
         table.set_fontsize(9.5)
-        table.scale(1, 2.1)
         for (row, _), cell in table.get_celld().items():
             cell.set_edgecolor("#bbbbbb")
             if row == 0:
@@ -462,10 +463,15 @@ def summary_png(title: str, verdict: str, pose_header: Sequence[str], pose_rows:
                 cell.set_text_props(weight="bold")
     else:
         _no_data(ax_tab, "no camera poses")
-    ax_rms = fig.add_axes([0.05, 0.07, 0.36, 0.50])
+    y = 0.88 - tab_h
+    for line in notes:
+        fig.text(0.03, y, line, fontsize=10, va="top", color="#444444")
+        y -= 0.024
+    top = min(y - 0.04, 0.86 - tab_h)
+    ax_rms = fig.add_axes([0.05, 0.09, 0.36, top - 0.09])
     draw_rms_per_capture(ax_rms, captures, rms_px, joint_rms_px)
     ax_rms.set_title("RMS reprojection error per capture", fontsize=11)
-    ax_top = fig.add_axes([0.47, 0.05, 0.36, 0.55])
+    ax_top = fig.add_axes([0.47, 0.07, 0.36, top - 0.05])
     draw_scene(ax_top, scene, "xy")
     ax_top.set_title("Top view (body frame)", fontsize=11)
     handles, labels = ax_top.get_legend_handles_labels()

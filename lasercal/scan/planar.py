@@ -357,12 +357,42 @@ def region_stats(labels, points, n_labels: int):
     return count, mean, np.maximum(eigval, 0.0), eigvec
 
 
-def blob_kind(eigval, expected_std_m: float, tol: float = 0.4, flat_m: float = 0.008) -> np.ndarray:
+def blob_kind(eigval, expected_std_m: float, tol: float = 0.4, flat_m: float = 0.008,
+              sampled_min_std_m=None, spacing_m=None) -> np.ndarray:
     """(L,) bool: flat regions whose two in-plane standard deviations match ``expected_std_m`` within ``tol``
-    (relative; edge pixels are left out of regions, so they come out a little small)."""
+    (relative; edge pixels are left out of regions, so they come out a little small).
+
+    On a coarse grid the missing edge pixels are a large part of a small target: ``sampled_min_std_m`` (L,) is the
+    smallest in-plane std the edge-free core of a true target can show at its point spacing
+    (:func:`sampled_min_std`); the lower bound is the smaller of it and ``expected (1 - tol)``, so fine scans are
+    tested as before. ``spacing_m`` (L,), the point spacing along the region's narrow axis, loosens the aspect test
+    by the quarter pixel a core of two or three pixels a side can be off by.
+    """
     s = np.sqrt(eigval)
     lo, hi = expected_std_m * (1 - tol), expected_std_m * (1 + tol * 0.5)
-    return (s[:, 0] < flat_m) & (s[:, 1] > lo) & (s[:, 2] < hi) & (s[:, 1] > 0.6 * s[:, 2])
+    if sampled_min_std_m is not None:
+        lo = np.minimum(lo, sampled_min_std_m)
+    slack = 0.0 if spacing_m is None else 0.25 * np.asarray(spacing_m)
+    return (s[:, 0] < flat_m) & (s[:, 1] > lo) & (s[:, 2] < hi) & (s[:, 1] > 0.6 * s[:, 2] - slack)
+
+
+def sampled_min_std(shape: str, size_m: float, spacing_m) -> np.ndarray:
+    """Smallest in-plane std (m) of the edge-free core of a flat target part sampled at ``spacing_m`` (array).
+
+    shape "square": a square of side ``size_m`` (a quadrant). An interval of length a sampled every h holds at
+    least a/h - 1 samples; dropping the edge pixel at each end (an edge to a 4-neighbour) leaves m >= a/h - 3,
+    and m samples h apart have std h sqrt((m^2 - 1) / 12).
+    shape "disk": a disk of diameter ``size_m``. Pixels within about 1.5 h of the rim touch it and are dropped; the
+    core is a disk of radius >= R - 1.5 h, std along any axis its radius / 2.
+    ``spacing_m`` should be the spacing along the region's tilted axis (h / cos(incidence)).
+    """
+    h = np.maximum(np.asarray(spacing_m, dtype=np.float64), 1e-6)
+    if shape == "square":
+        m = size_m / h - 3
+        return h * np.sqrt(np.maximum(m * m - 1, 0.0) / 12)
+    if shape == "disk":
+        return np.maximum(size_m / 2 - 1.5 * h, 0.0) / 2
+    raise ValueError(f"{shape=} but expected 'square' or 'disk'")
 
 
 def blob_max_area(expected_std_m: float, tol: float = 0.4) -> float:

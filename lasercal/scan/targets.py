@@ -467,9 +467,12 @@ def _flat(ctx: _PartContext, kind: str, size: float, opt: DetectOptions) -> list
     if ctx.intensity is None:
         return []
     expected_std = (size / 2) / np.sqrt(12) if kind == "checkerboard" else (size / 2) / 2
-    min_count = opt.min_quadrant_points if kind == "checkerboard" else opt.min_points
+    min_count = opt.min_quadrant_points
+    # a quadrant may be cut by an occluder (a post in front): its fragments down to one pixel can still pair with
+    # a whole dark quadrant (the fit then decides), so checkerboards keep every region
+    keep_count = 1 if kind == "checkerboard" else min_count
     if ctx.grid is not None:
-        labels, sel, pix_rc, n_labels, spacing_of = _grid_region_points(ctx, expected_std, min_count)
+        labels, sel, pix_rc, n_labels, spacing_of = _grid_region_points(ctx, expected_std, keep_count)
     else:
         all_labels, n_labels, spacing_of = _intensity_regions(ctx, size)
         sel = all_labels > 0
@@ -483,13 +486,19 @@ def _flat(ctx: _PartContext, kind: str, size: float, opt: DetectOptions) -> list
                                for a in range(2)]) / np.maximum(count, 1)[:, None]
     else:
         pix = np.zeros((n_labels + 1, 2))
-    blob = planar.blob_kind(eigval, expected_std) & (count >= min_count)
+    nrm = eigvec[:, :, 0]
+    # the point spacing at each region along its tilted axis: the coarser it is, the more of a small target the
+    # edge pixels take (planar.sampled_min_std); fine scans keep the relative tolerance of blob_kind
+    h_tilt = _region_spacing(ctx, mean, nrm, spacing_of, opt.max_incidence_deg)
+    shape, part = ("square", size / 2) if kind == "checkerboard" else ("disk", size)
+    blob = planar.blob_kind(eigval, expected_std, sampled_min_std_m=planar.sampled_min_std(shape, part, h_tilt),
+                            spacing_m=h_tilt) & (count >= min_count)
     blob[0] = False
     ids = np.nonzero(blob)[0]
     candidates = []  # (center0, diagonal0)
     if kind == "checkerboard":
         diag = size / 2 * np.sqrt(2)
-        nrm = eigvec[:, :, 0]
+        paired = set()
         for a, b in _pairs_within(mean[ids], 1.3 * diag, ids):
             dvec = mean[b] - mean[a]
             dist = np.linalg.norm(dvec)
@@ -500,6 +509,30 @@ def _flat(ctx: _PartContext, kind: str, size: float, opt: DetectOptions) -> list
             if not 0.6 < (inten[a] + 1e-6) / (inten[b] + 1e-6) < 1.6:
                 continue
             candidates.append(((mean[a] + mean[b]) / 2, dvec / dist, (pix[a] + pix[b]) / 2))
+            paired.update((a, b))
+        # a whole dark quadrant with no partner: its partner may be cut by an occluder into fragments too small
+        # to be a blob; pair it with the largest fragment at the diagonal, in its plane, of similar intensity
+        lone = np.array([i for i in ids if i not in paired], dtype=np.int64)
+        frag = np.flatnonzero((count >= 1) & ~blob & (np.arange(len(count)) > 0))
+        if len(lone) and len(frag):
+            from scipy.spatial import cKDTree
+
+            near = cKDTree(mean[frag]).query_ball_point(mean[lone], 1.3 * diag)
+            for a, js in zip(lone.tolist(), near):
+                best = None
+                for b in frag[np.asarray(js, dtype=np.int64)].tolist():
+                    dvec = mean[b] - mean[a]
+                    dist = np.linalg.norm(dvec)
+                    if not 0.6 * diag < dist < 1.3 * diag or abs(dvec @ nrm[a]) > 0.2 * dist:
+                        continue
+                    if not 0.5 < (inten[a] + 1e-6) / (inten[b] + 1e-6) < 2.0:
+                        continue
+                    if best is None or count[b] > count[best]:
+                        best = b
+                if best is not None:
+                    dvec = mean[best] - mean[a]
+                    candidates.append(((mean[a] + mean[best]) / 2, dvec / np.linalg.norm(dvec),
+                                       (pix[a] + pix[best]) / 2))
     else:
         candidates = [(mean[i], None, pix[i]) for i in ids]
     found = []
@@ -524,6 +557,23 @@ def _flat(ctx: _PartContext, kind: str, size: float, opt: DetectOptions) -> list
     return _dedupe(found, size / 4)
 
 
+def _region_spacing(ctx: _PartContext, mean, normal, spacing_of, max_incidence_deg: float) -> np.ndarray:
+    """(L,) point spacing (m) at regions of centre ``mean`` (L, 3) and unit ``normal`` (L, 3), along their tilted
+    axis: h / cos(incidence), the incidence capped at ``max_incidence_deg`` (a region seen more obliquely is
+    dropped later anyway). Without a scanner position the incidence is taken as that cap."""
+    cap = np.cos(np.radians(max_incidence_deg))
+    if ctx.origin is None:
+        return np.full(len(mean), spacing_of(np.zeros(3)) / cap)
+    ray = mean - ctx.origin
+    dist = np.linalg.norm(ray, axis=1)
+    cos_inc = np.abs(np.einsum("ij,ij->i", ray, normal)) / np.maximum(dist, 1e-9)
+    if ctx.grid is not None:
+        h = dist * np.sqrt(ctx.grid["step_row"] * ctx.grid["step_col"])
+    else:
+        h = np.full(len(mean), spacing_of(np.zeros(3)))
+    return h / np.maximum(cos_inc, cap)
+
+
 def _check_flat(f, c0, size, opt) -> bool:
     if not np.all(np.isfinite(f.cov)) or np.sqrt(np.trace(f.cov)) > size / 10:
         return False
@@ -542,7 +592,7 @@ def _check_checkerboard(f, c0, size, opt) -> bool:
 
 def _check_disk(f, c0, size, opt) -> bool:
     # the board around a disk is uniform (a quadrant of a checkerboard, the other pattern of the same size, is not)
-    return (_check_flat(f, c0, size, opt) and f.quadrant_counts[0] >= opt.min_quadrant_points * 2
+    return (_check_flat(f, c0, size, opt) and f.quadrant_counts[0] >= opt.min_quadrant_points * 4
             and f.background_spread < 0.15 * f.contrast and f.rms_intensity < 0.15 * f.contrast)
 
 

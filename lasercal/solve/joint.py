@@ -49,7 +49,7 @@ from ..geometry.camera import CameraModel
 from ..geometry.pantilt import PanTiltChain
 from ..geometry.pose import T_from_R_t, invert
 from .covariance import (CHAIN_FREE, E_Y, E_Z, ParameterCovariance, chain_components, chain_from_params,
-                         chain_prefixes, covariance_from_jacobian, sigma6, skew, so3_left_jacobian)
+                         chain_prefixes, covariance_from_jacobian, exp_so3, sigma6, skew, so3_left_jacobian)
 
 try:  # optional: without it the solve is correct, but multi-threaded BLAS on a busy machine can be 10-50x slower
     from threadpoolctl import threadpool_limits
@@ -445,6 +445,7 @@ class _Model:
             self.epi_sigma_px = float(pb.epipolar_sigma_px)
         # normalised rays and their covariances, every observation that is in any pair
         self.ray = {}
+        self._ray_arrays = {}
         for a, b in self.all_pairs:
             for i in (a, b):
                 if i in self.ray:
@@ -483,8 +484,11 @@ class _Model:
         R_ab = np.einsum("nji,njk->nik", Ta[:, :3, :3], Tb[:, :3, :3])
         t_ab = np.einsum("nji,nj->ni", Ta[:, :3, :3], Tb[:, :3, 3] - Ta[:, :3, 3])
         E = skew(t_ab) @ R_ab
-        x1, C1, f1 = (np.array([self.ray[a][j] for a, _ in pairs]) for j in range(3))
-        x2, C2, f2 = (np.array([self.ray[b][j] for _, b in pairs]) for j in range(3))
+        key = tuple(pairs)
+        if key not in self._ray_arrays:
+            self._ray_arrays[key] = ([np.array([self.ray[a][j] for a, _ in pairs]) for j in range(3)],
+                                     [np.array([self.ray[b][j] for _, b in pairs]) for j in range(3)])
+        (x1, C1, f1), (x2, C2, f2) = self._ray_arrays[key]
         Ex2 = np.einsum("nij,nj->ni", E, x2)
         ETx1 = np.einsum("nji,nj->ni", E, x1)
         alg = np.einsum("ni,ni->n", x1, Ex2)
@@ -540,7 +544,7 @@ class _Model:
         for c in self.fixed:
             d = x[self.blocks[f"camera/{c}"]]
             T0 = self.centre.poses[c]
-            poses[c] = T_from_R_t(Rotation.from_rotvec(d[3:]).as_matrix() @ T0[:3, :3], T0[:3, 3] + d[:3])
+            poses[c] = T_from_R_t(exp_so3(d[3:]) @ T0[:3, :3], T0[:3, 3] + d[:3])
         chains = {p: chain_from_params(self.centre.chains[p], x[self.blocks[f"chain/{p}"]]) for p in self.ptus}
         angles = {k: dict(v) for k, v in self.centre.angles.items()}
         for k, p in self.angle_keys:
@@ -583,7 +587,7 @@ class _Model:
                 s = self.blocks[f"camera/{c}"]
                 d = x[s]
                 T0 = self.centre.poses[c]
-                R = Rotation.from_rotvec(d[3:]).as_matrix() @ T0[:3, :3]
+                R = exp_so3(d[3:]) @ T0[:3, :3]
                 t = T0[:3, 3] + d[:3]
                 q = p_body - t
                 p_cam = q @ R
@@ -615,7 +619,7 @@ class _Model:
                     w = comps[2 * f]
                     A = WJRc @ Rj[:, j]                       # d r / d(point in body) rotated into frame j
                     Jr = so3_left_jacobian(w).T
-                    Rw = Rotation.from_rotvec(w).as_matrix()
+                    Rw = exp_so3(w)
                     full[:, :, 6 * f:6 * f + 3] = A @ skew(q[:, j]) @ Jr
                     full[:, :, 6 * f + 3:6 * f + 6] = -A @ Rw.T
                 put(r0, np.arange(s.start, s.stop), full[:, :, CHAIN_FREE])
@@ -634,15 +638,30 @@ class _Model:
             e0, _ = self.epipolar_residuals(self.state(x), self.epi_pairs)
             res[self.epi_start:self.tprior_start] = sw * e0
             er = np.arange(self.epi_start, self.tprior_start)
-            for col in (self._epipolar_columns() if want_jac else []):
+            # central differences; the angles of all captures are perturbed together (pan, then tilt): a pair
+            # depends on the angles of its own capture only, so each pair's column is recovered from one pair of
+            # evaluations instead of two per capture
+            cols_all = self._epipolar_columns() if want_jac else []
+            angle_cols = [c for c in cols_all if self.angle_start <= c < self.target_start]
+            groups = [[c] for c in cols_all if c not in angle_cols]
+            groups += [[c for c in angle_cols if (c - self.angle_start) % 2 == j] for j in (0, 1)]
+            pair_angle = np.array([self.obs_angle[a] if self.obs_angle[a] >= 0 else self.obs_angle[b]
+                                   for a, b in self.epi_pairs])
+            for group in groups:
+                if not group:
+                    continue
                 h = 1e-6
                 xp, xm = x.copy(), x.copy()
-                xp[col] += h
-                xm[col] -= h
+                xp[group] += h
+                xm[group] -= h
                 d = (self.epipolar_residuals(self.state(xp), self.epi_pairs)[0]
                      - self.epipolar_residuals(self.state(xm), self.epi_pairs)[0]) / (2 * h) * sw
-                nz = d != 0
-                rows.append(er[nz]), cols.append(np.full(nz.sum(), col)), vals.append(d[nz])
+                if len(group) == 1 and group[0] not in angle_cols:
+                    col = np.full(len(d), group[0])
+                else:
+                    col = self.angle_start + 2 * pair_angle + (group[0] - self.angle_start) % 2
+                nz = (d != 0) & (pair_angle >= 0 if len(group) > 1 or group[0] in angle_cols else True)
+                rows.append(er[nz]), cols.append(col[nz]), vals.append(d[nz])
 
         # target priors
         if self.n_targets:
@@ -916,7 +935,7 @@ def _own_pose(problem, model, state, pcov, camera, T_start, idx):
     W, uv_obs = model.W[idx], model.uv[idx]
 
     def evaluate(d, T0):
-        R = Rotation.from_rotvec(d[3:]).as_matrix() @ T0[:3, :3]
+        R = exp_so3(d[3:]) @ T0[:3, :3]
         t = T0[:3, 3] + d[:3]
         q = p_body - t
         uv, Juv = project_batch(cam, q @ R)
@@ -928,7 +947,7 @@ def _own_pose(problem, model, state, pcov, camera, T_start, idx):
     r = least_squares(lambda d: evaluate(d, T_start)[0], np.zeros(6), jac=lambda d: evaluate(d, T_start)[1],
                       method="trf", x_scale="jac", ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=50)
     d = r.x
-    T = T_from_R_t(Rotation.from_rotvec(d[3:]).as_matrix() @ T_start[:3, :3], T_start[:3, 3] + d[:3])
+    T = T_from_R_t(exp_so3(d[3:]) @ T_start[:3, :3], T_start[:3, 3] + d[:3])
     res, J, WJR, uv = evaluate(np.zeros(6), T)
     A = J.T @ J
     cov_px = np.linalg.pinv(A)
