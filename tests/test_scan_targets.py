@@ -268,3 +268,53 @@ def test_bad_spec_is_an_input_error(sims):
         detect_targets(sims[0].scan, {"kind": "sphere", "diameter_m": 145})
     with pytest.raises(InputError, match="picked"):
         detect_targets(sims[0].scan, {"kind": "picked", "file": "x.txt"})
+
+
+COARSE_STEP_DEG = 0.1
+
+
+@pytest.fixture(scope="module")
+def coarse():
+    """A 0.1 deg scan (17 mm point spacing at 10 m: a 200 mm target's quadrants are 5-6 points wide)."""
+    kinds = ("checkerboard", "sphere", "checkerboard", "circle", "checkerboard", "sphere", "checkerboard")
+    sims = [simulate(seed, step_deg=COARSE_STEP_DEG, kinds=kinds) for seed in (31, 32)]
+    return [(s, detect_targets(s.scan, ALL_KINDS)) for s in sims]
+
+
+def test_coarse_scan_finds_quadrant_targets(coarse):
+    """At 0.1 deg every quadrant target with >= 60 returns is found (DetectOptions.min_quadrant_spacings: its
+    quadrants are >= 4 point spacings wide), within its reported 4 sigma and within the sampling limit: edges along
+    the scan lines are placed only to within one spacing h on each axis (|error| < 0.75 h + 1 mm)."""
+    n_found = 0
+    for sim, found in coarse:
+        truth = _truth_of(sim, "checkerboard", _visible(sim, 60))
+        boards = [f for f in found if f.kind == "checkerboard"]
+        e, idx, _ = match(boards, truth)
+        assert len(set(idx.tolist())) == len(truth), (len(set(idx.tolist())), len(truth))
+        n_found += len(truth)
+        origin = sim.scan.parts[0].T_file_scan[:3, 3]
+        for f in boards:
+            d = np.linalg.norm(truth - f.center, axis=1)
+            err = f.center - truth[np.argmin(d)]
+            h = np.linalg.norm(f.center - origin) * np.radians(COARSE_STEP_DEG)
+            assert np.linalg.norm(err) < 0.75 * h + 1e-3, (f.id, err, h)
+            z = np.linalg.solve(np.linalg.cholesky(f.cov), err)
+            assert np.linalg.norm(z) < 4.0, (f.id, z)
+    assert n_found >= 4  # the scenes hold enough visible boards for the test to mean something
+
+
+def test_coarse_scan_no_false_targets(coarse):
+    """At 0.1 deg nothing is found that is not a target of its kind (within the sampling limit of one spacing),
+    and spheres keep their accuracy (median 1 mm, worst 2 mm on >= 25 points)."""
+    errors = []
+    for sim, found in coarse:
+        origin = sim.scan.parts[0].T_file_scan[:3, 3]
+        for f in found:
+            truth = _truth_of(sim, f.kind)
+            h = np.linalg.norm(f.center - origin) * np.radians(COARSE_STEP_DEG)
+            d = np.min(np.linalg.norm(truth - f.center, axis=1))
+            assert d < (0.005 if f.kind == "sphere" else 0.75 * h + 1e-3), (f.id, f.kind, d)
+            if f.kind == "sphere":
+                errors.append(d)
+    errors = np.array(errors) * 1e3
+    assert len(errors) and np.median(errors) < 1.0 and errors.max() < 2.0, errors

@@ -25,12 +25,15 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from ..geometry.camera import CameraModel
-from .blobs import BlobFit, blob_edges, dog_candidates, fit_models, quick_circle
+from .blobs import BlobFit, blob_edges, dog_candidates, fit_models, fit_sphere_pixels, quick_circle
 from .saddle import fit_saddle, saddle_candidates
 
 KINDS = ("sphere", "circle", "checkerboard")
 DEFAULT_SIZES_M = {"sphere": 0.145, "circle": 0.1, "checkerboard": 0.2}
 RANGE_M = (3.0, 15.0)
+# fraction of quick_circle's rays that must agree on a round outline: a lit sphere's shaded side fades into the
+# background in the visible image, and its pixel-model fit (not the rays) then decides whether it is a sphere
+_MIN_AGREE = {"thermal": 0.75, "visible": 0.3}
 
 
 @dataclass(frozen=True)
@@ -222,8 +225,7 @@ def _blob_candidates(ctx: _Context, r_lo: float, r_hi: float, roi=None) -> list[
         if q is None:
             continue
         c, r, agree, step = q
-        # a lit sphere's shaded side fades into the background: fewer rays agree in the visible image
-        if agree < (0.5 if ctx.modality == "visible" else 0.75) or not (0.8 * r_lo <= r <= 1.25 * r_hi) or \
+        if agree < _MIN_AGREE[ctx.modality] or not (0.8 * r_lo <= r <= 1.25 * r_hi) or \
                 np.hypot(*(c - s.uv)) > 0.6 * r + 1:
             continue
         if ctx.modality == "thermal" and step < 0:
@@ -235,11 +237,10 @@ def _blob_candidates(ctx: _Context, r_lo: float, r_hi: float, roi=None) -> list[
 
 
 def _saddle_candidates(ctx: _Context, half_lo: float, half_hi: float, roi=None) -> list[np.ndarray]:
-    seeds = saddle_candidates(ctx.img, ctx.noise, radius_px=float(np.clip(0.3 * half_lo, 1.5, 6.0)))
+    seeds = saddle_candidates(ctx.img, ctx.noise, radius_px=float(np.clip(0.3 * half_lo, 1.5, 6.0)), roi=roi,
+                              max_candidates=150)
     out = []
-    for s in seeds[:150]:
-        if roi is not None and not roi[int(s[1]), int(s[0])]:
-            continue
+    for s in seeds:
         if any(np.hypot(*(s - o)) < 0.5 * half_lo for o in out):
             continue
         out.append(s)
@@ -248,9 +249,20 @@ def _saddle_candidates(ctx: _Context, half_lo: float, half_hi: float, roi=None) 
 
 # --- fits ---------------------------------------------------------------------------------------------------------
 
-def _fit_blob(ctx: _Context, uv, r, kind: str | None, blob_kinds, exp_t: ExpectedTarget | None = None):
-    """Full edge fit of a round candidate; (kind, BlobFit, fits) or None."""
+def _fit_blob(ctx: _Context, uv, r, kind: str | None, blob_kinds, exp_t: ExpectedTarget | None = None,
+              polarity: float = 0.0):
+    """Full fit of a round candidate; (kind, BlobFit, fits) or None.
+
+    Thermal blobs and visible disks: sub-pixel edges and the silhouette models. Visible spheres (a known sphere,
+    or an unknown blob brighter than its surroundings: the disks are dark plates on light boards there): the
+    pixel model of a lit sphere (:func:`lasercal.image.blobs.fit_sphere_pixels`), since its shaded side leaves
+    too few clean edges.
+    """
     limb = ctx.modality == "visible"
+    if limb and "sphere" in blob_kinds and (kind == "sphere" or (kind is None and (
+            polarity > 0 or "circle" not in blob_kinds))):
+        f = fit_sphere_pixels(ctx.img, ctx.camera, uv, r, ctx.noise, ctx.sizes["sphere"])
+        return None if f is None else ("sphere", f, {"sphere": f})
     edges = blob_edges(ctx.img, uv, r, ctx.noise, limb=limb, r_min_px=max(1.5, 0.5 * r))
     if edges is None:
         return None
@@ -398,7 +410,7 @@ def _detect_blind(ctx: _Context, kinds, range_m) -> list[Detection]:
         cands = [c for c in cands if not any(np.hypot(*(c[0] - b.uv)) < 1.6 * b.radius_px for b in boards)]
         others = list(cands)
         for c, r, pol in cands:
-            res = _fit_blob(ctx, c, r, None, blob_kinds)
+            res = _fit_blob(ctx, c, r, None, blob_kinds, polarity=pol)
             if res is None:
                 continue
             kind, f, _ = res
@@ -441,27 +453,27 @@ def _detect_expected(ctx: _Context, kinds, exp: list[ExpectedTarget], gate: floa
     for e in exp:
         cv2.circle(roi, (int(round(e.uv[0])), int(round(e.uv[1]))), int(gate + 1.5 * e.radius_px + 2), 1, -1)
     roi = roi.astype(bool)
-    cands = []   # (uv, r, family)
+    cands = []   # (uv, r, family, polarity)
     rb = [e.radius_px for e, f in zip(exp, fam) if f in (None, "blob")]
     if rb and blob_kinds:
         blob_c = _blob_candidates(ctx, 0.6 * min(rb), 1.5 * max(rb), roi)
-        cands += [(c, r, "blob") for c, r, _ in blob_c]
+        cands += [(c, r, "blob", pol) for c, r, pol in blob_c]
     rq = [e.radius_px for e, f in zip(exp, fam) if f in (None, "board")]
     if rq and "checkerboard" in kinds:
-        cands += [(s, None, "board") for s in _saddle_candidates(ctx, 0.6 * min(rq), 1.5 * max(rq), roi)]
+        cands += [(s, None, "board", 0.0) for s in _saddle_candidates(ctx, 0.6 * min(rq), 1.5 * max(rq), roi)]
     # quadrants of a checkerboard look like blobs to the DoG: a blob seed right next to a saddle is not a blob
-    sad = [c for c, _, f in cands if f == "board"]
+    sad = [c[0] for c in cands if c[2] == "board"]
     cands = [c for c in cands if c[2] == "board" or not any(np.hypot(*(c[0] - s)) < 1.8 * c[1] for s in sad)]
 
     def compatible(i, j):
-        c, r, f = cands[j]
+        c, r, f, _ = cands[j]
         if fam[i] is not None and fam[i] != f:
             return False
         return r is None or 0.6 * R[i] <= r <= 1.6 * R[i]
 
     # consensus on the common motion: every compatible (prediction, candidate) pair proposes a shift
     tol1 = max(6.0, 0.2 * gate)
-    C = np.array([c for c, _, _ in cands]) if cands else np.zeros((0, 2))
+    C = np.array([c[0] for c in cands]) if cands else np.zeros((0, 2))
     comp = np.array([[compatible(i, j) for j in range(len(cands))] for i in range(len(exp))], bool).reshape(
         len(exp), len(cands))
     best = None
@@ -514,14 +526,19 @@ def _detect_expected(ctx: _Context, kinds, exp: list[ExpectedTarget], gate: floa
         fi = fam[i] if fam[i] is not None else (cands[j][2] if j is not None else None)
         if fi in (None, "blob") and blob_kinds:
             r0 = cands[j][1] if j is not None else e.radius_px
-            if j is None:   # nothing found at the corrected prediction: a direct, cheap look there
+            if j is None and ctx.modality == "visible" and e.kind == "sphere" and "sphere" in blob_kinds:
+                # the pixel model converges from several px off: fit it at the corrected prediction directly
+                r0, pol = e.radius_px * np.sqrt(abs(np.linalg.det(A))), 1.0
+            elif j is None:   # nothing found at the corrected prediction: a direct, cheap look there
                 q = quick_circle(ctx.img, seed, e.radius_px, ctx.noise)
-                if q is None or q[2] < (0.5 if ctx.modality == "visible" else 0.75) or \
+                if q is None or q[2] < _MIN_AGREE[ctx.modality] or \
                         np.hypot(*(q[0] - seed)) > tol or \
                         (ctx.modality == "thermal" and q[3] < 0):
                     continue
-                seed, r0 = q[0], q[1]
-            res = _fit_blob(ctx, seed, r0, e.kind, blob_kinds, e)
+                seed, r0, pol = q[0], q[1], float(np.sign(q[3]))
+            else:
+                pol = cands[j][3]
+            res = _fit_blob(ctx, seed, r0, e.kind, blob_kinds, e, pol)
             if res is None:
                 continue
             kind, f, _ = res

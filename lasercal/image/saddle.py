@@ -56,8 +56,9 @@ def _kernels(radius: float):
 
 
 def saddle_candidates(image: np.ndarray, noise: float, radius_px: float = 3.0, threshold_sigma: float = 10.0,
-                      max_candidates: int = 200) -> list[np.ndarray]:
-    """(2,) integer-pixel seeds of saddle points (strongest first)."""
+                      max_candidates: int = 200, roi: np.ndarray | None = None) -> list[np.ndarray]:
+    """(2,) integer-pixel seeds of saddle points (strongest first); ``roi`` : optional (H, W) bool mask of where
+    seeds may lie."""
     img = np.asarray(image, dtype=np.float32)
     k0, k45 = _kernels(radius_px)
     r0 = cv2.filter2D(img, cv2.CV_32F, k0, borderType=cv2.BORDER_REPLICATE)
@@ -65,6 +66,8 @@ def saddle_candidates(image: np.ndarray, noise: float, radius_px: float = 3.0, t
     resp = np.hypot(r0, r45)
     noise_resp = noise * float(np.sqrt((k0.astype(np.float64) ** 2).sum()))
     peak = (resp >= cv2.dilate(resp, np.ones((5, 5), np.uint8))) & (resp > threshold_sigma * noise_resp)
+    if roi is not None:
+        peak &= roi
     ys, xs = np.nonzero(peak)
     order = np.argsort(-resp[ys, xs])
     out = []
@@ -105,6 +108,32 @@ def _model(x, X, Y):
     return a + b * erf(d1 * k) * erf(d2 * k) + gx * dx + gy * dy
 
 
+def _model_jac(x, X, Y):
+    """(n, 9) derivatives of :func:`_model` (analytic: the forward differences cost 9 model evaluations each)."""
+    px, py, t1, t2, s, a, b, gx, gy = x
+    dx, dy = X - px, Y - py
+    s1, c1, s2, c2 = np.sin(t1), np.cos(t1), np.sin(t2), np.cos(t2)
+    d1 = -s1 * dx + c1 * dy
+    d2 = -s2 * dx + c2 * dy
+    sa = max(abs(s), 0.05)
+    k = 1.0 / (np.sqrt(2.0) * sa)
+    E1, E2 = erf(d1 * k), erf(d2 * k)
+    G1 = 2 / np.sqrt(np.pi) * k * np.exp(-(d1 * k) ** 2)      # dE1 / dd1
+    G2 = 2 / np.sqrt(np.pi) * k * np.exp(-(d2 * k) ** 2)
+    dk_ds = 0.0 if abs(s) < 0.05 else -k / sa * np.sign(s)
+    J = np.empty((len(X), 9))
+    J[:, 0] = b * (G1 * s1 * E2 + E1 * G2 * s2) - gx
+    J[:, 1] = b * (-G1 * c1 * E2 - E1 * G2 * c2) - gy
+    J[:, 2] = b * G1 * (-c1 * dx - s1 * dy) * E2
+    J[:, 3] = b * E1 * G2 * (-c2 * dx - s2 * dy)
+    J[:, 4] = b * (G1 * d1 / k * E2 + E1 * G2 * d2 / k) * dk_ds
+    J[:, 5] = 1.0
+    J[:, 6] = E1 * E2
+    J[:, 7] = dx
+    J[:, 8] = dy
+    return J
+
+
 def fit_saddle(image: np.ndarray, seed_uv, noise: float, window_px: float = 5.0,
                half_size_range_px: tuple[float, float] = (3.0, 60.0)) -> SaddleFit | None:
     """Sub-pixel saddle centre near ``seed_uv`` from the pixels within ``window_px``; None if the fit fails."""
@@ -132,7 +161,8 @@ def fit_saddle(image: np.ndarray, seed_uv, noise: float, window_px: float = 5.0,
     t, bq = best
     x_init = np.array([seed[0], seed[1], t, t + np.pi / 2, 0.8, float(np.median(V)), bq, 0.0, 0.0])
     try:
-        sol = least_squares(lambda x: _model(x, X, Y) - V, x_init, method="lm", x_scale=[
+        sol = least_squares(lambda x: _model(x, X, Y) - V, x_init, jac=lambda x: _model_jac(x, X, Y), method="lm",
+                            max_nfev=100, x_scale=[
             0.5, 0.5, 0.1, 0.1, 0.2, abs(bq) + 1e-6, abs(bq) + 1e-6, abs(bq) / r + 1e-9, abs(bq) / r + 1e-9])
     except Exception:
         return None

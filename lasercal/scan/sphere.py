@@ -269,10 +269,11 @@ def sphere_seeds_grid(range_img, cos_el_img_fn, step_row_rad: float, step_col_ra
         cand = np.flatnonzero(np.count_nonzero(on, axis=1) >= 6) + a
         if len(cand) == 0:
             continue
-        # outer ring: background (no return, or farther than the sphere's middle); outside the window counts as
-        # background (a sphere beside a wall or a hull still has most of its ring free)
-        outer, _ = sample(cand, 1.45, _RING_ANGLES)
-        background = ~np.isfinite(outer) | (outer > d[cand, None] + 0.5 * radius)
+        # outer ring: background (no return, or farther than the sphere's middle; a sphere beside a wall or a hull
+        # still has most of its ring free). Samples outside the image are unknown, not background: at the edge of
+        # the scan window (the floor at its -60 deg bottom row) a half-ring of them made every noise minimum a seed
+        outer, inside = sample(cand, 1.45, _RING_ANGLES)
+        background = inside & (~np.isfinite(outer) | (outer > d[cand, None] + 0.5 * radius))
         ok[cand[np.count_nonzero(background, axis=1) >= 9]] = True
     ri, ci, d, a_row, a_col = ri[ok], ci[ok], d[ok], a_row[ok], a_col[ok]
     # non-maximum suppression: nearest first, one seed per silhouette

@@ -74,7 +74,13 @@ class DetectOptions:
     min_points : fewer supporting points than this and a candidate is dropped
     min_coverage : a sphere must show at least this fraction of the points the grid should put on it
     max_incidence_deg : flat targets seen more obliquely are dropped (CONVENTIONS.md: 45 deg for quadrants)
-    min_quadrant_points : points per quadrant of a checkerboard
+    min_quadrant_points : points per quadrant of a checkerboard (and a quarter of the points inside a disk)
+    min_quadrant_spacings : a quadrant must be at least this many point spacings wide (along its tilted axis) to
+        be searched for: candidates are the quadrants' edge-free cores, one pixel in from every edge, and a
+        narrower quadrant leaves a core of one or two pixels, which any speck of texture matches. 4 spacings is
+        >= 16 points a quadrant; 0.1 deg finds 200 mm targets out to ~14 m.
+    min_disk_spacings : the same for a disk's diameter; 4.5 spacings is >= 16 points on the disk (4 a quadrant),
+        which the disk's free-radius check needs to tell a disk of the right size from another dark blob.
     """
 
     range_sigma_m: float = 0.002
@@ -83,6 +89,8 @@ class DetectOptions:
     min_coverage: float = 0.5
     max_incidence_deg: float = 45.0
     min_quadrant_points: int = 4
+    min_quadrant_spacings: float = 4.0
+    min_disk_spacings: float = 4.5
 
 
 @dataclass
@@ -408,17 +416,52 @@ def _spheres(ctx: _PartContext, radius: float, opt: DetectOptions) -> list[_Foun
     return _dedupe(fits, radius)
 
 
+_PRECHECK_POINTS = 256
+"""Points of a seed's neighbourhood the cheap rejection tests use (a strided subsample)."""
+_FIRST_PASS_POINTS = 2048
+"""At most this many points (strided) in the first sphere fit, from the guessed centre."""
+_FINAL_POINTS = 8192
+"""At most this many points (strided) in the final fit: a near sphere holds tens of thousands, and past a few
+thousand the centre is bias- not noise-limited (its sigma ~ 2 mm / sqrt(n) is then below 0.03 mm)."""
+
+
+def _strided(pts: np.ndarray, cap: int) -> np.ndarray:
+    return pts if len(pts) <= cap else pts[::-(-len(pts) // cap)]
+
+
+def _planar_patch(pts: np.ndarray, opt: DetectOptions) -> bool:
+    """True when nearly all of ``pts`` lie on one plane at the noise level: a floor or wall patch, not a sphere
+    (a sphere's front within R + 3 cm of its centre departs from any plane by a good fraction of R)."""
+    plane = planar.fit_plane(pts)
+    if plane is None:
+        return False
+    _, _, rms, inl = plane
+    return rms < 3 * opt.range_sigma_m and np.count_nonzero(inl) >= 0.85 * len(pts)
+
+
 def _fit_and_check_sphere(ctx, nbhd, radius, c0, opt: DetectOptions, grid: bool) -> _Found | None:
     near = np.linalg.norm(nbhd - c0, axis=1) < radius + 0.03
     pts = nbhd[near]
     if len(pts) < opt.min_points:
         return None
-    fit = sphere.fit_sphere(pts, radius, c0, ctx.origin, range_sigma_m=opt.range_sigma_m,
-                            grazing_exponent=opt.grazing_exponent, gate_m=radius / 3)
+    # cheap rejections on a subsample before any fit on all points: most seeds are noise minima of the floor
+    if len(pts) > _PRECHECK_POINTS:
+        sub = _strided(pts, _PRECHECK_POINTS)
+        if _planar_patch(sub, opt):
+            return None
+        quick = sphere.fit_sphere(sub, radius, c0, ctx.origin, range_sigma_m=opt.range_sigma_m,
+                                  grazing_exponent=opt.grazing_exponent, gate_m=radius / 3, max_outer=3)
+        if quick is None or quick.sigma0_m > 4 * opt.range_sigma_m or np.linalg.norm(quick.center - c0) > radius:
+            return None
+        c0_fit = quick.center
+    else:
+        c0_fit = c0
+    fit = sphere.fit_sphere(_strided(pts, _FIRST_PASS_POINTS), radius, c0_fit, ctx.origin,
+                            range_sigma_m=opt.range_sigma_m, grazing_exponent=opt.grazing_exponent, gate_m=radius / 3)
     if fit is None or not fit.converged and np.linalg.norm(fit.center - c0) > radius:
         return None
     # second pass around the fitted centre (the first window was centred on a guess)
-    pts = nbhd[np.abs(np.linalg.norm(nbhd - fit.center, axis=1) - radius) < 0.02]
+    pts = _strided(nbhd[np.abs(np.linalg.norm(nbhd - fit.center, axis=1) - radius) < 0.02], _FINAL_POINTS)
     if len(pts) < opt.min_points:
         return None
     fit = sphere.fit_sphere(pts, radius, fit.center, ctx.origin, range_sigma_m=opt.range_sigma_m,
@@ -491,8 +534,9 @@ def _flat(ctx: _PartContext, kind: str, size: float, opt: DetectOptions) -> list
     # edge pixels take (planar.sampled_min_std); fine scans keep the relative tolerance of blob_kind
     h_tilt = _region_spacing(ctx, mean, nrm, spacing_of, opt.max_incidence_deg)
     shape, part = ("square", size / 2) if kind == "checkerboard" else ("disk", size)
+    resolved = part / h_tilt >= (opt.min_quadrant_spacings if kind == "checkerboard" else opt.min_disk_spacings)
     blob = planar.blob_kind(eigval, expected_std, sampled_min_std_m=planar.sampled_min_std(shape, part, h_tilt),
-                            spacing_m=h_tilt) & (count >= min_count)
+                            spacing_m=h_tilt) & (count >= min_count) & resolved
     blob[0] = False
     ids = np.nonzero(blob)[0]
     candidates = []  # (center0, diagonal0)
@@ -544,6 +588,8 @@ def _flat(ctx: _PartContext, kind: str, size: float, opt: DetectOptions) -> list
         pts, I = ctx.pts(w), ctx.intensity[w].astype(np.float64)
         spacing = spacing_of(c0)
         if kind == "checkerboard":
+            if not _looks_like_quadrants(pts, I, c0, diag0, size):
+                continue
             f = planar.fit_checkerboard(pts, I, size, c0, ctx.origin, diag0, spacing, opt.range_sigma_m)
             ok = f is not None and _check_checkerboard(f, c0, size, opt)
         else:
@@ -555,6 +601,27 @@ def _flat(ctx: _PartContext, kind: str, size: float, opt: DetectOptions) -> list
         if ok:
             found.append(_Found(kind, f.center, f.cov, f.n_points, f.rms_m, f.normal))
     return _dedupe(found, size / 4)
+
+
+def _looks_like_quadrants(pts, intensity, c0, diag0, size: float, min_agreement: float = 0.75) -> bool:
+    """Cheap test of a quadrant-target candidate before its fit: around ``c0`` the points along the dark diagonal
+    ``diag0`` must be dark and those along the other diagonal bright. Points between 0.1 and 0.4 size from c0 and
+    off the 45-deg lines between the sectors are split at their median intensity; True when at least
+    ``min_agreement`` of them fall on the side their sector says. Two dark blobs that happen to sit a diagonal
+    apart (texture on a far wall, a disk beside a post) fail it; a true target agrees on ~all its points."""
+    rel = pts - c0
+    _, _, vt = np.linalg.svd(rel - rel.mean(axis=0), full_matrices=False)
+    n = vt[2]
+    d = diag0 - (diag0 @ n) * n
+    d /= np.linalg.norm(d)
+    e = np.cross(n, d)
+    x, y = rel @ d, rel @ e
+    r = np.hypot(x, y)
+    use = (r > 0.1 * size) & (r < 0.4 * size) & (np.abs(np.abs(x) - np.abs(y)) > 0.05 * size)
+    if np.count_nonzero(use) < 8:
+        return False
+    dark = intensity[use] < np.median(intensity[use])
+    return float(np.mean(dark == (np.abs(x[use]) > np.abs(y[use])))) >= min_agreement
 
 
 def _region_spacing(ctx: _PartContext, mean, normal, spacing_of, max_incidence_deg: float) -> np.ndarray:
@@ -571,7 +638,7 @@ def _region_spacing(ctx: _PartContext, mean, normal, spacing_of, max_incidence_d
         h = dist * np.sqrt(ctx.grid["step_row"] * ctx.grid["step_col"])
     else:
         h = np.full(len(mean), spacing_of(np.zeros(3)))
-    return h / np.maximum(cos_inc, cap)
+    return np.maximum(h, 1e-9) / np.maximum(cos_inc, cap)
 
 
 def _check_flat(f, c0, size, opt) -> bool:

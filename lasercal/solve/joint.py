@@ -46,7 +46,6 @@ from scipy.spatial.transform import Rotation
 
 from ..errors import DegenerateError
 from ..geometry.camera import CameraModel
-from ..geometry.pantilt import PanTiltChain
 from ..geometry.pose import T_from_R_t, invert
 from .covariance import (CHAIN_FREE, E_Y, E_Z, ParameterCovariance, chain_components, chain_from_params,
                          chain_prefixes, covariance_from_jacobian, exp_so3, sigma6, skew, so3_left_jacobian)
@@ -848,14 +847,20 @@ def _solve_joint(problem, start, exclude, reject_outliers, own_estimates, max_ou
     state = model.state(x)
     excluded = np.isin(np.arange(n_obs), list(exclude))
 
-    def classify(state):
-        _, norm = model.observation_residuals(state)
+    def classify(state, with_target_prior=False):
+        res_px, norm = model.observation_residuals(state)
+        if with_target_prior:
+            norm = _norm_with_target_prior(problem, state, res_px, usable)
         return usable & ~excluded & (norm <= problem.outlier_threshold)
 
-    # 2. outlier rejection: re-classify every detection against the current robust fit until the set is stable
+    # 2. outlier rejection: re-classify every detection against the current robust fit until the set is stable.
+    #    The targets are held at the scan here, so a detection's residual also carries its target's position error
+    #    (1 mm at 8 m is 0.1 px on the thermal camera, against detection sigmas of a few hundredths of a pixel): the
+    #    test whitens by the detection covariance plus the target prior projected into the image, else good
+    #    detections would be rejected.
     if reject_outliers:
         for _ in range(max_outlier_rounds):
-            new = classify(state)
+            new = classify(state, with_target_prior=True)
             if np.array_equal(new, active):
                 break
             active = new
@@ -864,11 +869,12 @@ def _solve_joint(problem, start, exclude, reject_outliers, own_estimates, max_ou
             state = model.state(x)
     # 3. ordinary least squares over everything on the inliers, whose (J^T J)^-1 is the covariance; one more
     #    classification against it (targets now free), re-solved if that changes the inlier set
-    for _ in range(2):
+    #    (rejected detections that fit the final solution are re-admitted; the last fit is always on ``active``)
+    for round_ in range(4):
         model, x, r = _fit(problem, state, active, robust=False, jacobian=jacobian)
         n_iter += int(r.njev or 0)
         state = model.state(x)
-        if not reject_outliers:
+        if not reject_outliers or round_ == 3:
             break
         new = classify(state)
         if np.array_equal(new, active):
@@ -921,6 +927,23 @@ def _solve_joint(problem, start, exclude, reject_outliers, own_estimates, max_ou
                        per_camera=per_camera, per_capture=per_capture, cost=0.5 * chi2, chi2_reduced=chi2 / dof,
                        n_iterations=n_iter, n_residuals=model.n_res, n_params=model.n_params,
                        success=bool(r.success), message=str(r.message), time_s=time.perf_counter() - t_start)
+
+
+def _norm_with_target_prior(problem: JointProblem, state: JointState, res_px: np.ndarray, usable) -> np.ndarray:
+    """(n_obs,) residual norms whitened by the detection covariance plus the target's prior covariance projected
+    into the image (``J C_t J^T``, J = d(uv)/d(target in body)); inf for unusable observations."""
+    out = np.full(len(problem.observations), np.inf)
+    for i, o in enumerate(problem.observations):
+        if not usable[i] or not np.all(np.isfinite(res_px[i])):
+            continue
+        T_cam_body = invert(state.T_body_cam(o.camera, o.capture, problem.mounts))
+        p_cam = T_cam_body[:3, :3] @ state.targets_body[o.target] + T_cam_body[:3, 3]
+        _, J = problem.cameras[o.camera].project_with_jacobian(p_cam[None])
+        Jb = J[0] @ T_cam_body[:3, :3]
+        C = o.cov + Jb @ problem.targets_cov[o.target] @ Jb.T
+        r = res_px[i]
+        out[i] = float(np.sqrt(r @ np.linalg.solve(C, r)))
+    return out
 
 
 def _own_pose(problem, model, state, pcov, camera, T_start, idx):
