@@ -25,27 +25,30 @@ def register(sub) -> None:
 
 
 def summary_lines(run) -> list[str]:
-    """The table a person reads after a calibration."""
+    """The table a person reads after a calibration (a pan-tilt camera at pan = tilt = 0)."""
+    import numpy as np
+
     from ..geometry.pose import xyz_rpy_from_T
+    from ..pipeline.calibrate import _with_registration
 
     cal = run.calibration
-    lines = [f"{'camera':<10} {'mount':<6} {'x m':>9} {'y m':>9} {'z m':>9} {'sx mm':>6} {'sy mm':>6} {'sz mm':>6} "
-             f"{'sroll':>6} {'spitch':>6} {'syaw':>6} {'rms px':>7}", "-" * 100]
+    head = (f"{'camera':<9} {'mount':<5} {'x m':>8} {'y m':>8} {'z m':>8} {'roll°':>8} {'pitch°':>8} {'yaw°':>8} "
+            f"{'sx':>5} {'sy':>5} {'sz':>5} {'sro':>5} {'spi':>5} {'sya':>5} {'rms px':>7} {'captures':>8}")
+    lines = [head, "-" * len(head)]
     for name, cam in cal.cameras.items():
         if cam.T_body_cam is not None:
-            xyz, _ = xyz_rpy_from_T(cam.T_body_cam)
-            s = cam.sigma
-            lines.append(f"{name:<10} {cam.mount:<6} {xyz[0]:9.4f} {xyz[1]:9.4f} {xyz[2]:9.4f} "
-                         f"{s['x_m'] * 1e3:6.2f} {s['y_m'] * 1e3:6.2f} {s['z_m'] * 1e3:6.2f} "
-                         f"{s['roll_rad'] * 1e3:6.3f} {s['pitch_rad'] * 1e3:6.3f} {s['yaw_rad'] * 1e3:6.3f} "
-                         f"{cam.rms_px:7.3f}")
+            T = cam.T_body_cam
+            sig = np.array([cam.sigma[k] for k in ("x_m", "y_m", "z_m", "roll_rad", "pitch_rad", "yaw_rad")])
         else:
-            lines.append(f"{name:<10} {cam.mount:<6} {'(pan-tilt chain: see pan_tilts)':>38} {'':>41}"
-                         f"{cam.rms_px:7.3f}")
-    lines.append("sigmas: mm for x, y, z; mrad for roll, pitch, yaw")
-    for cid, cams in cal.captures.items():
-        for cam, c in cams.items():
-            pass
+            T, cov = run.result.pose_cov(name, 0.0, 0.0)
+            sig = np.sqrt(np.diag(_with_registration(T, cov, run.side.registration)))
+        xyz, rpy = xyz_rpy_from_T(T)
+        n = sum(1 for c in cal.captures.values() if name in c)
+        lines.append(f"{name:<9} {cam.mount:<5} {xyz[0]:8.4f} {xyz[1]:8.4f} {xyz[2]:8.4f} "
+                     + " ".join(f"{np.degrees(a):8.3f}" for a in rpy) + " "
+                     + " ".join(f"{v * 1e3:5.2f}" for v in sig) + f" {cam.rms_px:7.3f} {n:8d}")
+    lines.append("sigmas (one standard deviation, body axes): x y z in mm, roll pitch yaw in mrad; "
+                 "pan-tilt cameras at pan = tilt = 0")
     return lines
 
 
