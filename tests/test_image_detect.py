@@ -3,7 +3,10 @@ predictions from a nominal pose 2 deg / 4 cm off the truth, as the calibration c
 positives, sub-pixel accuracy against the projected TRUE centres (truth.yaml targets_px), covariance honesty.
 
 Tolerances: thermal edges are fitted at 50 mK noise on ~10 K steps (edge sigma ~0.02 px per sector, tens of
-sectors): centres to a few hundredths of a pixel; checkerboard saddles to ~0.03 px.
+sectors): centres to a few hundredths of a pixel; checkerboard saddles to ~0.03 px. Visible spheres (pixel model of
+a lit sphere, 2 DN noise on 15-30 DN of contrast at the rim, 10-16 px radius): the fit's own sigma is 0.01-0.05 px;
+stands and shadows in the background that the model does not hold roughly double the errors, so the median must
+stay below 0.08 px and the worst below 0.2 px (the edge fits this replaced had 0.14 / 0.36 px and found 16 of 42).
 """
 
 from __future__ import annotations
@@ -140,3 +143,54 @@ def test_thermal_covariance_is_honest(demo_runs):
     z = np.concatenate([np.abs(r[2]) / r[3] for r in _matches(demo_runs, "thermal")])
     print(f"thermal |e|/sigma: median {np.median(z):.2f}, 95 % {np.percentile(z, 95):.2f}")
     assert np.percentile(z, 95) < 3.5
+
+
+def test_visible_sphere_recall(demo_runs):
+    """Lit spheres in the visible image: their shaded side fades into the background, the pixel model still fits."""
+    need = found = 0
+    for name, cam, tr, dets, _ in demo_runs:
+        if name != "visible":
+            continue
+        for tid, (uv, kind, r) in tr.items():
+            if kind != "sphere" or not _inside(cam, uv, r):
+                continue
+            need += 1
+            found += any(d.extra.get("target_id") == tid and np.hypot(*(d.uv - uv)) < 1.0 for d in dets)
+    print(f"visible spheres: {found} of {need}")
+    # 2 of the 14 spheres in each demo image have their outline partly behind another target's stand or in front
+    # of a box edge (truth only checks the centre ray) and are rightly rejected; the other 36 of 36 are found
+    assert found >= 0.8 * need
+
+
+def test_visible_sphere_accuracy(demo_runs):
+    e = np.array([np.hypot(*r[2]) for r in _matches(demo_runs, "visible") if r[0] == "sphere"])
+    print(f"visible sphere: n={len(e)} median {np.median(e):.3f} px, max {e.max():.3f} px")
+    assert len(e) >= 30
+    assert np.median(e) < 0.08 and e.max() < 0.2
+
+
+def test_visible_sphere_covariance_is_honest(demo_runs):
+    """|e| / sigma per axis: ~2 at the 95th percentile for a Gaussian; 3.5 leaves room for the model mismatch."""
+    z = np.concatenate([np.abs(r[2]) / r[3] for r in _matches(demo_runs, "visible") if r[0] == "sphere"])
+    print(f"visible sphere |e|/sigma: median {np.median(z):.2f}, 95 % {np.percentile(z, 95):.2f}")
+    assert np.percentile(z, 95) < 3.5
+
+
+def test_visible_blind_spheres():
+    """Without predictions (whole-image search) on one visible demo image: spheres found, nothing false."""
+    truth = yaml.safe_load((DEMO / "truth.yaml").read_text())
+    targets = [t for t in truth["targets"] if not t["fiducial"]]
+    ct = truth["captures"]["c001"]["cameras"]["visible"]
+    cam = load_camera_info(ROOT / "robots" / "roaz2_visible.yaml")
+    T_cam_body = invert(T_from_pose_dict(ct["T_body_cam"]))
+    all_uv = cam.project(transform_points(T_cam_body, np.array([t["center_body"] for t in targets])))
+    img = cv2.imread(str(DEMO / "images" / "visible" / "c001.png"), cv2.IMREAD_UNCHANGED)
+    dets = detect_targets(img, cam, "visible")
+    for d in dets:
+        assert np.nanmin(np.hypot(*(all_uv - d.uv).T)) < 1.0, f"false detection at {d.uv}"
+    kind = {t["id"]: t["kind"] for t in targets}
+    spheres = [np.array(uv) for tid, uv in ct["targets_px"].items() if kind[tid] == "sphere" and
+               _inside(cam, np.array(uv), 16.0)]
+    found = sum(any(np.hypot(*(d.uv - uv)) < 0.3 for d in dets) for uv in spheres)
+    print(f"visible blind spheres: {found} of {len(spheres)}")
+    assert found >= 0.8 * len(spheres)   # 2 of the 14 are partly hidden (see test_visible_sphere_recall)

@@ -27,6 +27,10 @@ Pipeline for one image (float, one channel, any unit; ``noise`` is the per-pixel
 Sub-pixel edges instead of thresholded centroids: a lit sphere is brighter on one side, which moves an intensity
 or threshold centroid by up to half a pixel; the per-sector step fits have their own level and contrast, so
 shading only matters through the sectors it makes ambiguous (those are rejected by their contrast).
+
+3. :func:`fit_sphere_pixels` -- visible spheres: a lit sphere's shaded side fades into the background and leaves
+   too few clean edge sectors, so the whole window is fitted as an image instead (the cone, a Lambertian interior,
+   a background plane, the pixel box and blur; see the section comment there).
 """
 
 from __future__ import annotations
@@ -219,8 +223,9 @@ def dog_candidates(image: np.ndarray, noise: float, r_min_px: float, r_max_px: f
     return seeds
 
 
-def quick_circle(image: np.ndarray, uv0, r0: float, noise: float, n_rays: int = 32):
-    """Cheap roundness test of a seed: the strongest radial step on ``n_rays`` rays, a robust circle through them.
+def quick_circle(image: np.ndarray, uv0, r0: float, noise: float, n_rays: int = 32, min_rays: float = 0.4):
+    """Cheap roundness test of a seed: the strongest radial step on ``n_rays`` rays, a robust circle through them
+    (at least a fraction ``min_rays`` of the rays must have a step).
 
     Returns (centre (2,), radius px, fraction of rays that agree with the circle, signed median step) or None.
     A round blob gives agreeing rays all around; a bar, an L-corner or a square quadrant does not.
@@ -240,13 +245,13 @@ def quick_circle(image: np.ndarray, uv0, r0: float, noise: float, n_rays: int = 
     strength = gp[np.arange(n_rays), k]
     good = strength > max(4 * noise, 0.3 * np.median(strength))
     edge = uv0 + dirs * radii[k][:, None]
-    if good.sum() < 0.4 * n_rays:
+    if good.sum() < min_rays * n_rays:
         return None
     c, r = _circle_fit(edge[good])
     for _ in range(2):
         res = np.hypot(*(edge - c).T) - r
         keep = good & (np.abs(res) < max(1.0, 0.12 * r))
-        if keep.sum() < 0.4 * n_rays:
+        if keep.sum() < min_rays * n_rays:
             return None
         c, r = _circle_fit(edge[keep])
     res = np.hypot(*(edge - c).T) - r
@@ -494,10 +499,23 @@ def fit_cone(camera: CameraModel, edges_uv: np.ndarray, sigma_px: np.ndarray):
             a = _unit(a0 + x[0] * p + x[1] * q)
             ang = np.arctan2(np.linalg.norm(np.cross(e[idx], a), axis=1), e[idx] @ a)
             return (ang - x[2]) / s_ang[idx]
+
+        def jac(x, idx=np.flatnonzero(inl)):
+            # analytic (forward differences cost 3 more evaluations per step): d ang = -(e . da) / sin(ang)
+            m = a0 + x[0] * p + x[1] * q
+            mn = np.linalg.norm(m)
+            a = m / mn
+            ei = e[idx]
+            sin = np.maximum(np.linalg.norm(np.cross(ei, a), axis=1), 1e-12)
+            J = np.empty((len(idx), 3))
+            for k, b in ((0, p), (1, q)):
+                J[:, k] = -(ei @ ((b - a * (a @ b)) / mn)) / sin / s_ang[idx]
+            J[:, 2] = -1.0 / s_ang[idx]
+            return J
         if it == 0:   # robust start: edges on a shaded or occluded part of the outline are outliers
-            sol = least_squares(fun, x, loss="cauchy", f_scale=3.0, x_scale=[1e-3, 1e-3, 1e-3])
+            sol = least_squares(fun, x, jac=jac, loss="cauchy", f_scale=3.0, x_scale=[1e-3, 1e-3, 1e-3])
         else:
-            sol = least_squares(fun, x, method="lm", x_scale=[1e-3, 1e-3, 1e-3])
+            sol = least_squares(fun, x, jac=jac, method="lm", x_scale=[1e-3, 1e-3, 1e-3])
         x = sol.x
         a = _unit(a0 + x[0] * p + x[1] * q)
         ang = np.arctan2(np.linalg.norm(np.cross(e, a), axis=1), e @ a)
@@ -511,7 +529,7 @@ def fit_cone(camera: CameraModel, edges_uv: np.ndarray, sigma_px: np.ndarray):
             break
         inl = new
     idx = np.flatnonzero(inl)
-    sol = least_squares(lambda x: fun(x, idx), x, method="lm", x_scale=[1e-3, 1e-3, 1e-3])
+    sol = least_squares(lambda x: fun(x, idx), x, jac=lambda x: jac(x, idx), method="lm", x_scale=[1e-3, 1e-3, 1e-3])
     x = sol.x
     a = _unit(a0 + x[0] * p + x[1] * q)
     ang = np.arctan2(np.linalg.norm(np.cross(e, a), axis=1), e @ a)
@@ -762,10 +780,13 @@ def fit_blob(image: np.ndarray, camera: CameraModel, seed_uv, seed_radius_px: fl
 # is the direction of the TRUE 3D centre), a Lambertian interior ``k + max(0, w . n)`` with n the sphere normal
 # seen by each pixel (k: ambient, w: light direction times strength, camera frame), a background plane, the pixel
 # box (S x S sub-samples near the outline) and a Gaussian blur. Where the interior matches the background the
-# outline carries no information and biases nothing; everywhere else it constrains the cone.
+# outline carries no information and biases nothing; everywhere else it constrains the cone. Pixels the model does
+# not hold (the sphere's stand, shadows and steps in the background, occluders) are rejected by a redescending
+# loss and then by a 3.5 sigma cut grown by one pixel; the covariance is the plain least-squares one of the rest,
+# with the residual variance. On the simulated sessions: 0.04-0.05 px median, |e| / sigma 95 % at ~3.
 
 _SUB = 3                      # sub-samples per pixel side within the band around the outline
-_BAND_PX = 1.6                # half width of that band, px
+_BAND_PX = 1.3                # half width of that band, px
 _N_GEOM = 4                   # nonlinear parameters: axis offsets (2, px), half-angle (px), blur (px)
 
 
@@ -774,7 +795,7 @@ class _SphereWindow:
     """Pixels around a sphere and their sample rays (fixed while the parameters change)."""
 
     values: np.ndarray        # (n_pix,) image values
-    rays: np.ndarray          # (n_smp,) unit rays of the samples, camera frame
+    rays: np.ndarray          # (n_smp, 3) unit rays of the samples, camera frame
     offsets: np.ndarray       # (n_smp, 2) sample position - origin, in units of the seed radius
     pixel: np.ndarray         # (n_smp,) index of the sample's pixel
     weight: np.ndarray        # (n_smp,) 1 / samples of that pixel
@@ -923,24 +944,54 @@ class _SphereModel:
         return y
 
 
-def _robust_lm(model: "_SphereModel", x, free, values, scale: float, max_iter: int, tol_px: float = 2e-4):
-    """Levenberg-Marquardt on the soft-L1 cost (IRLS weights ``1 / sqrt(1 + (r / scale)^2)``), normal equations.
+def _dilate_pixels(uv_pix: np.ndarray, flag: np.ndarray) -> np.ndarray:
+    """``flag`` (n,) of pixels at integer coordinates ``uv_pix`` (n, 2), grown by their 8 neighbours."""
+    if not flag.any():
+        return flag
+    ij = np.rint(uv_pix).astype(int)
+    lo = ij.min(axis=0)
+    ij = ij - lo + 1
+    grid = np.zeros((ij[:, 1].max() + 2, ij[:, 0].max() + 2), np.uint8)
+    grid[ij[flag, 1], ij[flag, 0]] = 1
+    grid = cv2.dilate(grid, np.ones((3, 3), np.uint8))
+    return grid[ij[:, 1], ij[:, 0]].astype(bool)
+
+
+def _robust_lm(model: "_SphereModel", x, free, values, scale: float, max_iter: int, tol_px: float = 2e-4,
+               loss: str = "soft_l1", mask: np.ndarray | None = None):
+    """Levenberg-Marquardt on a robust cost by IRLS with the normal equations: ``loss`` "soft_l1" (weights
+    ``1 / sqrt(1 + (r / scale)^2)``), "cauchy" (``1 / (1 + (r / scale)^2)``) or "linear"; ``mask`` (n_pix,) bool
+    selects the pixels that count.
 
     Written out because scipy's TRF spends ~15 ms per iteration in an SVD of the (n_pix, 11) Jacobian here, where
-    the 11 x 11 normal equations take microseconds; the cost function is the same as ``loss="soft_l1"``.
+    the 11 x 11 normal equations take microseconds; the costs are scipy's ``loss`` functions.
     """
     x = np.array(x, float)
     free = np.asarray(free)
+    keep = np.ones(len(values)) if mask is None else mask.astype(float)
 
     def cost(r):
-        return float(np.sum(np.sqrt(1.0 + (r / scale) ** 2) - 1.0))
+        z2 = (r / scale) ** 2 * keep
+        if loss == "cauchy":
+            return float(np.sum(np.log1p(z2)))
+        if loss == "linear":
+            return float(np.sum(z2))
+        return float(np.sum(np.sqrt(1.0 + z2) - 1.0))
+
+    def weights(r):
+        z2 = (r / scale) ** 2
+        if loss == "cauchy":
+            return keep / (1.0 + z2)
+        if loss == "linear":
+            return keep
+        return keep / np.sqrt(1.0 + z2)
 
     r = model.predict(x) - values
     c = cost(r)
     lam = 1e-3
     for _ in range(max_iter):
         J = model.jacobian(x, free)
-        w = 1.0 / np.sqrt(1.0 + (r / scale) ** 2)
+        w = weights(r)
         A = J.T @ (J * w[:, None])
         g = J.T @ (w * r)
         d = np.maximum(np.diag(A), 1e-12)
@@ -976,8 +1027,11 @@ def fit_sphere_pixels(image: np.ndarray, camera: CameraModel, seed_uv, seed_radi
     Returns a :class:`BlobFit` (model "sphere"; ``uv`` the projected cone axis, ``cov`` from the pixel model's
     Jacobian and the residual variance; ``coverage`` the fraction of the outline where the interior one pixel
     inside differs from the background by more than 6 noise sigma; ``contrast`` the median of that difference) or
-    None when the fit fails. ``extra`` holds ``rms_dn`` (residual RMS of the inlier pixels) and ``outliers``
-    (fraction of pixels rejected: stands, occluders, background structure).
+    None when the fit fails; ``edges_uv`` is the fitted outline (there are no measured edge points), ``rms_px``
+    NaN. ``extra`` holds ``rms_dn`` (residual RMS of the inlier pixels, image unit), ``outliers`` (fraction of
+    pixels rejected: stands, occluders, background structure) and ``params`` (the model's 11 parameters).
+    ``ok`` needs 40 % of the outline informative, a residual RMS near the noise, 75 % inlier pixels and a blur
+    below ~1 px (a larger one is a fit that slid into a background step).
     """
     img = np.asarray(image, dtype=np.float32)
     c0 = np.asarray(seed_uv, float)
@@ -995,7 +1049,7 @@ def fit_sphere_pixels(image: np.ndarray, camera: CameraModel, seed_uv, seed_radi
     # coarse (whole pixels, a wide fixed blur: a wide basin), then fine (sub-sampled band, blur free)
     model = None
     for stage, (sub, blur, free, n_it, tol) in enumerate(((False, 1.2, [0, 1, 2, 4, 5, 6, 7, 8, 9, 10], 10, 0.03),
-                                                          (True, None, list(range(11)), 20, 1e-3))):
+                                                          (True, None, list(range(11)), 15, 3e-3))):
         if model is not None:    # recentre the window (and the axis parametrisation) on the estimate
             a0 = model.axis(x)
             c_px, r_px = camera.project(a0[None])[0], x[2]
@@ -1011,10 +1065,16 @@ def fit_sphere_pixels(image: np.ndarray, camera: CameraModel, seed_uv, seed_radi
         x, ok = _robust_lm(model, x, free, win.values, scale, n_it, tol)
         if not (ok and np.all(np.isfinite(x)) and 0.4 * r0 < x[2] < 2.0 * r0 + 3):
             return None
-    # inliers, and the covariance of the plain least-squares problem on them
+    # a redescending loss, then outliers (stands, shadows, background steps: with their mixed neighbour pixels)
+    # out and a plain least-squares fit of the rest, whose Jacobian gives the covariance
+    x, _ = _robust_lm(model, x, np.arange(11), win.values, scale, 8, 2e-3, loss="cauchy")
     res = model.predict(x) - win.values
     mad = 1.4826 * np.median(np.abs(res))
-    inl = np.abs(res) <= 4.0 * max(mad, noise)
+    inl = ~_dilate_pixels(win.uv_pix, np.abs(res) > 3.5 * max(mad, noise))
+    if inl.sum() < 30:
+        return None
+    x, _ = _robust_lm(model, x, np.arange(11), win.values, noise, 6, 1e-3, loss="linear", mask=inl)
+    res = model.predict(x) - win.values
     free = np.arange(11)
     J = model.jacobian(x, free)[inl]
     r_in = res[inl]
@@ -1050,8 +1110,9 @@ def fit_sphere_pixels(image: np.ndarray, camera: CameraModel, seed_uv, seed_radi
     step = i_in - bg_rim
     informative = float(np.mean(np.abs(step) > 6 * noise))
     rms = float(np.sqrt(np.mean(r_in ** 2)))
-    ok = bool(informative >= 0.4 and rms < 2.0 * noise + 0.05 * np.median(np.abs(step)) and
-              np.all(np.isfinite(cov)) and inl.mean() > 0.7)
+    # a blur of more than a pixel or two is a fit that went astray (into a background step), not the lens
+    ok = bool(informative >= 0.4 and rms < 1.5 * noise + 0.03 * np.median(np.abs(step)) and
+              np.all(np.isfinite(cov)) and inl.mean() > 0.75 and abs(x[3]) < max(1.2, 0.08 * x[2]))
     return BlobFit(uv=uv, cov=cov, uv_ellipse=np.array([ex, ey], float),
                    ellipse=((float(ex), float(ey)), (float(w), float(h)), float(ang)), radius_px=float(0.25 * (w + h)),
                    range_m=float((diameter_m / 2) / np.sin(alpha)), edges_uv=outline,

@@ -3,7 +3,8 @@
 Entry point :func:`detect_targets`. Kinds (FORMATS.md target specs): ``sphere`` (heated sphere, diameter),
 ``circle`` (heated flat disk, diameter), ``checkerboard`` (2 x 2 quadrant target, side). ``Detection.uv`` is the
 image of the target's TRUE 3D centre (what PnP needs), not a blob centroid: see :mod:`lasercal.image.blobs` for the
-silhouette models (sphere: cone axis, disk: circle pose) and :mod:`lasercal.image.saddle` for quadrant targets.
+silhouette models (sphere: cone axis, disk: circle pose; visible spheres: a pixel model of the lit sphere) and
+:mod:`lasercal.image.saddle` for quadrant targets.
 
 The detector works on the raw values as float (thermal counts / 100 = kelvin, visible grey levels), not on a
 stretched 8-bit image: a 50 mK NETD is below one 8-bit step of a typical stretch, and quantisation would cost
@@ -33,7 +34,7 @@ DEFAULT_SIZES_M = {"sphere": 0.145, "circle": 0.1, "checkerboard": 0.2}
 RANGE_M = (3.0, 15.0)
 # fraction of quick_circle's rays that must agree on a round outline: a lit sphere's shaded side fades into the
 # background in the visible image, and its pixel-model fit (not the rays) then decides whether it is a sphere
-_MIN_AGREE = {"thermal": 0.75, "visible": 0.3}
+_MIN_AGREE = {"thermal": 0.75, "visible": 0.25}
 
 
 @dataclass(frozen=True)
@@ -218,10 +219,16 @@ def _blob_candidates(ctx: _Context, r_lo: float, r_hi: float, roi=None) -> list[
     DoG seeds (:func:`lasercal.image.blobs.dog_candidates`), then :func:`quick_circle`: most rays from the seed
     must find a step on one circle; heated targets are brighter than their surroundings in the thermal image.
     """
-    seeds = dog_candidates(ctx.img, ctx.noise, r_lo, r_hi, roi=roi, threshold_sigma=8.0)
+    # the visible image has more structure (stands, shadows, edges) competing for the strongest seeds
+    seeds = dog_candidates(ctx.img, ctx.noise, r_lo, r_hi, roi=roi, threshold_sigma=8.0,
+                           max_candidates=400 if ctx.modality == "visible" else 200)
     out = []
     for s in seeds:
-        q = quick_circle(ctx.img, s.uv, s.radius_px, ctx.noise)
+        if ctx.modality == "thermal" and s.polarity < 0:
+            continue    # heated targets are warmer than their surroundings (and the ray test below says so too)
+        if any(np.hypot(*(s.uv - o[0])) < 0.4 * o[1] for o in out):
+            continue    # inside a blob already taken
+        q = quick_circle(ctx.img, s.uv, s.radius_px, ctx.noise, min_rays=_MIN_AGREE[ctx.modality])
         if q is None:
             continue
         c, r, agree, step = q
@@ -530,7 +537,7 @@ def _detect_expected(ctx: _Context, kinds, exp: list[ExpectedTarget], gate: floa
                 # the pixel model converges from several px off: fit it at the corrected prediction directly
                 r0, pol = e.radius_px * np.sqrt(abs(np.linalg.det(A))), 1.0
             elif j is None:   # nothing found at the corrected prediction: a direct, cheap look there
-                q = quick_circle(ctx.img, seed, e.radius_px, ctx.noise)
+                q = quick_circle(ctx.img, seed, e.radius_px, ctx.noise, min_rays=_MIN_AGREE[ctx.modality])
                 if q is None or q[2] < _MIN_AGREE[ctx.modality] or \
                         np.hypot(*(q[0] - seed)) > tol or \
                         (ctx.modality == "thermal" and q[3] < 0):

@@ -162,7 +162,7 @@ def fit_saddle(image: np.ndarray, seed_uv, noise: float, window_px: float = 5.0,
     x_init = np.array([seed[0], seed[1], t, t + np.pi / 2, 0.8, float(np.median(V)), bq, 0.0, 0.0])
     try:
         sol = least_squares(lambda x: _model(x, X, Y) - V, x_init, jac=lambda x: _model_jac(x, X, Y), method="lm",
-                            max_nfev=100, x_scale=[
+                            max_nfev=40, x_scale=[
             0.5, 0.5, 0.1, 0.1, 0.2, abs(bq) + 1e-6, abs(bq) + 1e-6, abs(bq) / r + 1e-9, abs(bq) / r + 1e-9])
     except Exception:
         return None

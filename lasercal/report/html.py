@@ -100,6 +100,20 @@ def load_report_inputs(out_dir) -> ReportInputs:
             inputs.details = details
         elif details is not None:
             inputs.notes.append(f"{DETAILS_NAME} is not a JSON object; its sections are not shown")
+    # repeatability results kept beside the calibration (lasercal repeatability ... --out OUT writes
+    # OUT/repeatability_<camera>.json): shown when the details do not carry their own
+    if not isinstance(inputs.details.get("repeatability"), dict):
+        found = {}
+        for path in sorted(out_dir.glob("repeatability_*.json")):
+            try:
+                rep = json.loads(path.read_text())
+            except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+                inputs.notes.append(f"{path.name} could not be read ({exc})")
+                continue
+            if isinstance(rep, dict) and isinstance(rep.get("groups"), list):
+                found[str(rep.get("camera") or path.stem[len("repeatability_"):])] = rep
+        if found:
+            inputs.details = {**inputs.details, "repeatability": found}
     robot_file = inputs.details.get("robot_file")
     if isinstance(robot_file, str) and Path(robot_file).is_file():
         try:
