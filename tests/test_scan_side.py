@@ -57,18 +57,21 @@ def test_demo_registration_against_truth(side, truth):
 
 
 def test_demo_scene_targets_in_body_frame(side, truth):
-    """Scene targets mapped into the body frame land on the true centres: within 2.5 mm (detection noise of
-    30-70-point spheres plus the registration's lever arm at 10 m)."""
-    true = {t["id"]: np.array(t["center_body"]) for t in truth["targets"] if not t["fiducial"]}
-    ids = list(true)
-    P = np.array([true[i] for i in ids])
-    errs = []
-    for p in side.scene_body:
-        d = np.linalg.norm(P - p, axis=1)
-        assert d.min() < 0.0025, f"a scene target {p} is {d.min() * 1e3:.1f} mm from any true target"
-        errs.append(d.min())
-    assert len(errs) >= 12
-    print(f"scene targets: {len(errs)}, median {np.median(errs) * 1e3:.2f} mm, max {max(errs) * 1e3:.2f} mm")
+    """Scene targets mapped into the body frame land on the true centres of targets of their kind: spheres within
+    2.5 mm (detection noise of 30-70-point spheres plus the registration's lever arm at 10 m); flat targets, whose
+    centre a 0.1 deg scan (18-22 mm spacing) places only to about a point spacing, within 4 of their reported
+    sigma plus that registration allowance."""
+    true = [(t["kind"], np.array(t["center_body"])) for t in truth["targets"] if not t["fiducial"]]
+    errs = {}
+    for k, p in zip(side.scene, side.scene_body):
+        target = side.targets[k]
+        d = min(np.linalg.norm(q - p) for kind, q in true if kind == target.kind)
+        bound = 0.0025 if target.kind == "sphere" else 4 * target.sigma_m.max() + 0.0025
+        assert d < bound, f"{target.id} ({target.kind}) is {d * 1e3:.1f} mm from the nearest true {target.kind}"
+        errs.setdefault(target.kind, []).append(d)
+    assert len(errs.get("sphere", [])) >= 12
+    for kind, e in errs.items():
+        print(f"{kind}: {len(e)}, median {np.median(e) * 1e3:.2f} mm, max {max(e) * 1e3:.2f} mm")
 
 
 def write_picks(path, truth, rng, sigma_m=0.002, style="label"):

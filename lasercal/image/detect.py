@@ -63,7 +63,8 @@ class Detection:
     range_m: float = float("nan")
     extra: dict = field(default_factory=dict, compare=False, repr=False)
 
-    REJECT = ("border", "merged", "saturated", "size", "not_round", "not_quadrant", "no_board", "unexpected")
+    REJECT = ("border", "merged", "saturated", "size", "not_round", "not_quadrant", "no_board", "unexpected",
+              "bad_cov")
 
     @property
     def usable(self) -> bool:
@@ -197,8 +198,17 @@ def detect_targets(image: np.ndarray, camera: CameraModel, modality: str, kinds:
         gate = float(search_radius_px) if search_radius_px is not None else \
             0.5 * (camera.fx + camera.fy) * np.radians(5.0)
         out = _detect_expected(ctx, kinds, exp, gate)
+    out = [d if _cov_ok(d.cov) else replace(d, flags=tuple(d.flags) + ("bad_cov",)) for d in out]
     out.sort(key=lambda d: -d.score)
     return out if keep_rejected else [d for d in out if d.usable]
+
+
+def _cov_ok(cov) -> bool:
+    """Finite, symmetric, positive definite: a fit that did not converge cleanly can give a degenerate one."""
+    cov = np.asarray(cov, float)
+    if cov.shape != (2, 2) or not np.all(np.isfinite(cov)) or abs(cov[0, 1] - cov[1, 0]) > 1e-9 * abs(cov).max():
+        return False
+    return cov[0, 0] > 0 and cov[0, 0] * cov[1, 1] - cov[0, 1] * cov[1, 0] > 0
 
 
 @dataclass

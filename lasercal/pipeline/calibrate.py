@@ -83,7 +83,20 @@ def _initial_chain(nominal: PanTiltChain, poses: list[tuple[np.ndarray, float, f
     return PanTiltChain(mean_pose(cands), nominal.T_pan_tilt, nominal.T_tilt_cam)
 
 
-def _expected(camera, T_body_cam, targets_body, kinds, sizes, ids):
+def _valid_detection(d) -> bool:
+    """A finite centre with a symmetric positive definite covariance (a fit that did not converge cleanly can
+    return a degenerate one: such a detection is dropped, not trusted)."""
+    cov = np.asarray(d.cov, float)
+    if not (np.all(np.isfinite(d.uv)) and np.all(np.isfinite(cov)) and np.allclose(cov, cov.T, atol=1e-12)):
+        return False
+    try:
+        np.linalg.cholesky(cov)
+    except np.linalg.LinAlgError:
+        return False
+    return True
+
+
+def expected_targets(camera, T_body_cam, targets_body, kinds, sizes, ids):
     """Predicted image positions and radii of the targets in front of the camera (for the detector)."""
     from ..image.detect import ExpectedTarget
 
@@ -170,9 +183,9 @@ def calibrate(session, progress: Callable[[str], None] | None = None) -> Calibra
                     raise InputError(f"image is {img.shape[1]}x{img.shape[0]} but the intrinsics say "
                                      f"{camera.width}x{camera.height}", path=str(path),
                                      fix=f"check the image belongs to camera '{cam_name}'")
-                expected = _expected(camera, T_nom, tb, kinds, spec_sizes, ids)
+                expected = expected_targets(camera, T_nom, tb, kinds, spec_sizes, ids)
                 dets = [d for d in detect_targets(img, camera, spec.modality, det_kinds, spec_sizes,
-                                                  expected=expected) if d.usable]
+                                                  expected=expected) if d.usable and _valid_detection(d)]
                 entry["detections"] = [{"uv": [float(v) for v in d.uv], "sigma_px": [float(v) for v in d.sigma_px],
                                         "kind": d.kind, "target": None} for d in dets]
                 if len(dets) < MIN_PREDICTED:

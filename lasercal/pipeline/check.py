@@ -106,7 +106,7 @@ def power_up_check(session, calibration, details: dict | None = None, *, toleran
     from ..image.detect import detect_targets
     from ..image.load import read_image
     from ..solve.powerup import PowerupObservation, PowerupProblem, solve_powerup
-    from .calibrate import _expected
+    from .calibrate import expected_targets
 
     say = progress or (lambda msg: None)
     times = {}
@@ -148,7 +148,7 @@ def power_up_check(session, calibration, details: dict | None = None, *, toleran
                     raise InputError(f"image is {img.shape[1]}x{img.shape[0]} but the intrinsics say "
                                      f"{camera.width}x{camera.height}", path=str(path),
                                      fix=f"check the image belongs to camera '{cam}'")
-                expected = _expected(camera, T_pred, targets.xyz_body, targets.kinds, sizes, targets.ids)
+                expected = expected_targets(camera, T_pred, targets.xyz_body, targets.kinds, sizes, targets.ids)
                 gate = 0.5 * (camera.fx + camera.fy) * GATE_RAD
                 dets = detect_targets(img, camera, spec.modality, det_kinds, sizes, expected=expected,
                                       search_radius_px=gate)

@@ -5,8 +5,12 @@ robot: ../../robots/roaz2.yaml
 scan:
   file: scan.e57
   targets:
-    kind: sphere
+  - kind: sphere
     diameter_m: 0.145
+  - kind: circle
+    diameter_m: 0.1
+  - kind: checkerboard
+    size_m: 0.2
 captures:
 - id: c001
   stamp: '2026-12-12T10:00:03.013Z'
