@@ -138,6 +138,16 @@ def rt_from_T(T) -> np.ndarray:
     return np.concatenate([Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3]])
 
 
+def skew(v) -> np.ndarray:
+    """(..., 3) -> (..., 3, 3) cross-product matrices, ``skew(a) @ b == cross(a, b)``."""
+    v = np.asarray(v, dtype=np.float64)
+    S = np.zeros(v.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
+    return S
+
+
 def rot_x(angle_rad: float) -> np.ndarray:
     """(4, 4) rotation about x."""
     return T_from_R_t(Rotation.from_rotvec([angle_rad, 0, 0]).as_matrix(), np.zeros(3))

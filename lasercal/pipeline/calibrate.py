@@ -16,7 +16,7 @@ from typing import Callable
 import numpy as np
 
 from ..errors import DegenerateError, InputError, LasercalError
-from ..geometry.pose import T_from_R_t, invert, pose_dict, rot_y, rot_z, transform_points
+from ..geometry.pose import invert, pose_dict, rot_y, rot_z, skew, transform_points
 from ..geometry.pantilt import PanTiltChain
 from ..model.calibration import Calibration, CameraResult, CaptureResult
 
@@ -61,8 +61,7 @@ def _registration_jacobian(T_body_cam: np.ndarray, centroid_body: np.ndarray) ->
     and a shift ``v``; the best camera pose moves with them: translation ``v + w x (t_cam - c)``, rotation ``w``.
     """
     A = np.eye(6)
-    r = T_body_cam[:3, 3] - centroid_body
-    A[:3, 3:] = -np.array([[0, -r[2], r[1]], [r[2], 0, -r[0]], [-r[1], r[0], 0]])
+    A[:3, 3:] = -skew(T_body_cam[:3, 3] - centroid_body)
     return A
 
 

@@ -34,7 +34,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ..errors import DegenerateError
-from ..geometry.pose import T_from_R_t
+from ..geometry.pose import T_from_R_t, skew
 
 DEFAULT_TOL_M = 0.010
 """Matching tolerance on distances and on fiducial positions (metres), about 6 sigma of a distance (see above)."""
@@ -65,16 +65,6 @@ def _points(a, name: str) -> np.ndarray:
     if not np.isfinite(p).all():
         raise ValueError(f"{name} holds NaN or inf")
     return p
-
-
-def _skew(v) -> np.ndarray:
-    """(..., 3) -> (..., 3, 3) cross-product matrices, ``skew(a) @ b = a x b``."""
-    v = np.asarray(v, dtype=np.float64)
-    S = np.zeros(v.shape[:-1] + (3, 3))
-    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
-    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
-    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
-    return S
 
 
 def _kabsch_batch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -504,7 +494,7 @@ def fit_rigid(points_scan, points_body, cov_scan=None, sigma_body_m: float = 0.0
         W = weights(R)
         Rq = q @ R.T
         r = Rq + t - b
-        J = np.concatenate([np.broadcast_to(np.eye(3), (n, 3, 3)), -_skew(Rq)], axis=2)   # d r / d(dt, drot)
+        J = np.concatenate([np.broadcast_to(np.eye(3), (n, 3, 3)), -skew(Rq)], axis=2)   # d r / d(dt, drot)
         H = np.einsum("kai,kab,kbj->ij", J, W, J)
         g = np.einsum("kai,kab,kb->i", J, W, r)
         dx = -np.linalg.solve(H, g)
@@ -516,7 +506,7 @@ def fit_rigid(points_scan, points_body, cov_scan=None, sigma_body_m: float = 0.0
     W = weights(R)
     Rq = q @ R.T
     r = Rq + t - b
-    J = np.concatenate([np.broadcast_to(np.eye(3), (n, 3, 3)), -_skew(Rq)], axis=2)
+    J = np.concatenate([np.broadcast_to(np.eye(3), (n, 3, 3)), -skew(Rq)], axis=2)
     cov_local = np.linalg.inv(np.einsum("kai,kab,kbj->ij", J, W, J))
     cov_local = 0.5 * (cov_local + cov_local.T)
 
@@ -524,12 +514,12 @@ def fit_rigid(points_scan, points_body, cov_scan=None, sigma_body_m: float = 0.0
     # drot moves t_full by skew(R o_scan) drot (the lever arm from the body origin to the scan origin).
     t_full = o_body + t - R @ o_scan
     A = np.eye(6)
-    A[:3, 3:] = _skew(R @ o_scan)
+    A[:3, 3:] = skew(R @ o_scan)
     cov = A @ cov_local @ A.T
     # Translation at the fiducial centroid: the scan point landing on o_body has R q_c = -t, so it moves by
     # dt + drot x (-t) = dt + skew(t) drot (t is ~0: the matched centroids nearly coincide).
     A_c = np.eye(6)
-    A_c[:3, 3:] = _skew(t)
+    A_c[:3, 3:] = skew(t)
     cov_c = A_c @ cov_local @ A_c.T
 
     chi2 = float(np.einsum("ka,kab,kb->", r, W, r))

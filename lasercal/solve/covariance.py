@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..geometry.pantilt import PanTiltChain
+from ..geometry.pose import skew  # noqa: F401  (re-exported: the solver modules import it from here)
 
 CHAIN_COMPONENTS = tuple(f"{factor}.{c}" for factor in ("T_body_pan", "T_pan_tilt", "T_tilt_cam")
                          for c in ("rx", "ry", "rz", "tx", "ty", "tz"))
@@ -46,16 +47,6 @@ CHAIN_FREE = np.array([i for i in range(18) if i not in CHAIN_GAUGE])
 
 E_Y = np.array([0.0, 1.0, 0.0])
 E_Z = np.array([0.0, 0.0, 1.0])
-
-
-def skew(v) -> np.ndarray:
-    """(..., 3) -> (..., 3, 3) cross-product matrices, ``skew(a) @ b == cross(a, b)``."""
-    v = np.asarray(v, dtype=np.float64)
-    S = np.zeros(v.shape[:-1] + (3, 3))
-    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
-    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
-    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
-    return S
 
 
 def so3_left_jacobian(w) -> np.ndarray:
