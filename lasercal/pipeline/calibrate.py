@@ -25,6 +25,10 @@ ANGLE_SIGMA_RAD = {True: 0.0005, False: 0.002}
 0.5 mrad; without pose return the commanded angle is only good to the unit's repeatability (a loose 2 mrad: the
 images decide)."""
 
+NOMINAL_SEARCH_DEG = 7.0
+"""How far (as an angle) a target may lie from its prediction from the drawings' nominal pose."""
+SOLVED_SEARCH_DEG = 1.5
+"""The same, once the chain is solved (its error at a capture is the unit's per-move repeatability, mrad)."""
 MIN_MATCHES = 5
 """Fewest detections for a capture's own PnP matching."""
 MIN_PREDICTED = 3
@@ -113,6 +117,67 @@ def expected_targets(camera, T_body_cam, targets_body, kinds, sizes, ids):
     return out
 
 
+def _solve_staged(problem, verified, note):
+    """Solve in two stages when some images entered on the predictions alone: first the images whose matches a
+    PnP of their own verified (a reliable set), then everything, started from that solution, so the outlier test
+    of the predicted associations runs against a good model instead of the drawings' nominal."""
+    from dataclasses import replace as dc_replace
+
+    from ..solve.joint import JointState, solve_joint
+
+    obs = list(problem.observations)
+    keep = [i for i, v in enumerate(verified) if v]
+    if len(keep) == len(obs) or not keep:
+        return solve_joint(problem)
+    cams_a = {obs[i].camera for i in keep}
+    caps_a = [c for c in problem.captures if any(obs[i].capture == c for i in keep)]
+    if cams_a != set(problem.mounts):
+        return solve_joint(problem)
+    sub = dc_replace(problem, observations=[obs[i] for i in keep], captures=caps_a,
+                     angles={c: problem.angles[c] for c in caps_a if c in problem.angles},
+                     epipolar=[(keep.index(a), keep.index(b)) for a, b in problem.epipolar
+                               if a in keep and b in keep])
+    try:
+        first = solve_joint(sub, own_estimates=False)
+    except LasercalError:
+        return solve_joint(problem)
+    angles = {c: dict(problem.angles.get(c, {})) for c in problem.captures}
+    for c, a in first.state.angles.items():
+        angles[c].update(a)
+    start = JointState(poses=dict(first.state.poses), chains=dict(first.state.chains), angles=angles,
+                       targets_body=first.state.targets_body)
+    note(f"joint, stage 1: {len(keep)} detections of PnP-verified images, chi2/dof {first.chi2_reduced:.2f}; "
+         f"stage 2 adds {len(obs) - len(keep)} predicted associations")
+    return solve_joint(problem, start=start)
+
+
+def _variance_factors(problem, res, note):
+    """A posteriori variance factor per camera (variance component estimation): when a camera's whitened residuals
+    show its detection covariances are optimistic (chi2 per degree of freedom > 1.2), they are scaled up by that
+    factor and the problem is solved again; they are never scaled down. Returns (result, problem, factors)."""
+    from dataclasses import replace as dc_replace
+
+    from ..solve.joint import Observation, solve_joint
+
+    obs = list(problem.observations)
+    redundancy = max(1.0 - res.n_params / max(res.n_residuals, 1), 0.1)
+    factors = {}
+    for cam in problem.mounts:
+        sel = [i for i, o in enumerate(obs) if o.camera == cam and res.inliers[i]]
+        if len(sel) < 8:
+            continue
+        f = float(np.sum(res.normalised[sel] ** 2) / (2 * len(sel) * redundancy))
+        if f > 1.2:
+            factors[cam] = f
+    if not factors:
+        return res, problem, {}
+    note("detection covariances scaled by the residuals (variance factor): "
+         + ", ".join(f"{c} x{f:.2f}" for c, f in factors.items()))
+    scaled = [Observation(o.capture, o.camera, o.target, o.uv, o.cov * factors.get(o.camera, 1.0)) for o in obs]
+    problem = dc_replace(problem, observations=scaled)
+    return solve_joint(problem, start=res.state), problem, factors
+
+
 def calibrate(session, progress: Callable[[str], None] | None = None) -> CalibrationRun:
     """Calibrate every camera of ``session`` (a loaded :class:`lasercal.model.Session`).
 
@@ -159,6 +224,7 @@ def calibrate(session, progress: Callable[[str], None] | None = None) -> Calibra
 
     # --- per capture: detect, match, PnP ------------------------------------------------------------------------
     observations: list = []
+    verified: list = []  # per observation: from an image whose matches a PnP of its own verified
     per_capture_details: dict = {}
     pnp_poses: dict = {name: [] for name in robot.cameras}
     skipped = []
@@ -183,8 +249,19 @@ def calibrate(session, progress: Callable[[str], None] | None = None) -> Calibra
                                      f"{camera.width}x{camera.height}", path=str(path),
                                      fix=f"check the image belongs to camera '{cam_name}'")
                 expected = expected_targets(camera, T_nom, tb, kinds, spec_sizes, ids)
+                # the drawings' nominal is good to about 5 deg (FORMATS.md); on a pan-tilt the chain's factors add
+                gate = 0.5 * (camera.fx + camera.fy) * np.radians(NOMINAL_SEARCH_DEG)
                 dets = [d for d in detect_targets(img, camera, spec.modality, det_kinds, spec_sizes,
-                                                  expected=expected) if d.usable and _valid_detection(d)]
+                                                  expected=expected, search_radius_px=gate)
+                        if d.usable and _valid_detection(d)]
+                if len(dets) < MIN_MATCHES:
+                    # the predictions may be further off than the gate: look at the whole image
+                    blind = [d for d in detect_targets(img, camera, spec.modality, det_kinds, spec_sizes)
+                             if d.usable and _valid_detection(d)]
+                    if len(blind) > len(dets):
+                        note(f"{cap.id}/{cam_name}: {len(dets)} found near the predictions, {len(blind)} in the "
+                             f"whole image: matching those")
+                        dets = blind
                 entry["detections"] = [{"uv": [float(v) for v in d.uv], "sigma_px": [float(v) for v in d.sigma_px],
                                         "kind": d.kind, "target": None} for d in dets]
                 if len(dets) < MIN_PREDICTED:
@@ -228,6 +305,7 @@ def calibrate(session, progress: Callable[[str], None] | None = None) -> Calibra
             for di, ti in pairs_found:
                 entry["detections"][di]["target"] = ids[ti]
                 observations.append(Observation(cap.id, cam_name, ti, dets[di].uv, dets[di].cov))
+                verified.append(match is not None)
             entry["status"] = "ok"
             note(f"{cap.id}/{cam_name}: {len(dets)} detected, {len(pairs_found)} matched ({how})")
 
@@ -271,7 +349,53 @@ def calibrate(session, progress: Callable[[str], None] | None = None) -> Calibra
                            observations=observations, epipolar=pairs, initial=initial)
     note(f"joint refinement: {len(observations)} detections in {len(caps_used)} captures, "
          f"{len(pairs)} thermal-visible pairs")
-    res = solve_joint(problem)
+    res = _solve_staged(problem, verified, note)
+    # second pass: pan-tilt images skipped on the drawings' predictions, predicted again from the solved chain
+    retry = [(c, cam) for c, cam, why in skipped if robot.cameras[cam].mount != "body"
+             and ("detected" in why or "associated" in why)]
+    added = []
+    for cid, cam in retry:
+        cap = session.capture(cid)
+        spec = robot.cameras[cam]
+        camera = spec.intrinsics
+        pan, tilt = cap.pan_tilt[spec.mount]
+        T_pred = res.T_body_cam(cam, pan, tilt)
+        img = read_image(cap.images[cam])
+        expected = expected_targets(camera, T_pred, res.targets_body, kinds, spec_sizes, ids)
+        gate = 0.5 * (camera.fx + camera.fy) * np.radians(SOLVED_SEARCH_DEG)
+        dets = [d for d in detect_targets(img, camera, spec.modality, det_kinds, spec_sizes, expected=expected,
+                                          search_radius_px=gate) if d.usable and _valid_detection(d)]
+        index = {tid: k for k, tid in enumerate(ids)}
+        pairs_found = [(di, index[d.extra["target_id"]]) for di, d in enumerate(dets)
+                       if d.extra.get("target_id") in index]
+        if len(pairs_found) < MIN_PREDICTED or len({t for _, t in pairs_found}) != len(pairs_found):
+            continue
+        entry = per_capture_details[cid]["cameras"][cam]
+        entry.update(status="ok", reason=None, detections=[
+            {"uv": [float(v) for v in d.uv], "sigma_px": [float(v) for v in d.sigma_px], "kind": d.kind,
+             "target": None} for d in dets])
+        for di, ti in pairs_found:
+            entry["detections"][di]["target"] = ids[ti]
+            added.append(Observation(cid, cam, ti, dets[di].uv, dets[di].cov))
+        skipped[:] = [s for s in skipped if (s[0], s[1]) != (cid, cam)]
+        note(f"{cid}/{cam}: second pass from the solved chain: {len(pairs_found)} matched")
+    if added:
+        from dataclasses import replace as dc_replace
+
+        from ..solve.joint import JointState
+
+        observations = observations + added
+        caps_used = [c.id for c in session.captures if any(o.capture == c.id for o in observations)]
+        angles = {c.id: {p: tuple(a) for p, a in c.pan_tilt.items() if p in mounts.values()}
+                  for c in session.captures if c.id in caps_used}
+        problem = dc_replace(problem, observations=observations, captures=caps_used, angles=angles)
+        start_angles = {c: dict(angles.get(c, {})) for c in caps_used}
+        for c, a in res.state.angles.items():
+            start_angles.setdefault(c, {}).update(a)
+        start = JointState(poses=dict(res.state.poses), chains=dict(res.state.chains), angles=start_angles,
+                           targets_body=res.state.targets_body)
+        res = solve_joint(problem, start=start)
+    res, problem, factors = _variance_factors(problem, res, note)
     note(f"joint: chi2/dof {res.chi2_reduced:.2f}, {len(res.outliers)} outliers, {res.time_s:.2f} s")
     from ..solve.diagnostics import check_degeneracy, leave_one_target_out
 
@@ -354,6 +478,7 @@ def calibrate(session, progress: Callable[[str], None] | None = None) -> Calibra
                                       "target": ids[observations[i].target],
                                       "residual_px": float(np.hypot(*res.residuals_px[i]))} for i in res.outliers],
                         "chi2_reduced": float(res.chi2_reduced),
+                        "variance_factors": {c: float(f) for c, f in factors.items()},
                         "loo_px": {ids[p.target]: float(p.rms_px) for p in loo},
                         "degeneracy": [{"code": w.code, "subject": w.subject, "message": w.message}
                                        for w in degeneracy]},

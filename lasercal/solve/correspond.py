@@ -185,8 +185,8 @@ def _assign(prob: _Problem, uv_pred, view, gate_px) -> list:
 
 
 def _pnp(prob: _Problem, pairs, T_guess=None) -> PnPResult:
-    di = np.array([p[0] for p in pairs])
-    tj = np.array([p[1] for p in pairs])
+    di = np.array([p[0] for p in pairs], dtype=int)
+    tj = np.array([p[1] for p in pairs], dtype=int)
     return solve_pnp(prob.points_body[tj], prob.uv[di], prob.camera,
                      uv_cov=None if prob.uv_cov is None else prob.uv_cov[di],
                      T_body_cam_guess=T_guess, ransac=True, threshold_px=prob.threshold_px,
@@ -202,7 +202,10 @@ def _tight_gate(prob: _Problem, pnp: PnPResult, base_px: float | None = None) ->
         _, J, _ = pixel_jacobian(prob.camera, pnp.T_body_cam, prob.points_body[front])
         S = J @ pnp.cov @ np.transpose(J, (0, 2, 1))
         gate[front] += 3.0 * np.sqrt(np.clip(np.linalg.eigvalsh(S)[:, -1], 0, None))
-    return gate
+    # a pose from few or badly placed points can have a huge covariance: a gate wider than a tenth of the image
+    # verifies nothing (and would make every detection "ambiguous")
+    cap = 0.1 * float(np.hypot(prob.camera.width, prob.camera.height))
+    return np.minimum(gate, max(cap, prob.tight_px if base_px is None else base_px))
 
 
 def _refine(prob: _Problem, T_start, gate0, seen: set | None = None) -> _State | None:
@@ -438,9 +441,18 @@ class _DetectionLookup:
     Scoring a pose then costs one lookup per projected target instead of a distance to every detection."""
 
     def __init__(self, prob: _Problem, gate_px: float):
-        g = float(gate_px)
-        lo = np.floor(prob.uv_und.min(axis=0) - g - 1).astype(int)
-        hi = np.ceil(prob.uv_und.max(axis=0) + g + 1).astype(int)
+        g = min(float(gate_px), float(np.hypot(prob.camera.width, prob.camera.height)))
+        # undistortion diverges far outside the lens's valid field: such a detection cannot be looked up (and a
+        # label image spanning it would not fit in memory)
+        w, h = prob.camera.width, prob.camera.height
+        uvu = prob.uv_und
+        sane = (np.isfinite(uvu).all(axis=1) & (uvu[:, 0] > -w) & (uvu[:, 0] < 2 * w) & (uvu[:, 1] > -h)
+                & (uvu[:, 1] < 2 * h))
+        if not sane.any():
+            sane[:] = True
+            uvu = np.zeros_like(uvu)
+        lo = np.floor(uvu[sane].min(axis=0) - g - 1).astype(int)
+        hi = np.ceil(uvu[sane].max(axis=0) + g + 1).astype(int)
         self.origin, self.shape = lo, tuple((hi - lo + 1)[::-1])            # rows = v, cols = u
         # detections whose kind sets are identical share a label image
         keys = [tuple(row) for row in prob.allowed]
@@ -451,6 +463,8 @@ class _DetectionLookup:
         du, dv = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1))
         for i, key in enumerate(keys):
             c = self.classes[key]
+            if not sane[i]:
+                continue
             cu, cv = prob.uv_und[i] - lo
             uu, vv = np.round(cu).astype(int) + du, np.round(cv).astype(int) + dv
             inside = ((uu - cu) ** 2 + (vv - cv) ** 2 <= g ** 2)

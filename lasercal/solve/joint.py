@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import contextlib
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Mapping, Sequence
 
 import cv2
@@ -134,7 +134,7 @@ class JointProblem:
     observations: Sequence[Observation]
     epipolar: Sequence[tuple] = ()
     initial: Mapping[str, object] = field(default_factory=dict)
-    loss: str = "huber"
+    loss: str = "cauchy"
     loss_scale_px: float | None = None
     epipolar_weight: float = 0.0
     epipolar_sigma_px: float | None = None
@@ -757,19 +757,23 @@ class _Model:
 # Solve
 # ----------------------------------------------------------------------------------------------------------------
 
-def _run(model: _Model, x0: np.ndarray, loss, jacobian: str = "analytic", fix_targets: bool = False):
+def _run(model: _Model, x0: np.ndarray, loss, jacobian: str = "analytic", fix_targets: bool = False,
+         max_nfev: int = 200, free: np.ndarray | None = None):
     """least_squares on the model from x0. ``fix_targets``: hold the targets at x0 (a cheap first stage: the
-    targets' 3 N columns are most of the problem but their priors keep them within millimetres of the scan)."""
-    kw = dict(method="trf", loss=loss, x_scale="jac", ftol=1e-10, xtol=1e-10, gtol=1e-10, max_nfev=200)
+    targets' 3 N columns are most of the problem but their priors keep them within millimetres of the scan).
+    ``free`` : (n_params,) bool, the parameters that move (default: all; the targets' columns are removed from it
+    with ``fix_targets``). Both only apply to the analytic Jacobian."""
+    kw = dict(method="trf", loss=loss, x_scale="jac", ftol=1e-10, xtol=1e-10, gtol=1e-10, max_nfev=max_nfev)
     if jacobian == "2-point":
         return least_squares(model.fun, x0, jac="2-point", jac_sparsity=model.sparsity(), tr_solver="lsmr", **kw)
     # Dense "exact" trust-region steps: a few hundred parameters, and lsmr's inexact steps stall on the strongly
     # correlated chain parameters (measured: no convergence in 200 evaluations).
     model.dense = True
-    if not fix_targets:
+    free = np.ones(model.n_params, bool) if free is None else np.asarray(free, bool).copy()
+    if fix_targets:
+        free[model.blocks["targets"]] = False
+    if free.all():
         return least_squares(model.fun, x0, jac=model.jac, tr_solver="exact", **kw)
-    free = np.ones(model.n_params, bool)
-    free[model.blocks["targets"]] = False
 
     def embed(z):
         x = x0.copy()
@@ -792,12 +796,114 @@ def _stats(res_px, inliers, sel) -> ResidualStats:
 
 
 def _fit(problem: JointProblem, start: JointState, active: np.ndarray, robust: bool, jacobian: str,
-         fix_targets: bool = False):
-    """One least-squares run from ``start`` on the active observations. Returns (model, x, scipy result)."""
+         fix_targets: bool = False, scale_px: Mapping[str, float] | None = None, max_nfev: int = 200,
+         mount: str | None = None):
+    """One least-squares run from ``start`` on the active observations. Returns (model, x, scipy result).
+
+    ``scale_px`` : camera -> where the robust loss of its reprojection rows leaves the quadratic, pixels (a stage of
+    the graduated start; never below 3 sigma of a detection). None: the problem's own scale.
+    ``mount`` : a fixed camera's name or a pan-tilt's: fit only its parameters on its detections (the rest held).
+    """
+    free = None
+    if mount is not None:
+        active = active & np.array([problem.mounts[o.camera] == mount or o.camera == mount
+                                    for o in problem.observations])
     model = _Model(problem, start, active)
+    if mount is not None:
+        free = np.zeros(model.n_params, bool)
+        for name, sl in model.blocks.items():
+            if name in (f"camera/{mount}", f"chain/{mount}") or (name.startswith("angles/") and
+                                                                 name.endswith(f"/{mount}")):
+                free[sl] = True
+    if scale_px is not None:
+        cam = np.array([o.camera for o in problem.observations])[model.rep_obs]
+        px = np.array([scale_px[c] for c in cam], float)
+        model.loss_scale[:model.epi_start] = np.repeat(np.maximum(px / model.sigma_px[model.rep_obs], 3.0), 2)
     loss = model.loss(problem.loss) if robust and problem.loss != "linear" else "linear"
-    r = _run(model, model.x0(), loss, jacobian, fix_targets)
+    r = _run(model, model.x0(), loss, jacobian, fix_targets, max_nfev, free)
     return model, r.x, r
+
+
+def _graduated_scales_px(problem: JointProblem, model: _Model, state: JointState, active: np.ndarray,
+                         previous: Mapping[str, float] | None):
+    """camera -> loss scale of the next stage of the graduated start, pixels: 3x the median residual norm of the
+    camera's active detections at ``state`` (what the start is off by; the median ignores up to half outliers), at
+    most a quarter of the previous stage's, never below 3x the camera's median detection sigma. Also returns
+    whether every camera is at that floor."""
+    res_px, _ = model.observation_residuals(state)
+    norm = np.linalg.norm(res_px, axis=1)
+    cam_of = np.array([o.camera for o in problem.observations])
+    out, at_floor = {}, True
+    for c in problem.mounts:
+        sel = active & (cam_of == c) & np.isfinite(norm)
+        if not sel.any():
+            out[c] = np.inf
+            continue
+        floor = 3.0 * float(np.median(model.sigma_px[sel]))
+        s = 3.0 * float(np.median(norm[sel]))
+        if previous is not None and np.isfinite(previous.get(c, np.inf)):
+            s = min(s, previous[c] / 4.0)
+        out[c] = max(s, floor)
+        at_floor &= out[c] <= floor
+    return out, at_floor
+
+
+_MAX_GRADUATED_STAGES = 8
+"""At most this many stages of the graduated start (4x narrower each: 8 reach 3 sigma from 3 px / 0.008 px)."""
+
+
+def _refit_capture_angles(problem: JointProblem, state: JointState, active: np.ndarray,
+                          scale_px: Mapping[str, float] | None) -> JointState:
+    """Each pan-tilt capture's own best (pan, tilt): its ``active`` detections of the pan-tilt's camera alone, the
+    chain and the targets held, with the angle prior; a Cauchy loss graduated from pixels (``scale_px`` of the
+    camera, or 3x the median residual) down to 3 sigma. Two parameters and a handful of points: cheap, and the
+    cure for a capture that the joint fit left in a wrong basin (the joint fit moves every capture's angles
+    together with the chain; one capture's 2 angles alone can walk out of it). A capture keeps its angles when the
+    refit is not better on a robust (Cauchy, 3 sigma) cost of its detections."""
+    obs = problem.observations
+    angles = {k: dict(v) for k, v in state.angles.items()}
+    changed = False
+    for ptu in problem.pan_tilts:
+        cam_name = problem.camera_on(ptu)
+        cam = problem.cameras[cam_name]
+        chain = state.chains[ptu]
+        sigma_a = float(problem.angle_sigma_rad[ptu])
+        for k in problem.captures:
+            if ptu not in angles.get(k, {}):
+                continue
+            idx = [i for i, o in enumerate(obs) if o.capture == k and o.camera == cam_name and active[i]
+                   and o.target >= 0]
+            if len(idx) < 2:
+                continue
+            W = _whitener(np.array([obs[i].cov for i in idx]))
+            uv = np.array([obs[i].uv for i in idx])
+            p_body = state.targets_body[[obs[i].target for i in idx]]
+            prior = np.asarray(problem.angles[k][ptu], float)
+
+            def whitened(a):
+                T = chain.T_body_cam(a[0], a[1])
+                uv_pred, _ = project_batch(cam, (p_body - T[:3, 3]) @ T[:3, :3])
+                return np.einsum("nij,nj->ni", W, uv_pred - uv).ravel()
+
+            def robust_cost(a):
+                return float(np.sum(np.log1p((whitened(a) / 3.0) ** 2)) + np.sum(((a - prior) / sigma_a) ** 2))
+
+            a0 = np.asarray(angles[k][ptu], float)
+            a = a0.copy()
+            r0 = np.linalg.norm(whitened(a).reshape(-1, 2), axis=1)
+            sig = 1.0 / np.sqrt(np.abs(np.linalg.det(W)))  # per detection, px (geometric mean of the two axes)
+            f = (scale_px or {}).get(cam_name, 3.0 * float(np.median(r0 * sig)))
+            f = max(float(f) / float(np.median(sig)), 3.0) if np.isfinite(f) else 3.0
+            while True:
+                a = least_squares(lambda z: np.concatenate([whitened(z), (z - prior) / sigma_a]), a,
+                                  method="trf", loss="cauchy", f_scale=f, x_scale=sigma_a, max_nfev=30).x
+                if f <= 3.0:
+                    break
+                f = max(f / 4.0, 3.0)
+            if robust_cost(a) < robust_cost(a0):
+                angles[k][ptu] = (float(a[0]), float(a[1]))
+                changed = True
+    return JointState(state.poses, state.chains, angles, state.targets_body) if changed else state
 
 
 def _single_thread_blas():
@@ -830,6 +936,16 @@ def solve_joint(problem: JointProblem, *, start: JointState | None = None, exclu
         return _solve_joint(problem, start, exclude, reject_outliers, own_estimates, max_outlier_rounds, jacobian)
 
 
+def _dbg(*a):  # DEBUG-REMOVE
+    import os
+    if os.environ.get("JDBG"):
+        from lasercal.geometry.pose import deviation
+        tag, sc, state, active = a
+        T = _DBG_TRUTH.poses["visible"]
+        print(tag, sc, int(active.sum()), (deviation(state.poses["visible"], T) * 1e3).round(2))
+_DBG_TRUTH = None
+
+
 def _solve_joint(problem, start, exclude, reject_outliers, own_estimates, max_outlier_rounds, jacobian):
     t_start = time.perf_counter()
     obs = problem.observations
@@ -841,11 +957,37 @@ def _solve_joint(problem, start, exclude, reject_outliers, own_estimates, max_ou
     active = usable.copy()
     active[list(exclude)] = False
     n_iter = 0
-    # 1. robust fit from the start, targets held at the scan (a small dense problem: cheap and well conditioned)
-    model, x, r = _fit(problem, start, active, robust=True, jacobian=jacobian, fix_targets=True)
+    excluded = np.isin(np.arange(n_obs), list(exclude))
+    # 1. robust fit from the start, targets held at the scan (a small dense problem: cheap and well conditioned),
+    #    graduated: the loss scale starts in pixels at what the start is off by (3x the median residual of each
+    #    camera) and shrinks by 4x or more per stage to 3 detection sigmas. A start that is a few pixels off is
+    #    thousands of thermal sigmas off: a 3-sigma loss from there is an L1 (Huber) or a flat (Cauchy) cost whose
+    #    basin is the wrong one for whole captures (measured: 3 of 100 clean seeds from 0.5 deg / 2 cm, most seeds
+    #    from the pipeline's start). Graduated non-convexity: a wide loss to the right basin, then narrower ones.
+    #    The epipolar pairs wait for the last stage: a pair links two cameras' relative pose, so while one camera is
+    #    pixels off (the chain at the start) a pair drags the other, well-started one with it (measured: the visible
+    #    camera 0.5 mm off at the pipeline's start walked 10 mm away, and then most of its detections were rejected).
+    state = start
+    model = _Model(problem, state, active)
+    scale_px = None
+    robust = problem.loss != "linear" and problem.loss_scale_px is None
+    problem_start = replace(problem, epipolar=()) if problem.epipolar and robust else problem
+    mounts = [c for c, m in problem.mounts.items() if m == "body"] + problem.pan_tilts
+    for _ in range(_MAX_GRADUATED_STAGES if robust else 0):
+        scale_px, at_floor = _graduated_scales_px(problem, model, state, active, scale_px)
+        if at_floor:
+            break
+        for mount in (mounts if jacobian == "analytic" else [None]):
+            model, x, r = _fit(problem_start, state, active, robust=True, jacobian=jacobian, fix_targets=True,
+                               scale_px=scale_px, max_nfev=50, mount=mount)
+            n_iter += int(r.njev or 0)
+            state = model.state(x)
+        state = _refit_capture_angles(problem, state, active, scale_px)
+        _dbg("grad", scale_px, state, active)
+    model, x, r = _fit(problem, state, active, robust=True, jacobian=jacobian, fix_targets=True)
     n_iter += int(r.njev or 0)
     state = model.state(x)
-    excluded = np.isin(np.arange(n_obs), list(exclude))
+    _dbg("stage1", None, state, active)
 
     def classify(state, with_target_prior=False):
         res_px, norm = model.observation_residuals(state)
@@ -857,9 +999,12 @@ def _solve_joint(problem, start, exclude, reject_outliers, own_estimates, max_ou
     #    The targets are held at the scan here, so a detection's residual also carries its target's position error
     #    (1 mm at 8 m is 0.1 px on the thermal camera, against detection sigmas of a few hundredths of a pixel): the
     #    test whitens by the detection covariance plus the target prior projected into the image, else good
-    #    detections would be rejected.
+    #    detections would be rejected. Each pan-tilt capture is classified against its own best angles (the chain
+    #    held, that capture's detections alone, robust): its angles are free parameters, so a capture whose angles
+    #    the joint fit left in a wrong basin is re-estimated rather than rejected whole.
     if reject_outliers:
         for _ in range(max_outlier_rounds):
+            state = _refit_capture_angles(problem, state, active | (usable & ~excluded), None)
             new = classify(state, with_target_prior=True)
             if np.array_equal(new, active):
                 break
@@ -867,6 +1012,7 @@ def _solve_joint(problem, start, exclude, reject_outliers, own_estimates, max_ou
             model, x, r = _fit(problem, state, active, robust=True, jacobian=jacobian, fix_targets=True)
             n_iter += int(r.njev or 0)
             state = model.state(x)
+            _dbg("reject", None, state, active)
     # 3. ordinary least squares over everything on the inliers, whose (J^T J)^-1 is the covariance; one more
     #    classification against it (targets now free), re-solved if that changes the inlier set
     #    (rejected detections that fit the final solution are re-admitted; the last fit is always on ``active``)
