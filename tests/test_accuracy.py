@@ -106,4 +106,7 @@ def test_synthesised_inputs_follow_their_covariances(demo):
     pb, _, d = bench.synthesise(problem, truth, rng, registration=(reg.cov_at_fiducials * 100, c))
     rigid = d[:3] + np.cross(d[3:], truth.targets_body - c)      # v + w x (p - c), first order
     assert np.linalg.norm(d[:3]) > 1e-4
-    assert np.abs(pb.targets_body - truth.targets_body - rigid).max() < 0.005   # the rest is the prior noise
+    # the rest is the prior noise: within 5 sigma of each target's prior (quadrant targets on a coarse scan have
+    # sigmas of several mm)
+    prior_sigma = np.sqrt(np.einsum("nii->ni", problem.targets_cov))
+    assert np.all(np.abs(pb.targets_body - truth.targets_body - rigid) < 5 * prior_sigma + 1e-4)

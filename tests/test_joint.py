@@ -81,14 +81,15 @@ class Scene:
 
 
 def make_problem(seed: int, *, encoders=False, scene: Scene | None = None, outlier_fraction=0.0, loss="huber",
-                 init_angle_rad=np.radians(3.0), init_dist_m=0.1, epipolar=False):
+                 init_angle_rad=np.radians(3.0), init_dist_m=0.1, epipolar=False,
+                 sigma_thermal_px=SIGMA_THERMAL_PX, sigma_visible_px=SIGMA_VISIBLE_PX, sigma_target_m=SIGMA_TARGET_M):
     """A JointProblem with its truth (JointState) and the ids of injected outlier observations."""
     scene = scene or Scene()
     rng = np.random.default_rng(seed)
     sigma_angle = ENCODER_RAD if encoders else JITTER_RAD
     captures, angles_cmd, angles_true = [], {}, {}
     observations, outliers, pairs = [], [], []
-    targets_meas = scene.targets + rng.normal(scale=SIGMA_TARGET_M, size=scene.targets.shape)
+    targets_meas = scene.targets + rng.normal(scale=sigma_target_m, size=scene.targets.shape)
     for k, (pan_c, tilt_c) in enumerate(scene.capture_angles):
         cid = f"c{k + 1:03d}"
         captures.append(cid)
@@ -97,8 +98,8 @@ def make_problem(seed: int, *, encoders=False, scene: Scene | None = None, outli
         angles_cmd[cid] = {"ptu": (float(reported[0]), float(reported[1]))}
         angles_true[cid] = {"ptu": (float(reached[0]), float(reached[1]))}
         seen = {}
-        for cam_name, cam, T, sigma in (("thermal", THERMAL, scene.chain.T_body_cam(*reached), SIGMA_THERMAL_PX),
-                                        ("visible", VISIBLE, scene.T_body_visible, SIGMA_VISIBLE_PX)):
+        for cam_name, cam, T, sigma in (("thermal", THERMAL, scene.chain.T_body_cam(*reached), sigma_thermal_px),
+                                        ("visible", VISIBLE, scene.T_body_visible, sigma_visible_px)):
             p_cam = (scene.targets - T[:3, 3]) @ T[:3, :3]
             uv = cam.project(p_cam)
             ok = cam.in_image(uv, margin_px=3) & (p_cam[:, 2] > 1)
@@ -128,7 +129,7 @@ def make_problem(seed: int, *, encoders=False, scene: Scene | None = None, outli
     init_visible = _perturbed(scene.T_body_visible, rng, init_angle_rad, init_dist_m)
     problem = JointProblem(
         cameras={"thermal": THERMAL, "visible": VISIBLE}, mounts={"thermal": "ptu", "visible": "body"},
-        targets_body=targets_meas, targets_cov=np.repeat((SIGMA_TARGET_M ** 2 * np.eye(3))[None], len(targets_meas), 0),
+        targets_body=targets_meas, targets_cov=np.repeat((sigma_target_m ** 2 * np.eye(3))[None], len(targets_meas), 0),
         captures=captures, angles=angles_cmd, encoders={"ptu": encoders}, angle_sigma_rad={"ptu": sigma_angle},
         observations=observations, epipolar=pairs, initial={"visible": init_visible, "ptu": init_chain}, loss=loss)
     truth = JointState({"visible": scene.T_body_visible}, {"ptu": scene.chain}, angles_true, scene.targets.copy())
@@ -337,6 +338,24 @@ def test_outliers_robust(scene):
             rms_d, rms_c = np.sqrt(np.mean(e_d[:, sl] ** 2)), np.sqrt(np.mean(e_c[:, sl] ** 2))
             worst_ratio = max(worst_ratio, (rms_d + floor) / (rms_c + floor))
     assert worst_ratio < 1.2
+
+
+def test_precise_detections_far_start_and_gross_outliers(scene):
+    """The ROAZ II regime: thermal detections of 0.008 px, visible 0.03 px, targets 0.2 mm, a start 3 deg / 0.1 m
+    off (hundreds of pixels: tens of thousands of sigmas). Clean: no good detection rejected (a 4-sigma test rejects
+    one in ~3000), errors within 4.5 reported sigmas. 30% wrong matches 1-30 px off (thousands of sigmas): 97% of
+    them rejected, at most 3 good detections lost per problem, errors within 4.5 reported sigmas (a rejected good
+    detection of a capture with few makes its sigma larger, not the estimate wrong)."""
+    precise = dict(scene=scene, sigma_thermal_px=0.008, sigma_visible_px=0.03, sigma_target_m=0.0002)
+    for seed in (31, 32, 33):
+        for fraction in (0.0, 0.3):
+            problem, truth, injected = make_problem(seed, outlier_fraction=fraction, **precise)
+            result = solve_joint(problem)
+            found = set(result.outliers)
+            assert len(found & set(injected)) >= 0.97 * len(injected), (seed, fraction)
+            assert len(found - set(injected)) <= (1 if fraction == 0 else 3), (seed, fraction)
+            for key, (e, s) in pose_errors(result, truth).items():
+                assert np.all(np.abs(e / s) < 4.5), f"{seed=} {fraction=} {key}: {np.abs(e / s).max(axis=0)}"
 
 
 def test_linear_loss_and_finite_difference_mode_agree(scene):

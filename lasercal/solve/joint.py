@@ -24,11 +24,22 @@ Residuals (in this order in the residual vector)
 - angle priors: ``(angle - reported) / sigma``: with encoders the reading and the encoder noise, without pose return
   the commanded angle and the per-move repeatability. The same structure; only the sigma differs.
 
-Procedure: a robust fit from the initial values, outlier rejection (whitened residual norm of a detection > 4,
-repeated until the set is stable), then an ordinary least-squares fit on the inliers, whose ``(J^T J)^-1`` is the
-covariance. Per-capture poses are given twice: the JOINT estimate (chain at that capture's estimated angles) and
-each capture's OWN estimate (that capture's detections alone, targets fixed at their refined positions), which is
-what a repeatability test compares.
+Procedure (targets held at the scan in stages 1-2, each detection whitened there by its covariance plus its
+target's prior projected into the image):
+
+1. a graduated robust start: the loss scale starts in pixels at what the start is off by (3x each camera's median
+   residual) and narrows 4x or more per stage down to 3 sigma, each mount (fixed camera, pan-tilt) fitted on its
+   own detections, then each pan-tilt capture's angles alone; then one robust fit of everything;
+2. outlier rejection (whitened residual norm of a detection > 4, repeated until the set is stable), each pan-tilt
+   capture classified against its own best angles (re-estimated from all its detections before each round, so a
+   capture left in a wrong basin is re-fitted rather than rejected whole);
+3. an ordinary least-squares fit on the inliers with the targets free, whose ``(J^T J)^-1`` is the covariance;
+   detections re-classified against it (good ones re-admitted) and re-solved until the set is stable.
+
+The robust loss is a redescending Cauchy by default: a wrong match is thousands of thermal sigmas off, and a Huber
+loss (linear tails) still lets 30% of them pull the chain by tens of millimetres. Per-capture poses are given twice:
+the JOINT estimate (chain at that capture's estimated angles) and each capture's OWN estimate (that capture's
+detections alone, targets fixed at their refined positions), which is what a repeatability test compares.
 """
 
 from __future__ import annotations
@@ -109,8 +120,10 @@ class JointProblem:
     observations : matched detections
     epipolar : (index of an observation in camera a, index of one in camera b) pairs, same target, same capture
     initial : fixed camera name -> T_body_cam (4, 4); pan-tilt name -> PanTiltChain (in the reported-angle scale)
-    loss : robust loss of the reprojection and epipolar terms, one of :data:`LOSSES`
-    loss_scale_px : where the loss leaves the quadratic, in pixels (None: 3 sigma of each detection)
+    loss : robust loss of the reprojection and epipolar terms in the robust stages, one of :data:`LOSSES`
+        (default "cauchy", redescending: gross outliers stop pulling; "linear": no robust stage)
+    loss_scale_px : where the loss leaves the quadratic, in pixels (None: 3 sigma of each detection, after a
+        graduated start from pixels; a fixed value also switches the graduated start off)
     epipolar_weight : weight of an epipolar pair whose two detections are both of parameterised targets.
         Such a pair is already implied by the two reprojection terms (both rays must pass through the same estimated
         target), so counting it again would use the same pixel noise twice and make the covariance optimistic:
@@ -936,16 +949,6 @@ def solve_joint(problem: JointProblem, *, start: JointState | None = None, exclu
         return _solve_joint(problem, start, exclude, reject_outliers, own_estimates, max_outlier_rounds, jacobian)
 
 
-def _dbg(*a):  # DEBUG-REMOVE
-    import os
-    if os.environ.get("JDBG"):
-        from lasercal.geometry.pose import deviation
-        tag, sc, state, active = a
-        T = _DBG_TRUTH.poses["visible"]
-        print(tag, sc, int(active.sum()), (deviation(state.poses["visible"], T) * 1e3).round(2))
-_DBG_TRUTH = None
-
-
 def _solve_joint(problem, start, exclude, reject_outliers, own_estimates, max_outlier_rounds, jacobian):
     t_start = time.perf_counter()
     obs = problem.observations
@@ -967,52 +970,49 @@ def _solve_joint(problem, start, exclude, reject_outliers, own_estimates, max_ou
     #    The epipolar pairs wait for the last stage: a pair links two cameras' relative pose, so while one camera is
     #    pixels off (the chain at the start) a pair drags the other, well-started one with it (measured: the visible
     #    camera 0.5 mm off at the pipeline's start walked 10 mm away, and then most of its detections were rejected).
+    #    While the targets are held at the scan, each detection is whitened by its covariance plus its target's
+    #    prior projected into the image (:func:`_with_target_prior_covs`).
     state = start
-    model = _Model(problem, state, active)
+    held = _with_target_prior_covs(problem, state)
+    model = _Model(held, state, active)
     scale_px = None
     robust = problem.loss != "linear" and problem.loss_scale_px is None
-    problem_start = replace(problem, epipolar=()) if problem.epipolar and robust else problem
+    held_start = replace(held, epipolar=()) if held.epipolar and robust else held
     mounts = [c for c, m in problem.mounts.items() if m == "body"] + problem.pan_tilts
     for _ in range(_MAX_GRADUATED_STAGES if robust else 0):
-        scale_px, at_floor = _graduated_scales_px(problem, model, state, active, scale_px)
+        scale_px, at_floor = _graduated_scales_px(held, model, state, active, scale_px)
         if at_floor:
             break
         for mount in (mounts if jacobian == "analytic" else [None]):
-            model, x, r = _fit(problem_start, state, active, robust=True, jacobian=jacobian, fix_targets=True,
+            model, x, r = _fit(held_start, state, active, robust=True, jacobian=jacobian, fix_targets=True,
                                scale_px=scale_px, max_nfev=50, mount=mount)
             n_iter += int(r.njev or 0)
             state = model.state(x)
-        state = _refit_capture_angles(problem, state, active, scale_px)
-        _dbg("grad", scale_px, state, active)
-    model, x, r = _fit(problem, state, active, robust=True, jacobian=jacobian, fix_targets=True)
+        state = _refit_capture_angles(held, state, active, scale_px)
+    held = _with_target_prior_covs(problem, state)
+    model, x, r = _fit(held, state, active, robust=True, jacobian=jacobian, fix_targets=True)
     n_iter += int(r.njev or 0)
     state = model.state(x)
-    _dbg("stage1", None, state, active)
 
-    def classify(state, with_target_prior=False):
-        res_px, norm = model.observation_residuals(state)
-        if with_target_prior:
-            norm = _norm_with_target_prior(problem, state, res_px, usable)
+    def classify(model, state):
+        _, norm = model.observation_residuals(state)
         return usable & ~excluded & (norm <= problem.outlier_threshold)
 
     # 2. outlier rejection: re-classify every detection against the current robust fit until the set is stable.
-    #    The targets are held at the scan here, so a detection's residual also carries its target's position error
-    #    (1 mm at 8 m is 0.1 px on the thermal camera, against detection sigmas of a few hundredths of a pixel): the
-    #    test whitens by the detection covariance plus the target prior projected into the image, else good
-    #    detections would be rejected. Each pan-tilt capture is classified against its own best angles (the chain
-    #    held, that capture's detections alone, robust): its angles are free parameters, so a capture whose angles
-    #    the joint fit left in a wrong basin is re-estimated rather than rejected whole.
+    #    The targets are still held, so the test whitens as above (else good detections would be rejected). Each
+    #    pan-tilt capture is first given its own best angles (the chain held, that capture's detections alone,
+    #    robust): its angles are free parameters, so a capture that the joint fit left in a wrong basin is
+    #    re-estimated rather than rejected whole.
     if reject_outliers:
         for _ in range(max_outlier_rounds):
-            state = _refit_capture_angles(problem, state, active | (usable & ~excluded), None)
-            new = classify(state, with_target_prior=True)
+            state = _refit_capture_angles(held, state, usable & ~excluded, None)
+            new = classify(model, state)
             if np.array_equal(new, active):
                 break
             active = new
-            model, x, r = _fit(problem, state, active, robust=True, jacobian=jacobian, fix_targets=True)
+            model, x, r = _fit(held, state, active, robust=True, jacobian=jacobian, fix_targets=True)
             n_iter += int(r.njev or 0)
             state = model.state(x)
-            _dbg("reject", None, state, active)
     # 3. ordinary least squares over everything on the inliers, whose (J^T J)^-1 is the covariance; one more
     #    classification against it (targets now free), re-solved if that changes the inlier set
     #    (rejected detections that fit the final solution are re-admitted; the last fit is always on ``active``)
@@ -1022,7 +1022,7 @@ def _solve_joint(problem, start, exclude, reject_outliers, own_estimates, max_ou
         state = model.state(x)
         if not reject_outliers or round_ == 3:
             break
-        new = classify(state)
+        new = classify(model, state)
         if np.array_equal(new, active):
             break
         active = new
@@ -1075,21 +1075,33 @@ def _solve_joint(problem, start, exclude, reject_outliers, own_estimates, max_ou
                        success=bool(r.success), message=str(r.message), time_s=time.perf_counter() - t_start)
 
 
-def _norm_with_target_prior(problem: JointProblem, state: JointState, res_px: np.ndarray, usable) -> np.ndarray:
-    """(n_obs,) residual norms whitened by the detection covariance plus the target's prior covariance projected
-    into the image (``J C_t J^T``, J = d(uv)/d(target in body)); inf for unusable observations."""
-    out = np.full(len(problem.observations), np.inf)
+def _covs_with_target_prior(problem: JointProblem, state: JointState) -> np.ndarray:
+    """(n_obs, 2, 2) each detection's covariance plus its target's prior covariance projected into the image at
+    ``state`` (``J C_t J^T``, J = d(uv)/d(target in body)), px^2: the spread of a detection around the projection
+    of the target's PRIOR position (target -1: the detection's own covariance)."""
+    out = np.array([o.cov for o in problem.observations]).reshape(-1, 2, 2)
     for i, o in enumerate(problem.observations):
-        if not usable[i] or not np.all(np.isfinite(res_px[i])):
+        if o.target < 0:
             continue
         T_cam_body = invert(state.T_body_cam(o.camera, o.capture, problem.mounts))
         p_cam = T_cam_body[:3, :3] @ state.targets_body[o.target] + T_cam_body[:3, 3]
         _, J = problem.cameras[o.camera].project_with_jacobian(p_cam[None])
         Jb = J[0] @ T_cam_body[:3, :3]
-        C = o.cov + Jb @ problem.targets_cov[o.target] @ Jb.T
-        r = res_px[i]
-        out[i] = float(np.sqrt(r @ np.linalg.solve(C, r)))
+        out[i] = o.cov + Jb @ problem.targets_cov[o.target] @ Jb.T
     return out
+
+
+def _with_target_prior_covs(problem: JointProblem, state: JointState) -> JointProblem:
+    """``problem`` with each detection's covariance replaced by :func:`_covs_with_target_prior`: the whitening of the
+    stages that hold the targets at the scan. There a detection's residual also carries its target's position error
+    (0.2 mm at 8 m is 0.03 px on the visible camera, against detection sigmas down to 0.004 px): whitened by the
+    detection alone, the few detections of the worst-surveyed targets are tens to hundreds of sigma off at the truth
+    and pull the pose millimetres away (measured: the visible camera 0.5 mm off at the pipeline's start walked to
+    9 mm)."""
+    covs = _covs_with_target_prior(problem, state)
+    obs = [o if o.target < 0 else Observation(o.capture, o.camera, o.target, o.uv, C)
+           for o, C in zip(problem.observations, covs)]
+    return replace(problem, observations=obs)
 
 
 def _own_pose(problem, model, state, pcov, camera, T_start, idx):
