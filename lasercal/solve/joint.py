@@ -27,8 +27,8 @@ Residuals (in this order in the residual vector)
 Procedure (targets held at the scan in stages 1-2, each detection whitened there by its covariance plus its
 target's prior projected into the image):
 
-1. a graduated robust start: the loss scale starts in pixels at what the start is off by (3x each camera's median
-   residual) and narrows 4x or more per stage down to 3 sigma, each mount (fixed camera, pan-tilt) fitted on its
+1. a graduated robust start: the loss scale starts in pixels at what the start is off by (3x the 30th percentile of
+   each camera's residuals) and narrows 4x or more per stage down to 3 sigma, each mount (fixed camera, pan-tilt) fitted on its
    own detections, then each pan-tilt capture's angles alone; then one robust fit of everything;
 2. outlier rejection (whitened residual norm of a detection > 4, repeated until the set is stable), each pan-tilt
    capture classified against its own best angles (re-estimated from all its detections before each round, so a
@@ -839,10 +839,11 @@ def _fit(problem: JointProblem, start: JointState, active: np.ndarray, robust: b
 
 def _graduated_scales_px(problem: JointProblem, model: _Model, state: JointState, active: np.ndarray,
                          previous: Mapping[str, float] | None):
-    """camera -> loss scale of the next stage of the graduated start, pixels: 3x the median residual norm of the
-    camera's active detections at ``state`` (what the start is off by; the median ignores up to half outliers), at
-    most a quarter of the previous stage's, never below 3x the camera's median detection sigma. Also returns
-    whether every camera is at that floor."""
+    """camera -> loss scale of the next stage of the graduated start, pixels: 3x the 30th percentile of the
+    residual norms of the camera's active detections at ``state`` (what the start is off by, read from the good
+    detections even with 30-50% outliers: with the median, 30% outliers of a few hundred pixels made the first
+    stage 30 px wide and the chain walked a metre away), at most a quarter of the previous stage's, never below 3x
+    the camera's median detection sigma. Also returns whether every camera is at that floor."""
     res_px, _ = model.observation_residuals(state)
     norm = np.linalg.norm(res_px, axis=1)
     cam_of = np.array([o.camera for o in problem.observations])
@@ -853,7 +854,7 @@ def _graduated_scales_px(problem: JointProblem, model: _Model, state: JointState
             out[c] = np.inf
             continue
         floor = 3.0 * float(np.median(model.sigma_px[sel]))
-        s = 3.0 * float(np.median(norm[sel]))
+        s = 3.0 * float(np.percentile(norm[sel], 30))
         if previous is not None and np.isfinite(previous.get(c, np.inf)):
             s = min(s, previous[c] / 4.0)
         out[c] = max(s, floor)
@@ -962,14 +963,15 @@ def _solve_joint(problem, start, exclude, reject_outliers, own_estimates, max_ou
     n_iter = 0
     excluded = np.isin(np.arange(n_obs), list(exclude))
     # 1. robust fit from the start, targets held at the scan (a small dense problem: cheap and well conditioned),
-    #    graduated: the loss scale starts in pixels at what the start is off by (3x the median residual of each
-    #    camera) and shrinks by 4x or more per stage to 3 detection sigmas. A start that is a few pixels off is
-    #    thousands of thermal sigmas off: a 3-sigma loss from there is an L1 (Huber) or a flat (Cauchy) cost whose
-    #    basin is the wrong one for whole captures (measured: 3 of 100 clean seeds from 0.5 deg / 2 cm, most seeds
-    #    from the pipeline's start). Graduated non-convexity: a wide loss to the right basin, then narrower ones.
-    #    The epipolar pairs wait for the last stage: a pair links two cameras' relative pose, so while one camera is
-    #    pixels off (the chain at the start) a pair drags the other, well-started one with it (measured: the visible
-    #    camera 0.5 mm off at the pipeline's start walked 10 mm away, and then most of its detections were rejected).
+    #    graduated: the loss scale starts in pixels at what the start is off by (3x the 30th percentile of each
+    #    camera's residuals) and shrinks by 4x or more per stage to 3 detection sigmas. A start that is a few pixels
+    #    off is thousands of thermal sigmas off: a 3-sigma loss from there is an L1 (Huber) or a flat (Cauchy) cost
+    #    whose basin is the wrong one for whole captures (measured: 7 of 100 clean seeds from 0.5 deg / 2 cm, 35 of
+    #    50 from the pipeline's start). Graduated non-convexity: a wide loss to the right basin, then narrower ones.
+    #    In the graduated stages each mount (fixed camera, pan-tilt) is fitted alone on its own detections (with the
+    #    targets held and no epipolar term the problem separates by mount: smaller dense fits, and one mount's
+    #    steps cannot move another), and the epipolar pairs wait for the last fit of stage 1: a pair ties two
+    #    mounts' relative pose, so it would drag a well-started mount towards one that is still pixels off.
     #    While the targets are held at the scan, each detection is whitened by its covariance plus its target's
     #    prior projected into the image (:func:`_with_target_prior_covs`).
     state = start
@@ -980,6 +982,10 @@ def _solve_joint(problem, start, exclude, reject_outliers, own_estimates, max_ou
     held_start = replace(held, epipolar=()) if held.epipolar and robust else held
     mounts = [c for c, m in problem.mounts.items() if m == "body"] + problem.pan_tilts
     for _ in range(_MAX_GRADUATED_STAGES if robust else 0):
+        # each capture's angles first (2 parameters, robust): they absorb most of a pan-tilt start's error at that
+        # capture, so the chain's stage starts from pixels closer and at a narrower scale (measured: with 30%
+        # outliers, a chain fitted first at a 30 px scale walked a metre away)
+        state = _refit_capture_angles(held, state, active, scale_px)
         scale_px, at_floor = _graduated_scales_px(held, model, state, active, scale_px)
         if at_floor:
             break
@@ -988,7 +994,6 @@ def _solve_joint(problem, start, exclude, reject_outliers, own_estimates, max_ou
                                scale_px=scale_px, max_nfev=50, mount=mount)
             n_iter += int(r.njev or 0)
             state = model.state(x)
-        state = _refit_capture_angles(held, state, active, scale_px)
     held = _with_target_prior_covs(problem, state)
     model, x, r = _fit(held, state, active, robust=True, jacobian=jacobian, fix_targets=True)
     n_iter += int(r.njev or 0)
