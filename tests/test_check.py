@@ -18,19 +18,11 @@ from lasercal.cli import main
 from lasercal.model import load_robot
 from lasercal.sim.pantilt import PanTiltOptions
 from lasercal.sim.session import SimOptions, simulate_session
+from simhelpers import thermal_robot
 
 ROOT = Path(__file__).resolve().parents[1]
 SEED = 11
 SHIFT_RAD = 0.004
-
-
-def thermal_robot(folder: Path) -> Path:
-    folder.mkdir(parents=True, exist_ok=True)
-    data = yaml.safe_load((ROOT / "robots" / "roaz2.yaml").read_text())
-    del data["cameras"]["visible"]
-    (folder / "roaz2_thermal.yaml").write_text((ROOT / "robots" / "roaz2_thermal.yaml").read_text())
-    (folder / "roaz2t.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
-    return folder / "roaz2t.yaml"
 
 
 def simulate(robot_path, out, plan, n, offset=(0.0, 0.0)):

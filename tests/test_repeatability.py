@@ -20,20 +20,11 @@ from lasercal.geometry.pose import AXES, T_from_pose_dict, deviation, mean_pose
 from lasercal.model import load_calibration, load_robot, load_session
 from lasercal.sim.pantilt import PanTiltOptions
 from lasercal.sim.session import SimOptions, simulate_session
+from simhelpers import thermal_robot
 
 ROOT = Path(__file__).resolve().parents[1]
 JITTER_RAD = 0.004
 SEED = 5
-
-
-def thermal_robot(folder: Path) -> Path:
-    """robots/roaz2.yaml without its fixed visible camera (same pan-tilt, same tolerance)."""
-    folder.mkdir(parents=True, exist_ok=True)
-    data = yaml.safe_load((ROOT / "robots" / "roaz2.yaml").read_text())
-    del data["cameras"]["visible"]
-    (folder / "roaz2_thermal.yaml").write_text((ROOT / "robots" / "roaz2_thermal.yaml").read_text())
-    (folder / "roaz2t.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
-    return folder / "roaz2t.yaml"
 
 
 def simulate(robot_path, out, plan, n, jitter=0.0003, offset=(0.0, 0.0)):
