@@ -29,8 +29,6 @@ def summary_lines(run) -> list[str]:
     import numpy as np
 
     from ..geometry.pose import xyz_rpy_from_T
-    from ..pipeline.calibrate import _with_registration
-
     cal = run.calibration
     head = (f"{'camera':<9} {'mount':<5} {'x m':>8} {'y m':>8} {'z m':>8} {'roll°':>8} {'pitch°':>8} {'yaw°':>8} "
             f"{'sx':>5} {'sy':>5} {'sz':>5} {'sro':>5} {'spi':>5} {'sya':>5} {'rms px':>7} {'captures':>8}")
@@ -40,8 +38,7 @@ def summary_lines(run) -> list[str]:
             T = cam.T_body_cam
             sig = np.array([cam.sigma[k] for k in ("x_m", "y_m", "z_m", "roll_rad", "pitch_rad", "yaw_rad")])
         else:
-            T, cov = run.result.pose_cov(name, 0.0, 0.0)
-            sig = np.sqrt(np.diag(_with_registration(T, cov, run.side.registration)))
+            T, sig = run.pose_sigma(name, 0.0, 0.0)
         xyz, rpy = xyz_rpy_from_T(T)
         n = sum(1 for c in cal.captures.values() if name in c)
         lines.append(f"{name:<9} {cam.mount:<5} {xyz[0]:8.4f} {xyz[1]:8.4f} {xyz[2]:8.4f} "

@@ -51,6 +51,12 @@ class CalibrationRun:
     side: object = None
     """the ScanSide (targets, registration)"""
 
+    def pose_sigma(self, camera: str, pan_rad: float = 0.0, tilt_rad: float = 0.0):
+        """``(T_body_cam, sigma (6,))`` of a camera, a pan-tilt camera at the given angles, with the registration's
+        uncertainty included (x y z in m, roll pitch yaw in rad)."""
+        T, cov = self.result.pose_cov(camera, pan_rad, tilt_rad)
+        return T, np.sqrt(np.diag(_with_registration(T, cov, self.side.registration)))
+
 
 def _sigma_dict(sig) -> dict:
     from ..geometry.pose import deviation_dict
