@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 from lasercal.errors import DegenerateError
 from lasercal.geometry import pose as P
 from lasercal.model import load_camera_info
-from lasercal.solve.correspond import match_detections
+from lasercal.solve.correspond import MatchOptions, match_detections
 from lasercal.solve.pnp import pixel_jacobian, solve_pnp
 
 ROBOTS = Path(__file__).resolve().parents[1] / "robots"
@@ -295,4 +295,4 @@ def test_matching_refuses_too_few(cameras):
     with pytest.raises(DegenerateError, match="nominal"):
         # a nonsense nominal and no search allowed
         T_bad = P.perturb(sc["T_body_cam"], [0, 0, 0, 0, np.radians(60), 0])
-        match_detections(sc["uv"], sc["points_body"], cam, T_bad, use_p3p=False)
+        match_detections(sc["uv"], sc["points_body"], cam, T_bad, options=MatchOptions(use_p3p=False))

@@ -10,6 +10,7 @@ with 0.2 mrad encoder noise. The initial values are off by 3 deg / 0.1 m.
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -20,8 +21,8 @@ from lasercal.geometry.pantilt import PanTiltChain
 from lasercal.geometry.pose import T_from_R_t, T_from_xyz_rpy, deviation, rot_y, rot_z
 from lasercal.solve import diagnostics
 from lasercal.solve.covariance import CHAIN_FREE, chain_from_params, chain_pose_jacobian
-from lasercal.solve.joint import (JointProblem, JointState, Observation, _Model, crb, jacobian_at, project_batch,
-                                  solve_joint)
+from lasercal.solve.joint import (JointOptions, JointProblem, JointState, Observation, _Model, crb, jacobian_at,
+                                  project_batch, solve_joint)
 
 SIGMA_THERMAL_PX = 0.1
 SIGMA_VISIBLE_PX = 0.15
@@ -35,6 +36,8 @@ THERMAL = CameraModel(320, 240, [[752.0, 0, 159.5], [0, 752.0, 119.5], [0, 0, 1]
 VISIBLE = CameraModel(1278, 958, [[1200.0, 0, 638.5], [0, 1201.0, 478.5], [0, 0, 1]],
                       [-0.21, 0.12, 0.0002, 0.0001, -0.02], name="visible")
 OPTICAL_RPY = (-np.pi / 2, 0.0, -np.pi / 2)   # optical frame (z forward) -> body-like frame (x forward)
+HUBER = JointOptions(loss="huber")
+"""The options these tests solve with (a Huber loss; the solver's default is Cauchy)."""
 
 CAPTURE_ANGLES = [(p, t) for t in (-0.10, 0.06) for p in (-0.32, -0.16, 0.0, 0.16, 0.32)]
 UNSEEN_ANGLES = [(0.24, -0.02), (-0.08, 0.10), (-0.40, -0.14), (0.05, -0.06)]
@@ -80,7 +83,7 @@ class Scene:
         self.capture_angles = list(capture_angles)
 
 
-def make_problem(seed: int, *, encoders=False, scene: Scene | None = None, outlier_fraction=0.0, loss="huber",
+def make_problem(seed: int, *, encoders=False, scene: Scene | None = None, outlier_fraction=0.0,
                  init_angle_rad=np.radians(3.0), init_dist_m=0.1, epipolar=False,
                  sigma_thermal_px=SIGMA_THERMAL_PX, sigma_visible_px=SIGMA_VISIBLE_PX, sigma_target_m=SIGMA_TARGET_M):
     """A JointProblem with its truth (JointState) and the ids of injected outlier observations."""
@@ -131,7 +134,7 @@ def make_problem(seed: int, *, encoders=False, scene: Scene | None = None, outli
         cameras={"thermal": THERMAL, "visible": VISIBLE}, mounts={"thermal": "ptu", "visible": "body"},
         targets_body=targets_meas, targets_cov=np.repeat((sigma_target_m ** 2 * np.eye(3))[None], len(targets_meas), 0),
         captures=captures, angles=angles_cmd, encoders={"ptu": encoders}, angle_sigma_rad={"ptu": sigma_angle},
-        observations=observations, epipolar=pairs, initial={"visible": init_visible, "ptu": init_chain}, loss=loss)
+        observations=observations, epipolar=pairs, initial={"visible": init_visible, "ptu": init_chain})
     truth = JointState({"visible": scene.T_body_visible}, {"ptu": scene.chain}, angles_true, scene.targets.copy())
     return problem, truth, np.array(outliers, int)
 
@@ -164,7 +167,7 @@ def scene():
 def solved(scene):
     problem, truth, _ = make_problem(1, scene=scene)
     t0 = time.perf_counter()
-    result = solve_joint(problem)
+    result = solve_joint(problem, options=HUBER)
     return problem, truth, result, time.perf_counter() - t0
 
 
@@ -261,7 +264,7 @@ def test_recovery_and_absolute_goals(solved):
 
 def test_encoder_mode(scene):
     problem, truth, _ = make_problem(5, scene=scene, encoders=True)
-    result = solve_joint(problem)
+    result = solve_joint(problem, options=HUBER)
     for key, (e, s) in pose_errors(result, truth).items():
         assert np.all(np.abs(e / s) < 4.0), key
     e, _ = pose_errors(result, truth)["unseen"]
@@ -301,7 +304,7 @@ def test_covariance_honesty(scene):
         for seed in range(1000 + 1000 * encoders, 1000 + 1000 * encoders + N_TRIALS):
             problem, truth, _ = make_problem(seed, scene=scene, encoders=encoders, init_angle_rad=np.radians(0.5),
                                              init_dist_m=0.02)
-            result = solve_joint(problem)
+            result = solve_joint(problem, options=HUBER)
             for key, (e, s) in pose_errors(result, truth).items():
                 acc.setdefault(key, []).append(e / s)     # (poses, 6) normalised errors of one trial
         for key, v in acc.items():
@@ -324,7 +327,7 @@ def test_outliers_robust(scene):
         clean, truth, _ = make_problem(seed, scene=scene)
         dirty, _, injected = make_problem(seed, scene=scene, outlier_fraction=0.3)
         assert len(injected) / len(dirty.observations) == pytest.approx(0.3, abs=0.01)
-        r_clean, r_dirty = solve_joint(clean), solve_joint(dirty)
+        r_clean, r_dirty = solve_joint(clean, options=HUBER), solve_joint(dirty, options=HUBER)
         found = set(r_dirty.outliers)
         assert len(found & set(injected)) >= 0.97 * len(injected)
         assert len(found - set(injected)) <= 3
@@ -350,7 +353,7 @@ def test_precise_detections_far_start_and_gross_outliers(scene):
     for seed in (31, 32, 33):
         for fraction in (0.0, 0.3):
             problem, truth, injected = make_problem(seed, outlier_fraction=fraction, **precise)
-            result = solve_joint(problem)
+            result = solve_joint(problem, options=HUBER)
             found = set(result.outliers)
             assert len(found & set(injected)) >= 0.97 * len(injected), (seed, fraction)
             assert len(found - set(injected)) <= (1 if fraction == 0 else 3), (seed, fraction)
@@ -360,8 +363,8 @@ def test_precise_detections_far_start_and_gross_outliers(scene):
 
 def test_linear_loss_and_finite_difference_mode_agree(scene):
     problem, truth, _ = make_problem(21, scene=scene, init_angle_rad=np.radians(0.5), init_dist_m=0.02)
-    a = solve_joint(problem, own_estimates=False)
-    b = solve_joint(JointProblem(**{**problem.__dict__, "loss": "linear"}), own_estimates=False)
+    a = solve_joint(problem, options=replace(HUBER, own_estimates=False))
+    b = solve_joint(problem, options=replace(HUBER, loss="linear", own_estimates=False))
     for pan, tilt in UNSEEN_ANGLES[:2]:
         assert np.abs(deviation(a.T_body_cam("thermal", pan, tilt), b.T_body_cam("thermal", pan, tilt))).max() < 1e-6
 
@@ -370,14 +373,14 @@ def test_epipolar_pairs_are_diagnostics_by_default(scene):
     problem, truth, _ = make_problem(22, scene=scene, epipolar=True, init_angle_rad=np.radians(0.5),
                                      init_dist_m=0.02)
     assert problem.epipolar
-    r = solve_joint(problem, own_estimates=False)
+    r = solve_joint(problem, options=replace(HUBER, own_estimates=False))
     assert len(r.epipolar_px) == len(problem.epipolar)
     assert np.sqrt(np.mean(r.epipolar_px ** 2)) < 0.5      # consistent pairs: a fraction of a pixel
     # weight 0 (default): the residual vector has no epipolar rows, so the covariance is not double counted
     n_rows_default = r.n_residuals
     few = problem.epipolar[:12]
     r1 = solve_joint(JointProblem(**{**problem.__dict__, "epipolar": few, "epipolar_weight": 1.0}),
-                     own_estimates=False, reject_outliers=False)
+                     options=replace(HUBER, own_estimates=False, reject_outliers=False))
     assert r1.n_residuals == n_rows_default + len(few)
     assert np.abs(deviation(r1.poses["visible"].T_body_cam, r.poses["visible"].T_body_cam)).max() < 1e-3
 
@@ -414,7 +417,7 @@ def test_degeneracy_warnings(scene):
 
 def test_block_conditions_and_cross_validation(scene):
     problem, truth, _ = make_problem(41, scene=scene, init_angle_rad=np.radians(0.5), init_dist_m=0.02)
-    result = solve_joint(problem, own_estimates=False)
+    result = solve_joint(problem, options=replace(HUBER, own_estimates=False))
     conds = {c.name: c for c in diagnostics.block_conditions(result)}
     assert {"camera/visible", "chain/ptu", "angles/ptu", "targets"} <= set(conds)
     assert all(np.isfinite(c.conditional) and c.conditional >= 1 for c in conds.values())

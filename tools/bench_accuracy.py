@@ -343,7 +343,7 @@ def synthesise(problem, truth, rng, *, outlier_fraction: float = 0.0, registrati
     """
     import numpy as np
 
-    from lasercal.solve.covariance import exp_so3
+    from lasercal.geometry.lie import exp_so3
     from lasercal.solve.joint import Observation
 
     obs = problem.observations
@@ -472,7 +472,7 @@ def _stat_seed(task):
     import numpy as np
 
     from lasercal.errors import LasercalError
-    from lasercal.solve.joint import crb, solve_joint
+    from lasercal.solve.joint import JointOptions, crb, solve_joint
 
     variant, s, ctx = task
     problem, truth, registration, unseen, first_seed, start = ctx
@@ -481,7 +481,7 @@ def _stat_seed(task):
     pb, good, _ = synthesise(problem, truth, rng, outlier_fraction=OUTLIER_FRACTION if variant == "outliers" else 0.0,
                              registration=reg_used, start_rad_m=start)
     try:
-        res = solve_joint(pb, own_estimates=False)
+        res = solve_joint(pb, options=JointOptions(own_estimates=False))
     except (LasercalError, np.linalg.LinAlgError) as exc:
         return variant, s, None, None, str(exc)
     found = None

@@ -4,6 +4,9 @@ Convention (../shared/FORMATS.md): ``T_a_b`` maps points expressed in frame b in
 compose with matching inner letters, ``T_a_c = T_a_b @ T_b_c``. Rotations are handled by scipy's ``Rotation``;
 quaternions carry their order in the name (``quat_xyzw`` is ROS order, ``quat_wxyz`` is E57 order); Euler angles
 appear only as URDF ``rpy_rad`` (fixed axes x, then y, then z: ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)``).
+
+The per-axis deviation (``deviation``, ``perturb``) and ``skew`` are defined in :mod:`lasercal.geometry.lie` with the
+rest of the rotation math and its Jacobians, and importable from here too.
 """
 
 from __future__ import annotations
@@ -12,6 +15,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+
+from .lie import deviation, perturb, skew  # noqa: F401  (defined with the rest of the rotation math in lie.py)
 
 AXES = ("x_m", "y_m", "z_m", "roll_rad", "pitch_rad", "yaw_rad")
 """Names of the six per-axis deviation components, in REP 103 covariance order."""
@@ -60,6 +65,13 @@ def transform_points(T_a_b, points_in_b) -> np.ndarray:
     T_a_b = np.asarray(T_a_b, dtype=np.float64)
     p = np.asarray(points_in_b, dtype=np.float64)
     return p @ T_a_b[:3, :3].T + T_a_b[:3, 3]
+
+
+def inverse_transform_points(T_a_b, points_in_a) -> np.ndarray:
+    """Map (N, 3) points from frame a into frame b, ``R^T (p_a - t)``, without forming ``T_b_a`` (e.g.
+    ``points_in_cam = inverse_transform_points(T_body_cam, points_in_body)``)."""
+    T_a_b = np.asarray(T_a_b)
+    return (points_in_a - T_a_b[:3, 3]) @ T_a_b[:3, :3]
 
 
 # --- quaternions -------------------------------------------------------------------------------------------------
@@ -138,16 +150,6 @@ def rt_from_T(T) -> np.ndarray:
     return np.concatenate([Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3]])
 
 
-def skew(v) -> np.ndarray:
-    """(..., 3) -> (..., 3, 3) cross-product matrices, ``skew(a) @ b == cross(a, b)``."""
-    v = np.asarray(v, dtype=np.float64)
-    S = np.zeros(v.shape[:-1] + (3, 3))
-    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
-    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
-    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
-    return S
-
-
 def rot_x(angle_rad: float) -> np.ndarray:
     """(4, 4) rotation about x."""
     return T_from_R_t(Rotation.from_rotvec([angle_rad, 0, 0]).as_matrix(), np.zeros(3))
@@ -163,19 +165,7 @@ def rot_z(angle_rad: float) -> np.ndarray:
     return T_from_R_t(Rotation.from_rotvec([0, 0, angle_rad]).as_matrix(), np.zeros(3))
 
 
-# --- per-axis deviation --------------------------------------------------------------------------------------------
-
-def deviation(T_body_cam, T_body_cam_ref) -> np.ndarray:
-    """Per-axis deviation of an estimate from a reference, both in the body frame (FORMATS.md).
-
-    Returns (6,) ``[x, y, z, roll, pitch, yaw]``: translation ``t - t0`` in metres along the body axes and rotation
-    ``rotvec(R @ R0^T)`` in radians about the body axes (REP 103 covariance order).
-    """
-    T = np.asarray(T_body_cam, dtype=np.float64)
-    T0 = np.asarray(T_body_cam_ref, dtype=np.float64)
-    rot = Rotation.from_matrix(T[:3, :3] @ T0[:3, :3].T).as_rotvec()
-    return np.concatenate([T[:3, 3] - T0[:3, 3], rot])
-
+# --- per-axis deviation (``deviation`` and ``perturb`` are in lie.py, imported above) --------------------------------
 
 def deviation_dict(dev) -> dict[str, float]:
     """(6,) deviation or sigma -> ``{x_m, y_m, z_m, roll_rad, pitch_rad, yaw_rad}``."""
@@ -186,14 +176,6 @@ def deviation_dict(dev) -> dict[str, float]:
 def deviation_from_dict(d: Mapping[str, float]) -> np.ndarray:
     """``{x_m, ..., yaw_rad}`` -> (6,)."""
     return np.array([float(d[k]) for k in AXES])
-
-
-def perturb(T_body_cam, dev) -> np.ndarray:
-    """Inverse of :func:`deviation`: the pose whose deviation from ``T_body_cam`` is ``dev`` (6,)."""
-    T0 = np.asarray(T_body_cam, dtype=np.float64)
-    dev = _vec(dev, 6, "deviation")
-    R = Rotation.from_rotvec(dev[3:]).as_matrix() @ T0[:3, :3]
-    return T_from_R_t(R, T0[:3, 3] + dev[:3])
 
 
 # --- file form -------------------------------------------------------------------------------------------------------

@@ -129,7 +129,7 @@ def _solve_staged(problem, verified, note):
     of the predicted associations runs against a good model instead of the drawings' nominal."""
     from dataclasses import replace as dc_replace
 
-    from ..solve.joint import JointState, solve_joint
+    from ..solve.joint import JointOptions, JointState, solve_joint
 
     obs = list(problem.observations)
     keep = [i for i, v in enumerate(verified) if v]
@@ -144,7 +144,7 @@ def _solve_staged(problem, verified, note):
                      epipolar=[(keep.index(a), keep.index(b)) for a, b in problem.epipolar
                                if a in keep and b in keep])
     try:
-        first = solve_joint(sub, own_estimates=False)
+        first = solve_joint(sub, options=JointOptions(own_estimates=False))
     except LasercalError:
         return solve_joint(problem)
     angles = {c: dict(problem.angles.get(c, {})) for c in problem.captures}
@@ -192,7 +192,7 @@ def calibrate(session, progress: Callable[[str], None] | None = None) -> Calibra
     """
     from ..image.detect import detect_targets
     from ..image.load import read_image
-    from ..solve.correspond import match_detections
+    from ..solve.correspond import MatchOptions, match_detections
     from ..solve.joint import JointProblem, Observation, solve_joint
     from .scan_side import register_session
 
@@ -280,7 +280,8 @@ def calibrate(session, progress: Callable[[str], None] | None = None) -> Calibra
                         match = match_detections(np.array([d.uv for d in dets]), tb, camera, T_nom,
                                                  uv_cov=np.array([d.cov for d in dets]),
                                                  detection_kinds=[d.kind for d in dets], target_kinds=target_kinds,
-                                                 target_ids=ids, points_cov=tcov, min_matches=MIN_MATCHES)
+                                                 target_ids=ids, points_cov=tcov,
+                                                 options=MatchOptions(min_matches=MIN_MATCHES))
                     except DegenerateError as exc:
                         note(f"{cap.id}/{cam_name}: PnP matching failed ({exc}); using the predictions")
             except (LasercalError, OSError) as exc:

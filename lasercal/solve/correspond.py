@@ -39,7 +39,7 @@ from scipy.spatial.transform import Rotation
 
 from ..errors import DegenerateError
 from ..geometry.camera import CameraModel
-from ..geometry.pose import T_from_R_t, deviation, invert
+from ..geometry.pose import T_from_R_t, deviation, invert, inverse_transform_points
 from .pnp import PnPResult, default_threshold_px, pixel_jacobian, solve_pnp, undistorted_pixels
 
 NOMINAL_ROT_RAD = np.radians(5.0)
@@ -51,6 +51,65 @@ CAMERA_WITHIN_M = 3.0
 """Default bound of the search on the camera's distance from the body origin (or from the nominal position)."""
 
 _FORBIDDEN = 1e18
+
+
+@dataclass(frozen=True)
+class MatchOptions:
+    """Tuning of :func:`match_detections` (the data, detections and targets, are its arguments).
+
+    Attributes
+    ----------
+    nominal_rot_rad : stated rotation accuracy of the nominal pose, radians: the first gate around each predicted
+        pixel is this error projected (FORMATS.md: nominal poses are good to about 5 deg)
+    nominal_trans_m : stated translation accuracy of the nominal pose, metres (FORMATS.md: about 0.2 m)
+    threshold_px : PnP inlier threshold on the residual norm, pixels (None: :func:`lasercal.solve.pnp.
+        default_threshold_px`, 4.3 sigma of the noisiest detection); the tight gate at a verified pose is twice it
+        plus 3 sigma of the predicted pixel
+    min_matches : fewest pairs accepted from the nominal path (4 points give a pose, a fifth checks it)
+    p3p_min_matches : fewest pairs accepted from the search without a nominal, and fewest detections to attempt it
+        (the search tries thousands of hypotheses, so it needs more support than a nominal start before it believes
+        one)
+    accept_fraction : the search stops at a pose that matches this fraction of min(detections, targets in view)
+        (the rest are spurious detections or hidden targets: waiting for all of them would search to the budget)
+    max_iterations : rounds of assign, PnP, re-predict (bounds a start whose pairs keep changing)
+    p3p_time_budget_s : wall-time bound of the search, seconds (a scene it cannot solve fails in bounded time)
+    p3p_max_triples : detection triples tried at most by the search (bounds it on an image with many detections)
+    camera_within_m : the search only considers camera centres within this distance, metres, of the camera centre
+        argument of :func:`match_detections` (a camera on the robot is within a few metres of its body frame; the
+        bound prunes target triples before P3P). None: no bound
+    use_p3p : allow the search (as the fallback when a nominal is given)
+    seed : seeds the search order and RANSAC, so results are reproducible
+    """
+
+    nominal_rot_rad: float = NOMINAL_ROT_RAD
+    nominal_trans_m: float = NOMINAL_TRANS_M
+    threshold_px: float | None = None
+    min_matches: int = 5
+    p3p_min_matches: int = 6
+    accept_fraction: float = 0.8
+    max_iterations: int = 10
+    p3p_time_budget_s: float = 10.0
+    p3p_max_triples: int = 60
+    camera_within_m: float | None = CAMERA_WITHIN_M
+    use_p3p: bool = True
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("nominal_rot_rad", "nominal_trans_m", "p3p_time_budget_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"MatchOptions.{name}={getattr(self, name)!r} but expected > 0")
+        for name in ("threshold_px", "camera_within_m"):
+            value = getattr(self, name)
+            if value is not None and not value > 0:
+                raise ValueError(f"MatchOptions.{name}={value!r} but expected > 0 or None")
+        for name in ("min_matches", "p3p_min_matches"):
+            if getattr(self, name) < 4:
+                raise ValueError(f"MatchOptions.{name}={getattr(self, name)!r} but a pose needs at least 4")
+        if not 0 < self.accept_fraction <= 1:
+            raise ValueError(f"MatchOptions.accept_fraction={self.accept_fraction!r} but expected in (0, 1]")
+        for name in ("max_iterations", "p3p_max_triples"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"MatchOptions.{name}={getattr(self, name)!r} but expected >= 1")
 
 
 @dataclass(frozen=True)
@@ -131,11 +190,6 @@ def _kinds_mask(detection_kinds, target_kinds, M, N) -> np.ndarray:
     return (dk[:, None] == tk[None, :]) | (dk[:, None] == None) | (tk[None, :] == None)  # noqa: E711
 
 
-def _p_cam(T_body_cam, points_body):
-    T = np.asarray(T_body_cam)
-    return (points_body - T[:3, 3]) @ T[:3, :3]
-
-
 def _image_r_max(camera: CameraModel) -> float:
     """Largest normalised (undistorted) radius of the image border."""
     w, h = camera.width - 0.5, camera.height - 0.5
@@ -151,7 +205,7 @@ def _predict(prob: _Problem, T_body_cam, margin_px=0.0):
     """Pixels of all targets at a pose, and which are in view (in front, inside the image grown by margin_px).
 
     Targets beyond the lens model's valid radius are out of view (a polynomial lens folds them back in)."""
-    p = _p_cam(T_body_cam, prob.points_body)
+    p = inverse_transform_points(T_body_cam, prob.points_body)
     with np.errstate(divide="ignore", invalid="ignore"):
         r = np.linalg.norm(p[:, :2], axis=1) / p[:, 2]
     front = (p[:, 2] > 1e-6) & (r < 1.2 * prob.r_max)
@@ -195,7 +249,7 @@ def _pnp(prob: _Problem, pairs, T_guess=None) -> PnPResult:
 
 def _tight_gate(prob: _Problem, pnp: PnPResult, base_px: float | None = None) -> np.ndarray:
     """(N,) gate at a verified pose: ``base_px`` (default the tight gate) plus 3 sigma of each predicted pixel."""
-    p = _p_cam(pnp.T_body_cam, prob.points_body)
+    p = inverse_transform_points(pnp.T_body_cam, prob.points_body)
     front = p[:, 2] > 1e-6
     gate = np.full(len(p), prob.tight_px if base_px is None else base_px)
     if front.any():
@@ -287,7 +341,7 @@ def _nominal_starts(prob: _Problem, T_nominal, rot_rad, trans_m, max_starts=6, m
     Returns [(score, T_body_cam_start)], the residual (translation-sized) gate (N,), and the candidate count."""
     cam = prob.camera
     f = max(cam.fx, cam.fy)
-    p = _p_cam(T_nominal, prob.points_body)
+    p = inverse_transform_points(T_nominal, prob.points_body)
     z = np.maximum(p[:, 2], 1e-6)
     with np.errstate(divide="ignore", invalid="ignore"):
         r2 = (p[:, :2] ** 2).sum(axis=1) / z ** 2
@@ -652,14 +706,10 @@ def _finish(prob: _Problem, state: _State, ties, method, notes) -> MatchResult:
 
 # --- public -----------------------------------------------------------------------------------------------------------
 
-def match_detections(uv, points_body, camera: CameraModel, T_body_cam_nominal=None, *, uv_cov=None,
+def match_detections(uv, points_body, camera: CameraModel, T_body_cam_nominal=None, *, uv_cov=None, points_cov=None,
                      detection_kinds: Sequence | None = None, target_kinds: Sequence | None = None,
-                     target_ids: Sequence | None = None, points_cov=None,
-                     nominal_rot_rad: float = NOMINAL_ROT_RAD, nominal_trans_m: float = NOMINAL_TRANS_M,
-                     threshold_px: float | None = None, min_matches: int = 5, p3p_min_matches: int = 6,
-                     accept_fraction: float = 0.8, max_iterations: int = 10, p3p_time_budget_s: float = 10.0,
-                     p3p_max_triples: int = 60, camera_within_m: float | None = CAMERA_WITHIN_M,
-                     camera_centre_body=None, use_p3p: bool = True, seed: int = 0) -> MatchResult:
+                     target_ids: Sequence | None = None, camera_centre_body=None,
+                     options: MatchOptions | None = None) -> MatchResult:
     """Match one image's detections to the body-frame scan targets of one camera, and solve its pose.
 
     Parameters
@@ -668,26 +718,15 @@ def match_detections(uv, points_body, camera: CameraModel, T_body_cam_nominal=No
     points_body : (N, 3) float, scan target centres in the body frame, metres
     camera : the camera's intrinsics
     T_body_cam_nominal : (4, 4) or None, nominal camera pose (maps optical-frame points into the body frame),
-        good to about ``nominal_rot_rad`` / ``nominal_trans_m``. None: P3P search only.
+        good to about ``options.nominal_rot_rad`` / ``options.nominal_trans_m``. None: P3P search only.
     uv_cov : (M, 2, 2) or None, detection covariances (px^2), passed to :func:`lasercal.solve.pnp.solve_pnp`
+    points_cov : (N, 3, 3) or None, target position covariances (m^2), propagated into the pose weights
     detection_kinds, target_kinds : (M,), (N,) sequences of str or None (e.g. "sphere", "circle"); a detection only
         matches a target of the same kind (None matches anything)
     target_ids : (N,) names used in messages (default the indices)
-    points_cov : (N, 3, 3) or None, target position covariances (m^2), propagated into the pose weights
-    nominal_rot_rad, nominal_trans_m : stated accuracy of the nominal; the first gate is derived from them
-    threshold_px : inlier threshold of the PnP (default :func:`lasercal.solve.pnp.default_threshold_px`); the
-        tight gate is twice that, plus 3 sigma of the predicted pixel
-    min_matches : fewest pairs accepted from the nominal path
-    p3p_min_matches : fewest pairs accepted from the search (and fewest detections to attempt it)
-    accept_fraction : the search stops at a pose matching this fraction of min(detections, targets in view)
-    max_iterations : assign-PnP rounds
-    p3p_time_budget_s, p3p_max_triples : limits of the search
-    camera_within_m, camera_centre_body : the search only considers camera centres within ``camera_within_m`` of
-        ``camera_centre_body`` (default: the nominal position if given, else the body origin): a camera on the
-        robot is within a few metres of its body frame. The bound prunes target triples before P3P (each target
-        pair must be seeable at its detection pair's ray angle from ranges the region allows). None: no bound.
-    use_p3p : allow the search (as the fallback when a nominal is given)
-    seed : seeds the search order and RANSAC: results are reproducible
+    camera_centre_body : (3,) or None, metres: the centre of the region the search looks for the camera in (radius
+        ``options.camera_within_m``); default the nominal position if given, else the body origin
+    options : MatchOptions (default ``MatchOptions()``): gates, acceptance, the search's limits, the seed
 
     Returns
     -------
@@ -697,6 +736,7 @@ def match_detections(uv, points_body, camera: CameraModel, T_body_cam_nominal=No
     ------
     DegenerateError : too few detections or targets, or no pose explains enough of them.
     """
+    opt = options if options is not None else MatchOptions()
     uv = np.asarray(uv, dtype=np.float64)
     points_body = np.asarray(points_body, dtype=np.float64)
     if uv.ndim != 2 or uv.shape[1] != 2:
@@ -719,30 +759,30 @@ def match_detections(uv, points_body, camera: CameraModel, T_body_cam_nominal=No
     if M < 4 or N < 4:
         raise DegenerateError(f"matching: {M} detection(s) and {N} target(s), but a camera pose needs 4 or more "
                               "of each", fix="capture from where more targets are in view, or add targets")
-    thr = float(threshold_px) if threshold_px is not None else default_threshold_px(uv_cov)
+    thr = float(opt.threshold_px) if opt.threshold_px is not None else default_threshold_px(uv_cov)
     rays = camera.unproject(uv)
     prob = _Problem(uv=uv, uv_und=undistorted_pixels(camera, uv),
                     rays=rays / np.linalg.norm(rays, axis=1, keepdims=True), points_body=points_body,
                     camera=camera, allowed=_kinds_mask(detection_kinds, target_kinds, M, N), uv_cov=uv_cov,
                     points_cov=points_cov, threshold_px=thr, tight_px=2.0 * thr, r_max=_image_r_max(camera),
                     ids=list(target_ids) if target_ids is not None else list(range(N)),
-                    min_matches=int(min_matches), max_iterations=int(max_iterations), seed=int(seed))
+                    min_matches=int(opt.min_matches), max_iterations=int(opt.max_iterations), seed=int(opt.seed))
     notes = []
     if T_body_cam_nominal is not None:
         T_nominal = np.asarray(T_body_cam_nominal, dtype=np.float64)
-        best, ties, note = _match_nominal(prob, T_nominal, float(nominal_rot_rad), float(nominal_trans_m))
+        best, ties, note = _match_nominal(prob, T_nominal, float(opt.nominal_rot_rad), float(opt.nominal_trans_m))
         notes.append(note)
         if best is not None:
             return _finish(prob, best, ties, "nominal", notes)
-        if not use_p3p:
-            raise DegenerateError(f"matching: {note}",
-                                  fix="check the nominal pose and the intrinsics, or allow the search (use_p3p)")
+        if not opt.use_p3p:
+            raise DegenerateError(f"matching: {note}", fix="check the nominal pose and the intrinsics, or allow the "
+                                                           "search (MatchOptions.use_p3p)")
     if camera_centre_body is None:
         camera_centre_body = np.zeros(3) if T_body_cam_nominal is None else T_nominal[:3, 3]
     camera_centre_body = np.asarray(camera_centre_body, dtype=np.float64).reshape(3)
-    best, ties, note = _match_p3p(prob, int(p3p_min_matches), float(accept_fraction), float(p3p_time_budget_s),
-                                  int(p3p_max_triples), camera_centre_body,
-                                  None if camera_within_m is None else float(camera_within_m))
+    best, ties, note = _match_p3p(prob, int(opt.p3p_min_matches), float(opt.accept_fraction),
+                                  float(opt.p3p_time_budget_s), int(opt.p3p_max_triples), camera_centre_body,
+                                  None if opt.camera_within_m is None else float(opt.camera_within_m))
     notes.append(note)
     if best is None:
         raise DegenerateError("matching: " + "; ".join(notes),

@@ -32,8 +32,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..geometry.lie import T_from_right_perturbation, rotation_about_axis, skew
 from ..geometry.pantilt import PanTiltChain
-from ..geometry.pose import skew  # noqa: F401  (re-exported: the solver modules import it from here)
 
 CHAIN_COMPONENTS = tuple(f"{factor}.{c}" for factor in ("T_body_pan", "T_pan_tilt", "T_tilt_cam")
                          for c in ("rx", "ry", "rz", "tx", "ty", "tz"))
@@ -47,50 +47,6 @@ CHAIN_FREE = np.array([i for i in range(18) if i not in CHAIN_GAUGE])
 
 E_Y = np.array([0.0, 1.0, 0.0])
 E_Z = np.array([0.0, 0.0, 1.0])
-
-
-def so3_left_jacobian(w) -> np.ndarray:
-    """(3,) rotation vector -> (3, 3) ``J_l`` with ``exp(w + dw) = exp(J_l dw) exp(w)`` to first order.
-
-    The right Jacobian is ``J_l(w).T`` (``exp(w + dw) = exp(w) exp(J_r dw)``). scipy has no such function.
-    """
-    w = np.asarray(w, dtype=np.float64)
-    th = float(np.linalg.norm(w))
-    W = skew(w)
-    if th < 1e-8:
-        return np.eye(3) + 0.5 * W
-    return (np.eye(3) + (1 - np.cos(th)) / th ** 2 * W + (th - np.sin(th)) / th ** 3 * (W @ W))
-
-
-def exp_so3(w) -> np.ndarray:
-    """(3,) rotation vector -> (3, 3) rotation matrix (Rodrigues).
-
-    The same as ``Rotation.from_rotvec(w).as_matrix()`` to 1e-16, written out because it sits in the inner loop of
-    the joint solve, where scipy's per-call overhead (~70 us) was a quarter of the solve time (measured).
-    """
-    w = np.asarray(w, dtype=np.float64)
-    th2 = float(w @ w)
-    W = skew(w)
-    if th2 < 1e-16:
-        return np.eye(3) + W + 0.5 * (W @ W)
-    th = np.sqrt(th2)
-    return np.eye(3) + np.sin(th) / th * W + (1 - np.cos(th)) / th2 * (W @ W)
-
-
-def _rot4(axis: int, angle_rad: float) -> np.ndarray:
-    c, s = np.cos(angle_rad), np.sin(angle_rad)
-    T = np.eye(4)
-    i, j = [(1, 2), (2, 0), (0, 1)][axis]
-    T[i, i], T[i, j], T[j, i], T[j, j] = c, -s, s, c
-    return T
-
-
-def T_from_right_perturbation(w, v) -> np.ndarray:
-    """(3,), (3,) -> (4, 4) ``[exp(w), v]`` (rotation vector, translation)."""
-    T = np.eye(4)
-    T[:3, :3] = exp_so3(w)
-    T[:3, 3] = v
-    return T
 
 
 def chain_components(params14) -> np.ndarray:
@@ -113,9 +69,9 @@ def chain_prefixes(chain: PanTiltChain, pan_rad: float, tilt_rad: float) -> np.n
     ``P4 = P3 Ry(tilt)``, ``P5 = P4 T_tilt_cam = T_body_cam``."""
     P = np.empty((5, 4, 4))
     P[0] = chain.T_body_pan
-    P[1] = P[0] @ _rot4(2, pan_rad)      # rot_z, without scipy's per-call overhead
+    P[1] = P[0] @ rotation_about_axis(2, pan_rad)      # rot_z, without scipy's per-call overhead
     P[2] = P[1] @ chain.T_pan_tilt
-    P[3] = P[2] @ _rot4(1, tilt_rad)     # rot_y
+    P[3] = P[2] @ rotation_about_axis(1, tilt_rad)     # rot_y
     P[4] = P[3] @ chain.T_tilt_cam
     return P
 

@@ -7,11 +7,12 @@ they return records, the CLI prints them.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .covariance import skew
+from ..geometry.lie import skew
+from ..geometry.pose import inverse_transform_points
 from .joint import JointProblem, JointResult, JointState, project_batch, solve_joint
 
 MIN_TARGETS = 6
@@ -191,7 +192,8 @@ def block_conditions(result: JointResult) -> list[BlockCondition]:
 
 def leave_one_target_out(problem: JointProblem, result: JointResult, targets=None) -> list[TargetPrediction]:
     """Re-solve without each target (its detections dropped; outliers of ``result`` stay out; warm start from the
-    result) and predict its detections from its scanned position ``problem.targets_body[k]``."""
+    result, with its options but no rejection and no own estimates) and predict its detections from its scanned
+    position ``problem.targets_body[k]``."""
     obs = problem.observations
     tgt = np.array([o.target for o in obs])
     if targets is None:
@@ -202,13 +204,14 @@ def leave_one_target_out(problem: JointProblem, result: JointResult, targets=Non
         if mine.size == 0:
             continue
         exclude = np.union1d(mine, np.flatnonzero(~result.inliers))
-        r = solve_joint(problem, start=result.state, exclude=exclude, reject_outliers=False, own_estimates=False)
+        r = solve_joint(problem, start=result.state, exclude=exclude,
+                        options=replace(result.options, reject_outliers=False, own_estimates=False))
         errs, norm2 = [], []
         for i in mine:
             o = obs[i]
             T, C_pose = r.covariance.capture_pose_cov(o.camera, o.capture)
             p = problem.targets_body[k]
-            q = (p - T[:3, 3]) @ T[:3, :3]
+            q = inverse_transform_points(T, p)
             uv, J = project_batch(problem.cameras[o.camera], q[None])
             J = J[0]
             R = T[:3, :3]

@@ -49,17 +49,18 @@ import time
 from dataclasses import dataclass, field, replace
 from typing import Mapping, Sequence
 
-import cv2
 import numpy as np
 import scipy.sparse as sp
 from scipy.optimize import least_squares
-from scipy.spatial.transform import Rotation
 
 from ..errors import DegenerateError
 from ..geometry.camera import CameraModel
-from ..geometry.pose import T_from_R_t, invert
-from .covariance import (CHAIN_FREE, E_Y, E_Z, ParameterCovariance, chain_components, chain_from_params,
-                         chain_prefixes, covariance_from_jacobian, exp_so3, sigma6, skew, so3_left_jacobian)
+from ..geometry.lie import deviation, perturb_rodrigues, right_deviation, whitener
+from ..geometry.pose import invert, inverse_transform_points
+from .covariance import CHAIN_FREE, ParameterCovariance, chain_from_params, covariance_from_jacobian, sigma6
+from .residuals import (AnglePrior, Epipolar, FixedCameraReprojection, JacobianTriplets, PanTiltReprojection,
+                        ParameterLayout, TargetPrior, fixed_camera_terms)
+from .residuals.reprojection import project_batch  # noqa: F401  (part of this module's API: tests, diagnostics)
 
 try:  # optional: without it the solve is correct, but multi-threaded BLAS on a busy machine can be 10-50x slower
     from threadpoolctl import threadpool_limits
@@ -69,6 +70,89 @@ except ImportError:  # pragma: no cover
 LOSSES = ("linear", "huber", "soft_l1", "cauchy")
 OUTLIER_THRESHOLD = 4.0
 """Default: a detection is an outlier when its whitened residual norm exceeds this (p ~ 3e-4 for chi2 with 2 dof)."""
+JACOBIANS = ("analytic", "2-point")
+
+GRADUATED_PERCENTILE = 30.0
+"""The graduated start reads what the start is off by from this percentile of a camera's residual norms (the good
+detections even with 30-50% outliers: with the median, 30% outliers of a few hundred pixels made the first stage
+30 px wide and the chain walked a metre away)."""
+GRADUATED_SPREAD = 3.0
+"""A graduated stage's loss scale is this multiple of that percentile (wide enough that the good detections sit in
+the quadratic part)."""
+GRADUATED_SHRINK = 4.0
+"""Each graduated stage is at least this much narrower than the previous one (8 stages reach 3 sigma from 3 px at
+0.008 px detections)."""
+
+
+@dataclass(frozen=True)
+class JointOptions:
+    """Tuning of :func:`solve_joint`, in the style of pycolmap's estimation options (the data and its noise model are
+    the :class:`JointProblem`).
+
+    Attributes
+    ----------
+    loss : robust loss of the reprojection and epipolar rows in the robust stages, one of :data:`LOSSES`: "cauchy"
+        (default, redescending: a wrong match is thousands of thermal sigmas off, and a Huber loss's linear tails still
+        let 30% of them pull the chain by tens of millimetres); "linear": no robust stage
+    loss_scale_px : where the loss leaves the quadratic, pixels (None: ``loss_scale_sigma`` detection sigmas, after
+        a graduated start from pixels; a fixed value also switches the graduated start off)
+    loss_scale_sigma : where the loss leaves the quadratic once graduated, in detection sigmas (3: a good detection
+        is within it 99% of the time), also the floor of every graduated stage and of the per-capture angle refits
+    outlier_threshold : whitened residual norm beyond which a detection is rejected (4: p ~ 3e-4 for chi2 with 2 dof,
+        one good detection in ~3000)
+    reject_outliers : reject detections beyond ``outlier_threshold`` after the robust fit and re-solve without them,
+        until the inlier set is stable (False: every usable detection stays in)
+    max_outlier_rounds : rounds of classification and robust re-fit with the targets held (the set is usually stable
+        after 2-3; this bounds one that oscillates)
+    max_final_rounds : ordinary least-squares fits with the targets free, each followed by a re-classification
+        (rejected detections that fit the final solution are re-admitted)
+    max_graduated_stages : stages of the graduated start at most (each at least :data:`GRADUATED_SHRINK` times
+        narrower: 8 reach 3 sigma from 3 px at 0.008 px detections)
+    stage_max_nfev : function evaluations of each mount's fit in a graduated stage (a stage only has to reach the
+        next basin, not converge)
+    max_nfev : function evaluations of every other fit
+    tolerance : ``ftol``, ``xtol`` and ``gtol`` of scipy's least_squares in every fit (relative; the covariance is
+        taken at the solution, so the fit must converge well below the sigmas)
+    angle_refit_max_nfev : function evaluations of each stage of one capture's angle refit (2 parameters)
+    own_estimates : also estimate each capture's own pose per camera (its detections alone; what a repeatability test
+        compares)
+    scale_covariance_by_chi2 : multiply ``(J^T J)^-1`` by the reduced chi2. Off by default: the inputs' sigmas are
+        the model, and a chi2 that is far from 1 is a finding to report, not to hide
+    jacobian : "analytic" (default) or "2-point" (finite differences with ``jac_sparsity``: a check, slower)
+    """
+
+    loss: str = "cauchy"
+    loss_scale_px: float | None = None
+    loss_scale_sigma: float = 3.0
+    outlier_threshold: float = OUTLIER_THRESHOLD
+    reject_outliers: bool = True
+    max_outlier_rounds: int = 6
+    max_final_rounds: int = 4
+    max_graduated_stages: int = 8
+    stage_max_nfev: int = 50
+    max_nfev: int = 200
+    tolerance: float = 1e-10
+    angle_refit_max_nfev: int = 30
+    own_estimates: bool = True
+    scale_covariance_by_chi2: bool = False
+    jacobian: str = "analytic"
+
+    def __post_init__(self):
+        if self.loss not in LOSSES:
+            raise ValueError(f"JointOptions.loss={self.loss!r} but expected one of {LOSSES}")
+        if self.jacobian not in JACOBIANS:
+            raise ValueError(f"JointOptions.jacobian={self.jacobian!r} but expected one of {JACOBIANS}")
+        if self.loss_scale_px is not None and not self.loss_scale_px > 0:
+            raise ValueError(f"JointOptions.loss_scale_px={self.loss_scale_px!r} but expected > 0 or None")
+        for name in ("loss_scale_sigma", "outlier_threshold", "tolerance"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"JointOptions.{name}={getattr(self, name)!r} but expected > 0")
+        for name in ("max_outlier_rounds", "max_graduated_stages"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"JointOptions.{name}={getattr(self, name)!r} but expected >= 0")
+        for name in ("max_final_rounds", "stage_max_nfev", "max_nfev", "angle_refit_max_nfev"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"JointOptions.{name}={getattr(self, name)!r} but expected >= 1")
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -120,10 +204,6 @@ class JointProblem:
     observations : matched detections
     epipolar : (index of an observation in camera a, index of one in camera b) pairs, same target, same capture
     initial : fixed camera name -> T_body_cam (4, 4); pan-tilt name -> PanTiltChain (in the reported-angle scale)
-    loss : robust loss of the reprojection and epipolar terms in the robust stages, one of :data:`LOSSES`
-        (default "cauchy", redescending: gross outliers stop pulling; "linear": no robust stage)
-    loss_scale_px : where the loss leaves the quadratic, in pixels (None: 3 sigma of each detection, after a
-        graduated start from pixels; a fixed value also switches the graduated start off)
     epipolar_weight : weight of an epipolar pair whose two detections are both of parameterised targets.
         Such a pair is already implied by the two reprojection terms (both rays must pass through the same estimated
         target), so counting it again would use the same pixel noise twice and make the covariance optimistic:
@@ -131,9 +211,9 @@ class JointProblem:
         seen by both cameras but not in the scan) has weight 1: there the epipolar term is the only link, and it
         constrains the relative pose of the two cameras directly, free of any scan or registration error.
     epipolar_sigma_px : sigma of the epipolar residual, pixels (None: from the two detections' covariances)
-    outlier_threshold : whitened residual norm beyond which a detection is rejected
-    scale_covariance_by_chi2 : multiply ``(J^T J)^-1`` by the reduced chi2. Off by default: the inputs' sigmas are
-        the model, and a chi2 that is far from 1 is a finding to report, not to hide.
+
+    The epipolar weight and sigma are part of the noise model (they change the Cramer-Rao bound, :func:`crb`), so they
+    are here; how the solve gets there (robust loss, rejection, iteration limits) is in :class:`JointOptions`.
     """
 
     cameras: Mapping[str, CameraModel]
@@ -147,12 +227,8 @@ class JointProblem:
     observations: Sequence[Observation]
     epipolar: Sequence[tuple] = ()
     initial: Mapping[str, object] = field(default_factory=dict)
-    loss: str = "cauchy"
-    loss_scale_px: float | None = None
     epipolar_weight: float = 0.0
     epipolar_sigma_px: float | None = None
-    outlier_threshold: float = OUTLIER_THRESHOLD
-    scale_covariance_by_chi2: bool = False
 
     def __post_init__(self):
         tb = np.asarray(self.targets_body, dtype=np.float64)
@@ -166,8 +242,6 @@ class JointProblem:
         object.__setattr__(self, "captures", list(self.captures))
         object.__setattr__(self, "observations", list(self.observations))
         object.__setattr__(self, "epipolar", [(int(a), int(b)) for a, b in self.epipolar])
-        if self.loss not in LOSSES:
-            raise ValueError(f"loss={self.loss!r} but expected one of {LOSSES}")
         for cam, mount in self.mounts.items():
             if cam not in self.cameras:
                 raise ValueError(f"mounts[{cam!r}] but no camera {cam!r} in cameras")
@@ -297,6 +371,7 @@ class JointResult:
     cost : 0.5 * chi2 of the final fit; chi2_reduced : chi2 / (n_residuals - n_params)
     n_iterations : Jacobian evaluations over all stages; n_residuals, n_params
     success, message : of the final least-squares run; time_s : wall time of the solve
+    options : the JointOptions of the solve (a re-solve, e.g. leave-one-target-out, starts from them)
     """
 
     state: JointState
@@ -321,6 +396,7 @@ class JointResult:
     success: bool
     message: str
     time_s: float
+    options: JointOptions = JointOptions()
 
     def pose_cov(self, camera: str, pan_rad: float | None = None, tilt_rad: float | None = None,
                  include_angle_noise: bool = False):
@@ -332,47 +408,20 @@ class JointResult:
 
 
 # ----------------------------------------------------------------------------------------------------------------
-# Projection with the Jacobian of many points in one OpenCV call
-# ----------------------------------------------------------------------------------------------------------------
-
-def project_batch(camera: CameraModel, points_in_cam: np.ndarray):
-    """(n, 3) -> uv (n, 2), d(uv)/d(point) (n, 2, 3).
-
-    Same model and derivatives as ``CameraModel.project_with_jacobian`` but one ``cv2.projectPoints`` call for all
-    points (its Jacobian with respect to the translation at a zero pose is d(uv)/d(point)); that method loops in
-    Python, ~40x slower for the few hundred points a Jacobian evaluation needs. Points at or behind the camera are
-    projected by the same formula (finite values) so that the optimiser can walk back; they are not NaN.
-    """
-    p = np.array(points_in_cam, dtype=np.float64).reshape(-1, 3)
-    z = p[:, 2]
-    tiny = np.abs(z) < 1e-6
-    p[tiny, 2] = np.where(z[tiny] < 0, -1e-6, 1e-6)
-    if len(p) == 0:
-        return np.zeros((0, 2)), np.zeros((0, 2, 3))
-    zero = np.zeros(3)
-    if camera.distortion_model == "equidistant":
-        uv, jac = cv2.fisheye.projectPoints(p.reshape(-1, 1, 3), zero, zero, camera.K, camera.dist)
-        cols = slice(11, 14)
-    else:
-        uv, jac = cv2.projectPoints(p.reshape(-1, 1, 3), zero, zero, camera.K, camera.dist)
-        cols = slice(3, 6)
-    return uv.reshape(-1, 2), jac[:, cols].reshape(-1, 2, 3)
-
-
-def _whitener(cov) -> np.ndarray:
-    """(..., k, k) covariance -> W with W^T W = cov^-1 (W = L^-1, L the lower Cholesky factor)."""
-    L = np.linalg.cholesky(cov)
-    return np.linalg.inv(L)
-
-
-# ----------------------------------------------------------------------------------------------------------------
 # The model: parameter layout, residuals, analytic sparse Jacobian
 # ----------------------------------------------------------------------------------------------------------------
 
 class _Model:
-    """Residuals and Jacobian of a JointProblem around a centre state; ``x = 0`` is the centre (angles: absolute)."""
+    """Residuals and Jacobian of a JointProblem around a centre state; ``x = 0`` is the centre (angles: absolute).
 
-    def __init__(self, problem: JointProblem, centre: JointState, active: np.ndarray):
+    The parameter layout (:class:`lasercal.solve.residuals.ParameterLayout`) and the residual rows, in this order:
+    reprojection of the active detections (2 rows each, in observation order), the weighted epipolar pairs (1 each),
+    the target priors (3 per target), the angle priors (2 per capture and pan-tilt). Each kind of row is one unit of
+    :mod:`lasercal.solve.residuals`; :meth:`_evaluate` calls them in turn.
+    """
+
+    def __init__(self, problem: JointProblem, centre: JointState, active: np.ndarray,
+                 loss_scale_px: float | None = None, loss_scale_sigma: float = 3.0):
         self.pb = problem
         self.centre = centre
         obs = problem.observations
@@ -402,10 +451,11 @@ class _Model:
         add("targets", 3 * self.n_targets)
         self.target_start = self.blocks["targets"].start
         self.n_params = n
+        self.layout = ParameterLayout(self.blocks, self.angle_start, self.target_start, n)
         # --- observation arrays
         self.uv = np.array([o.uv for o in obs]).reshape(-1, 2)
         covs = np.array([o.cov for o in obs]).reshape(-1, 2, 2)
-        self.W = _whitener(covs) if len(obs) else np.zeros((0, 2, 2))
+        self.W = whitener(covs) if len(obs) else np.zeros((0, 2, 2))
         self.sigma_px = np.sqrt(np.trace(covs, axis1=1, axis2=2) / 2) if len(obs) else np.zeros(0)
         self.target = np.array([o.target for o in obs], int)
         self.per_camera = {}
@@ -414,115 +464,57 @@ class _Model:
             self.per_camera[c] = idx
         self.obs_angle = np.array([self.angle_index.get((o.capture, problem.mounts[o.camera]), -1) for o in obs],
                                   int)
-        # residual rows: reprojection of active obs, epipolar pairs, target priors, angle priors
+        # --- residual rows: reprojection of active obs, epipolar pairs, target priors, angle priors
         self.rep_obs = np.concatenate([self.per_camera[c] for c in problem.mounts]) if obs else np.zeros(0, int)
         self.rep_obs = np.sort(self.rep_obs)
         self.rep_row = np.full(self.n_obs, -1)
         self.rep_row[self.rep_obs] = 2 * np.arange(len(self.rep_obs))
         n_rep = 2 * len(self.rep_obs)
-        self._setup_epipolar()
+        self.epipolar = Epipolar(problem, self.active, self.layout, self.obs_angle, self.state, n_rep)
+        self.all_pairs = self.epipolar.all_pairs
         self.epi_start = n_rep
-        self.tprior_start = n_rep + len(self.epi_pairs)
+        self.tprior_start = n_rep + len(self.epipolar.pairs)
         self.aprior_start = self.tprior_start + 3 * self.n_targets
         self.n_res = self.aprior_start + 2 * len(self.angle_keys)
-        self.Wt = _whitener(problem.targets_cov) if self.n_targets else np.zeros((0, 3, 3))
-        self.angle_prior = np.array([problem.angles[k][p] for k, p in self.angle_keys], float).reshape(-1, 2)
-        self.angle_sigma = np.array([float(problem.angle_sigma_rad[p]) for _, p in self.angle_keys]).reshape(-1)
+        self.units = self._residual_units()
         # robust loss scale per residual (whitened units); inf: linear (priors)
         scale = np.full(self.n_res, np.inf)
-        if problem.loss_scale_px is None:
-            scale[:n_rep] = 3.0
+        if loss_scale_px is None:
+            scale[:n_rep] = loss_scale_sigma
         else:
-            scale[:n_rep] = np.repeat(problem.loss_scale_px / self.sigma_px[self.rep_obs], 2)
-        scale[self.epi_start:self.tprior_start] = 3.0 if problem.loss_scale_px is None else \
-            problem.loss_scale_px / self.epi_sigma_px
+            scale[:n_rep] = np.repeat(loss_scale_px / self.sigma_px[self.rep_obs], 2)
+        scale[self.epi_start:self.tprior_start] = loss_scale_sigma if loss_scale_px is None else \
+            loss_scale_px / self.epipolar.sigma_px
         self.loss_scale = scale
         self._cache_x = None
 
-    # --- epipolar ------------------------------------------------------------------------------------------------
-    def _setup_epipolar(self):
-        pb, obs = self.pb, self.pb.observations
-        pairs, weights = [], []
-        for a, b in pb.epipolar:
-            surveyed = obs[a].target >= 0 and obs[b].target >= 0
-            w = pb.epipolar_weight if surveyed else 1.0
-            if not surveyed or (self.active[a] and self.active[b]):
-                pairs.append((a, b))
-                weights.append(w)
-        self.all_pairs = list(pb.epipolar)
-        self.epi_pairs = [p for p, w in zip(pairs, weights) if w > 0]
-        self.epi_weight = np.array([w for w in weights if w > 0])
-        self.epi_sigma_px = 1.0
-        if pb.epipolar_sigma_px is not None:
-            self.epi_sigma_px = float(pb.epipolar_sigma_px)
-        # normalised rays and their covariances, every observation that is in any pair
-        self.ray = {}
-        self._ray_arrays = {}
-        for a, b in self.all_pairs:
-            for i in (a, b):
-                if i in self.ray:
-                    continue
-                cam = pb.cameras[obs[i].camera]
-                xn = cam.unproject(obs[i].uv[None])[0]
-                _, D = project_batch(cam, xn[None])
-                D = D[0][:, :2]
-                if pb.epipolar_sigma_px is None:
-                    C = obs[i].cov
-                else:
-                    C = self.epi_sigma_px ** 2 * np.eye(2)
-                Di = np.linalg.inv(D)
-                self.ray[i] = (xn, Di @ C @ Di.T, np.array([cam.fx, cam.fy]))
+    def _residual_units(self) -> list:
+        """One unit per camera's reprojections (mount order), then the epipolar pairs, target and angle priors."""
+        pb, units = self.pb, []
+        for c, mount in pb.mounts.items():
+            idx = self.per_camera[c]
+            if len(idx) == 0:
+                continue
+            args = (self.rep_row[idx], self.W[idx], self.uv[idx], self.target[idx], self.layout)
+            if mount == "body":
+                units.append(FixedCameraReprojection(pb.cameras[c], self.centre.poses[c], self.blocks[f"camera/{c}"],
+                                                     *args))
+            else:
+                units.append(PanTiltReprojection(pb.cameras[c], self.centre.chains[mount],
+                                                 self.blocks[f"chain/{mount}"], self.obs_angle[idx], *args))
+        if self.epipolar.pairs:
+            units.append(self.epipolar)
+        if self.n_targets:
+            units.append(TargetPrior(pb.targets_body, pb.targets_cov, self.layout, self.tprior_start))
+        if self.angle_keys:
+            reported = np.array([pb.angles[k][p] for k, p in self.angle_keys], float).reshape(-1, 2)
+            sigma = np.array([float(pb.angle_sigma_rad[p]) for _, p in self.angle_keys]).reshape(-1)
+            units.append(AnglePrior(reported, sigma, self.layout, self.aprior_start))
+        return units
 
     def epipolar_residuals(self, state: JointState, pairs) -> tuple[np.ndarray, np.ndarray]:
-        """Whitened generalised Sampson residual and the Sampson distance in undistorted pixels of each pair.
-
-        For rays ``x_a``, ``x_b`` (normalised, z = 1) and ``E = [t_a_b]x R_a_b``: ``e = x_a^T E x_b`` divided by
-        its first-order sigma ``sqrt(g_a^T C_a g_a + g_b^T C_b g_b)``, ``g_a = (E x_b)[:2]``, ``g_b = (E^T x_a)[:2]``
-        and ``C`` the detections' covariances carried into normalised coordinates.
-        """
-        if not pairs:
-            return np.zeros(0), np.zeros(0)
-        obs, mounts = self.pb.observations, self.pb.mounts
-        poses = {}
-        Ta, Tb = [], []
-        for a, b in pairs:
-            k = obs[a].capture
-            for i, dst in ((a, Ta), (b, Tb)):
-                key = (obs[i].camera, k)
-                if key not in poses:
-                    poses[key] = state.T_body_cam(obs[i].camera, k, mounts)
-                dst.append(poses[key])
-        Ta, Tb = np.array(Ta), np.array(Tb)
-        R_ab = np.einsum("nji,njk->nik", Ta[:, :3, :3], Tb[:, :3, :3])
-        t_ab = np.einsum("nji,nj->ni", Ta[:, :3, :3], Tb[:, :3, 3] - Ta[:, :3, 3])
-        E = skew(t_ab) @ R_ab
-        key = tuple(pairs)
-        if key not in self._ray_arrays:
-            self._ray_arrays[key] = ([np.array([self.ray[a][j] for a, _ in pairs]) for j in range(3)],
-                                     [np.array([self.ray[b][j] for _, b in pairs]) for j in range(3)])
-        (x1, C1, f1), (x2, C2, f2) = self._ray_arrays[key]
-        Ex2 = np.einsum("nij,nj->ni", E, x2)
-        ETx1 = np.einsum("nji,nj->ni", E, x1)
-        alg = np.einsum("ni,ni->n", x1, Ex2)
-        g1, g2 = Ex2[:, :2], ETx1[:, :2]
-        var = np.einsum("ni,nij,nj->n", g1, C1, g1) + np.einsum("ni,nij,nj->n", g2, C2, g2)
-        r = alg / np.sqrt(var)
-        d_px = alg / np.sqrt(np.sum((g1 / f1) ** 2, axis=1) + np.sum((g2 / f2) ** 2, axis=1))
-        return r, d_px
-
-    def _epipolar_columns(self):
-        """Parameter columns the active epipolar residuals depend on."""
-        cols = set()
-        obs, mounts = self.pb.observations, self.pb.mounts
-        for a, b in self.epi_pairs:
-            for i in (a, b):
-                m = mounts[obs[i].camera]
-                s = self.blocks[f"camera/{obs[i].camera}"] if m == "body" else self.blocks[f"chain/{m}"]
-                cols.update(range(s.start, s.stop))
-                if m != "body":
-                    s = self.blocks[f"angles/{obs[i].capture}/{m}"]
-                    cols.update(range(s.start, s.stop))
-        return sorted(cols)
+        """Whitened Sampson residual and Sampson distance (undistorted pixels) of each pair at ``state``."""
+        return self.epipolar.residuals(state, pairs)
 
     # --- parameters ------------------------------------------------------------------------------------------------
     def x0(self) -> np.ndarray:
@@ -532,19 +524,17 @@ class _Model:
         return x
 
     def x_from_state(self, state: JointState) -> np.ndarray:
-        """Parameter vector of a state whose chains lie in this model's gauge slice (true for solve outputs)."""
+        """Parameter vector of a state whose chains lie in this model's gauge slice (true for solve outputs): the
+        inverse of :meth:`state`."""
         x = self.x0()
         for c in self.fixed:
-            T, T0 = state.poses[c], self.centre.poses[c]
-            x[self.blocks[f"camera/{c}"]] = np.concatenate(
-                [T[:3, 3] - T0[:3, 3], Rotation.from_matrix(T[:3, :3] @ T0[:3, :3].T).as_rotvec()])
+            x[self.blocks[f"camera/{c}"]] = deviation(state.poses[c], self.centre.poses[c])
         for p in self.ptus:
             c0, c1 = self.centre.chains[p], state.chains[p]
             full = []
             for a, b in ((c0.T_body_pan, c1.T_body_pan), (c0.T_pan_tilt, c1.T_pan_tilt),
                          (c0.T_tilt_cam, c1.T_tilt_cam)):
-                D = invert(a) @ b
-                full += [Rotation.from_matrix(D[:3, :3]).as_rotvec(), D[:3, 3]]
+                full += list(right_deviation(b, a))
             x[self.blocks[f"chain/{p}"]] = np.concatenate(full)[CHAIN_FREE]
         for k, p in self.angle_keys:
             x[self.blocks[f"angles/{k}/{p}"]] = state.angles[k][p]
@@ -552,11 +542,7 @@ class _Model:
         return x
 
     def state(self, x: np.ndarray) -> JointState:
-        poses = {}
-        for c in self.fixed:
-            d = x[self.blocks[f"camera/{c}"]]
-            T0 = self.centre.poses[c]
-            poses[c] = T_from_R_t(exp_so3(d[3:]) @ T0[:3, :3], T0[:3, 3] + d[:3])
+        poses = {c: perturb_rodrigues(self.centre.poses[c], x[self.blocks[f"camera/{c}"]]) for c in self.fixed}
         chains = {p: chain_from_params(self.centre.chains[p], x[self.blocks[f"chain/{p}"]]) for p in self.ptus}
         angles = {k: dict(v) for k, v in self.centre.angles.items()}
         for k, p in self.angle_keys:
@@ -566,137 +552,16 @@ class _Model:
 
     # --- evaluation -----------------------------------------------------------------------------------------------
     def _evaluate(self, x: np.ndarray, want_jac: bool = True):
-        """(residuals (n_res,), Jacobian csr (n_res, n_params) or None)."""
+        """(residuals (n_res,), Jacobian csr (n_res, n_params) or None): every residual unit in turn."""
         if self._cache_x is not None and np.array_equal(x, self._cache_x) and (self._cache[1] is not None
                                                                               or not want_jac):
             return self._cache
-        pb = self.pb
         targets = self.centre.targets_body + x[self.blocks["targets"]].reshape(-1, 3)
         res = np.zeros(self.n_res)
-        rows, cols, vals = [], [], []
-
-        def put(r0, c0, block):
-            """Scatter (n, 2, k) blocks at residual rows r0 (n,) and parameter columns c0 (n, k) or (k,)."""
-            if not want_jac:
-                return
-            n_, nr, k = block.shape
-            rr = (r0[:, None] + np.arange(nr)[None, :])[:, :, None]
-            cc = np.broadcast_to(c0, (n_, k)) if np.ndim(c0) == 1 else c0
-            rows.append(np.broadcast_to(rr, (n_, nr, k)).ravel())
-            cols.append(np.broadcast_to(cc[:, None, :], (n_, nr, k)).ravel())
-            vals.append(block.ravel())
-
-        for c, mount in pb.mounts.items():
-            idx = self.per_camera[c]
-            if len(idx) == 0:
-                continue
-            cam = pb.cameras[c]
-            p_body = targets[self.target[idx]]
-            W = self.W[idx]
-            r0 = self.rep_row[idx]
-            tcols = self.target_start + 3 * self.target[idx][:, None] + np.arange(3)[None, :]
-            if mount == "body":
-                s = self.blocks[f"camera/{c}"]
-                d = x[s]
-                T0 = self.centre.poses[c]
-                R = exp_so3(d[3:]) @ T0[:3, :3]
-                t = T0[:3, 3] + d[:3]
-                q = p_body - t
-                p_cam = q @ R
-                uv, Juv = project_batch(cam, p_cam)
-                WJ = W @ Juv                                  # (n, 2, 3) d r / d p_cam
-                WJR = WJ @ R.T                                # d r / d p_body (p_cam = R^T (p - t))
-                d_dt = -WJR
-                d_dw = WJR @ skew(q) @ so3_left_jacobian(d[3:])
-                put(r0, np.arange(s.start, s.stop), np.concatenate([d_dt, d_dw], axis=2))
-                put(r0, tcols, WJR)
-            else:
-                s = self.blocks[f"chain/{mount}"]
-                comps = chain_components(x[s])               # (6, 3) w/v of the three factors
-                chain = chain_from_params(self.centre.chains[mount], x[s])
-                ka = self.obs_angle[idx]
-                uniq, inv = np.unique(ka, return_inverse=True)
-                pre = np.array([chain_prefixes(chain, *x[self.angle_start + 2 * u:self.angle_start + 2 * u + 2])
-                                for u in uniq])              # (K, 5, 4, 4)
-                P = pre[inv]                                  # (n, 5, 4, 4)
-                Rj, tj = P[:, :, :3, :3], P[:, :, :3, 3]
-                Rc = Rj[:, 4]
-                q = np.einsum("nkji,nkj->nki", Rj, p_body[:, None, :] - tj)   # (n, 5, 3) point in each prefix frame
-                p_cam = q[:, 4]
-                uv, Juv = project_batch(cam, p_cam)
-                WJ = W @ Juv
-                WJRc = WJ @ np.transpose(Rc, (0, 2, 1))      # d r / d p_body
-                full = np.zeros((len(idx), 2, 18))
-                for f, j in enumerate((0, 2, 4)):
-                    w = comps[2 * f]
-                    A = WJRc @ Rj[:, j]                       # d r / d(point in body) rotated into frame j
-                    Jr = so3_left_jacobian(w).T
-                    Rw = exp_so3(w)
-                    full[:, :, 6 * f:6 * f + 3] = A @ skew(q[:, j]) @ Jr
-                    full[:, :, 6 * f + 3:6 * f + 6] = -A @ Rw.T
-                put(r0, np.arange(s.start, s.stop), full[:, :, CHAIN_FREE])
-                d_pan = (WJRc @ Rj[:, 1]) @ skew(q[:, 1]) @ E_Z
-                d_tilt = (WJRc @ Rj[:, 3]) @ skew(q[:, 3]) @ E_Y
-                acols = self.angle_start + 2 * ka[:, None] + np.arange(2)[None, :]
-                put(r0, acols, np.stack([d_pan, d_tilt], axis=2))
-                put(r0, tcols, WJRc)
-            e = np.einsum("nij,nj->ni", W, uv - self.uv[idx])
-            res[r0] = e[:, 0]
-            res[r0 + 1] = e[:, 1]
-
-        # epipolar (finite differences over the few columns it depends on)
-        if self.epi_pairs:
-            sw = np.sqrt(self.epi_weight)
-            e0, _ = self.epipolar_residuals(self.state(x), self.epi_pairs)
-            res[self.epi_start:self.tprior_start] = sw * e0
-            er = np.arange(self.epi_start, self.tprior_start)
-            # central differences; the angles of all captures are perturbed together (pan, then tilt): a pair
-            # depends on the angles of its own capture only, so each pair's column is recovered from one pair of
-            # evaluations instead of two per capture
-            cols_all = self._epipolar_columns() if want_jac else []
-            angle_cols = [c for c in cols_all if self.angle_start <= c < self.target_start]
-            groups = [[c] for c in cols_all if c not in angle_cols]
-            groups += [[c for c in angle_cols if (c - self.angle_start) % 2 == j] for j in (0, 1)]
-            pair_angle = np.array([self.obs_angle[a] if self.obs_angle[a] >= 0 else self.obs_angle[b]
-                                   for a, b in self.epi_pairs])
-            for group in groups:
-                if not group:
-                    continue
-                h = 1e-6
-                xp, xm = x.copy(), x.copy()
-                xp[group] += h
-                xm[group] -= h
-                d = (self.epipolar_residuals(self.state(xp), self.epi_pairs)[0]
-                     - self.epipolar_residuals(self.state(xm), self.epi_pairs)[0]) / (2 * h) * sw
-                if len(group) == 1 and group[0] not in angle_cols:
-                    col = np.full(len(d), group[0])
-                else:
-                    col = self.angle_start + 2 * pair_angle + (group[0] - self.angle_start) % 2
-                nz = (d != 0) & (pair_angle >= 0 if len(group) > 1 or group[0] in angle_cols else True)
-                rows.append(er[nz]), cols.append(col[nz]), vals.append(d[nz])
-
-        # target priors
-        if self.n_targets:
-            dt = targets - self.pb.targets_body
-            res[self.tprior_start:self.aprior_start] = np.einsum("nij,nj->ni", self.Wt, dt).ravel()
-            r0 = self.tprior_start + 3 * np.arange(self.n_targets)
-            c0 = self.target_start + 3 * np.arange(self.n_targets)[:, None] + np.arange(3)[None, :]
-            put(r0, c0, self.Wt)
-        # angle priors
-        na = len(self.angle_keys)
-        if na:
-            a = x[self.angle_start:self.angle_start + 2 * na]
-            sig = np.repeat(self.angle_sigma, 2)
-            res[self.aprior_start:] = (a - self.angle_prior.ravel()) / sig
-            if want_jac:
-                rows.append(np.arange(self.aprior_start, self.n_res))
-                cols.append(np.arange(self.angle_start, self.angle_start + 2 * na))
-                vals.append(1.0 / sig)
-
-        J = None
-        if want_jac:
-            J = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                              shape=(self.n_res, self.n_params))
+        jac = JacobianTriplets(want_jac)
+        for unit in self.units:
+            unit.evaluate(x, targets, res, jac)
+        J = jac.csr((self.n_res, self.n_params)) if want_jac else None
         self._cache_x = x.copy()
         self._cache = (res, J)
         return self._cache
@@ -758,8 +623,7 @@ class _Model:
             for k in np.unique([pb.observations[i].capture for i in idx]):
                 sel = idx[[pb.observations[i].capture == k for i in idx]]
                 T = state.T_body_cam(c, k, pb.mounts)
-                p_cam = (state.targets_body[self.target[sel]] - T[:3, 3]) @ T[:3, :3]
-                uv, _ = project_batch(cam, p_cam)
+                uv, _ = project_batch(cam, inverse_transform_points(T, state.targets_body[self.target[sel]]))
                 out[sel] = uv - self.uv[sel]
         norm = np.linalg.norm(np.einsum("nij,nj->ni", self.W, np.nan_to_num(out)), axis=1)
         norm[np.isnan(out[:, 0])] = np.nan
@@ -770,14 +634,16 @@ class _Model:
 # Solve
 # ----------------------------------------------------------------------------------------------------------------
 
-def _run(model: _Model, x0: np.ndarray, loss, jacobian: str = "analytic", fix_targets: bool = False,
-         max_nfev: int = 200, free: np.ndarray | None = None):
+def _run(model: _Model, x0: np.ndarray, loss, options: JointOptions, fix_targets: bool = False,
+         max_nfev: int | None = None, free: np.ndarray | None = None):
     """least_squares on the model from x0. ``fix_targets``: hold the targets at x0 (a cheap first stage: the
     targets' 3 N columns are most of the problem but their priors keep them within millimetres of the scan).
     ``free`` : (n_params,) bool, the parameters that move (default: all; the targets' columns are removed from it
-    with ``fix_targets``). Both only apply to the analytic Jacobian."""
-    kw = dict(method="trf", loss=loss, x_scale="jac", ftol=1e-10, xtol=1e-10, gtol=1e-10, max_nfev=max_nfev)
-    if jacobian == "2-point":
+    with ``fix_targets``). Both only apply to the analytic Jacobian. ``max_nfev`` default ``options.max_nfev``."""
+    tol = options.tolerance
+    kw = dict(method="trf", loss=loss, x_scale="jac", ftol=tol, xtol=tol, gtol=tol,
+              max_nfev=options.max_nfev if max_nfev is None else max_nfev)
+    if options.jacobian == "2-point":
         return least_squares(model.fun, x0, jac="2-point", jac_sparsity=model.sparsity(), tr_solver="lsmr", **kw)
     # Dense "exact" trust-region steps: a few hundred parameters, and lsmr's inexact steps stall on the strongly
     # correlated chain parameters (measured: no convergence in 200 evaluations).
@@ -808,20 +674,20 @@ def _stats(res_px, inliers, sel) -> ResidualStats:
     return ResidualStats(float(np.sqrt(np.mean(norms ** 2))), float(norms.max()), int(norms.size), n_out)
 
 
-def _fit(problem: JointProblem, start: JointState, active: np.ndarray, robust: bool, jacobian: str,
-         fix_targets: bool = False, scale_px: Mapping[str, float] | None = None, max_nfev: int = 200,
+def _fit(problem: JointProblem, start: JointState, active: np.ndarray, robust: bool, options: JointOptions,
+         fix_targets: bool = False, scale_px: Mapping[str, float] | None = None, max_nfev: int | None = None,
          mount: str | None = None):
     """One least-squares run from ``start`` on the active observations. Returns (model, x, scipy result).
 
     ``scale_px`` : camera -> where the robust loss of its reprojection rows leaves the quadratic, pixels (a stage of
-    the graduated start; never below 3 sigma of a detection). None: the problem's own scale.
+    the graduated start; never below ``options.loss_scale_sigma`` of a detection). None: the options' own scale.
     ``mount`` : a fixed camera's name or a pan-tilt's: fit only its parameters on its detections (the rest held).
     """
     free = None
     if mount is not None:
         active = active & np.array([problem.mounts[o.camera] == mount or o.camera == mount
                                     for o in problem.observations])
-    model = _Model(problem, start, active)
+    model = _Model(problem, start, active, options.loss_scale_px, options.loss_scale_sigma)
     if mount is not None:
         free = np.zeros(model.n_params, bool)
         for name, sl in model.blocks.items():
@@ -831,19 +697,20 @@ def _fit(problem: JointProblem, start: JointState, active: np.ndarray, robust: b
     if scale_px is not None:
         cam = np.array([o.camera for o in problem.observations])[model.rep_obs]
         px = np.array([scale_px[c] for c in cam], float)
-        model.loss_scale[:model.epi_start] = np.repeat(np.maximum(px / model.sigma_px[model.rep_obs], 3.0), 2)
-    loss = model.loss(problem.loss) if robust and problem.loss != "linear" else "linear"
-    r = _run(model, model.x0(), loss, jacobian, fix_targets, max_nfev, free)
+        model.loss_scale[:model.epi_start] = np.repeat(
+            np.maximum(px / model.sigma_px[model.rep_obs], options.loss_scale_sigma), 2)
+    loss = model.loss(options.loss) if robust and options.loss != "linear" else "linear"
+    r = _run(model, model.x0(), loss, options, fix_targets, max_nfev, free)
     return model, r.x, r
 
 
 def _graduated_scales_px(problem: JointProblem, model: _Model, state: JointState, active: np.ndarray,
-                         previous: Mapping[str, float] | None):
-    """camera -> loss scale of the next stage of the graduated start, pixels: 3x the 30th percentile of the
-    residual norms of the camera's active detections at ``state`` (what the start is off by, read from the good
-    detections even with 30-50% outliers: with the median, 30% outliers of a few hundred pixels made the first
-    stage 30 px wide and the chain walked a metre away), at most a quarter of the previous stage's, never below 3x
-    the camera's median detection sigma. Also returns whether every camera is at that floor."""
+                         previous: Mapping[str, float] | None, options: JointOptions):
+    """camera -> loss scale of the next stage of the graduated start, pixels: :data:`GRADUATED_SPREAD` times the
+    :data:`GRADUATED_PERCENTILE` th percentile of the residual norms of the camera's active detections at ``state``
+    (what the start is off by), at most the previous stage's over :data:`GRADUATED_SHRINK`, never below
+    ``options.loss_scale_sigma`` times the camera's median detection sigma. Also returns whether every camera is at
+    that floor."""
     res_px, _ = model.observation_residuals(state)
     norm = np.linalg.norm(res_px, axis=1)
     cam_of = np.array([o.camera for o in problem.observations])
@@ -853,27 +720,24 @@ def _graduated_scales_px(problem: JointProblem, model: _Model, state: JointState
         if not sel.any():
             out[c] = np.inf
             continue
-        floor = 3.0 * float(np.median(model.sigma_px[sel]))
-        s = 3.0 * float(np.percentile(norm[sel], 30))
+        floor = options.loss_scale_sigma * float(np.median(model.sigma_px[sel]))
+        s = GRADUATED_SPREAD * float(np.percentile(norm[sel], GRADUATED_PERCENTILE))
         if previous is not None and np.isfinite(previous.get(c, np.inf)):
-            s = min(s, previous[c] / 4.0)
+            s = min(s, previous[c] / GRADUATED_SHRINK)
         out[c] = max(s, floor)
         at_floor &= out[c] <= floor
     return out, at_floor
 
 
-_MAX_GRADUATED_STAGES = 8
-"""At most this many stages of the graduated start (4x narrower each: 8 reach 3 sigma from 3 px / 0.008 px)."""
-
-
 def _refit_capture_angles(problem: JointProblem, state: JointState, active: np.ndarray,
-                          scale_px: Mapping[str, float] | None) -> JointState:
+                          scale_px: Mapping[str, float] | None, options: JointOptions) -> JointState:
     """Each pan-tilt capture's own best (pan, tilt): its ``active`` detections of the pan-tilt's camera alone, the
     chain and the targets held, with the angle prior; a Cauchy loss graduated from pixels (``scale_px`` of the
-    camera, or 3x the median residual) down to 3 sigma. Two parameters and a handful of points: cheap, and the
+    camera, or :data:`GRADUATED_SPREAD` times the median residual) down to ``options.loss_scale_sigma`` sigma. Two parameters and a handful of points: cheap, and the
     cure for a capture that the joint fit left in a wrong basin (the joint fit moves every capture's angles
     together with the chain; one capture's 2 angles alone can walk out of it). A capture keeps its angles when the
-    refit is not better on a robust (Cauchy, 3 sigma) cost of its detections."""
+    refit is not better on a robust (Cauchy, ``options.loss_scale_sigma``) cost of its detections."""
+    floor = options.loss_scale_sigma
     obs = problem.observations
     angles = {k: dict(v) for k, v in state.angles.items()}
     changed = False
@@ -889,31 +753,32 @@ def _refit_capture_angles(problem: JointProblem, state: JointState, active: np.n
                    and o.target >= 0]
             if len(idx) < 2:
                 continue
-            W = _whitener(np.array([obs[i].cov for i in idx]))
+            W = whitener(np.array([obs[i].cov for i in idx]))
             uv = np.array([obs[i].uv for i in idx])
             p_body = state.targets_body[[obs[i].target for i in idx]]
             prior = np.asarray(problem.angles[k][ptu], float)
 
             def whitened(a):
                 T = chain.T_body_cam(a[0], a[1])
-                uv_pred, _ = project_batch(cam, (p_body - T[:3, 3]) @ T[:3, :3])
+                uv_pred, _ = project_batch(cam, inverse_transform_points(T, p_body))
                 return np.einsum("nij,nj->ni", W, uv_pred - uv).ravel()
 
             def robust_cost(a):
-                return float(np.sum(np.log1p((whitened(a) / 3.0) ** 2)) + np.sum(((a - prior) / sigma_a) ** 2))
+                return float(np.sum(np.log1p((whitened(a) / floor) ** 2)) + np.sum(((a - prior) / sigma_a) ** 2))
 
             a0 = np.asarray(angles[k][ptu], float)
             a = a0.copy()
             r0 = np.linalg.norm(whitened(a).reshape(-1, 2), axis=1)
             sig = 1.0 / np.sqrt(np.abs(np.linalg.det(W)))  # per detection, px (geometric mean of the two axes)
-            f = (scale_px or {}).get(cam_name, 3.0 * float(np.median(r0 * sig)))
-            f = max(float(f) / float(np.median(sig)), 3.0) if np.isfinite(f) else 3.0
+            f = (scale_px or {}).get(cam_name, GRADUATED_SPREAD * float(np.median(r0 * sig)))
+            f = max(float(f) / float(np.median(sig)), floor) if np.isfinite(f) else floor
             while True:
                 a = least_squares(lambda z: np.concatenate([whitened(z), (z - prior) / sigma_a]), a,
-                                  method="trf", loss="cauchy", f_scale=f, x_scale=sigma_a, max_nfev=30).x
-                if f <= 3.0:
+                                  method="trf", loss="cauchy", f_scale=f, x_scale=sigma_a,
+                                  max_nfev=options.angle_refit_max_nfev).x
+                if f <= floor:
                     break
-                f = max(f / 4.0, 3.0)
+                f = max(f / GRADUATED_SHRINK, floor)
             if robust_cost(a) < robust_cost(a0):
                 angles[k][ptu] = (float(a[0]), float(a[1]))
                 changed = True
@@ -928,29 +793,26 @@ def _single_thread_blas():
 
 
 def solve_joint(problem: JointProblem, *, start: JointState | None = None, exclude: Sequence[int] = (),
-                reject_outliers: bool = True, own_estimates: bool = True, max_outlier_rounds: int = 6,
-                jacobian: str = "analytic") -> JointResult:
+                options: JointOptions | None = None) -> JointResult:
     """Solve the joint problem (see the module docstring for the model and the procedure).
 
     Parameters
     ----------
-    problem : JointProblem
+    problem : JointProblem (the data and its noise model)
     start : start state (default ``problem.initial_state()``; e.g. a previous solution for a warm start)
     exclude : observation indices left out from the start (they are reported, as outliers)
-    reject_outliers : reject detections whose whitened residual norm exceeds ``problem.outlier_threshold`` after
-        the robust fit, and re-solve without them (repeated until the inlier set is stable)
-    own_estimates : also estimate each capture's own pose per camera
-    jacobian : "analytic" (default) or "2-point" (finite differences with ``jac_sparsity``; a check, slower)
+    options : JointOptions (default ``JointOptions()``): robust loss, outlier rejection, iteration limits, own
+        estimates, covariance scaling, Jacobian
 
     Raises
     ------
     DegenerateError : no observation of a parameterised target
     """
     with _single_thread_blas():
-        return _solve_joint(problem, start, exclude, reject_outliers, own_estimates, max_outlier_rounds, jacobian)
+        return _solve_joint(problem, start, exclude, options if options is not None else JointOptions())
 
 
-def _solve_joint(problem, start, exclude, reject_outliers, own_estimates, max_outlier_rounds, jacobian):
+def _solve_joint(problem: JointProblem, start: JointState | None, exclude: Sequence[int], opt: JointOptions):
     t_start = time.perf_counter()
     obs = problem.observations
     n_obs = len(obs)
@@ -978,54 +840,54 @@ def _solve_joint(problem, start, exclude, reject_outliers, own_estimates, max_ou
     held = _with_target_prior_covs(problem, state)
     model = _Model(held, state, active)
     scale_px = None
-    robust = problem.loss != "linear" and problem.loss_scale_px is None
+    robust = opt.loss != "linear" and opt.loss_scale_px is None
     held_start = replace(held, epipolar=()) if held.epipolar and robust else held
     mounts = [c for c, m in problem.mounts.items() if m == "body"] + problem.pan_tilts
-    for _ in range(_MAX_GRADUATED_STAGES if robust else 0):
+    for _ in range(opt.max_graduated_stages if robust else 0):
         # each capture's angles first (2 parameters, robust): they absorb most of a pan-tilt start's error at that
         # capture, so the chain's stage starts from pixels closer and at a narrower scale (measured: with 30%
         # outliers, a chain fitted first at a 30 px scale walked a metre away)
-        state = _refit_capture_angles(held, state, active, scale_px)
-        scale_px, at_floor = _graduated_scales_px(held, model, state, active, scale_px)
+        state = _refit_capture_angles(held, state, active, scale_px, opt)
+        scale_px, at_floor = _graduated_scales_px(held, model, state, active, scale_px, opt)
         if at_floor:
             break
-        for mount in (mounts if jacobian == "analytic" else [None]):
-            model, x, r = _fit(held_start, state, active, robust=True, jacobian=jacobian, fix_targets=True,
-                               scale_px=scale_px, max_nfev=50, mount=mount)
+        for mount in (mounts if opt.jacobian == "analytic" else [None]):
+            model, x, r = _fit(held_start, state, active, robust=True, options=opt, fix_targets=True,
+                               scale_px=scale_px, max_nfev=opt.stage_max_nfev, mount=mount)
             n_iter += int(r.njev or 0)
             state = model.state(x)
     held = _with_target_prior_covs(problem, state)
-    model, x, r = _fit(held, state, active, robust=True, jacobian=jacobian, fix_targets=True)
+    model, x, r = _fit(held, state, active, robust=True, options=opt, fix_targets=True)
     n_iter += int(r.njev or 0)
     state = model.state(x)
 
     def classify(model, state):
         _, norm = model.observation_residuals(state)
-        return usable & ~excluded & (norm <= problem.outlier_threshold)
+        return usable & ~excluded & (norm <= opt.outlier_threshold)
 
     # 2. outlier rejection: re-classify every detection against the current robust fit until the set is stable.
     #    The targets are still held, so the test whitens as above (else good detections would be rejected). Each
     #    pan-tilt capture is first given its own best angles (the chain held, that capture's detections alone,
     #    robust): its angles are free parameters, so a capture that the joint fit left in a wrong basin is
     #    re-estimated rather than rejected whole.
-    if reject_outliers:
-        for _ in range(max_outlier_rounds):
-            state = _refit_capture_angles(held, state, usable & ~excluded, None)
+    if opt.reject_outliers:
+        for _ in range(opt.max_outlier_rounds):
+            state = _refit_capture_angles(held, state, usable & ~excluded, None, opt)
             new = classify(model, state)
             if np.array_equal(new, active):
                 break
             active = new
-            model, x, r = _fit(held, state, active, robust=True, jacobian=jacobian, fix_targets=True)
+            model, x, r = _fit(held, state, active, robust=True, options=opt, fix_targets=True)
             n_iter += int(r.njev or 0)
             state = model.state(x)
     # 3. ordinary least squares over everything on the inliers, whose (J^T J)^-1 is the covariance; one more
     #    classification against it (targets now free), re-solved if that changes the inlier set
     #    (rejected detections that fit the final solution are re-admitted; the last fit is always on ``active``)
-    for round_ in range(4):
-        model, x, r = _fit(problem, state, active, robust=False, jacobian=jacobian)
+    for round_ in range(opt.max_final_rounds):
+        model, x, r = _fit(problem, state, active, robust=False, options=opt)
         n_iter += int(r.njev or 0)
         state = model.state(x)
-        if not reject_outliers or round_ == 3:
+        if not opt.reject_outliers or round_ == opt.max_final_rounds - 1:
             break
         new = classify(model, state)
         if np.array_equal(new, active):
@@ -1037,7 +899,7 @@ def _solve_joint(problem, start, exclude, reject_outliers, own_estimates, max_ou
     cov, info, rank, _ = covariance_from_jacobian(J)
     dof = max(model.n_res - model.n_params, 1)
     chi2 = float(res @ res)
-    scale = chi2 / dof if problem.scale_covariance_by_chi2 else 1.0
+    scale = chi2 / dof if opt.scale_covariance_by_chi2 else 1.0
     pcov = ParameterCovariance(cov * scale, info, dict(model.blocks), dict(problem.mounts), dict(state.poses),
                                dict(state.chains), {k: dict(v) for k, v in state.angles.items()}, rank, scale,
                                dict(problem.angle_sigma_rad))
@@ -1065,7 +927,7 @@ def _solve_joint(problem, start, exclude, reject_outliers, own_estimates, max_ou
             T, C = pcov.capture_pose_cov(c, k)
             own = own_cov_px = own_rms = None
             idx = np.flatnonzero(sel & inliers)
-            if own_estimates and len(idx) >= 4:
+            if opt.own_estimates and len(idx) >= 4:
                 own, own_cov_px, own_rms = _own_pose(problem, model, state, pcov, c, T, idx)
             st = per_capture[k][c]
             captures[k][c] = CapturePose(PoseEstimate(T, C, sigma6(C)), own, own_cov_px, own_rms,
@@ -1077,7 +939,8 @@ def _solve_joint(problem, start, exclude, reject_outliers, own_estimates, max_ou
                        outliers=tuple(int(i) for i in np.flatnonzero(usable & ~inliers)), epipolar_px=epi_px,
                        per_camera=per_camera, per_capture=per_capture, cost=0.5 * chi2, chi2_reduced=chi2 / dof,
                        n_iterations=n_iter, n_residuals=model.n_res, n_params=model.n_params,
-                       success=bool(r.success), message=str(r.message), time_s=time.perf_counter() - t_start)
+                       success=bool(r.success), message=str(r.message), time_s=time.perf_counter() - t_start,
+                       options=opt)
 
 
 def _covs_with_target_prior(problem: JointProblem, state: JointState) -> np.ndarray:
@@ -1121,19 +984,12 @@ def _own_pose(problem, model, state, pcov, camera, T_start, idx):
     W, uv_obs = model.W[idx], model.uv[idx]
 
     def evaluate(d, T0):
-        R = exp_so3(d[3:]) @ T0[:3, :3]
-        t = T0[:3, 3] + d[:3]
-        q = p_body - t
-        uv, Juv = project_batch(cam, q @ R)
-        WJR = (W @ Juv) @ R.T
-        J = np.concatenate([-WJR, WJR @ skew(q) @ so3_left_jacobian(d[3:])], axis=2).reshape(-1, 6)
-        r = np.einsum("nij,nj->ni", W, uv - uv_obs).ravel()
-        return r, J, WJR, uv
+        e, J_dev, J_point, uv = fixed_camera_terms(cam, T0, d, p_body, W, uv_obs)
+        return e.ravel(), J_dev.reshape(-1, 6), J_point, uv
 
     r = least_squares(lambda d: evaluate(d, T_start)[0], np.zeros(6), jac=lambda d: evaluate(d, T_start)[1],
                       method="trf", x_scale="jac", ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=50)
-    d = r.x
-    T = T_from_R_t(exp_so3(d[3:]) @ T_start[:3, :3], T_start[:3, 3] + d[:3])
+    T = perturb_rodrigues(T_start, r.x)
     res, J, WJR, uv = evaluate(np.zeros(6), T)
     A = J.T @ J
     cov_px = np.linalg.pinv(A)

@@ -7,7 +7,7 @@ Gauss-Newton (``scipy.optimize.least_squares``) in distorted pixels through ``Ca
 pycolmap's refiner cannot weight each point by its own 2x2 pixel covariance (nor propagate the scan's 3x3 point
 covariance), and the covariance must be ``(J^T W J)^-1`` of exactly that weighted problem.
 
-The pose parameters are the per-axis deviation of FORMATS.md, applied on the left by :func:`lasercal.geometry.pose.
+The pose parameters are the per-axis deviation of FORMATS.md, applied on the left by :func:`lasercal.geometry.lie.
 perturb`: ``[x, y, z]`` translation along the body axes (metres), ``[roll, pitch, yaw]`` rotation about the body
 axes (radians). The covariance and sigma are in that parametrisation and order.
 """
@@ -23,7 +23,8 @@ from scipy.optimize import least_squares
 
 from ..errors import DegenerateError
 from ..geometry.camera import CameraModel
-from ..geometry.pose import invert, perturb
+from ..geometry.lie import perturb, skew, whitener
+from ..geometry.pose import invert, inverse_transform_points
 
 DEFAULT_THRESHOLD_PX = 2.0
 """Inlier threshold when no pixel covariance is given (sub-pixel target detectors)."""
@@ -114,15 +115,6 @@ def check_pnp_geometry(points_body: np.ndarray, uv: np.ndarray, what: str = "PnP
 
 # --- model: pixels as a function of the deviation -------------------------------------------------------------------
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    """(N, 3) -> (N, 3, 3) cross-product matrices."""
-    S = np.zeros(v.shape[:-1] + (3, 3))
-    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
-    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
-    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
-    return S
-
-
 def pixel_jacobian(camera: CameraModel, T_body_cam, points_body) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pixels of body points and their derivatives at ``T_body_cam``.
 
@@ -139,19 +131,18 @@ def pixel_jacobian(camera: CameraModel, T_body_cam, points_body) -> tuple[np.nda
     uv, J_proj = camera.project_with_jacobian(p_cam)
     # p_cam = R0^T exp(-w) (p - t0 - dt): d p_cam/d dt = -R0^T, d p_cam/d w = R0^T [p - t0]x
     dp_dt = np.broadcast_to(-R.T, (len(d), 3, 3))
-    dp_dw = R.T @ _skew(d)
+    dp_dw = R.T @ skew(d)
     J_dev = np.concatenate([J_proj @ dp_dt, J_proj @ dp_dw], axis=2)
     J_point = J_proj @ R.T
     return uv, J_dev, J_point
 
 
 def _whiteners(cov: np.ndarray) -> np.ndarray:
-    """(N, 2, 2) covariances -> (N, 2, 2) ``L^-1`` with ``cov = L L^T``."""
+    """(N, 2, 2) covariances -> (N, 2, 2) ``L^-1`` with ``cov = L L^T``, or a ValueError naming the input."""
     try:
-        L = np.linalg.cholesky(cov)
+        return whitener(cov)
     except np.linalg.LinAlgError as err:
         raise ValueError("uv_cov must be symmetric positive definite for every point") from err
-    return np.linalg.inv(L)
 
 
 def _weighted_fit(camera, T0, points_body, uv, uv_cov, points_cov):
@@ -166,7 +157,7 @@ def _weighted_fit(camera, T0, points_body, uv, uv_cov, points_cov):
     Winv = whitener_at(T0)
 
     def fun(x):
-        uv_hat = camera.project(_p_cam(perturb(T0, x), points_body))
+        uv_hat = camera.project(inverse_transform_points(perturb(T0, x), points_body))
         r = np.nan_to_num(uv - uv_hat, nan=1e6)
         return np.einsum("nij,nj->ni", Winv, r).ravel()
 
@@ -188,11 +179,6 @@ def _weighted_fit(camera, T0, points_body, uv, uv_cov, points_cov):
                               fix="use more targets spread in depth and across the image")
     cov = np.linalg.inv(JtJ)
     return T, 0.5 * (cov + cov.T), float(r @ r)
-
-
-def _p_cam(T_body_cam, points_body):
-    T = np.asarray(T_body_cam)
-    return (points_body - T[:3, 3]) @ T[:3, :3]
 
 
 # --- robust start -----------------------------------------------------------------------------------------------
@@ -304,7 +290,7 @@ def solve_pnp(points_body, uv, camera: CameraModel, uv_cov=None, T_body_cam_gues
         cov_i = np.broadcast_to(np.eye(2), (len(idx), 2, 2)).copy() if iso else uv_cov[idx]
         pc_i = None if points_cov is None else points_cov[idx]
         T, cov, chi2 = _weighted_fit(camera, T, points_body[idx], uv[idx], cov_i, pc_i)
-        residuals = uv - camera.project(_p_cam(T, points_body))
+        residuals = uv - camera.project(inverse_transform_points(T, points_body))
         with np.errstate(invalid="ignore"):
             new_inliers = np.linalg.norm(residuals, axis=1) < thr
         if not ransac or np.array_equal(new_inliers, inliers):

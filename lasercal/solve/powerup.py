@@ -31,8 +31,8 @@ from scipy.optimize import least_squares
 
 from ..errors import DegenerateError
 from ..geometry.camera import CameraModel
-from ..geometry.pose import T_from_R_t, invert
-from .covariance import exp_so3
+from ..geometry.lie import perturb_rodrigues, rotation_about_axis, whitener
+from ..geometry.pose import invert, transform_points
 
 OUTLIER_THRESHOLD = 4.0
 """A detection whose whitened residual norm exceeds this is rejected (p ~ 3e-4 for chi2 with 2 dof)."""
@@ -99,21 +99,6 @@ class PowerupResult:
     """capture -> pan-tilt -> (2,) offsets from that capture alone (the unit's per-move scatter)"""
 
 
-def _rot(axis: int, angle: float) -> np.ndarray:
-    """(4, 4) rotation about x (0), y (1) or z (2)."""
-    c, s = np.cos(angle), np.sin(angle)
-    i, j = [(1, 2), (2, 0), (0, 1)][axis]
-    R = np.eye(4)
-    R[i, i] = R[j, j] = c
-    R[i, j], R[j, i] = -s, s
-    return R
-
-
-def _perturb(T0, dev) -> np.ndarray:
-    """:func:`lasercal.geometry.pose.perturb` with the closed-form exponential."""
-    return T_from_R_t(exp_so3(dev[3:]) @ T0[:3, :3], T0[:3, 3] + dev[:3])
-
-
 class _Model:
     def __init__(self, pb: PowerupProblem):
         self.pb = pb
@@ -144,30 +129,31 @@ class _Model:
         mount = pb.mounts[camera]
         if mount == "body":
             T0 = pb.T_body_cam[camera]
-            return _perturb(T0, x[self.slices[camera]]) if camera in self.slices else T0
+            return perturb_rodrigues(T0, x[self.slices[camera]]) if camera in self.slices else T0
         pan, tilt = pb.angles[capture][mount]
         d = x[self.slices[mount]]
         ch = pb.chains[mount]
-        return ch.T_body_pan @ _rot(2, pan + d[0]) @ ch.T_pan_tilt @ _rot(1, tilt + d[1]) @ ch.T_tilt_cam
+        return (ch.T_body_pan @ rotation_about_axis(2, pan + d[0]) @ ch.T_pan_tilt @ rotation_about_axis(1, tilt + d[1])
+                @ ch.T_tilt_cam)
 
     def _whiteners(self, x, obs):
         """(n, 2, 2) L^-1 of detection covariance + target covariance projected (at x)."""
         W = np.zeros((len(obs), 2, 2))
         for (cap, cam), idx in self.groups.items():
             T_cam_body = invert(self.T(x, cap, cam))
-            p = self.pb.targets_body[self.tgt[idx]] @ T_cam_body[:3, :3].T + T_cam_body[:3, 3]
+            p = transform_points(T_cam_body, self.pb.targets_body[self.tgt[idx]])
             _, J = self.pb.cameras[cam].project_with_jacobian(p)
             Jb = J @ T_cam_body[:3, :3]
             for n, i in enumerate(idx):
                 C = obs[i].cov + Jb[n] @ self.pb.targets_cov[self.tgt[i]] @ Jb[n].T
-                W[i] = np.linalg.inv(np.linalg.cholesky(C))
+                W[i] = whitener(C)
         return W
 
     def residuals_px(self, x):
         out = np.zeros_like(self.uv)
         for (cap, cam), idx in self.groups.items():
             T_cam_body = invert(self.T(x, cap, cam))
-            p = self.pb.targets_body[self.tgt[idx]] @ T_cam_body[:3, :3].T + T_cam_body[:3, 3]
+            p = transform_points(T_cam_body, self.pb.targets_body[self.tgt[idx]])
             out[idx] = self.pb.cameras[cam].project(p) - self.uv[idx]
         return out
 
@@ -322,8 +308,8 @@ def _residual_deviation(model, T0, camera, idx):
     W, uv = model.W[idx], model.uv[idx]
 
     def fun(d):
-        T_cam_body = invert(_perturb(T0, d))
-        p = p_body @ T_cam_body[:3, :3].T + T_cam_body[:3, 3]
+        T_cam_body = invert(perturb_rodrigues(T0, d))
+        p = transform_points(T_cam_body, p_body)
         return np.einsum("nij,nj->ni", W, cam.project(p) - uv).ravel()
 
     r = least_squares(fun, np.zeros(6), method="lm", x_scale="jac", xtol=1e-12, ftol=1e-12)
