@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from lasercal.geometry import lie as L
 from lasercal.geometry import pose as P
 from lasercal.geometry.camera import CameraModel, project_points
 from lasercal.geometry.pantilt import PanTiltChain
@@ -199,3 +200,119 @@ def test_pan_tilt_chain(rng):
 def test_look_at():
     T = P.look_at([0, 0, 1], [10, 0, 1])
     assert np.allclose(T[:3, :3], P.R_from_rpy([-np.pi / 2, 0, -np.pi / 2]), atol=1e-12)
+
+
+# --- lasercal.geometry.lie: exp/log, Jacobians, perturbations, whitening -----------------------------------------
+
+def random_rotvecs(rng, n=N):
+    """Rotation vectors with angles spread from 1e-9 rad (the Taylor branch) to 3 rad, on random axes."""
+    axes = rng.normal(size=(n, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    return axes * 10 ** rng.uniform(-9, np.log10(3.0), n)[:, None]
+
+
+def test_skew_is_the_cross_product(rng):
+    a, b = rng.normal(size=(N, 3)), rng.normal(size=(N, 3))
+    assert np.abs(np.einsum("nij,nj->ni", L.skew(a), b) - np.cross(a, b)).max() < 1e-14
+    assert L.skew is P.skew   # one definition, importable from pose as before
+
+
+def test_exp_log_round_trip(rng):
+    for w in random_rotvecs(rng):
+        R = L.exp_so3(w)
+        assert np.abs(R - Rotation.from_rotvec(w).as_matrix()).max() < 1e-15
+        assert np.abs(R @ R.T - np.eye(3)).max() < 1e-15 and np.linalg.det(R) > 0
+        assert np.abs(L.log_so3(R) - w).max() < 1e-15 * max(1.0, np.linalg.norm(w) * 10)
+    for _ in range(N):
+        R = Rotation.random(random_state=rng).as_matrix()
+        assert np.abs(L.exp_so3(L.log_so3(R)) - R).max() < 1e-14
+
+
+def _num_jacobian(f, w, h=1e-6):
+    """(3, 3) central differences of a (3,) -> (3,) function."""
+    return np.column_stack([(f(w + h * e) - f(w - h * e)) / (2 * h) for e in np.eye(3)])
+
+
+def test_so3_jacobians_against_finite_differences(rng):
+    """exp(w + dw) = exp(J_l dw) exp(w) = exp(w) exp(J_r dw); J_l^-1 maps a left rotation back to dw."""
+    worst = 0.0
+    for w in random_rotvecs(rng, 60):
+        R = L.exp_so3(w)
+        J_l = _num_jacobian(lambda z: L.log_so3(L.exp_so3(z) @ R.T), w)
+        J_r = _num_jacobian(lambda z: L.log_so3(R.T @ L.exp_so3(z)), w)
+        J_l_inv = _num_jacobian(lambda e: L.log_so3(L.exp_so3(e) @ R), np.zeros(3))
+        J_r_inv = _num_jacobian(lambda e: L.log_so3(R @ L.exp_so3(e)), np.zeros(3))
+        worst = max(worst, np.abs(L.so3_left_jacobian(w) - J_l).max(), np.abs(L.so3_right_jacobian(w) - J_r).max(),
+                    np.abs(L.so3_left_jacobian_inv(w) - J_l_inv).max(),
+                    np.abs(L.so3_right_jacobian_inv(w) - J_r_inv).max())
+        # 1e-8, not 1e-15: J_l's (1 - cos th) / th^2 loses digits between 1e-8 and 1e-4 rad (an absolute error up to
+        # ~2e-9; kept bit for bit, the joint solve's digits depend on it; at the solution, where the covariance is
+        # taken, th = 0 and the Taylor branch is exact)
+        assert np.abs(L.so3_left_jacobian(w) @ L.so3_left_jacobian_inv(w) - np.eye(3)).max() < 1e-8
+        assert np.abs(L.so3_right_jacobian(w) - L.so3_left_jacobian(-w)).max() < 1e-15
+    assert worst < 1e-8      # central differences, h = 1e-6: truncation ~h^2, rounding ~1e-16 / h
+
+
+def test_per_axis_deviation_round_trip_and_closed_form(rng):
+    """perturb inverts deviation for deviations up to a radian and a metre, about the BODY axes; the closed-form
+    variant agrees with scipy's to the last bits."""
+    for _ in range(N):
+        T0 = random_T(rng)
+        dev = np.concatenate([rng.normal(scale=1.0, size=3), random_rotvecs(rng, 1)[0]])
+        T = L.perturb(T0, dev)
+        assert np.abs(L.deviation(T, T0) - dev).max() < 1e-13
+        assert np.abs(L.perturb_rodrigues(T0, dev) - T).max() < 1e-14
+        # the rotation is about the body axes and through the body origin's axes: R = exp(w) R0, t = t0 + dt
+        assert np.abs(T[:3, :3] - Rotation.from_rotvec(dev[3:]).as_matrix() @ T0[:3, :3]).max() < 1e-15
+
+
+def test_right_perturbation_is_in_the_child_frame(rng):
+    """T0 @ [exp(w), v] is the left (body-axes) perturbation by (R0 v, R0 w): the child-frame vectors rotated into
+    the parent; right_deviation inverts it."""
+    for _ in range(N):
+        T0 = random_T(rng)
+        w, v = random_rotvecs(rng, 1)[0], rng.normal(scale=0.5, size=3)
+        T = T0 @ L.T_from_right_perturbation(w, v)
+        R0 = T0[:3, :3]
+        assert np.abs(T - L.perturb(T0, np.concatenate([R0 @ v, R0 @ w]))).max() < 1e-13
+        w2, v2 = L.right_deviation(T, T0)
+        assert np.abs(w2 - w).max() < 1e-13 and np.abs(v2 - v).max() < 1e-13
+
+
+def test_point_jacobian_of_the_per_axis_deviation(rng):
+    """p_cam = R^T (p - t) at perturb(T0, dev): d/d dt = -R^T, d/d w = R^T [p - t]x J_l(w) (the reprojection
+    residuals' chain rule), against finite differences away from dev = 0."""
+    worst = 0.0
+    for _ in range(60):
+        T0, p = random_T(rng), rng.normal(scale=5.0, size=3)
+        dev = np.concatenate([rng.normal(scale=0.1, size=3), random_rotvecs(rng, 1)[0]])
+        T = L.perturb_rodrigues(T0, dev)
+        R, q = T[:3, :3], p - T[:3, 3]
+        analytic = np.hstack([-R.T, R.T @ L.skew(q) @ L.so3_left_jacobian(dev[3:])])
+        numeric = np.column_stack([
+            (P.inverse_transform_points(L.perturb_rodrigues(T0, dev + 1e-6 * e), p)
+             - P.inverse_transform_points(L.perturb_rodrigues(T0, dev - 1e-6 * e), p)) / 2e-6 for e in np.eye(6)])
+        worst = max(worst, np.abs(analytic - numeric).max())
+    assert worst < 1e-7      # metres per metre or radian at points ~5 m away
+
+
+def test_inverse_transform_points_and_axis_rotations(rng):
+    for _ in range(N):
+        T, p = random_T(rng), rng.normal(scale=3.0, size=(5, 3))
+        assert np.abs(P.inverse_transform_points(T, p) - P.transform_points(P.invert(T), p)).max() < 1e-12
+        a = rng.uniform(-np.pi, np.pi)
+        for axis, rot in enumerate((P.rot_x, P.rot_y, P.rot_z)):
+            assert np.abs(L.rotation_about_axis(axis, a) - rot(a)).max() < 1e-15
+
+
+def test_whitener(rng):
+    """W = L^-1: W C W^T = I and W^T W = C^-1 for random SPD covariances (2x2 pixels, 3x3 targets), batched."""
+    for k in (2, 3):
+        A = rng.normal(size=(N, k, k))
+        C = A @ np.transpose(A, (0, 2, 1)) + 0.1 * np.eye(k)      # condition numbers up to ~1e3
+        W = L.whitener(C)
+        assert np.abs(W @ C @ np.transpose(W, (0, 2, 1)) - np.eye(k)).max() < 1e-12
+        assert np.abs(np.transpose(W, (0, 2, 1)) @ W @ C - np.eye(k)).max() < 1e-12
+        assert np.abs(np.triu(W, 1)).max() < 1e-14  # lower triangular (up to the rounding of a general inverse)
+    with pytest.raises(np.linalg.LinAlgError):
+        L.whitener(np.array([[1.0, 2.0], [2.0, 1.0]]))
