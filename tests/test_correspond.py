@@ -296,3 +296,13 @@ def test_matching_refuses_too_few(cameras):
         # a nonsense nominal and no search allowed
         T_bad = P.perturb(sc["T_body_cam"], [0, 0, 0, 0, np.radians(60), 0])
         match_detections(sc["uv"], sc["points_body"], cam, T_bad, options=MatchOptions(use_p3p=False))
+
+
+def test_match_options_are_checked():
+    with pytest.raises(ValueError, match="min_matches"):
+        MatchOptions(min_matches=3)
+    with pytest.raises(ValueError, match="accept_fraction"):
+        MatchOptions(accept_fraction=1.5)
+    with pytest.raises(ValueError, match="threshold_px"):
+        MatchOptions(threshold_px=-1.0)
+    assert MatchOptions(threshold_px=None, camera_within_m=None).camera_within_m is None

@@ -202,6 +202,26 @@ def test_analytic_jacobian_matches_finite_differences(scene, encoders):
     assert (np.abs(J - J_fd).max(axis=0) / scale).max() < 1e-5
 
 
+def test_parameter_vector_round_trip(scene):
+    """state(x) and x_from_state invert each other away from the centre (per-axis deviation of the fixed camera,
+    right perturbations of the chain's factors, angles, targets)."""
+    problem, _, _ = make_problem(2, scene=scene)
+    model = _Model(problem, problem.initial_state(), np.ones(len(problem.observations), bool))
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        x = model.x0() + rng.normal(scale=0.05, size=model.n_params)
+        assert np.abs(model.x_from_state(model.state(x)) - x).max() < 1e-12
+
+
+def test_options_are_checked():
+    with pytest.raises(ValueError, match="loss"):
+        JointOptions(loss="l2")
+    with pytest.raises(ValueError, match="jacobian"):
+        JointOptions(jacobian="3-point")
+    with pytest.raises(ValueError, match="outlier_threshold"):
+        JointOptions(outlier_threshold=0.0)
+
+
 def test_chain_pose_jacobian_matches_finite_differences(scene):
     chain = scene.chain
     T, G, G_angles = chain_pose_jacobian(chain, 0.2, -0.07)
@@ -418,6 +438,7 @@ def test_degeneracy_warnings(scene):
 def test_block_conditions_and_cross_validation(scene):
     problem, truth, _ = make_problem(41, scene=scene, init_angle_rad=np.radians(0.5), init_dist_m=0.02)
     result = solve_joint(problem, options=replace(HUBER, own_estimates=False))
+    assert result.options == replace(HUBER, own_estimates=False)     # what a re-solve (leave one out) starts from
     conds = {c.name: c for c in diagnostics.block_conditions(result)}
     assert {"camera/visible", "chain/ptu", "angles/ptu", "targets"} <= set(conds)
     assert all(np.isfinite(c.conditional) and c.conditional >= 1 for c in conds.values())

@@ -12,8 +12,8 @@ Parameters
 - per capture and pan-tilt: the joint angles (pan, tilt) actually reached, in the unit's reported scale;
 - each target: its position in the body frame (3).
 
-Residuals (in this order in the residual vector)
-------------------------------------------------
+Residuals (in this order in the residual vector; each kind is one unit of :mod:`lasercal.solve.residuals`)
+--------------------------------------------------------------------------------------------------------
 - reprojection: ``L^-1 (uv_pred - uv)`` for every detection, ``L L^T`` its 2x2 covariance (robust loss);
 - epipolar: the Sampson distance of a (camera a, camera b) pair of detections of the same target in the same
   capture under the relative pose ``T_a_b`` of the two cameras at that capture, whitened by the detections'
@@ -28,16 +28,18 @@ Procedure (targets held at the scan in stages 1-2, each detection whitened there
 target's prior projected into the image):
 
 1. a graduated robust start: the loss scale starts in pixels at what the start is off by (3x the 30th percentile of
-   each camera's residuals) and narrows 4x or more per stage down to 3 sigma, each mount (fixed camera, pan-tilt) fitted on its
-   own detections, then each pan-tilt capture's angles alone; then one robust fit of everything;
+   each camera's residuals) and narrows 4x or more per stage down to 3 sigma, each pan-tilt capture's angles fitted
+   alone first, then each mount (fixed camera, pan-tilt) on its own detections; then one robust fit of everything;
 2. outlier rejection (whitened residual norm of a detection > 4, repeated until the set is stable), each pan-tilt
    capture classified against its own best angles (re-estimated from all its detections before each round, so a
    capture left in a wrong basin is re-fitted rather than rejected whole);
 3. an ordinary least-squares fit on the inliers with the targets free, whose ``(J^T J)^-1`` is the covariance;
    detections re-classified against it (good ones re-admitted) and re-solved until the set is stable.
 
-The robust loss is a redescending Cauchy by default: a wrong match is thousands of thermal sigmas off, and a Huber
-loss (linear tails) still lets 30% of them pull the chain by tens of millimetres. Per-capture poses are given twice:
+The numbers of the procedure (loss, scales, thresholds, rounds, iteration limits) are the fields of
+:class:`JointOptions`, with their defaults above. The robust loss is a redescending Cauchy by default: a wrong match
+is thousands of thermal sigmas off, and a Huber loss (linear tails) still lets 30% of them pull the chain by tens of
+millimetres. Per-capture poses are given twice:
 the JOINT estimate (chain at that capture's estimated angles) and each capture's OWN estimate (that capture's
 detections alone, targets fixed at their refined positions), which is what a repeatability test compares.
 """
@@ -102,8 +104,8 @@ class JointOptions:
         one good detection in ~3000)
     reject_outliers : reject detections beyond ``outlier_threshold`` after the robust fit and re-solve without them,
         until the inlier set is stable (False: every usable detection stays in)
-    max_outlier_rounds : rounds of classification and robust re-fit with the targets held (the set is usually stable
-        after 2-3; this bounds one that oscillates)
+    max_outlier_rounds : rounds of classification and robust re-fit with the targets held, at most (bounds a set
+        that keeps changing)
     max_final_rounds : ordinary least-squares fits with the targets free, each followed by a re-classification
         (rejected detections that fit the final solution are re-admitted)
     max_graduated_stages : stages of the graduated start at most (each at least :data:`GRADUATED_SHRINK` times
@@ -733,10 +735,11 @@ def _refit_capture_angles(problem: JointProblem, state: JointState, active: np.n
                           scale_px: Mapping[str, float] | None, options: JointOptions) -> JointState:
     """Each pan-tilt capture's own best (pan, tilt): its ``active`` detections of the pan-tilt's camera alone, the
     chain and the targets held, with the angle prior; a Cauchy loss graduated from pixels (``scale_px`` of the
-    camera, or :data:`GRADUATED_SPREAD` times the median residual) down to ``options.loss_scale_sigma`` sigma. Two parameters and a handful of points: cheap, and the
-    cure for a capture that the joint fit left in a wrong basin (the joint fit moves every capture's angles
-    together with the chain; one capture's 2 angles alone can walk out of it). A capture keeps its angles when the
-    refit is not better on a robust (Cauchy, ``options.loss_scale_sigma``) cost of its detections."""
+    camera, or :data:`GRADUATED_SPREAD` times the median residual) down to ``options.loss_scale_sigma`` sigma. Two
+    parameters and a handful of points: cheap, and the cure for a capture that the joint fit left in a wrong basin
+    (the joint fit moves every capture's angles together with the chain; one capture's 2 angles alone can walk out of
+    it). A capture keeps its angles when the refit is not better on a robust (Cauchy, ``options.loss_scale_sigma``)
+    cost of its detections."""
     floor = options.loss_scale_sigma
     obs = problem.observations
     angles = {k: dict(v) for k, v in state.angles.items()}
