@@ -161,7 +161,7 @@ def perturb(T_body_cam, dev) -> np.ndarray:
 
 def perturb_rodrigues(T_body_cam, dev) -> np.ndarray:
     """:func:`perturb` with the closed-form exponential :func:`exp_so3` (the solvers' inner loops; equal to
-    :func:`perturb` to 1e-15)."""
+    :func:`perturb` up to rounding, a few 1e-16 per rotation element)."""
     T0 = np.asarray(T_body_cam, dtype=np.float64)
     dev = np.asarray(dev, dtype=np.float64)
     return _T(exp_so3(dev[3:]) @ T0[:3, :3], T0[:3, 3] + dev[:3])

@@ -23,6 +23,7 @@ from scipy.optimize import least_squares, linear_sum_assignment
 from scipy.spatial.transform import Rotation
 
 from ..geometry.camera import CameraModel
+from ..geometry.lie import skew
 from ..geometry.pose import invert
 
 
@@ -51,14 +52,10 @@ class PairingResult:
     assigned: list[tuple[int, int]] = field(repr=False, default_factory=list)
 
 
-def _skew(t):
-    return np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-
-
 def fundamental_from_poses(camera_a: CameraModel, camera_b: CameraModel, T_body_a, T_body_b) -> np.ndarray:
     """F (3, 3) with ``xb^T F xa = 0`` for undistorted pixels ``K @ ray`` of both cameras."""
     T_b_a = invert(np.asarray(T_body_b, float)) @ np.asarray(T_body_a, float)
-    E = _skew(T_b_a[:3, 3]) @ T_b_a[:3, :3]
+    E = skew(T_b_a[:3, 3]) @ T_b_a[:3, :3]
     return np.linalg.inv(camera_b.K).T @ E @ np.linalg.inv(camera_a.K)
 
 
