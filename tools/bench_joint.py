@@ -11,11 +11,12 @@ solves the same problems with both, alternating, ``--repeat`` times each:
 - ``epipolar``: ``make_problem(2, epipolar=True)`` with ``epipolar_weight=1`` (the epipolar rows and their
   finite-difference Jacobian), from 0.5 deg / 2 cm.
 
-Prints per problem the median and minimum wall time of each version, their ratio (this tree / baseline; below 1 is
-faster) and whether the two results are identical: every number of the state, the covariance, the residuals, the
-inlier set, the own estimates and the Cramer-Rao bound at the truth, compared bit for bit (the largest difference
-otherwise). Read the ratios, not the seconds: the machine may be shared; the two versions run interleaved so that
-load affects both alike.
+Prints per problem the median CPU time (process time: the solve runs on one BLAS thread, so on a shared machine this
+is what it costs, where the wall time is mostly waiting) and the median wall time of each version, the ratio of the
+CPU times (this tree / baseline; below 1 is faster) and whether the two results are identical: every number of the
+state, the covariance, the residuals, the inlier set, the own estimates and the Cramer-Rao bound at the truth,
+compared bit for bit (the largest difference otherwise). Read the ratios, not the seconds; the two versions run
+interleaved so that load affects both alike.
 
     .venv/bin/python tools/bench_joint.py --baseline ../main            # a worktree against main
     .venv/bin/python tools/bench_joint.py --baseline /work/base --repeat 5
@@ -143,21 +144,23 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="bench_joint_") as tmp:
         joint_b, camera_b, pantilt_b = load_baseline(args.baseline.resolve(), Path(tmp))
         print(f"this tree: {ROOT}\nbaseline:  {args.baseline.resolve()}\n")
-        print("| problem | this tree median s | min s | baseline median s | min s | ratio (median) | identical |")
+        print("| problem | this tree CPU s | wall s | baseline CPU s | wall s | ratio (CPU) | identical |")
         print("|---|---|---|---|---|---|---|")
         all_same, ratios = True, []
         for name, (problem, truth, options) in problems().items():
             if args.only and name not in args.only:
                 continue
             pb_b, truth_b, solve_b = to_baseline(problem, truth, options, joint_b, camera_b, pantilt_b)
-            t_new, t_old = [], []
+            t_new, t_old, c_new, c_old = [], [], [], []
             for _ in range(args.repeat):
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 r_new = solve_joint(problem, options=options)
                 t_new.append(time.perf_counter() - t0)
-                t0 = time.perf_counter()
+                c_new.append(time.process_time() - c0)
+                t0, c0 = time.perf_counter(), time.process_time()
                 r_old = solve_b()
                 t_old.append(time.perf_counter() - t0)
+                c_old.append(time.process_time() - c0)
             with _single_thread_blas():
                 a = numbers(r_new, crb(problem, truth, inliers=r_new.inliers))
                 b = numbers(r_old, joint_b.crb(pb_b, truth_b, inliers=r_old.inliers))
@@ -169,13 +172,48 @@ def main(argv=None) -> int:
             else:
                 verdict = f"NO: {a.size} numbers against {b.size}"
             all_same &= same
-            m_new, m_old = statistics.median(t_new), statistics.median(t_old)
+            m_new, m_old = statistics.median(c_new), statistics.median(c_old)
             ratios.append(m_new / m_old)
-            print(f"| {name} | {m_new:.3f} | {min(t_new):.3f} | {m_old:.3f} | {min(t_old):.3f} | "
-                  f"{m_new / m_old:.3f} | {verdict} |", flush=True)
-        print(f"\ngeometric mean of the ratios: {float(np.exp(np.mean(np.log(ratios)))):.3f} "
+            print(f"| {name} | {m_new:.3f} | {statistics.median(t_new):.3f} | {m_old:.3f} | "
+                  f"{statistics.median(t_old):.3f} | {m_new / m_old:.3f} | {verdict} |", flush=True)
+        print(f"\ngeometric mean of the CPU-time ratios: {float(np.exp(np.mean(np.log(ratios)))):.3f} "
               f"({args.repeat} interleaved solves per problem and version, one process)")
+        print("\nInner loop: one evaluation of the residuals and the Jacobian at the start (median CPU ms of "
+              f"{EVALUATIONS} per round, {args.repeat * 3} interleaved rounds)\n")
+        print("| problem | this tree ms | baseline ms | ratio |")
+        print("|---|---|---|---|")
+        for name, (problem, truth, options) in problems().items():
+            if args.only and name not in args.only:
+                continue
+            pb_b, _, _ = to_baseline(problem, truth, options, joint_b, camera_b, pantilt_b)
+            a, b = evaluation_ms(problem, pb_b, joint_b, args.repeat * 3)
+            print(f"| {name} | {a:.2f} | {b:.2f} | {a / b:.3f} |", flush=True)
     return 0 if all_same else 1
+
+
+EVALUATIONS = 20
+"""Evaluations per timing round of the inner loop (a round also builds the model once, as each fit does)."""
+
+
+def evaluation_ms(problem, problem_b, joint_b, rounds: int) -> tuple[float, float]:
+    """Median CPU milliseconds of one residual + Jacobian evaluation (this tree, baseline), 1e-3 from the start."""
+    import numpy as np
+
+    from lasercal.solve import joint
+
+    active = np.ones(len(problem.observations), bool)
+    times: dict = {"new": [], "old": []}
+    with joint._single_thread_blas():
+        for _ in range(rounds):
+            for key, mod, pb in (("new", joint, problem), ("old", joint_b, problem_b)):
+                c0 = time.process_time()
+                model = mod._Model(pb, pb.initial_state(), active)
+                x = model.x0() + 1e-3
+                for _ in range(EVALUATIONS):
+                    model._cache_x = None
+                    model._evaluate(x)
+                times[key].append((time.process_time() - c0) / EVALUATIONS * 1e3)
+    return statistics.median(times["new"]), statistics.median(times["old"])
 
 
 if __name__ == "__main__":

@@ -478,7 +478,7 @@ class _Model:
         self.tprior_start = n_rep + len(self.epipolar.pairs)
         self.aprior_start = self.tprior_start + 3 * self.n_targets
         self.n_res = self.aprior_start + 2 * len(self.angle_keys)
-        self.units = self._residual_units()
+        self._units = None   # built on the first evaluation: a model built for its layout alone does not pay for them
         # robust loss scale per residual (whitened units); inf: linear (priors)
         scale = np.full(self.n_res, np.inf)
         if loss_scale_px is None:
@@ -561,7 +561,9 @@ class _Model:
         targets = self.centre.targets_body + x[self.blocks["targets"]].reshape(-1, 3)
         res = np.zeros(self.n_res)
         jac = JacobianTriplets(want_jac)
-        for unit in self.units:
+        if self._units is None:
+            self._units = self._residual_units()
+        for unit in self._units:
             unit.evaluate(x, targets, res, jac)
         J = jac.csr((self.n_res, self.n_params)) if want_jac else None
         self._cache_x = x.copy()
