@@ -93,6 +93,9 @@ def so3_left_jacobian(w) -> np.ndarray:
     """(3,) rotation vector -> (3, 3) ``J_l`` with ``exp(w + dw) = exp(J_l dw) exp(w)`` to first order.
 
     ``J_l = I + (1 - cos th) / th^2 W + (th - sin th) / th^3 W^2``, ``W = skew(w)``, ``th = |w|``. scipy has none.
+    Between 1e-8 and about 1e-4 rad, ``1 - cos th`` loses digits (an absolute error of ``J_l`` up to ~2e-9, measured
+    in tests/test_geometry.py); kept as it is, since the joint solve's results depend on it to the last digit (at the
+    solution, where the covariance is taken, ``th = 0`` and the Taylor branch is exact).
     """
     w = np.asarray(w, dtype=np.float64)
     th = float(np.linalg.norm(w))
