@@ -39,16 +39,16 @@ def sigma(rng):
     return dict(zip(("x_m", "y_m", "z_m", "roll_rad", "pitch_rad", "yaw_rad"), rng.uniform(1e-4, 5e-3, 6)))
 
 
-def make_calibration(rng, extra=None) -> Calibration:
+def make_calibration(rng, robot_file=None, cov_visible=None) -> Calibration:
     chain = PanTiltChain(random_T(rng), random_T(rng, 0.1), random_T(rng, 0.05))
     T_vis = random_T(rng)
     return Calibration(
         robot="roaz2", body_frame="base_link", generated={}, T_body_scan=random_T(rng, 1e5), T_body_scan_rms_m=0.002,
-        cameras={"visible": CameraResult("visible_optical", "body", T_vis, sigma(rng), 0.31),
+        cameras={"visible": CameraResult("visible_optical", "body", T_vis, sigma(rng), 0.31, cov_visible),
                  "thermal": CameraResult("thermal_optical", "ptu", None, sigma(rng), 0.42)},
         pan_tilts={"ptu": chain},
         captures={"c001": {"visible": CaptureResult(random_T(rng), sigma(rng), 0.3, 12)}},
-        extra=dict(extra or {}))
+        robot_file=robot_file)
 
 
 @pytest.fixture
@@ -71,7 +71,7 @@ def cal(tmp_path, robot_file, cov_visible):
     """A calibration naming its robot by a relative robot_file, with a full covariance for 'visible'."""
     rng = np.random.default_rng(11)
     out = tmp_path / "out"
-    c = make_calibration(rng, {"robot_file": "../robots/roaz2.yaml", "covariance": {"visible": cov_visible.tolist()}})
+    c = make_calibration(rng, robot_file="../robots/roaz2.yaml", cov_visible=cov_visible)
     path = out / "calibration.yaml"
     write_calibration(path, c, command="test")
     return path, c
@@ -496,7 +496,7 @@ def test_robot_flag_and_absolute_robot_file(bare_cal, robot_file, tmp_path, caps
     path, c = bare_cal
     out, _ = run_ok([path, "--format", "camera_info", "--camera", "visible", "--robot", robot_file], capsys)
     assert yaml.safe_load(out)["image_width"] == 1278
-    c2 = Calibration(**{**c.__dict__, "extra": {"robot_file": str(robot_file)}})
+    c2 = Calibration(**{**c.__dict__, "robot_file": str(robot_file)})
     p2 = tmp_path / "abs" / "calibration.yaml"
     write_calibration(p2, c2, command="test")
     out, _ = run_ok([p2, "--format", "camera_info", "--camera", "thermal"], capsys)

@@ -77,7 +77,7 @@ def _matches(runs, modality):
         if name != modality:
             continue
         for d in dets:
-            tid = d.extra.get("target_id")
+            tid = d.target_id
             if tid in tr and np.hypot(*(d.uv - tr[tid][0])) < 1.0:
                 rows.append((tr[tid][1], d.kind, d.uv - tr[tid][0], d.sigma_px))
     return rows
@@ -89,7 +89,7 @@ def test_no_false_detections(demo_runs):
         for d in dets:
             dist = np.hypot(*(all_uv - d.uv).T)
             assert np.nanmin(dist) < 1.0, f"{name}: false detection {d.kind} at {d.uv}"
-            tid = d.extra.get("target_id")
+            tid = d.target_id
             if tid in tr and np.hypot(*(d.uv - tr[tid][0])) < 1.0:
                 assert d.kind == tr[tid][1]
 
@@ -103,7 +103,7 @@ def test_thermal_recall(demo_runs):
             if not _inside(cam, uv, r):
                 continue
             need += 1
-            found += any(d.extra.get("target_id") == tid and np.hypot(*(d.uv - uv)) < 1.0 for d in dets)
+            found += any(d.target_id == tid and np.hypot(*(d.uv - uv)) < 1.0 for d in dets)
     print(f"thermal recall: {found} of {need}")
     # this count includes targets partly hidden behind stands (truth only checks the centre ray), which are
     # rightly not all returned; against rim-unoccluded targets the scratch evaluation finds 45 of 47
@@ -119,7 +119,7 @@ def test_visible_boards_and_disks_found(demo_runs):
             if kind == "sphere" or not _inside(cam, uv, r):
                 continue
             need += 1
-            found += any(d.extra.get("target_id") == tid and np.hypot(*(d.uv - uv)) < 1.0 for d in dets)
+            found += any(d.target_id == tid and np.hypot(*(d.uv - uv)) < 1.0 for d in dets)
     print(f"visible checkerboards and disks: {found} of {need}")
     assert found >= 0.75 * need
 
@@ -155,7 +155,7 @@ def test_visible_sphere_recall(demo_runs):
             if kind != "sphere" or not _inside(cam, uv, r):
                 continue
             need += 1
-            found += any(d.extra.get("target_id") == tid and np.hypot(*(d.uv - uv)) < 1.0 for d in dets)
+            found += any(d.target_id == tid and np.hypot(*(d.uv - uv)) < 1.0 for d in dets)
     print(f"visible spheres: {found} of {need}")
     # 2 of the 14 spheres in each demo image have their outline partly behind another target's stand or in front
     # of a box edge (truth only checks the centre ray) and are rightly rejected; the other 36 of 36 are found

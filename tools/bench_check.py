@@ -29,7 +29,7 @@ def main() -> int:
     from lasercal.cli import main as cli
     from lasercal.model import load_calibration, load_session
     from lasercal.pipeline.calibrate import calibrate
-    from lasercal.pipeline.check import load_details, power_up_check
+    from lasercal.pipeline.check import load_check_details, power_up_check
     from tests.test_check import simulate, thermal_robot
 
     t_import = time.perf_counter() - t_import
@@ -46,7 +46,7 @@ def main() -> int:
     for _ in range(args.repeat):
         t = time.perf_counter()
         session = load_session(out / "pu4")
-        check = power_up_check(session, load_calibration(cal_path), load_details(cal_path))
+        check = power_up_check(session, load_calibration(cal_path), load_check_details(cal_path))
         times.append(time.perf_counter() - t)
     t_check = min(times)
     t = time.perf_counter()

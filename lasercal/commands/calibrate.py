@@ -50,13 +50,14 @@ def summary_lines(run) -> list[str]:
 
 
 def run(args) -> int:
-    import json
+    from dataclasses import replace
     from pathlib import Path
 
     from .. import __version__
     from ..model import load_session
-    from ..model.history import add_version, input_hashes
     from ..model.calibration import calibration_yaml_bytes
+    from ..model.details import DETAILS_NAME, Provenance, details_bytes
+    from ..model.history import add_version, input_hashes
     from ..pipeline.calibrate import calibrate
 
     t0 = time.perf_counter()
@@ -77,10 +78,9 @@ def run(args) -> int:
             inputs[f"image:{cap.id}/{cam}"] = p
     hashes = input_hashes(inputs)
     cal_bytes, generated = calibration_yaml_bytes(result.calibration, command)
-    details = {**result.details, "command": command, "time": generated["time"], "lasercal_version": __version__,
-               "inputs": hashes}
+    details = replace(result.details, provenance=Provenance(command, generated["time"], __version__, hashes))
     files = {"calibration.yaml": cal_bytes,
-             "calibration_details.json": json.dumps(details, indent=1).encode(),
+             DETAILS_NAME: details_bytes(details),
              "calibration.log": ("\n".join(result.log + [f"warning: {w}" for w in result.warnings]) + "\n").encode()}
     out = Path(args.out)
     meta = {"command": command, "inputs": hashes,
@@ -88,17 +88,25 @@ def run(args) -> int:
     version = add_version(out, "calibrate", files, meta,
                           current={k: k for k in files})
     if not args.no_report:
-        try:
-            from ..report.html import write_report
-        except ImportError:
-            write_report = None
-        if write_report is not None:
-            write_report(out)
+        write_report_or_say_why(out)
     print("\n".join(summary_lines(result)))
     for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)
-    skipped = result.details["diagnostics"]["skipped"]
-    print(f"wrote {out / 'calibration.yaml'} (version {version.number}); {len(skipped)} images skipped, "
-          f"{len(result.details['diagnostics']['outliers'])} outliers, {len(result.warnings)} warnings, "
+    diagnostics = result.details.diagnostics
+    print(f"wrote {out / 'calibration.yaml'} (version {version.number}); {len(diagnostics.skipped)} images skipped, "
+          f"{len(diagnostics.outliers)} outliers, {len(result.warnings)} warnings, "
           f"{time.perf_counter() - t0:.1f} s")
     return 0
+
+
+def write_report_or_say_why(out) -> None:
+    """Write OUT/report.html; when the report cannot be imported (matplotlib missing), say so on stderr with the
+    fix instead of failing the calibration that is already written."""
+    try:
+        from ..report.html import write_report
+    except ImportError as exc:
+        print(f"warning: report.html not written: the report needs a module that is not installed ({exc}); "
+              f"install lasercal's dependencies (pip install -e .), then run 'lasercal report {out}'",
+              file=sys.stderr)
+        return
+    write_report(out)

@@ -4,8 +4,9 @@ From 1-3 captures taken after power-up (a session folder: session.yaml with the 
 angles), finds the targets near where CALIBRATION predicts them and estimates, with the calibrated chain held
 fixed, each pan-tilt unit's zero offsets (true = reported + offset) and each camera's deviation from the
 calibration (x, y, z in m along and roll, pitch, yaw in rad about the body axes). Targets come from
-calibration_details.json beside the calibration (the robot stands where it was calibrated); --use-session-scan
-reads and registers the session's own scan instead.
+calibration_details.json beside the calibration (the robot stands where it was calibrated; a missing or
+unreadable details file is an error); --use-session-scan reads and registers the session's own scan instead
+(seconds slower).
 
 Exit 0: within tolerance (default 1 mrad and 2 mm per axis); 1: drifted beyond tolerance; 2: could not check.
 With --update OUT_DIR the check is kept as a history version of OUT_DIR and the corrected calibration (offsets
@@ -77,7 +78,8 @@ def run(args) -> int:
 
     from ..errors import InputError
     from ..model import load_calibration, load_session
-    from ..pipeline.check import DETAILS_NAME, check_dict, load_details, power_up_check
+    from ..model.details import details_path
+    from ..pipeline.check import check_dict, load_check_details, power_up_check
 
     t0 = time.perf_counter()
 
@@ -91,10 +93,11 @@ def run(args) -> int:
             raise InputError(f"--{name.replace('_', '-')} {v}", fix="give a positive tolerance (m or rad)")
     session = load_session(args.session)
     cal = load_calibration(args.calibration)
-    details = load_details(args.calibration)
+    det_path = details_path(args.calibration)
+    details = None if args.use_session_scan else load_check_details(args.calibration)
     check = power_up_check(session, cal, details, tolerance_m=args.tolerance_m, tolerance_rad=args.tolerance_rad,
                            use_session_scan=args.use_session_scan, estimate_fixed=not args.no_fixed,
-                           details_path=Path(args.calibration).parent / DETAILS_NAME, progress=progress)
+                           details_path=det_path, progress=progress)
     data = check_dict(check)
     lines = summary_lines(check)
     if args.update:

@@ -127,17 +127,13 @@ def header_lines(kind: str, calibration_path=None, command: str | None = None) -
 # --- intrinsics ------------------------------------------------------------------------------------------------------
 
 def find_robot_file(cal, calibration_path=None, robot_path=None) -> Path | None:
-    """The robot description holding the intrinsics: ``robot_path`` (``--robot``) if given, else
-    ``calibration.extra["robot_file"]`` (absolute, or relative to the calibration file's folder); None if neither."""
+    """The robot description holding the intrinsics: ``robot_path`` (``--robot``) if given, else the calibration's
+    ``robot_file`` (absolute, or relative to the calibration file's folder); None if neither."""
     if robot_path is not None:
         return Path(robot_path)
-    ref = cal.extra.get("robot_file") if isinstance(cal.extra, dict) else None
-    if ref is None:
+    if cal.robot_file is None:
         return None
-    if not isinstance(ref, str) or not ref:
-        raise InputError(f"robot_file must be a path string, got {ref!r}", path=calibration_path, key="robot_file",
-                         fix="give --robot robots/NAME.yaml")
-    p = Path(ref).expanduser()
+    p = Path(cal.robot_file).expanduser()
     if not p.is_absolute():
         base = Path(calibration_path).parent if calibration_path is not None else Path.cwd()
         p = base / p
@@ -179,42 +175,19 @@ def load_intrinsics_robot(cal, calibration_path=None, robot_path=None, cameras=(
 COVARIANCE_ORDER = ("x", "y", "z", "rotX", "rotY", "rotZ")
 
 
-def _as_6x6(value) -> np.ndarray | None:
-    try:
-        a = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        return None
-    if a.shape == (36,):
-        a = a.reshape(6, 6)
-    if a.shape != (6, 6) or not np.isfinite(a).all():
-        return None
-    return a
-
-
 def camera_covariance(cal, camera: str, calibration_path=None) -> tuple[np.ndarray | None, str]:
     """(6, 6) covariance of ``T_body_cam`` of ``camera`` in REP 103 order and where it came from.
 
     Order x, y, z (metres, body axes) and rotX, rotY, rotZ (radians, the rotation vector of ``R @ R0^T``: a small
-    rotation about the body = parent frame's axes), as geometry_msgs/PoseWithCovariance wants it. Taken from
-    ``extra["covariance"][camera]`` (6x6 or 36 row-major) when the calibration has it, else built diagonal from
-    ``sigma`` (correlations unknown), else None.
+    rotation about the body = parent frame's axes), as geometry_msgs/PoseWithCovariance wants it. The calibration's
+    full covariance (:attr:`lasercal.model.CameraResult.cov`, the ``covariance`` block of calibration.yaml) when it
+    has one, else built diagonal from ``sigma`` (correlations unknown), else None.
     """
-    cov_all = cal.extra.get("covariance") if isinstance(cal.extra, dict) else None
-    if isinstance(cov_all, dict):
-        entry = cov_all.get(camera)
-        if entry is None and isinstance(cov_all.get("cameras"), dict):
-            entry = cov_all["cameras"].get(camera)
-        if isinstance(entry, dict):  # {matrix: ..., ...} or {covariance: ...}
-            entry = entry.get("matrix", entry.get("covariance"))
-        if entry is not None:
-            cov = _as_6x6(entry)
-            if cov is None:
-                raise InputError("is not a finite 6x6 matrix (or 36 row-major values)", path=calibration_path,
-                                 key=f"covariance.{camera}", fix="re-run lasercal calibrate")
-            return cov, "calibration covariance (extra.covariance)"
-    sigma = cal.cameras[camera].sigma
-    if sigma is not None:
+    res = cal.cameras[camera]
+    if res.cov is not None:
+        return np.asarray(res.cov, dtype=np.float64), "calibration covariance (extra.covariance)"
+    if res.sigma is not None:
         from ..geometry.pose import deviation_from_dict
 
-        return np.diag(deviation_from_dict(sigma) ** 2), "diagonal from per-axis sigma (correlations unknown)"
+        return np.diag(deviation_from_dict(res.sigma) ** 2), "diagonal from per-axis sigma (correlations unknown)"
     return None, "none (the calibration has no sigma for this camera)"

@@ -95,7 +95,7 @@ def export_dict(cal, robot=None, *, cameras=None, pan_rad: float = 0.0, tilt_rad
             d["rms_px"] = float(r.rms_px) if r.rms_px is not None else None
             d["n_points"] = int(r.n_points)
             doc["captures"][cid][cam] = d
-    doc["extra"] = to_plain(cal.extra)
+    doc["extra"] = to_plain(cal.beyond_contract())  # robot_file, covariance and any other key, as in the YAML
     return doc
 
 

@@ -50,6 +50,7 @@ class Detection:
     ellipse : blobs: ((cx, cy), (width, height), angle_deg) of the image-space outline ellipse, else None
     uv_ellipse : blobs: centre of that ellipse (no perspective correction), else None
     range_m : distance implied by the known size (blobs), metres, NaN if unknown
+    target_id : the ``target_id`` of the prediction this detection was associated with (``expected``), else None
     """
 
     uv: np.ndarray
@@ -61,6 +62,7 @@ class Detection:
     ellipse: tuple | None = None
     uv_ellipse: np.ndarray | None = None
     range_m: float = float("nan")
+    target_id: str | None = None
     extra: dict = field(default_factory=dict, compare=False, repr=False)
 
     REJECT = ("border", "merged", "saturated", "size", "not_round", "not_quadrant", "no_board", "unexpected",
@@ -118,7 +120,7 @@ class ExpectedTarget:
     uv : (2,) predicted image of the centre, px; radius_px : predicted radius (blobs) or half side (checkerboards);
     kind : "sphere" | "circle" | "checkerboard" or None (any); normal_cam : (3,) unit normal of a disk in the
     camera frame or None (resolves the disk tilt ambiguity); target_id : the caller's label, returned in
-    ``Detection.extra["target_id"]``.
+    ``Detection.target_id``.
     """
 
     uv: np.ndarray
@@ -169,7 +171,7 @@ def detect_targets(image: np.ndarray, camera: CameraModel, modality: str, kinds:
         tuples (u, v, radius_px[, kind][, nx, ny, nz]). Candidates are searched within ``search_radius_px`` of the
         predictions; the common image motion of the predictions (shift, roll, scale of a pose error) is estimated
         from the candidates by consensus, and each prediction then takes the candidate of its kind at its corrected
-        place. Detections carry ``extra["expected_index"]`` (and ``target_id``); candidates that match no
+        place. Detections carry ``extra["expected_index"]`` and ``target_id``; candidates that match no
         prediction are flagged ``unexpected``.
     keep_rejected : return rejected detections with their flags instead of dropping them
     range_m : plausible range (without ``expected``)
@@ -535,7 +537,7 @@ def _detect_expected(ctx: _Context, kinds, exp: list[ExpectedTarget], gate: floa
     out: list[Detection] = []
     used = set(match.values())
     for i, e in enumerate(exp):
-        extra = {"expected_index": i, "target_id": e.target_id}
+        extra = {"expected_index": i}
         j = match.get(i)
         seed = C[j] if j is not None else Q[i]
         if not (-e.radius_px <= seed[0] <= W - 1 + e.radius_px and -e.radius_px <= seed[1] <= H - 1 + e.radius_px):
@@ -561,12 +563,14 @@ def _detect_expected(ctx: _Context, kinds, exp: list[ExpectedTarget], gate: floa
             kind, f, _ = res
             if np.hypot(*(f.uv - Q[i])) > tol + 2:
                 continue
-            out.append(_blob_detection(ctx, kind, f, others, e.radius_px * np.sqrt(abs(np.linalg.det(A))), extra))
+            out.append(replace(_blob_detection(ctx, kind, f, others, e.radius_px * np.sqrt(abs(np.linalg.det(A))),
+                                               extra), target_id=e.target_id))
         elif fi == "board":
             fit = _fit_board(ctx, seed, 0.6 * e.radius_px, 1.5 * e.radius_px, e.radius_px)
             if fit is None or np.hypot(*(fit.uv - Q[i])) > tol + 2:
                 continue
-            out.append(_board_detection(ctx, fit, e.radius_px * np.sqrt(abs(np.linalg.det(A))), extra))
+            out.append(replace(_board_detection(ctx, fit, e.radius_px * np.sqrt(abs(np.linalg.det(A))), extra),
+                               target_id=e.target_id))
     # one detection per image feature: two predictions on one blob keep the nearer one
     out.sort(key=lambda d: np.hypot(*(d.uv - Q[d.extra["expected_index"]])))
     kept = []

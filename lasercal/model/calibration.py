@@ -5,9 +5,12 @@ the body frame; pan-tilt chains as in :mod:`lasercal.geometry.pantilt`. ``sigma`
 ``{x_m, y_m, z_m, roll_rad, pitch_rad, yaw_rad}`` (metres, radians about the body axes); ``rms_px`` is the RMS
 reprojection error in pixels. A camera on a pan-tilt has no fixed ``T_body_cam`` (None): evaluate its chain.
 
-Top-level keys beyond the contract are kept in ``Calibration.extra`` and written after ``captures``; so are
-further keys of ``generated``; all other sections are strict. The writer refuses NaN / inf anywhere, and checks
-that what it writes loads back.
+Beyond the contract, lasercal writes two top-level keys after ``captures``, read into typed fields:
+``robot_file`` (the robot description the calibration was made with: :attr:`Calibration.robot_file`) and
+``covariance`` (``{order: COVARIANCE_ORDER_TEXT, <fixed camera>: 6x6}``: :attr:`CameraResult.cov`). Any other
+top-level key is kept as it is in ``Calibration.extra`` and written after those; so are further keys of
+``generated``; all other sections are strict. The writer refuses NaN / inf anywhere, and checks that what it writes
+loads back.
 """
 
 from __future__ import annotations
@@ -25,23 +28,33 @@ from .. import __version__
 from ..errors import InputError
 from ..geometry.pantilt import PanTiltChain
 from ..geometry.pose import AXES, pose_dict
-from .yamlio import (Fields, check_schema_version, identifier, pose_field, read_pose, read_yaml, require_finite,
-                     write_bytes_atomic, yaml_bytes)
+from .yamlio import (Fields, check_schema_version, identifier, number_list, pose_field, read_pose, read_yaml,
+                     require_finite, write_bytes_atomic, yaml_bytes)
 
 CONTRACT_KEYS = ("schema_version", "robot", "body_frame", "generated", "T_body_scan", "cameras", "pan_tilts",
                  "captures")
 CHAIN_KEYS = ("T_body_pan", "T_pan_tilt", "T_tilt_cam")
+TYPED_EXTRA_KEYS = ("robot_file", "covariance")
+"""Top-level keys beyond the contract that have typed fields (never in ``Calibration.extra``)."""
+COVARIANCE_ORDER_TEXT = "x y z rotX rotY rotZ (REP 103), body axes"
+"""``covariance.order``: rows and columns of every 6x6 block, metres and radians (a small rotation about the body
+axes, FORMATS.md deviation), as geometry_msgs/PoseWithCovariance orders them."""
 
 
 @dataclass(frozen=True, eq=False)
 class CameraResult:
-    """The joint estimate of one camera. ``T_body_cam`` (4, 4) for mount 'body', None on a pan-tilt."""
+    """The joint estimate of one camera. ``T_body_cam`` (4, 4) for mount 'body', None on a pan-tilt.
+
+    cov : (6, 6) float or None, covariance of ``T_body_cam`` in :data:`COVARIANCE_ORDER_TEXT` order (m, rad; the
+        registration's uncertainty included); fixed cameras only (a pan-tilt camera's depends on the angles).
+    """
 
     frame: str
     mount: str
     T_body_cam: np.ndarray | None
     sigma: dict | None = None
     rms_px: float | None = None
+    cov: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -56,7 +69,8 @@ class CaptureResult:
 
 @dataclass(frozen=True, eq=False)
 class Calibration:
-    """A calibration result. ``captures``: ``{capture_id: {camera: CaptureResult}}``."""
+    """A calibration result. ``captures``: ``{capture_id: {camera: CaptureResult}}``; ``robot_file``: path of the
+    robot description it was made with (absolute, or relative to the calibration file's folder), or None."""
 
     robot: str
     body_frame: str
@@ -67,6 +81,7 @@ class Calibration:
     pan_tilts: dict[str, PanTiltChain] = field(default_factory=dict)
     captures: dict[str, dict[str, CaptureResult]] = field(default_factory=dict)
     extra: dict = field(default_factory=dict)
+    robot_file: str | None = None
 
     def T_body_cam(self, camera: str, pan_rad: float = 0.0, tilt_rad: float = 0.0) -> np.ndarray:
         """(4, 4) calibrated T_body_cam; for a pan-tilt camera the chain at the given angles (radians)."""
@@ -96,9 +111,21 @@ class Calibration:
                             for name, chain in self.pan_tilts.items()}
         out["captures"] = {cid: {cam: _capture_dict(r) for cam, r in per_cam.items()}
                            for cid, per_cam in self.captures.items()}
+        out.update(self.beyond_contract())
+        return out
+
+    def beyond_contract(self) -> dict:
+        """The top-level keys written after the FORMATS.md ones: ``robot_file``, ``covariance``, then ``extra``."""
+        out = {}
+        if self.robot_file is not None:
+            out["robot_file"] = str(self.robot_file)
+        covs = {name: np.asarray(cam.cov, dtype=np.float64).tolist() for name, cam in self.cameras.items()
+                if cam.cov is not None}
+        if covs:
+            out["covariance"] = {"order": COVARIANCE_ORDER_TEXT, **covs}
         for k, v in self.extra.items():
-            if k in out:
-                raise ValueError(f"Calibration.extra key {k!r} collides with a FORMATS.md key")
+            if k in CONTRACT_KEYS or k in TYPED_EXTRA_KEYS:
+                raise ValueError(f"Calibration.extra key {k!r} collides with a FORMATS.md key or a typed field")
             out[k] = v
         return out
 
@@ -208,8 +235,37 @@ def calibration_from_dict(data, path) -> Calibration:
                 captures[cid_s][str(cam)] = CaptureResult(T, sigma, rms_px, n_points)
             per_cam.done()
         pc.done()
-    extra = {k: v for k, v in data.items() if k not in CONTRACT_KEYS}
-    return Calibration(robot, body_frame, generated, T_body_scan, rms_m, cameras, pan_tilts, captures, extra)
+    robot_file = f.opt("robot_file", str)
+    cameras = _read_covariances(f, cameras, path)
+    extra = {k: v for k, v in data.items() if k not in CONTRACT_KEYS and k not in TYPED_EXTRA_KEYS}
+    return Calibration(robot, body_frame, generated, T_body_scan, rms_m, cameras, pan_tilts, captures, extra,
+                       robot_file)
+
+
+def _read_covariances(f: Fields, cameras: dict, path: str) -> dict:
+    """``covariance: {order, <fixed camera>: 6x6}`` into the cameras' ``cov`` (strict: order, names, shape)."""
+    cf = f.sub("covariance", required=False)
+    if cf is None:
+        return cameras
+    order = cf.req("order", str)
+    if order != COVARIANCE_ORDER_TEXT:
+        raise cf.error("order", f"is {order!r}; this lasercal reads {COVARIANCE_ORDER_TEXT!r}",
+                       fix="re-run lasercal calibrate")
+    out = dict(cameras)
+    for name in cf.mapping:
+        if name == "order":
+            continue
+        if name not in cameras or cameras[name].mount != "body":
+            raise cf.error(str(name), f"'{name}' is not a fixed camera of the calibration (fixed: "
+                           f"{', '.join(n for n, c in cameras.items() if c.mount == 'body') or 'none'})",
+                           fix="re-run lasercal calibrate")
+        key = cf.key(str(name))
+        cov = [number_list(row, path, f"{key}[{i}]") for i, row in enumerate(cf.req(name, list))]
+        if len(cov) != 6 or any(len(row) != 6 for row in cov):
+            raise cf.error(str(name), "is not a 6x6 matrix (6 rows of 6 numbers)", fix="re-run lasercal calibrate")
+        out[name] = replace(cameras[name], cov=np.array(cov, dtype=np.float64))
+    cf.done()
+    return out
 
 
 def load_calibration(path) -> Calibration:

@@ -1,41 +1,32 @@
 """`lasercal check`: the power-up check, from a few captures against an existing calibration.
 
-No full calibration: the targets are taken from the calibration's own record (``calibration_details.json`` beside
-``calibration.yaml``: the refined target positions in the body frame; the robot is assumed to stand where it was
-calibrated, in front of the same targets), or, when that record is missing or ``use_session_scan`` is set, from
-the session's scan (found and registered through the fiducials, as in a calibration). Each image is searched for
-the targets only near where the calibration predicts them (tight gates: a drift of a few mrad moves them by
-pixels), and the detections feed :func:`lasercal.solve.powerup.solve_powerup` with the calibrated chain held
-fixed. Nothing here prints or parses arguments.
+No full calibration: the targets are taken from the calibration's own record (the refined target positions in the
+body frame of its :class:`lasercal.model.details.CalibrationDetails`, ``calibration_details.json`` beside
+``calibration.yaml``: the robot is assumed to stand where it was calibrated, in front of the same targets), or, only
+when ``use_session_scan`` is asked for, from the session's scan (found and registered through the fiducials, as in
+a calibration: seconds more). Each image is observed (:func:`lasercal.pipeline.observe.observe_capture`) only near
+where the calibration predicts the targets (tight gates: a drift of a few mrad moves them by pixels), and the
+associated points feed :func:`lasercal.solve.powerup.solve_powerup` with the calibrated chain held fixed. Nothing
+here prints or parses arguments.
 """
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from ..errors import DegenerateError, InputError, LasercalError
 from ..geometry.pose import AXES, perturb, rot_y, rot_z
+from .observe import BodyTargets, ObserveOptions, detector_targets, observe_capture
 
 GATE_RAD = 0.035
 """How far (about 2 deg of pose change) a target may be from its predicted image position."""
-DETAILS_NAME = "calibration_details.json"
-
-
-@dataclass(frozen=True, eq=False)
-class CheckTargets:
-    """Targets in the body frame the check detects: ids, kinds, xyz_body (N, 3), cov (N, 3, 3), and where from."""
-
-    ids: list
-    kinds: list
-    xyz_body: np.ndarray
-    cov: np.ndarray
-    source: str
+TARGET_SIGMA_FLOOR_M = 1e-5
+"""Smallest per-axis sigma of a target taken from the calibration record (a zero would make its prior singular)."""
+OBSERVE = ObserveOptions(search_rad=GATE_RAD)
 
 
 @dataclass(frozen=True, eq=False)
@@ -43,7 +34,7 @@ class CheckResult:
     """status : "pass" | "drift"; result : PowerupResult; tolerance_m, tolerance_rad;
     beyond : list of "pan_tilts.ptu.pan_offset_rad"-style names beyond tolerance; unresolved : names whose
     sigma is above the tolerance (the check cannot tell); captures : capture -> camera -> status text;
-    targets : CheckTargets; problem : the PowerupProblem; warnings; time_s : per stage."""
+    targets : the BodyTargets detected; problem : the PowerupProblem; warnings; time_s : per stage."""
 
     status: str
     result: object
@@ -52,61 +43,60 @@ class CheckResult:
     beyond: list
     unresolved: list
     captures: dict
-    targets: CheckTargets
+    targets: BodyTargets
     problem: object
     warnings: list = field(default_factory=list)
     time_s: dict = field(default_factory=dict)
 
 
-def calibration_targets(details: dict, path) -> CheckTargets:
-    """The refined targets of a calibration's details record (``targets: {id: {kind, xyz_body, sigma_m}}``)."""
-    t = details.get("targets")
-    if not isinstance(t, dict) or not t:
-        raise InputError("has no targets section", path=str(path), key="targets",
+def load_check_details(calibration_path):
+    """The :class:`~lasercal.model.details.CalibrationDetails` beside ``calibration.yaml`` the check takes its targets
+    from. Raises InputError naming the file when it is missing (the fix names --use-session-scan) or invalid."""
+    from ..model.details import details_path, load_details
+
+    path = details_path(calibration_path)
+    if not path.is_file():
+        raise InputError("not found: the check takes the targets from the calibration's details", path=str(path),
+                         fix="check against the --out folder of lasercal calibrate (it writes this file beside "
+                             "calibration.yaml), or give --use-session-scan (reads and registers the session's "
+                             "scan: seconds slower)")
+    return load_details(path)
+
+
+def calibration_targets(details, path="calibration_details.json") -> BodyTargets:
+    """The refined targets of a calibration's details record (:class:`CalibrationDetails`, read from ``path``)."""
+    if not details.targets:
+        raise InputError("has no targets", path=str(path), key="targets",
                          fix="re-run lasercal calibrate, or give --use-session-scan")
-    ids = list(t)
-    try:
-        xyz = np.array([t[i]["xyz_body"] for i in ids], float).reshape(-1, 3)
-        sig = np.array([t[i].get("sigma_m", [0.001] * 3) for i in ids], float).reshape(-1, 3)
-    except (KeyError, TypeError, ValueError) as exc:
-        raise InputError(f"targets are malformed ({exc})", path=str(path), key="targets",
-                         fix="re-run lasercal calibrate") from exc
-    cov = np.array([np.diag(np.maximum(s, 1e-5) ** 2) for s in sig])
-    return CheckTargets(ids, [t[i].get("kind") for i in ids], xyz, cov, f"calibration record {path}")
+    ids = tuple(details.targets)
+    xyz = np.array([details.targets[i].xyz_body for i in ids], float).reshape(-1, 3)
+    cov = np.array([np.diag(np.maximum(details.targets[i].sigma_m, TARGET_SIGMA_FLOOR_M) ** 2) for i in ids])
+    return BodyTargets(ids, tuple(details.targets[i].kind for i in ids), xyz, cov, f"calibration record {path}")
 
 
-def session_targets(session, progress=None) -> CheckTargets:
+def session_targets(session, progress=None) -> BodyTargets:
     """Targets found in the session's own scan and registered to the body frame (slower: reads the scan)."""
     from .scan_side import register_session
 
     side = register_session(session, progress)
     targets = side.scene_targets
-    return CheckTargets([t.id for t in targets], [t.kind for t in targets], np.asarray(side.scene_body, float),
-                        np.asarray(side.scene_cov_body, float), f"session scan {session.scan_file}")
+    return BodyTargets(tuple(t.id for t in targets), tuple(t.kind for t in targets),
+                       np.asarray(side.scene_body, float), np.asarray(side.scene_cov_body, float),
+                       f"session scan {session.scan_file}")
 
 
-def load_details(calibration_path) -> dict | None:
-    p = Path(calibration_path).parent / DETAILS_NAME
-    if not p.is_file():
-        return None
-    try:
-        return json.loads(p.read_text())
-    except (OSError, json.JSONDecodeError):
-        return None
-
-
-def power_up_check(session, calibration, details: dict | None = None, *, tolerance_m: float = 0.002,
+def power_up_check(session, calibration, details=None, *, tolerance_m: float = 0.002,
                    tolerance_rad: float = 0.001, use_session_scan: bool = False, estimate_fixed: bool = True,
-                   details_path=None, progress: Callable[[str], None] | None = None) -> CheckResult:
+                   details_path="calibration_details.json", progress: Callable[[str], None] | None = None
+                   ) -> CheckResult:
     """Check ``session`` (a few captures after power-up) against ``calibration``.
 
-    Raises InputError for a mismatched robot, DegenerateError when the captures cannot determine the offsets
-    (the CLI's "could not check", exit 2).
+    ``details`` : the calibration's :class:`lasercal.model.details.CalibrationDetails` (read from ``details_path``),
+    whose refined targets are detected; required unless ``use_session_scan``, which reads and registers the
+    session's scan instead (slower). Raises InputError for a mismatched robot or missing details, DegenerateError
+    when the captures cannot determine the offsets (the CLI's "could not check", exit 2).
     """
-    from ..image.detect import detect_targets
-    from ..image.load import read_image
-    from ..solve.powerup import PowerupObservation, PowerupProblem, solve_powerup
-    from .calibrate import expected_targets
+    from ..solve.powerup import PowerupProblem, solve_powerup
 
     say = progress or (lambda msg: None)
     times = {}
@@ -115,74 +105,81 @@ def power_up_check(session, calibration, details: dict | None = None, *, toleran
     if calibration.robot != robot.name:
         raise InputError(f"the calibration is of robot '{calibration.robot}' but the session's robot is "
                          f"'{robot.name}'", key="--calibration", fix="give the calibration of this robot")
-    if details is not None and not use_session_scan:
-        targets = calibration_targets(details, details_path or DETAILS_NAME)
-    else:
+    if use_session_scan:
+        say("targets: reading and registering the session's scan (--use-session-scan; slower than the "
+            "calibration record)")
         targets = session_targets(session, progress)
+    elif details is None:
+        raise InputError("no calibration details to take the targets from", path=str(details_path),
+                         fix="check against the output folder of lasercal calibrate (it writes the details beside "
+                             "calibration.yaml), or give --use-session-scan (reads the session's scan: slower)")
+    else:
+        targets = calibration_targets(details, details_path)
     times["targets"] = time.perf_counter() - t0
     say(f"targets: {len(targets.ids)} from the {targets.source}")
-    sizes = {}
-    for s in (session.scan_target_specs or (session.scan_targets,)):
-        if s.kind != "picked":
-            sizes[s.kind] = s.diameter_m or s.size_m
-    det_kinds = list(sizes) or ["sphere", "circle", "checkerboard"]
-    index = {tid: k for k, tid in enumerate(targets.ids)}
 
     t1 = time.perf_counter()
-    observations, captures, warnings = [], {}, []
-    mounts, angles = {}, {}
+    observations, mounts, angles, captures = _observe(session, calibration, targets, say)
+    times["detect"] = time.perf_counter() - t1
+    if not observations:
+        raise DegenerateError("no target was found near its predicted place in any check image",
+                              fix="are the targets in view and warm, and is the robot where it was calibrated? "
+                                  "(--use-session-scan if it moved and the session has a new scan)")
+    problem = PowerupProblem(cameras={c: robot.cameras[c].intrinsics for c in mounts}, mounts=mounts,
+                             T_body_cam={c: calibration.cameras[c].T_body_cam for c, m in mounts.items()
+                                         if m == "body"},
+                             chains={m: calibration.pan_tilts[m] for m in mounts.values() if m != "body"},
+                             angles=angles, targets_body=targets.xyz_body, targets_cov=targets.cov_body,
+                             observations=observations, estimate_fixed=estimate_fixed)
+    t2 = time.perf_counter()
+    res = solve_powerup(problem)
+    times["solve"] = time.perf_counter() - t2
+    beyond, unresolved = _judge(res, tolerance_m, tolerance_rad)
+    warnings = [f"camera '{c}': too few targets per capture (4 needed) for its deviation" for c in mounts
+                if c not in res.deviations]
+    if unresolved:
+        warnings.append("the check cannot resolve " + ", ".join(unresolved) + " to the tolerance (sigma above it); "
+                        "take captures that see more targets")
+    times["total"] = time.perf_counter() - t0
+    return CheckResult("drift" if beyond else "pass", res, tolerance_m, tolerance_rad, beyond, unresolved, captures,
+                       targets, problem, warnings, times)
+
+
+def _observe(session, calibration, targets: BodyTargets, say):
+    """Every check image observed from the calibration's prediction: the power-up observations of the points
+    associated with targets, the cameras' mounts, the captures' angles, and a status text per image."""
+    from ..solve.powerup import PowerupObservation
+
+    robot = session.robot
+    detector = detector_targets(session)
+    observations, mounts, angles, captures = [], {}, {}, {}
     for cap in session.captures:
         captures[cap.id] = {}
         for cam, path in cap.images.items():
             if cam not in calibration.cameras:
                 captures[cap.id][cam] = "skipped: not in the calibration"
                 continue
-            spec = robot.cameras[cam]
-            camera = spec.intrinsics
             mount = calibration.cameras[cam].mount
             try:
                 pan_tilt = cap.pan_tilt[mount] if mount != "body" else (0.0, 0.0)
-                T_pred = calibration.T_body_cam(cam, *pan_tilt)
-                img = read_image(path)
-                if img.shape[:2] != (camera.height, camera.width):
-                    raise InputError(f"image is {img.shape[1]}x{img.shape[0]} but the intrinsics say "
-                                     f"{camera.width}x{camera.height}", path=str(path),
-                                     fix=f"check the image belongs to camera '{cam}'")
-                expected = expected_targets(camera, T_pred, targets.xyz_body, targets.kinds, sizes, targets.ids)
-                gate = 0.5 * (camera.fx + camera.fy) * GATE_RAD
-                dets = detect_targets(img, camera, spec.modality, det_kinds, sizes, expected=expected,
-                                      search_radius_px=gate)
+                obs = observe_capture(cap.id, robot.cameras[cam], path, calibration.T_body_cam(cam, *pan_tilt),
+                                      targets, detector, OBSERVE)
             except (LasercalError, OSError) as exc:
                 captures[cap.id][cam] = f"skipped: {exc}"
                 continue
-            n = 0
-            for d in dets:
-                tid = d.extra.get("target_id")
-                cov = np.asarray(d.cov, float)
-                if tid not in index or not (np.all(np.isfinite(cov)) and np.all(np.linalg.eigvalsh(cov) > 0)):
-                    continue
-                observations.append(PowerupObservation(cap.id, cam, index[tid], np.asarray(d.uv, float), cov))
-                n += 1
-            captures[cap.id][cam] = f"{n} targets of {len(expected)} predicted"
+            pairs = obs.predicted_pairs()
+            observations += [PowerupObservation(cap.id, cam, t, obs.points[p].uv, obs.points[p].cov)
+                             for p, t in pairs]
+            captures[cap.id][cam] = f"{len(pairs)} targets of {obs.n_predicted} predicted"
             mounts[cam] = mount
             if mount != "body":
                 angles.setdefault(cap.id, {})[mount] = tuple(pan_tilt)
-            say(f"{cap.id}/{cam}: {n} targets found of {len(expected)} predicted")
-    times["detect"] = time.perf_counter() - t1
-    if not observations:
-        raise DegenerateError("no target was found near its predicted place in any check image",
-                              fix="are the targets in view and warm, and is the robot where it was calibrated? "
-                                  "(--use-session-scan if it moved and the session has a new scan)")
-    cams = {c: robot.cameras[c].intrinsics for c in mounts}
-    problem = PowerupProblem(cameras=cams, mounts=mounts,
-                             T_body_cam={c: calibration.cameras[c].T_body_cam for c, m in mounts.items()
-                                         if m == "body"},
-                             chains={m: calibration.pan_tilts[m] for m in mounts.values() if m != "body"},
-                             angles=angles, targets_body=targets.xyz_body, targets_cov=targets.cov,
-                             observations=observations, estimate_fixed=estimate_fixed)
-    t2 = time.perf_counter()
-    res = solve_powerup(problem)
-    times["solve"] = time.perf_counter() - t2
+            say(f"{cap.id}/{cam}: {len(pairs)} targets found of {obs.n_predicted} predicted")
+    return observations, mounts, angles, captures
+
+
+def _judge(res, tolerance_m: float, tolerance_rad: float) -> tuple[list, list]:
+    """Names of the offsets and deviations beyond tolerance, and of those the check cannot resolve."""
     beyond, unresolved = [], []
     for p, off in res.offsets.items():
         sig = np.sqrt(np.diag(res.offsets_cov[p]))
@@ -202,15 +199,7 @@ def power_up_check(session, calibration, details: dict | None = None, *, toleran
                 beyond.append(key)
             if sig[k] > tol:
                 unresolved.append(key)
-    for c in mounts:
-        if c not in res.deviations:
-            warnings.append(f"camera '{c}': too few targets per capture (4 needed) for its deviation")
-    if unresolved:
-        warnings.append("the check cannot resolve " + ", ".join(unresolved) + " to the tolerance (sigma above it); "
-                        "take captures that see more targets")
-    times["total"] = time.perf_counter() - t0
-    return CheckResult("drift" if beyond else "pass", res, tolerance_m, tolerance_rad, beyond, unresolved, captures,
-                       targets, problem, warnings, times)
+    return beyond, unresolved
 
 
 def check_dict(check: CheckResult) -> dict:
@@ -256,7 +245,6 @@ def corrected_calibration(calibration, check: CheckResult, fold_cameras: bool = 
     deviation. Per-capture poses of the calibration session are kept (they are of that session).
     """
     from ..geometry.pantilt import PanTiltChain
-    from ..model.calibration import CameraResult
 
     res = check.result
     chains = dict(calibration.pan_tilts)
@@ -269,7 +257,7 @@ def corrected_calibration(calibration, check: CheckResult, fold_cameras: bool = 
         for c, dev in res.deviations.items():
             cam = cameras[c]
             if cam.mount == "body" and any(k.startswith(f"cameras.{c}.") for k in check.beyond):
-                cameras[c] = CameraResult(cam.frame, cam.mount, perturb(cam.T_body_cam, dev), cam.sigma, cam.rms_px)
+                cameras[c] = replace(cam, T_body_cam=perturb(cam.T_body_cam, dev))
                 folded.append(c)
     extra = dict(calibration.extra)
     extra["power_up_correction"] = {

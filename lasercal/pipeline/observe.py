@@ -1,0 +1,260 @@
+"""Where a detection becomes an observation: one capture seen by one camera.
+
+:func:`observe_capture` is the one per-image step of every job (both passes of ``calibrate``, and ``check``):
+
+1. predict the targets in the image from a given camera pose ``T_body_cam`` (:func:`expected_targets`);
+2. read the image and check its size against the intrinsics;
+3. detect the targets near their predictions (and, when asked and too few are found there, in the whole image);
+4. keep the valid detections (:func:`valid_detection`, the one definition: a finite centre and a symmetric
+   positive-definite covariance);
+5. associate them with target indices: the detector's association with the predictions (its ``target_id``), and,
+   when there are enough detections, the PnP match against the scan targets
+   (:func:`lasercal.solve.correspond.match_detections`, called only here).
+
+The result, a :class:`CaptureObservation`, holds rows of image points (:class:`ImagePoint`: target index, uv, cov,
+source) and the match; it does not decide whether the image is used: each job applies its own acceptance rule
+(``calibrate`` wants a PnP-verified match or at least 3 distinct predicted targets; ``check`` takes every
+associated point). Hand-picked image points (a ``picks`` CSV per capture and camera) are rows with source
+``"picked"`` and their target from the pick's id: the same record, without another copy of the flow.
+
+:func:`detector_targets` resolves the session's target specs into what the detector looks for (kinds and sizes),
+once for every job. Nothing here prints: what happened on the way is in ``CaptureObservation.notes``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import DegenerateError, InputError
+from ..geometry.pose import invert, transform_points
+
+DEFAULT_DETECTION_KINDS = ("sphere", "circle", "checkerboard")
+"""What the detector looks for when the session names no detectable kind (its targets are picked in the scan)."""
+DEFAULT_TARGET_SIZE_M = 0.145
+"""Size a target of a kind the session does not size is predicted with (the usual sphere's diameter): only the
+predicted radius depends on it, and the detector measures the real one."""
+PREDICTION_MARGIN = 0.1
+"""Predictions this fraction of the larger image side outside the image are still searched (the nominal pose is
+only good to a few degrees, so a target predicted just outside may be inside)."""
+MIN_RANGE_M = 0.5
+"""Targets nearer than this in front of the camera are not predicted (behind it or at the lens: no image)."""
+
+
+# --- inputs ----------------------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class DetectorTargets:
+    """What the detector looks for, from the session's target specs.
+
+    sizes_m : {kind: diameter (sphere, circle) or side (checkerboard), m}; kinds : the kinds to detect
+    """
+
+    sizes_m: dict
+    kinds: tuple
+
+
+def detector_targets(session) -> DetectorTargets:
+    """The kinds and sizes of the session's ``scan.targets`` (picked points have neither)."""
+    sizes = {}
+    for spec in (session.scan_target_specs or (session.scan_targets,)):
+        if spec.kind != "picked":
+            sizes[spec.kind] = spec.diameter_m or spec.size_m
+    return DetectorTargets(sizes, tuple(sizes) or DEFAULT_DETECTION_KINDS)
+
+
+@dataclass(frozen=True, eq=False)
+class BodyTargets:
+    """The targets an observation looks for, in the body frame.
+
+    ids : (N,) str; kinds : (N,) "sphere" | "circle" | "checkerboard" | "picked"; xyz_body : (N, 3) m;
+    cov_body : (N, 3, 3) m^2; source : where they come from (for messages)
+    """
+
+    ids: tuple
+    kinds: tuple
+    xyz_body: np.ndarray
+    cov_body: np.ndarray
+    source: str = ""
+
+    def index(self) -> dict:
+        """{target id: index}."""
+        return {tid: k for k, tid in enumerate(self.ids)}
+
+    @property
+    def match_kinds(self) -> tuple | None:
+        """Kinds for the PnP match (a detection only matches a target of its kind); None when some target was
+        picked by hand (a picked point has no kind the detector knows)."""
+        return None if any(k == "picked" for k in self.kinds) else self.kinds
+
+
+@dataclass(frozen=True)
+class ObserveOptions:
+    """How one image is searched.
+
+    search_rad : how far (as an angle seen from the camera) a target may lie from its prediction
+    min_matches : fewest valid detections for a PnP match of the image's own (None: no match, predictions only)
+    whole_image_fallback : when fewer than ``min_matches`` are found near the predictions, detect in the whole
+        image too and keep whichever found more (the prediction may be further off than the gate)
+    """
+
+    search_rad: float
+    min_matches: int | None = None
+    whole_image_fallback: bool = False
+
+
+# --- the observation -----------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class ImagePoint:
+    """One image point of a target.
+
+    uv : (2,) px (OpenCV convention); cov : (2, 2) px^2; kind : the detector's kind (or the pick's);
+    source : "detected" | "picked"; target : index into the BodyTargets this point is associated with by
+    prediction (the detector's association, or a pick's id), None if none
+    """
+
+    uv: np.ndarray
+    cov: np.ndarray
+    kind: str
+    source: str = "detected"
+    target: int | None = None
+
+    @property
+    def sigma_px(self) -> np.ndarray:
+        return np.sqrt(np.diag(self.cov))
+
+
+@dataclass(frozen=True, eq=False)
+class CaptureObservation:
+    """One camera's image of one capture, observed.
+
+    capture, camera, image : which image; T_body_cam : (4, 4) the pose the targets were predicted from;
+    n_predicted : targets predicted in view; points : the valid image points, in order;
+    match : the PnP match of ``points`` to the targets (MatchResult), or None (too few points, or it failed);
+    notes : what happened on the way (whole-image fallback, a failed match), for the log
+    """
+
+    capture: str
+    camera: str
+    image: Path
+    T_body_cam: np.ndarray
+    n_predicted: int
+    points: tuple[ImagePoint, ...]
+    match: object = None
+    notes: tuple[str, ...] = ()
+
+    @property
+    def verified(self) -> bool:
+        """The associations come from a PnP match of the image's own."""
+        return self.match is not None
+
+    def predicted_pairs(self) -> list[tuple[int, int]]:
+        """(point index, target index) of the points associated by prediction."""
+        return [(i, p.target) for i, p in enumerate(self.points) if p.target is not None]
+
+    def pairs(self) -> list[tuple[int, int]]:
+        """(point index, target index): the match's pairs when there is a match, else the predicted ones."""
+        return list(self.match.pairs) if self.match is not None else self.predicted_pairs()
+
+
+def valid_detection(uv, cov) -> bool:
+    """The one validity test of a detection: a finite centre with a symmetric positive definite covariance (a fit
+    that did not converge cleanly can return a degenerate one: such a detection is dropped, not trusted)."""
+    cov = np.asarray(cov, float)
+    if not (np.all(np.isfinite(uv)) and np.all(np.isfinite(cov)) and np.allclose(cov, cov.T, atol=1e-12)):
+        return False
+    try:
+        np.linalg.cholesky(cov)
+    except np.linalg.LinAlgError:
+        return False
+    return True
+
+
+def expected_targets(camera, T_body_cam, targets: BodyTargets, sizes_m: dict) -> list:
+    """Predicted image positions and radii (:class:`lasercal.image.detect.ExpectedTarget`) of the targets in front
+    of ``camera`` at ``T_body_cam`` (4, 4), for the detector."""
+    from ..image.detect import ExpectedTarget
+
+    p = transform_points(invert(T_body_cam), targets.xyz_body)
+    uv = camera.project(p)
+    inside = camera.in_image(uv, -PREDICTION_MARGIN * max(camera.width, camera.height))
+    out = []
+    for i in np.flatnonzero(inside & (p[:, 2] > MIN_RANGE_M)):
+        kind = targets.kinds[i]
+        size = sizes_m.get(kind, DEFAULT_TARGET_SIZE_M)
+        out.append(ExpectedTarget(uv=uv[i], radius_px=float(camera.fx * (size / 2) / p[i, 2]),
+                                  kind=kind if kind in sizes_m else None, target_id=targets.ids[i]))
+    return out
+
+
+def _read_checked(path, spec) -> np.ndarray:
+    from ..image.load import read_image
+
+    camera = spec.intrinsics
+    img = read_image(path)
+    if img.shape[:2] != (camera.height, camera.width):
+        raise InputError(f"image is {img.shape[1]}x{img.shape[0]} but the intrinsics say "
+                         f"{camera.width}x{camera.height}", path=str(path),
+                         fix=f"check the image belongs to camera '{spec.name}'")
+    return img
+
+
+def _detect(img, spec, detector: DetectorTargets, expected=None, gate_px=None) -> list:
+    from ..image.detect import detect_targets
+
+    found = detect_targets(img, spec.intrinsics, spec.modality, detector.kinds, detector.sizes_m, expected=expected,
+                           search_radius_px=gate_px)
+    return [d for d in found if d.usable and valid_detection(d.uv, d.cov)]
+
+
+def _match(points, targets: BodyTargets, spec, T_body_cam, min_matches: int):
+    """The PnP match of the points to the targets from the predicted pose (the one call of match_detections)."""
+    from ..solve.correspond import match_detections
+
+    return match_detections(np.array([p.uv for p in points]), targets.xyz_body, spec.intrinsics, T_body_cam,
+                            uv_cov=np.array([p.cov for p in points]), detection_kinds=[p.kind for p in points],
+                            target_kinds=targets.match_kinds, target_ids=list(targets.ids),
+                            points_cov=targets.cov_body, min_matches=min_matches)
+
+
+def observe_capture(capture: str, spec, image_path, T_body_cam: np.ndarray, targets: BodyTargets,
+                    detector: DetectorTargets, options: ObserveOptions) -> CaptureObservation:
+    """Observe one image: predict, read, detect, validate, associate, match (module docstring).
+
+    Parameters
+    ----------
+    capture : the capture id; spec : the camera's :class:`lasercal.model.robot.CameraSpec`; image_path : its image
+    T_body_cam : (4, 4) pose the targets are predicted from (the drawings' nominal, a solved chain, a calibration)
+    targets : the targets in the body frame; detector : kinds and sizes (:func:`detector_targets`)
+    options : search gate, PnP match and whole-image fallback (:class:`ObserveOptions`)
+
+    Raises
+    ------
+    InputError / OSError : the image cannot be read or its size is not the intrinsics'. A failed PnP match is not an
+    error: the observation then has ``match`` None and a note.
+    """
+    camera = spec.intrinsics
+    img = _read_checked(image_path, spec)
+    expected = expected_targets(camera, T_body_cam, targets, detector.sizes_m)
+    gate_px = 0.5 * (camera.fx + camera.fy) * options.search_rad
+    dets = _detect(img, spec, detector, expected, gate_px)
+    notes = []
+    if options.whole_image_fallback and options.min_matches is not None and len(dets) < options.min_matches:
+        blind = _detect(img, spec, detector)
+        if len(blind) > len(dets):
+            notes.append(f"{len(dets)} found near the predictions, {len(blind)} in the whole image: matching those")
+            dets = blind
+    index = targets.index()
+    points = tuple(ImagePoint(np.asarray(d.uv, float), np.asarray(d.cov, float), d.kind, "detected",
+                              index.get(d.target_id)) for d in dets)
+    match = None
+    if options.min_matches is not None and len(points) >= options.min_matches:
+        try:
+            match = _match(points, targets, spec, T_body_cam, options.min_matches)
+        except DegenerateError as exc:
+            notes.append(f"PnP matching failed ({exc}); using the predictions")
+    return CaptureObservation(capture, spec.name, Path(image_path), np.asarray(T_body_cam, float), len(expected),
+                              points, match, tuple(notes))
