@@ -3,12 +3,15 @@
 Reads what ``lasercal calibrate`` wrote into OUT:
 
 - ``calibration.yaml`` (FORMATS.md "Result"; required), loaded with :func:`lasercal.model.load_calibration`;
-- ``calibration_details.json`` (optional; schema_version 1): command, time, version, session and robot paths,
-  input hashes, the scan registration (fiducial residuals, scanner origins), the scan targets, the cameras'
-  intrinsics, per capture and camera the image, detections, reprojected targets, residuals, RMS and pose,
-  diagnostics (warnings, outliers, leave-one-out errors) and, when measured, repeatability.
+- ``calibration_details.json`` (optional), read with :func:`lasercal.model.details.load_details` into a
+  :class:`~lasercal.model.details.CalibrationDetails`: command, time, version, session and robot paths, input
+  hashes, the scan registration (fiducial residuals, scanner origins), the scan targets, the cameras' intrinsics,
+  per capture and camera the image, detections, reprojected targets, residuals, RMS and pose, diagnostics
+  (warnings, outliers, leave-one-out errors);
+- ``repeatability_<camera>.json`` (optional, written by ``lasercal repeatability ... --out OUT``).
 
-Every key of the details file is optional: what is missing is shown as "not available", never a crash. The HTML
+A missing details file leaves its sections "not available" (said in the report); an invalid one is an error
+naming the file, the key and the fix (the reader is strict), never a half-drawn report. The HTML
 embeds every image as ``data:image/png;base64``, carries its CSS inline and loads nothing from elsewhere (no
 scripts, fonts or links), so it can be mailed or archived alone. Units in the report: positions in metres, their
 sigma and deviations in millimetres; rotations as URDF roll-pitch-yaw in degrees, their sigma (about the body axes,
@@ -30,10 +33,10 @@ import numpy as np
 from .. import __version__
 from ..errors import InputError
 from ..geometry.pose import AXES, deviation, xyz_rpy_from_T
+from ..model.details import DETAILS_NAME, CalibrationDetails, ImageDetails
 from . import figures
 
 CALIBRATION_NAME = "calibration.yaml"
-DETAILS_NAME = "calibration_details.json"
 REPORT_HTML = "report.html"
 REPORT_PNG = "report.png"
 NA = "not available"
@@ -56,23 +59,26 @@ SECTIONS = (
 
 @dataclass
 class ReportInputs:
-    """What the report is made from. ``details`` is {} when calibration_details.json is absent or unreadable;
-    ``notes`` then says why (shown in the report)."""
+    """What the report is made from. ``details`` is None when calibration_details.json is absent (``notes`` then
+    says so, shown in the report); ``repeatability``: {camera: [group, ...]} from OUT/repeatability_*.json."""
 
     out_dir: Path
     calibration: object
-    details: dict = field(default_factory=dict)
+    details: CalibrationDetails | None = None
     robot: object | None = None
     notes: list = field(default_factory=list)
+    repeatability: dict = field(default_factory=dict)
 
 
 def load_report_inputs(out_dir) -> ReportInputs:
-    """Read OUT/calibration.yaml (required) and OUT/calibration_details.json (optional).
+    """Read OUT/calibration.yaml (required), OUT/calibration_details.json (optional) and OUT/repeatability_*.json.
 
-    Raises :class:`InputError` when OUT or its calibration.yaml is missing, or when the details file has another
-    schema_version than 1.
+    Raises :class:`InputError` when OUT or its calibration.yaml is missing, and the details reader's
+    ValidationError / InputError (naming file, key and fix) when the details file is invalid or of another
+    schema_version.
     """
     from ..model import load_calibration, load_robot
+    from ..model.details import load_details
 
     out_dir = Path(out_dir)
     if not out_dir.is_dir():
@@ -83,53 +89,27 @@ def load_report_inputs(out_dir) -> ReportInputs:
                          fix="run 'lasercal calibrate SESSION --out OUT' first, or give the folder it wrote")
     inputs = ReportInputs(out_dir, load_calibration(cal_path))
     det_path = out_dir / DETAILS_NAME
-    if not det_path.is_file():
-        inputs.notes.append(f"{DETAILS_NAME} is missing: detections, images, residuals and inputs are not shown")
+    if det_path.is_file():
+        inputs.details = load_details(det_path)
     else:
-        try:
-            details = json.loads(det_path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            details = None
-            inputs.notes.append(f"{DETAILS_NAME} could not be read ({exc}); its sections are not shown")
-        if isinstance(details, dict):
-            version = details.get("schema_version", 1)
-            if version != 1:
-                raise InputError(f"schema_version {version!r} is not supported (this lasercal reads 1)",
-                                 path=str(det_path), key="schema_version",
-                                 fix="write the report with the lasercal version that made the calibration")
-            inputs.details = details
-        elif details is not None:
-            inputs.notes.append(f"{DETAILS_NAME} is not a JSON object; its sections are not shown")
+        inputs.notes.append(f"{DETAILS_NAME} is missing: detections, images, residuals and inputs are not shown")
     # repeatability results kept beside the calibration (lasercal repeatability ... --out OUT writes
-    # OUT/repeatability_<camera>.json): shown when the details do not carry their own
-    if not isinstance(inputs.details.get("repeatability"), dict):
-        found = {}
-        for path in sorted(out_dir.glob("repeatability_*.json")):
-            try:
-                rep = json.loads(path.read_text())
-            except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-                inputs.notes.append(f"{path.name} could not be read ({exc})")
-                continue
-            if isinstance(rep, dict) and isinstance(rep.get("groups"), list):
-                found[str(rep.get("camera") or path.stem[len("repeatability_"):])] = rep
-        if found:
-            inputs.details = {**inputs.details, "repeatability": found}
-    robot_file = inputs.details.get("robot_file")
-    if isinstance(robot_file, str) and Path(robot_file).is_file():
+    # OUT/repeatability_<camera>.json)
+    for path in sorted(out_dir.glob("repeatability_*.json")):
+        try:
+            rep = json.loads(path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            inputs.notes.append(f"{path.name} could not be read ({exc})")
+            continue
+        if isinstance(rep, dict) and isinstance(rep.get("groups"), list):
+            inputs.repeatability[str(rep.get("camera") or path.stem[len("repeatability_"):])] = rep["groups"]
+    robot_file = inputs.details.robot_file if inputs.details is not None else None
+    if robot_file is not None and Path(robot_file).is_file():
         try:
             inputs.robot = load_robot(robot_file)
         except Exception as exc:  # the report still renders from the results alone
             inputs.notes.append(f"robot file {robot_file} could not be read: {exc}")
     return inputs
-
-
-def _g(d, *keys):
-    """d[k1][k2]... or None when any level is missing or not a mapping."""
-    for k in keys:
-        if not isinstance(d, dict) or k not in d:
-            return None
-        d = d[k]
-    return d
 
 
 def _num(v) -> float | None:
@@ -224,63 +204,54 @@ class CameraInfo:
 
 def _cameras(inputs: ReportInputs) -> dict[str, CameraInfo]:
     cal, details, robot = inputs.calibration, inputs.details, inputs.robot
+    recorded = details.cameras if details is not None else {}
     out = {}
-    names = list(cal.cameras) + [n for n in (details.get("cameras") or {}) if n not in cal.cameras]
+    names = list(cal.cameras) + [n for n in recorded if n not in cal.cameras]
     for i, name in enumerate(names):
-        d = _g(details, "cameras", name) or {}
+        d = recorded.get(name)
         spec = robot.cameras.get(name) if robot is not None else None
+        intr = spec.intrinsics if spec else None
         res = cal.cameras.get(name)
-        modality = d.get("modality") or (spec.modality if spec else None) or \
+        modality = (d.modality if d else None) or (spec.modality if spec else None) or \
             ("thermal" if "thermal" in name.lower() else "visible")
-        K = d.get("K")
-        K = np.asarray(K, float).reshape(3, 3) if isinstance(K, list) and len(K) == 9 else \
-            (spec.intrinsics.K if spec else None)
-        width = d.get("width") or (spec.intrinsics.width if spec else None)
-        height = d.get("height") or (spec.intrinsics.height if spec else None)
-        out[name] = CameraInfo(name, str(modality), (res.mount if res else d.get("mount")) or "?",
+        if d is not None:
+            K, width, height, dist, model = d.K, d.width, d.height, [float(v) for v in d.dist], d.distortion_model
+        elif intr is not None:
+            K, width, height, dist, model = intr.K, intr.width, intr.height, intr.dist.tolist(), intr.distortion_model
+        else:
+            K = width = height = dist = model = None
+        out[name] = CameraInfo(name, str(modality), (res.mount if res else (d.mount if d else None)) or "?",
                                res.frame if res else (spec.frame if spec else "?"),
-                               int(width) if width else None, int(height) if height else None, K,
-                               d.get("dist") if isinstance(d.get("dist"), list) else
-                               (spec.intrinsics.dist.tolist() if spec else None),
-                               d.get("distortion_model") or (spec.intrinsics.distortion_model if spec else None),
+                               int(width) if width else None, int(height) if height else None, K, dist, model,
                                figures.camera_colour(i))
     return out
 
 
 def _capture_ids(inputs: ReportInputs) -> list[str]:
-    ids = list((inputs.details.get("captures") or {}).keys())
+    ids = list(inputs.details.captures) if inputs.details is not None else []
     ids += [c for c in inputs.calibration.captures if c not in ids]
     return ids
 
 
-def _outlier_keys(details) -> set:
-    keys = set()
-    for o in _g(details, "diagnostics", "outliers") or []:
-        if isinstance(o, dict):
-            keys.add((str(o.get("capture")), str(o.get("camera")), str(o.get("target"))))
-    return keys
+def _outlier_keys(details: CalibrationDetails | None) -> set:
+    if details is None:
+        return set()
+    return {(o.capture, o.camera, o.target) for o in details.diagnostics.outliers}
 
 
-def _angles(details, cid: str, mount: str) -> tuple[float, float] | None:
-    a = _g(details, "captures", cid, "pan_tilt", mount)
-    if isinstance(a, (list, tuple)) and len(a) == 2 and all(_num(v) is not None for v in a):
-        return float(a[0]), float(a[1])
-    if isinstance(a, dict) and _num(a.get("pan_rad")) is not None and _num(a.get("tilt_rad")) is not None:
-        return float(a["pan_rad"]), float(a["tilt_rad"])
-    return None
+def _angles(details: CalibrationDetails | None, cid: str, mount: str) -> tuple[float, float] | None:
+    cap = details.captures.get(cid) if details is not None else None
+    return cap.pan_tilt.get(mount) if cap is not None else None
 
 
-def _capture_cam(details, cid: str, cam: str) -> dict | None:
-    c = _g(details, "captures", cid, "cameras", cam)
-    return c if isinstance(c, dict) else None
+def _capture_cam(details: CalibrationDetails | None, cid: str, cam: str) -> ImageDetails | None:
+    return details.image(cid, cam) if details is not None else None
 
 
 def _rms_over_captures(inputs: ReportInputs, cid: str, cam: str) -> float | None:
     c = _capture_cam(inputs.details, cid, cam)
-    if c is not None and c.get("status", "ok") == "ok":
-        v = _num(c.get("rms_px"))
-        if v is not None:
-            return v
+    if c is not None and c.used and c.rms_px is not None:
+        return _num(c.rms_px)
     r = inputs.calibration.captures.get(cid, {}).get(cam)
     return _num(r.rms_px) if r is not None else None
 
@@ -327,7 +298,7 @@ def build_page(inputs: ReportInputs) -> Page:
     cameras = _cameras(inputs)
     capture_ids = _capture_ids(inputs)
     outliers = _outlier_keys(details)
-    warnings = [str(w) for w in (_g(details, "diagnostics", "warnings") or [])]
+    warnings = list(details.diagnostics.warnings) if details is not None else []
 
     # verdict: joint RMS per camera, outliers, warnings, images used
     parts = []
@@ -340,13 +311,13 @@ def build_page(inputs: ReportInputs) -> Page:
             c = _capture_cam(details, cid, cam)
             if c is not None:
                 total += 1
-                used += c.get("status", "ok") == "ok"
+                used += c.used
             elif cam in cal.captures.get(cid, {}):
                 total += 1
                 used += 1
-    n_out = len(_g(details, "diagnostics", "outliers") or [])
-    outl = _plural(n_out, "outlier") if "diagnostics" in details else "outliers " + NA
-    warn = _plural(len(warnings), "warning") if "diagnostics" in details else "warnings " + NA
+    n_out = len(outliers)
+    outl = _plural(n_out, "outlier") if details is not None else "outliers " + NA
+    warn = _plural(len(warnings), "warning") if details is not None else "warnings " + NA
     verdict = ", ".join(parts + [outl, warn]) + (f"; {used} of {_plural(total, 'image')} used" if total else "")
 
     header = ["camera", "mount", "x", "y", "z", "roll", "pitch", "yaw", "RMS", "captures"]
@@ -362,20 +333,13 @@ def build_page(inputs: ReportInputs) -> Page:
 def _scene(inputs: ReportInputs, cameras: dict) -> figures.Scene:
     cal, details, robot = inputs.calibration, inputs.details, inputs.robot
     scene = figures.Scene()
-    sc = _g(details, "scan", "scanners_body")
-    if isinstance(sc, list) and sc:
-        try:
-            scene.scanners = np.asarray(sc, float).reshape(-1, 3)
-        except ValueError:
-            pass
-    for tid, t in (details.get("targets") or {}).items():
-        xyz = t.get("xyz_body") if isinstance(t, dict) else None
-        if isinstance(xyz, list) and len(xyz) == 3:
-            scene.targets[str(tid)] = (np.asarray(xyz, float), str(t.get("kind", "target")))
-    for fid, f in (_g(details, "scan", "fiducials") or {}).items():
-        xyz = f.get("xyz_body") if isinstance(f, dict) else None
-        if isinstance(xyz, list) and len(xyz) == 3:
-            scene.fiducials[str(fid)] = np.asarray(xyz, float)
+    if details is not None:
+        if len(details.scan.scanners_body):
+            scene.scanners = np.asarray(details.scan.scanners_body, float).reshape(-1, 3)
+        for tid, t in details.targets.items():
+            scene.targets[tid] = (np.asarray(t.xyz_body, float), t.kind)
+        for fid, f in details.scan.fiducials.items():
+            scene.fiducials[fid] = np.asarray(f.xyz_body, float)
     if robot is not None:
         for f in robot.fiducials:
             if f.id not in scene.fiducials:
@@ -435,20 +399,20 @@ def _summary(page: Page) -> str:
         cards.append(f'<div class="card" style="border-top-color:{info.colour}"><div class="big">'
                      f'{esc(fmt_px(r.rms_px) if r else NA)}</div><div>{esc(name)} RMS reprojection error'
                      f'</div></div>')
-    n_out = len(_g(details, "diagnostics", "outliers") or [])
-    cards.append(f'<div class="card"><div class="big">{n_out if "diagnostics" in details else "n/a"}</div>'
-                 f'<div>outliers</div></div>')
-    cards.append(f'<div class="card"><div class="big">{len(page.warnings) if "diagnostics" in details else "n/a"}'
+    cards.append(f'<div class="card"><div class="big">{len(page.outliers) if details is not None else "n/a"}'
+                 f'</div><div>outliers</div></div>')
+    cards.append(f'<div class="card"><div class="big">{len(page.warnings) if details is not None else "n/a"}'
                  f'</div><div>warnings</div></div>')
     cards.append(f'<div class="card"><div class="big">{esc(fmt_mm(cal.T_body_scan_rms_m))}</div>'
                  f'<div>scan registration RMS at the fiducials</div></div>')
     if page.images_total:
         cards.append(f'<div class="card"><div class="big">{page.images_used}/{page.images_total}</div>'
                      f'<div>images used</div></div>')
+    prov = details.provenance if details is not None else None
     rows = [("robot", esc(cal.robot) + f" (body frame <code>{esc(cal.body_frame)}</code>)"),
-            ("session", esc(str(details.get("session"))) if details.get("session") else _na()),
-            ("calibrated", esc(str(details.get("time") or gen.get("time") or NA))),
-            ("lasercal", esc(str(details.get("lasercal_version") or gen.get("lasercal_version") or NA))),
+            ("session", esc(details.session) if details is not None else _na()),
+            ("calibrated", esc(str((prov.time if prov else None) or gen.get("time") or NA))),
+            ("lasercal", esc(str((prov.lasercal_version if prov else None) or gen.get("lasercal_version") or NA))),
             ("report written", esc(_now()) + f" by lasercal {esc(__version__)}")]
     notes = "".join(f'<p class="warn">{esc(n)}</p>' for n in page.inputs.notes)
     warn = ""
@@ -519,13 +483,13 @@ def _capture_rows(page: Page) -> tuple[str, dict]:
             rms_series[name].append(_rms_over_captures(page.inputs, cid, name))
             if c is None and r is None:
                 continue
-            status = (c or {}).get("status", "ok")
-            reason = (c or {}).get("reason")
-            dets = (c or {}).get("detections") or []
-            matched = sum(1 for d in dets if isinstance(d, dict) and d.get("target") is not None)
-            res = (c or {}).get("residuals_px") or {}
-            norms = [math.hypot(*v) for v in res.values() if isinstance(v, list) and len(v) == 2]
-            n_out = sum(1 for t in res if (cid, name, str(t)) in page.outliers)
+            status = c.status if c is not None else "ok"
+            reason = c.reason if c is not None else None
+            dets = c.detections if c is not None else ()
+            matched = sum(1 for d in dets if d.target is not None)
+            res = c.residuals_px if c is not None else {}
+            norms = [math.hypot(*v) for v in res.values()]
+            n_out = sum(1 for t in res if (cid, name, t) in page.outliers)
             a = _angles(details, cid, info.mount) if info.mount != "body" else None
             angles = f"{a[0]:+.4f} / {a[1]:+.4f}" if a else ("fixed" if info.mount == "body" else NA)
             dev_t = dev_r = NA
@@ -567,20 +531,18 @@ def _residuals(page: Page) -> str:
         uv, res, bad, sig = [], [], [], []
         for cid in page.capture_ids:
             c = _capture_cam(details, cid, name)
-            if c is None or c.get("status", "ok") != "ok":
+            if c is None or not c.used:
                 continue
-            det_uv = {str(d.get("target")): d for d in c.get("detections") or [] if isinstance(d, dict)
-                      and d.get("target") is not None}
-            for tid, r in (c.get("residuals_px") or {}).items():
-                d = det_uv.get(str(tid))
-                if d is None or not isinstance(r, list) or len(r) != 2:
+            det_uv = {d.target: d for d in c.detections if d.target is not None}
+            for tid, r in c.residuals_px.items():
+                d = det_uv.get(tid)
+                if d is None:
                     continue
-                uv.append(d.get("uv"))
-                res.append(r)
-                bad.append((cid, name, str(tid)) in page.outliers)
-                s = d.get("sigma_px")
-                if isinstance(s, list) and s:
-                    sig.append(float(np.mean(s)))
+                uv.append(list(d.uv))
+                res.append(list(r))
+                bad.append((cid, name, tid) in page.outliers)
+                if len(d.sigma_px):
+                    sig.append(float(np.mean(d.sigma_px)))
         if not uv:
             parts.append(f"<h3>{esc(name)}</h3><p>{_na('residuals over the image not available')}</p>")
             continue
@@ -596,23 +558,20 @@ def _residuals(page: Page) -> str:
 def _shot(page: Page, cid: str, name: str) -> str:
     """One annotated image of the images section, as a <figure>."""
     c = _capture_cam(page.inputs.details, cid, name)
-    image = c.get("image")
-    status = c.get("status", "ok")
-    dets = [d for d in c.get("detections") or [] if isinstance(d, dict) and isinstance(d.get("uv"), list)]
+    image, status, dets = c.image, c.status, c.detections
     marks = figures.Marks(
-        detections=[(d["uv"], d.get("target"), (cid, name, str(d.get("target"))) in page.outliers) for d in dets],
-        reprojected={str(t): uv for t, uv in (c.get("reprojected") or {}).items()
-                     if isinstance(uv, list) and len(uv) == 2},
-        residuals={str(t): r for t, r in (c.get("residuals_px") or {}).items() if isinstance(r, list) and len(r) == 2})
-    matched = sum(1 for d in dets if d.get("target") is not None)
+        detections=[(list(d.uv), d.target, (cid, name, d.target) in page.outliers) for d in dets],
+        reprojected={t: list(uv) for t, uv in c.reprojected.items()},
+        residuals={t: list(r) for t, r in c.residuals_px.items()})
+    matched = sum(1 for d in dets if d.target is not None)
     info = page.cameras[name]
     a = _angles(page.inputs.details, cid, info.mount) if info.mount != "body" else None
     where = f" · pan {a[0]:+.4f}, tilt {a[1]:+.4f} rad" if a else ""
     cap = (f"<b>{esc(cid)} · {esc(name)}</b>{esc(where)} — {matched} of {_plural(len(dets), 'detection')} matched, "
-           f"RMS {esc(fmt_px(c.get('rms_px')))}")
-    if status != "ok":
+           f"RMS {esc(fmt_px(c.rms_px))}")
+    if not c.used:
         cap = (f"<b>{esc(cid)} · {esc(name)}</b> — <span class='bad'>{esc(status)}</span>: "
-               f"{esc(str(c.get('reason') or 'no reason given'))}")
+               f"{esc(str(c.reason or 'no reason given'))}")
         marks = figures.Marks()
     if image and Path(image).is_file():
         try:
@@ -622,7 +581,7 @@ def _shot(page: Page, cid: str, name: str) -> str:
     else:
         what = esc("image not found: " + str(image)) if image else _na("no image")
         body = f'<div class="placeholder">{what}</div>'
-    return (f'<figure class="shot{" skipped" if status != "ok" else ""}" data-capture="{esc(cid)}" '
+    return (f'<figure class="shot{" skipped" if not c.used else ""}" data-capture="{esc(cid)}" '
             f'data-camera="{esc(name)}">{body}<figcaption>{cap}</figcaption></figure>')
 
 
@@ -633,7 +592,7 @@ def _images(page: Page) -> str:
               f'<span style="color:#e6c800">— residual × {figures.RESIDUAL_GAIN:g}</span> '
               '<span style="color:#ff2828">◯ outlier</span> '
               '<span style="color:#ff9600">◯ ? detection matched to no target</span></p>')
-    if not details.get("captures"):
+    if details is None or not details.captures:
         return _section("images", _na("detections and images not available (no calibration_details.json captures)"))
     blocks = []
     for name in page.cameras:
@@ -665,15 +624,15 @@ def _scene_section(page: Page) -> str:
 
 def _scan(page: Page) -> str:
     cal, details = page.inputs.calibration, page.inputs.details
-    scan = details.get("scan") if isinstance(details.get("scan"), dict) else {}
-    sig = scan.get("T_body_scan_sigma_at_fiducials") or {}
+    scan = details.scan if details is not None else None
+    sig = scan.T_body_scan_sigma_at_fiducials if scan is not None else {}
     xyz, rpy = xyz_rpy_from_T(cal.T_body_scan)
-    pts = scan.get("points")
-    rows = [("scan file", esc(str(scan.get("file"))) if scan.get("file") else _na()),
-            ("points", f"{int(pts):,}" if _num(pts) is not None else _na()),
+    pts = scan.points if scan is not None else None
+    n_stations = len(scan.scanners_body) if scan is not None else 0
+    rows = [("scan file", esc(scan.file) if scan is not None else _na()),
+            ("points", f"{int(pts):,}" if pts is not None else _na()),
             ("RMS at the fiducials", esc(fmt_mm(cal.T_body_scan_rms_m))),
-            ("scanner stations", str(len(scan.get("scanners_body") or [])) if scan.get("scanners_body")
-             else _na())]
+            ("scanner stations", str(n_stations) if n_stations else _na())]
     pose = ('<table class="data" id="scan-pose"><thead><tr><th></th><th>x</th><th>y</th><th>z</th><th>roll</th>'
             '<th>pitch</th><th>yaw</th></tr></thead><tbody><tr><td><code>T_body_scan</code></td>'
             + "".join(_cell(fmt_m(v, 4), fmt_mm(sig.get(a)) if sig else NA) for v, a in zip(xyz, AXES[:3]))
@@ -681,39 +640,30 @@ def _scan(page: Page) -> str:
             + '</tr></tbody></table><p class="note">± at the fiducials: the registration\'s per-axis sigma '
             'where the robot is (a georeferenced origin far away would make the sigma of the origin meaningless).'
             '</p>')
-    fid = scan.get("fiducials") or {}
-    unmatched = [str(u) for u in scan.get("unmatched_fiducials") or []]
     frows = []
-    for fid_id, f in fid.items():
-        xyzb = f.get("xyz_body") if isinstance(f, dict) else None
-        frows.append(f"<tr><td>{esc(str(fid_id))}</td>" + ("".join(_cell(fmt_m(v, 4)) for v in xyzb) if
-                     isinstance(xyzb, list) and len(xyzb) == 3 else _cell(NA) * 3) +
-                     _cell(fmt_mm(_g(f, "residual_m"))) + "<td>matched</td></tr>")
-    for u in unmatched:
+    for fid_id, f in (scan.fiducials if scan is not None else {}).items():
+        frows.append(f"<tr><td>{esc(fid_id)}</td>" + "".join(_cell(fmt_m(v, 4)) for v in f.xyz_body) +
+                     _cell(fmt_mm(f.residual_m)) + "<td>matched</td></tr>")
+    for u in (scan.unmatched_fiducials if scan is not None else ()):
         frows.append(f'<tr class="skipped"><td>{esc(u)}</td>' + _cell(NA) * 4 +
                      '<td class="bad">not found in the scan</td></tr>')
     fid_html = ('<h3>Fiducials</h3><table class="data" id="fiducial-table"><thead><tr><th>id</th><th>x</th>'
                 '<th>y</th><th>z</th><th>residual</th><th></th></tr></thead><tbody>' + "".join(frows) +
                 "</tbody></table>") if frows else f"<h3>Fiducials</h3><p>{_na()}</p>"
-    targets = details.get("targets") or {}
-    loo = _g(details, "diagnostics", "loo_px") or {}
+    targets = details.targets if details is not None else {}
+    loo = details.diagnostics.loo_px if details is not None else {}
     seen = {}
     for cid in page.capture_ids:
         for name in page.cameras:
-            c = _capture_cam(details, cid, name) or {}
-            for t in (c.get("residuals_px") or {}):
-                seen.setdefault(str(t), set()).add(name)
+            c = _capture_cam(details, cid, name)
+            for t in (c.residuals_px if c is not None else {}):
+                seen.setdefault(t, set()).add(name)
     trows = []
     for tid, t in targets.items():
-        if not isinstance(t, dict):
-            continue
-        xyzb, s = t.get("xyz_body"), t.get("sigma_m")
-        xyz_cells = "".join(_cell(fmt_m(v, 4), fmt_mm(s[k]) if isinstance(s, list) and len(s) == 3 else NA)
-                            for k, v in enumerate(xyzb)) if isinstance(xyzb, list) and len(xyzb) == 3 else \
-            _cell(NA) * 3
-        trows.append(f"<tr><td>{esc(str(tid))}</td>{_td(t.get('kind'))}{xyz_cells}"
-                     f"<td class='num'>{esc(str(t.get('n_points', NA)))}</td>{_cell(fmt_px(loo.get(tid)))}"
-                     f"<td>{esc(', '.join(sorted(seen.get(str(tid), []))) or '—')}</td></tr>")
+        xyz_cells = "".join(_cell(fmt_m(v, 4), fmt_mm(t.sigma_m[k])) for k, v in enumerate(t.xyz_body))
+        trows.append(f"<tr><td>{esc(tid)}</td>{_td(t.kind)}{xyz_cells}"
+                     f"<td class='num'>{t.n_points}</td>{_cell(fmt_px(loo.get(tid)))}"
+                     f"<td>{esc(', '.join(sorted(seen.get(tid, []))) or '—')}</td></tr>")
     tgt_html = ('<h3>Scene targets</h3><table class="data" id="target-table"><thead><tr><th>id</th><th>kind</th>'
                 '<th>x</th><th>y</th><th>z</th><th>scan points</th><th>leave-one-out</th><th>seen by</th></tr></thead>'
                 '<tbody>' + "".join(trows) + '</tbody></table><p class="note">Target centres in the body frame '
@@ -722,18 +672,8 @@ def _scan(page: Page) -> str:
     return _section("scan", _kv(rows) + pose + fid_html + tgt_html)
 
 
-def _repeatability_blocks(details) -> list[tuple[str | None, list]]:
-    rep = details.get("repeatability")
-    if not isinstance(rep, dict):
-        return []
-    if isinstance(rep.get("groups"), list):
-        return [(rep.get("camera"), rep["groups"])]
-    return [(str(cam), r["groups"]) for cam, r in rep.items() if isinstance(r, dict)
-            and isinstance(r.get("groups"), list)]
-
-
 def _repeatability(page: Page) -> str:
-    blocks = _repeatability_blocks(page.inputs.details)
+    blocks = list(page.inputs.repeatability.items())
     if not blocks:
         why = "repeatability not available: the session has no repeated positions, or it was not measured"
         return _section("repeatability", f"<p>{_na(why)}</p>")
@@ -762,61 +702,53 @@ def _repeatability(page: Page) -> str:
 
 def _diagnostics(page: Page) -> str:
     details = page.inputs.details
-    if "diagnostics" not in details:
+    if details is None:
         return _section("diagnostics", f"<p>{_na('diagnostics not available')}</p>" +
                         "".join(f'<p class="warn">{esc(n)}</p>' for n in page.inputs.notes))
+    diag, joint = details.diagnostics, details.joint
     warn = ("<h3>Warnings</h3><ul class='warnings'>" + "".join(f"<li>{esc(w)}</li>" for w in page.warnings)
             + "</ul>") if page.warnings else "<h3>Warnings</h3><p>none</p>"
-    outl = _g(details, "diagnostics", "outliers") or []
-    rows = "".join(f"<tr><td>{esc(str(o.get('capture')))}</td><td>{esc(str(o.get('camera')))}</td>"
-                   f"<td>{esc(str(o.get('target')))}</td>{_cell(fmt_px(o.get('residual_px')))}</tr>"
-                   for o in outl if isinstance(o, dict))
+    rows = "".join(f"<tr><td>{esc(o.capture)}</td><td>{esc(o.camera)}</td>"
+                   f"<td>{esc(o.target)}</td>{_cell(fmt_px(o.residual_px))}</tr>" for o in diag.outliers)
     out_html = ('<h3>Outliers (left out of the solve)</h3><table class="data" id="outlier-table"><thead><tr>'
                 '<th>capture</th><th>camera</th><th>target</th><th>residual</th></tr></thead><tbody>'
                 f'{rows}</tbody></table>') if rows else "<h3>Outliers</h3><p>none</p>"
     extra = []
-    skipped = [k for k in _g(details, "diagnostics", "skipped") or [] if isinstance(k, dict)]
-    if skipped:
-        rows = "".join(f"<tr><td>{esc(str(k.get('capture')))}</td><td>{esc(str(k.get('camera')))}</td>"
-                       f"<td>{esc(str(k.get('reason')))}</td></tr>" for k in skipped)
-        extra.append(f'<h3>Skipped images ({len(skipped)})</h3><table class="data" id="skipped-table"><thead><tr>'
-                     f'<th>capture</th><th>camera</th><th>reason</th></tr></thead><tbody>{rows}</tbody></table>')
-    degeneracy = [d for d in _g(details, "diagnostics", "degeneracy") or [] if isinstance(d, dict)]
-    if degeneracy:
+    if diag.skipped:
+        rows = "".join(f"<tr><td>{esc(k.capture)}</td><td>{esc(k.camera)}</td><td>{esc(k.reason)}</td></tr>"
+                       for k in diag.skipped)
+        extra.append(f'<h3>Skipped images ({len(diag.skipped)})</h3><table class="data" id="skipped-table"><thead>'
+                     f'<tr><th>capture</th><th>camera</th><th>reason</th></tr></thead><tbody>{rows}</tbody></table>')
+    if diag.degeneracy:
         extra.append("<h3>Poorly determined</h3><ul class='warnings'>" + "".join(
-            f"<li><b>{esc(str(d.get('subject', '')))}</b>: {esc(str(d.get('message', d.get('code', ''))))}</li>"
-            for d in degeneracy) + "</ul>")
+            f"<li><b>{esc(d.subject)}</b>: {esc(d.message or d.code)}</li>" for d in diag.degeneracy) + "</ul>")
     facts = []
-    chi2 = _num(_g(details, "diagnostics", "chi2_reduced"))
-    if chi2 is not None:
-        facts.append(("reduced chi-square", f"{chi2:.3g} (about 1 when the detection sigmas are right)"))
-    joint = details.get("joint") if isinstance(details.get("joint"), dict) else {}
-    if _num(joint.get("n_observations")) is not None:
-        facts.append(("observations / parameters", f"{int(joint['n_observations'])} / {joint.get('n_params', NA)}"))
-    for cam, pc in (joint.get("per_camera") or {}).items():
-        if isinstance(pc, dict):
-            facts.append((f"{cam}", f"RMS {fmt_px(pc.get('rms_px'))}, worst {fmt_px(pc.get('worst_px'))}, "
-                                    f"{pc.get('n_points', NA)} points, {pc.get('n_outliers', NA)} outliers"))
-    if facts:
-        extra.append("<h3>Joint solve</h3>" + _kv([(k, esc(v)) for k, v in facts]))
+    if diag.chi2_reduced is not None:
+        facts.append(("reduced chi-square", f"{diag.chi2_reduced:.3g} (about 1 when the detection sigmas are right)"))
+    facts.append(("observations / parameters", f"{joint.n_observations} / {joint.n_params}"))
+    for cam, pc in joint.per_camera.items():
+        facts.append((f"{cam}", f"RMS {fmt_px(pc.rms_px)}, worst {fmt_px(pc.worst_px)}, "
+                                f"{pc.n_points} points, {pc.n_outliers} outliers"))
+    extra.append("<h3>Joint solve</h3>" + _kv([(k, esc(v)) for k, v in facts]))
     return _section("diagnostics", warn + out_html + "".join(extra) +
                     "".join(f'<p class="warn">{esc(n)}</p>' for n in page.inputs.notes))
 
 
 def _provenance(page: Page) -> str:
     cal, details = page.inputs.calibration, page.inputs.details
-    command = details.get("command") or (cal.generated or {}).get("command")
+    prov = details.provenance if details is not None else None
+    gen = cal.generated or {}
+    command = (prov.command if prov else None) or gen.get("command")
     out_dir = page.inputs.out_dir.resolve()
     rows = [("calibration", esc(str(out_dir / CALIBRATION_NAME))),
-            ("details", esc(str(out_dir / DETAILS_NAME)) if details else _na()),
-            ("session", esc(str(details.get("session"))) if details.get("session") else _na()),
-            ("robot", esc(str(details.get("robot_file"))) if details.get("robot_file") else _na()),
-            ("time", esc(str(details.get("time") or (cal.generated or {}).get("time") or NA))),
-            ("lasercal", esc(str(details.get("lasercal_version") or (cal.generated or {}).get("lasercal_version")
-                                 or NA)))]
+            ("details", esc(str(out_dir / DETAILS_NAME)) if details is not None else _na()),
+            ("session", esc(details.session) if details is not None else _na()),
+            ("robot", esc(details.robot_file) if details is not None else _na()),
+            ("time", esc(str((prov.time if prov else None) or gen.get("time") or NA))),
+            ("lasercal", esc(str((prov.lasercal_version if prov else None) or gen.get("lasercal_version") or NA)))]
     cmd = (f'<pre class="command" id="command">{esc(command)}</pre>' if command
            else f"<p>{_na('command not available')}</p>")
-    inputs = details.get("inputs") or {}
+    inputs = prov.inputs if prov else {}
     if inputs:
         ih = ('<h3>Input hashes</h3><table class="data hashes" id="input-hashes"><thead><tr><th>input</th>'
               '<th>SHA-256</th></tr></thead><tbody>' + "".join(
@@ -912,17 +844,19 @@ def render_summary_png(page: Page) -> bytes:
     header = ["camera", "x", "y", "z", "roll", "pitch", "yaw", "RMS", "captures"]
     _, series = _capture_rows(page)
     joint = {n: _num(cal.cameras[n].rms_px) if n in cal.cameras else None for n in page.cameras}
-    command = details.get("command") or (cal.generated or {}).get("command") or ""
-    footer = (f"{command}    |    calibrated {details.get('time') or (cal.generated or {}).get('time') or '?'}, "
-              f"lasercal {details.get('lasercal_version') or __version__}    |    ± one sigma per axis: mm along, "
-              "mrad about the body axes; orientation as URDF roll-pitch-yaw")
-    fid = _g(details, "scan", "fiducials") or {}
-    unmatched = _g(details, "scan", "unmatched_fiducials") or []
+    prov = details.provenance if details is not None else None
+    gen = cal.generated or {}
+    command = (prov.command if prov else None) or gen.get("command") or ""
+    footer = (f"{command}    |    calibrated {(prov.time if prov else None) or gen.get('time') or '?'}, "
+              f"lasercal {(prov.lasercal_version if prov else None) or __version__}    |    ± one sigma per axis: "
+              "mm along, mrad about the body axes; orientation as URDF roll-pitch-yaw")
+    scan = details.scan if details is not None else None
     scan_line = f"scan registration: RMS {fmt_mm(cal.T_body_scan_rms_m)} at the fiducials"
-    if fid or unmatched:
-        scan_line += f" ({len(fid)} of {len(fid) + len(unmatched)} found)"
-    if _num(_g(details, "scan", "points")) is not None:
-        scan_line += f", {int(details['scan']['points']):,} scan points, {len(details.get('targets') or {})} targets"
+    if scan is not None and (scan.fiducials or scan.unmatched_fiducials):
+        n_fid = len(scan.fiducials)
+        scan_line += f" ({n_fid} of {n_fid + len(scan.unmatched_fiducials)} found)"
+    if scan is not None and scan.points is not None:
+        scan_line += f", {scan.points:,} scan points, {len(details.targets)} targets"
     notes = [scan_line] + [f"warning: {w}" for w in page.warnings[:3]]
     if len(page.warnings) > 3:
         notes.append(f"... and {len(page.warnings) - 3} more warnings (see report.html)")
