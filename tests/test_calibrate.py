@@ -13,9 +13,11 @@ import numpy as np
 import pytest
 import yaml
 
+from demo_output import calibrated_demo
 from lasercal.cli import main
 from lasercal.geometry.pose import T_from_pose_dict, T_from_xyz_quat, deviation, deviation_from_dict
 from lasercal.model import load_calibration
+from lasercal.model.details import load_details
 from lasercal.model.history import versions
 
 DEMO = Path(__file__).resolve().parents[1] / "scans" / "roaz2_demo"
@@ -28,9 +30,8 @@ def truth():
 
 @pytest.fixture(scope="module")
 def out(tmp_path_factory):
-    out = tmp_path_factory.mktemp("cal") / "out"
-    assert main(["calibrate", str(DEMO), "--out", str(out), "--quiet"]) == 0
-    return out
+    """The demo calibrated once per test session (shared with the report tests: read only)."""
+    return calibrated_demo(tmp_path_factory)
 
 
 def test_outputs_written(out):
@@ -44,8 +45,10 @@ def test_outputs_written(out):
     vs = versions(out)
     assert [v.kind for v in vs] == ["calibrate"]
     assert (vs[0].path / "calibration.yaml").read_bytes() == (out / "calibration.yaml").read_bytes()
-    details = json.loads((out / "calibration_details.json").read_text())
-    assert details["inputs"]["scan"].startswith("sha256:") and details["captures"]
+    details = load_details(out / "calibration_details.json")
+    assert details.provenance.inputs["scan"].startswith("sha256:") and details.captures
+    assert details.provenance.command == cal.generated["command"]
+    assert set(details.targets) and all(im.used for c in details.captures.values() for im in c.cameras.values())
 
 
 def test_fixed_camera_against_truth(out, truth):
@@ -116,9 +119,10 @@ def test_missing_image_is_skipped_and_counted(tmp_path, capsys):
     assert main(["calibrate", str(s), "--out", str(out), "--quiet", "--no-report"]) == 0
     text = capsys.readouterr().out
     assert "images skipped" in text
-    details = json.loads((out / "calibration_details.json").read_text())
-    reasons = {(d["capture"], d["camera"]): d["reason"] for d in details["diagnostics"]["skipped"]}
+    details = load_details(out / "calibration_details.json")
+    reasons = {(k.capture, k.camera): k.reason for k in details.diagnostics.skipped}
     assert "not found" in reasons[("c002", "thermal")]
+    assert details.image("c002", "thermal").status == "skipped" and not details.image("c002", "thermal").detections
     assert "c002" not in load_calibration(out / "calibration.yaml").captures
 
 

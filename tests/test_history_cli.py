@@ -1,17 +1,16 @@
 """lasercal history: the table and plot of camera drift and zero offsets across an output folder's versions.
 
-Built from the report fixture's calibration (no simulation): a calibrate version, a check, and a corrected
-calibration whose chain is moved by a known pan offset.
+Built from the demo's real calibration (tests/demo_output.py, calibrated once per test session): a calibrate
+version, a check, and a corrected calibration whose chain is moved by a known pan offset.
 """
 
 from __future__ import annotations
 
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 
+from demo_output import calibrated_demo, copy_output
 from lasercal.cli import main
 from lasercal.geometry.pantilt import PanTiltChain
 from lasercal.geometry.pose import rot_z
@@ -19,12 +18,9 @@ from lasercal.model import load_calibration
 from lasercal.model.calibration import calibration_yaml_bytes
 from lasercal.model.history import add_version
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from tests.report_fixture import build_report_fixture  # noqa: E402
 
-
-def test_history_table_json_plot(tmp_path, capsys):
-    out = build_report_fixture(tmp_path / "out", seed=2)
+def test_history_table_json_plot(tmp_path, tmp_path_factory, capsys):
+    out = copy_output(calibrated_demo(tmp_path_factory), tmp_path / "out", ("calibration.yaml",))
     cal = load_calibration(out / "calibration.yaml")
     add_version(out, "calibrate", {"calibration.yaml": (out / "calibration.yaml").read_bytes()}, {"command": "t"})
     check = {"status": "drift", "pan_tilts": {"ptu": {"pan_offset_rad": 0.004, "tilt_offset_rad": -0.0002}},

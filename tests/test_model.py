@@ -394,15 +394,16 @@ def make_calibration(seed=0) -> Calibration:
     sigma = dict(zip(("x_m", "y_m", "z_m", "roll_rad", "pitch_rad", "yaw_rad"), rng.uniform(1e-4, 1e-2, 6)))
     T_scan = T()
     T_scan[:3, 3] += [312345.678, 4567890.123, 45.6]  # UTM-sized numbers must survive
+    A = rng.normal(scale=1e-3, size=(6, 6))
     return Calibration(
         robot="testbot", body_frame="base_link", generated={"time": "t", "lasercal_version": "0", "command": "c"},
         T_body_scan=T_scan, T_body_scan_rms_m=0.0021,
-        cameras={"visible": CameraResult("visible_optical", "body", T(), sigma, 0.31),
+        cameras={"visible": CameraResult("visible_optical", "body", T(), sigma, 0.31, A @ A.T),
                  "thermal": CameraResult("thermal_optical", "ptu", None, None, 0.42)},
         pan_tilts={"ptu": PanTiltChain(T(), T(), T())},
         captures={"c001": {"visible": CaptureResult(T(), sigma, 0.3, 64), "thermal": CaptureResult(T(), None, 0.5, 9)},
                   "002": {"visible": CaptureResult(T(), sigma, None, 12)}},
-        extra={"diagnostics": {"outliers": 0}})
+        extra={"diagnostics": {"outliers": 0}}, robot_file="../robots/testbot.yaml")
 
 
 def assert_calibrations_equal(a: Calibration, b: Calibration, atol=1e-12):
@@ -413,12 +414,15 @@ def assert_calibrations_equal(a: Calibration, b: Calibration, atol=1e-12):
 
     close(a.T_body_scan, b.T_body_scan)
     assert a.T_body_scan_rms_m == b.T_body_scan_rms_m
-    assert (a.robot, a.body_frame, a.extra) == (b.robot, b.body_frame, b.extra)
+    assert (a.robot, a.body_frame, a.extra, a.robot_file) == (b.robot, b.body_frame, b.extra, b.robot_file)
     assert list(a.cameras) == list(b.cameras)
     for name, ca in a.cameras.items():
         cb = b.cameras[name]
         assert (ca.frame, ca.mount, ca.sigma, ca.rms_px) == (cb.frame, cb.mount, cb.sigma, cb.rms_px)
         assert (ca.T_body_cam is None) == (cb.T_body_cam is None)
+        assert (ca.cov is None) == (cb.cov is None)
+        if ca.cov is not None:
+            np.testing.assert_array_equal(ca.cov, cb.cov)
         if ca.T_body_cam is not None:
             close(ca.T_body_cam, cb.T_body_cam)
     for name, pa in a.pan_tilts.items():
@@ -447,7 +451,8 @@ def test_calibration_round_trip(tmp_path):
     assert text.startswith("# lasercal calibration")
     assert "# command: lasercal calibrate 's x'" in text
     assert list(read_yaml(path)) == ["schema_version", "robot", "body_frame", "generated", "T_body_scan", "cameras",
-                                     "pan_tilts", "captures", "diagnostics"]
+                                     "pan_tilts", "captures", "robot_file", "covariance", "diagnostics"]
+    assert list(read_yaml(path)["covariance"]) == ["order", "visible"]
     assert list(read_yaml(path)["T_body_scan"]) == ["xyz_m", "quat_xyzw", "rms_m"]
     assert "thermal:\n    frame: thermal_optical\n    mount: ptu\n    rms_px: 0.42\n" in text
 
@@ -487,6 +492,13 @@ CALIBRATION_ERRORS = [
     (lambda d: d["captures"]["c001"].update(lidar={}), "captures.c001.lidar", ["not one of the cameras"]),
     (lambda d: d["captures"]["c001"]["visible"].update(n_points=True), "captures.c001.visible.n_points", ["integer"]),
     (lambda d: d["T_body_scan"].pop("rms_m"), "T_body_scan.rms_m", ["missing"]),
+    (lambda d: d.update(robot_file=3), "robot_file", ["string"]),
+    (lambda d: d["covariance"].update(order="rotX rotY rotZ x y z"), "covariance.order", ["this lasercal reads"]),
+    (lambda d: d["covariance"].update(thermal=d["covariance"]["visible"]), "covariance.thermal",
+     ["not a fixed camera"]),
+    (lambda d: d["covariance"]["visible"].pop(), "covariance.visible", ["6x6"]),
+    (lambda d: d["covariance"]["visible"][2].append(0.0), "covariance.visible", ["6x6"]),
+    (lambda d: d["covariance"]["visible"][1].__setitem__(3, "x"), "covariance.visible[1][3]", ["number"]),
 ]
 
 

@@ -1,6 +1,8 @@
-"""The calibration report renders: written for a fake calibration of the bundled demo session, opened in headless
-Chromium, and checked from the rendered DOM (every section, one pose row per camera, every image a non-empty
-embedded PNG of its declared size). The screenshot goes to out/test-artifacts/report.png.
+"""The calibration report renders: written for a REAL calibrate output of the bundled demo session (calibrated
+once per test session, see tests/demo_output.py) and for edge cases built through the typed details record
+(tests/report_fixture.py), opened in headless Chromium, and checked from the rendered DOM (every section, one pose
+row per camera, every image a non-empty embedded PNG of its declared size). The screenshot goes to
+out/test-artifacts/report.png.
 
 Chromium is Debian's ``chromium`` package; when it is missing and the tests run as root it is installed here
 (tools/browser.py), otherwise the browser tests are skipped with the reason.
@@ -20,16 +22,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from demo_output import calibrated_demo, copy_output
+from lasercal.model.details import DETAILS_NAME, load_details
 from lasercal.report import write_report
 from lasercal.report.figures import png_size
 from lasercal.report.html import SECTIONS
+from report_fixture import edge_case_output
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools"))
-sys.path.insert(0, str(ROOT))
 
 import browser  # noqa: E402  (tools/browser.py)
-from tests.report_fixture import build_report_fixture  # noqa: E402
 
 ARTIFACTS = ROOT / "out" / "test-artifacts"
 
@@ -76,8 +79,17 @@ def parse(html_text: str) -> _Dom:
 
 
 @pytest.fixture(scope="module")
-def report_dir(tmp_path_factory):
-    out = build_report_fixture(tmp_path_factory.mktemp("report") / "out", seed=3)
+def demo_out(tmp_path_factory):
+    """The real calibrate output of the demo (report.html written by lasercal calibrate itself); read only."""
+    return calibrated_demo(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def edge_dir(demo_out, tmp_path_factory):
+    """The demo output with one outlier, a skipped visible image, an unmatched fiducial, a spurious detection and
+    a repeatability result, written through the typed record, and its report."""
+    out = edge_case_output(demo_out, tmp_path_factory.mktemp("edge") / "out", outlier=True, skipped="c004",
+                           unmatched_fiducial="F6", spurious=True, repeatability=True, seed=3)
     t0 = time.monotonic()
     write_report(out)
     print(f"\nwrite_report: {time.monotonic() - t0:.1f} s")
@@ -106,8 +118,10 @@ def _check_images(dom: _Dom, min_count: int) -> None:
 
 
 @pytest.mark.slow
-def test_report_renders_in_chromium(report_dir, chromium):
-    page = report_dir / "report.html"
+def test_report_renders_in_chromium(demo_out, chromium):
+    """The report lasercal calibrate wrote for the demo: what the details record holds is on the page."""
+    page = demo_out / "report.html"
+    details = load_details(demo_out / DETAILS_NAME)
     t0 = time.monotonic()
     dom_text = browser.dump_dom(chromium, page)
     dom = parse(dom_text)
@@ -115,19 +129,24 @@ def test_report_renders_in_chromium(report_dir, chromium):
     for sid, title in SECTIONS:
         assert dom.headings.get(f"h-{sid}", "").strip() == title, sid
     # one pose / sigma row per camera, in calibration.yaml's order
-    cameras = ["visible", "thermal"]
-    assert [r.get("data-camera") for r in dom.rows["pose-table"] if r.get("class") == "pose-row"] == cameras
+    assert [r.get("data-camera") for r in dom.rows["pose-table"] if r.get("class") == "pose-row"] == \
+        ["visible", "thermal"]
     assert re.search(r"± \d+\.\d\d mm", dom_text) and re.search(r"± \d+\.\d\d mrad", dom_text)
-    # figures + 8 thermal and 3 visible images of the demo session
-    figures_n = 1 + 2 + 1 + 1  # RMS per capture, residuals per camera, scene, repeatability
-    _check_images(dom, figures_n + 11)
+    # figures (RMS per capture, residuals per camera, scene; the demo has no repeatability) + every image
+    n_images = sum(len(c.cameras) for c in details.captures.values())
+    assert n_images == 11  # 8 thermal and 3 visible
+    _check_images(dom, 1 + 2 + 1 + n_images)
     shots = [im for im in dom.images if im.get("class") == "shot"]
-    assert len(shots) == 11
+    assert len(shots) == n_images
     assert not dom.external, f"the report must be self-contained, found {dom.external[:3]}"
-    # tables of the other sections
-    assert len(dom.rows["fiducial-table"]) == 1 + 6  # header + F1..F6 (F6 not found)
-    assert len(dom.rows["outlier-table"]) == 1 + 1
-    assert "lasercal calibrate" in dom_text and "sha256:" in dom_text
+    # tables of the other sections: rows from the record
+    assert len(dom.rows["fiducial-table"]) == 1 + len(details.scan.fiducials) + len(details.scan.unmatched_fiducials)
+    assert len(dom.rows["target-table"]) == 1 + len(details.targets)
+    assert len(dom.rows["input-hashes"]) == 1 + len(details.provenance.inputs)
+    assert "outlier-table" not in dom.rows and not details.diagnostics.outliers
+    assert details.provenance.command in dom_text and "sha256:" in dom_text
+    for tid, t in details.targets.items():
+        assert f"{t.xyz_body[0]:.4f} m" in dom_text, tid
 
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     shot = browser.screenshot(chromium, page, ARTIFACTS / "report.png")
@@ -141,11 +160,28 @@ def test_report_renders_in_chromium(report_dir, chromium):
     assert np.allclose(img[20, 700], (0x79, 0x4E, 0x1F), atol=8)
 
 
+def test_report_edge_cases(edge_dir):
+    """Outlier, skipped image, unmatched fiducial, spurious detection, repeatability: each where it belongs."""
+    html_text = (edge_dir / "report.html").read_text()
+    dom = parse(html_text)
+    for sid, _ in SECTIONS:
+        assert f"h-{sid}" in dom.headings, sid
+    details = load_details(edge_dir / DETAILS_NAME)
+    assert len(dom.rows["fiducial-table"]) == 1 + 6  # header + F1..F5 matched + F6 not found
+    assert "not found in the scan" in html_text
+    assert len(dom.rows["outlier-table"]) == 1 + 1
+    assert len(dom.rows["skipped-table"]) == 1 + 1 and "image saturated" in html_text
+    assert details.diagnostics.outliers[0].target in html_text
+    # figures + repeatability + 11 images (the skipped one is drawn without marks)
+    _check_images(dom, 1 + 2 + 1 + 1 + 11)
+    assert "repeatability not available" not in html_text
+    assert "10 of 11 images used" in html_text
+
+
 @pytest.mark.slow
-def test_report_without_details_still_renders(tmp_path, chromium):
+def test_report_without_details_still_renders(demo_out, tmp_path, chromium):
     """Only calibration.yaml: every section is there, the missing parts say 'not available'."""
-    out = build_report_fixture(tmp_path / "out", seed=4, repeatability=False)
-    (out / "calibration_details.json").unlink()
+    out = copy_output(demo_out, tmp_path / "out", ("calibration.yaml",))
     write_report(out)
     dom_text = browser.dump_dom(chromium, out / "report.html")
     dom = parse(dom_text)
@@ -154,23 +190,14 @@ def test_report_without_details_still_renders(tmp_path, chromium):
     assert [r.get("data-camera") for r in dom.rows["pose-table"] if r.get("class") == "pose-row"] == \
         ["visible", "thermal"]
     assert dom_text.count("not available") >= 5
+    assert f"{DETAILS_NAME} is missing" in dom_text
     _check_images(dom, 1)
 
 
-def test_report_with_sparse_details(tmp_path):
-    """Optional keys absent, odd values: no crash, 'not available' shown."""
-    out = build_report_fixture(tmp_path / "out", seed=5, repeatability=False, outlier=False, skipped=None,
-                               unmatched_fiducial=None, spurious=False)
-    path = out / "calibration_details.json"
-    d = json.loads(path.read_text())
-    for k in ("inputs", "targets", "diagnostics", "time"):
-        d.pop(k)
-    d["scan"] = {"file": d["scan"]["file"]}
-    d["cameras"] = {}
-    first = next(iter(d["captures"].values()))
-    first["cameras"]["thermal"]["image"] = str(tmp_path / "moved.png")
-    first["cameras"]["thermal"].pop("residuals_px")
-    path.write_text(json.dumps(d))
+def test_report_with_sparse_details(demo_out, tmp_path):
+    """A record with empty optional parts (no targets, intrinsics, provenance, diagnostics; a moved image): no
+    crash, 'not available' shown."""
+    out = edge_case_output(demo_out, tmp_path / "out", sparse_details=True)
     html_text = write_report(out).read_text()
     dom = parse(html_text)
     assert set(f"h-{sid}" for sid, _ in SECTIONS) <= set(dom.headings)
@@ -179,30 +206,55 @@ def test_report_with_sparse_details(tmp_path):
     assert (out / "report.png").stat().st_size > 10_000
 
 
-def test_summary_png(report_dir):
+def test_summary_png(demo_out):
     import cv2
 
-    img = cv2.imread(str(report_dir / "report.png"))
+    img = cv2.imread(str(demo_out / "report.png"))
     assert img is not None and img.shape[1] > img.shape[0] > 1000  # landscape page
     assert img.std() > 20
 
 
-def test_bad_details_schema_is_an_error(tmp_path):
-    out = build_report_fixture(tmp_path / "out", seed=6, repeatability=False)
-    path = out / "calibration_details.json"
-    d = json.loads(path.read_text())
-    d["schema_version"] = 7
-    path.write_text(json.dumps(d))
-    r = subprocess.run([sys.executable, "-m", "lasercal", "report", str(out)], capture_output=True, text=True)
-    assert r.returncode == 2
-    assert r.stderr.startswith("error: ") and "schema_version" in r.stderr and len(r.stderr.splitlines()) == 1
+def _cli_report(out):
+    return subprocess.run([sys.executable, "-m", "lasercal", "report", str(out)], capture_output=True, text=True,
+                          cwd=ROOT)
 
 
-def test_report_cli(tmp_path):
-    out = build_report_fixture(tmp_path / "out", seed=7)
-    r = subprocess.run([sys.executable, "-m", "lasercal", "report", str(out)], capture_output=True, text=True)
+def test_bad_details_are_an_error(demo_out, tmp_path):
+    """Another schema_version, a renamed key, invalid JSON: one error line naming the file and the key."""
+    out = copy_output(demo_out, tmp_path / "out", ("calibration.yaml", DETAILS_NAME))
+    path = out / DETAILS_NAME
+    good = json.loads(path.read_text())
+    for change, words in ((lambda d: d.update(schema_version=7), ["schema_version", "not supported"]),
+                          (lambda d: d["joint"].update(rms=d["joint"].pop("per_camera")), ["joint.per_camera"]),
+                          (None, ["not valid JSON"])):
+        if change is None:
+            path.write_text(json.dumps(good)[:-20])
+        else:
+            d = json.loads(json.dumps(good))
+            change(d)
+            path.write_text(json.dumps(d))
+        r = _cli_report(out)
+        assert r.returncode == 2, r.stderr
+        assert r.stderr.startswith("error: ") and len(r.stderr.splitlines()) == 1, r.stderr
+        assert str(path) in r.stderr and all(w in r.stderr for w in words), r.stderr
+    assert not (out / "report.html").exists()
+
+
+def test_report_cli(demo_out, tmp_path):
+    out = copy_output(demo_out, tmp_path / "out", ("calibration.yaml", DETAILS_NAME))
+    r = _cli_report(out)
     assert r.returncode == 0, r.stderr
     assert (out / "report.html").is_file() and (out / "report.png").is_file()
-    r = subprocess.run([sys.executable, "-m", "lasercal", "report", str(tmp_path / "nowhere")],
-                       capture_output=True, text=True)
+    r = _cli_report(tmp_path / "nowhere")
     assert r.returncode == 2 and r.stderr.startswith("error: ")
+
+
+def test_missing_report_dependency_is_reported(tmp_path, monkeypatch, capsys):
+    """lasercal calibrate writes its results, then says why report.html is missing (not silently)."""
+    from lasercal.commands.calibrate import write_report_or_say_why
+
+    monkeypatch.setitem(sys.modules, "lasercal.report.html", None)  # the import fails as without matplotlib
+    write_report_or_say_why(tmp_path)
+    err = capsys.readouterr().err
+    assert "report.html not written" in err and f"lasercal report {tmp_path}" in err
+    assert not (tmp_path / "report.html").exists()
