@@ -109,3 +109,29 @@ def test_nothing_to_see_is_exit_2(data, capsys, tmp_path):
     rc = main(["check", str(s), "--calibration", str(data["cal"]), "--quiet"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and err and err[-1].startswith("error:")
+
+
+def test_missing_or_corrupt_details_is_an_error(data, capsys, tmp_path):
+    """No silent fallback to the session's scan: the details file is named with the fixes."""
+    out = tmp_path / "nodetails"
+    out.mkdir()
+    shutil.copy(data["cal"], out / "calibration.yaml")
+    rc = main(["check", str(data["clean"]), "--calibration", str(out / "calibration.yaml"), "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and err[0].startswith("error:")
+    assert str(out / "calibration_details.json") in err[0] and "--use-session-scan" in err[0]
+    (out / "calibration_details.json").write_text("{\"schema_version\": 1, \"targets\": ")
+    rc = main(["check", str(data["clean"]), "--calibration", str(out / "calibration.yaml"), "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "not valid JSON" in err[0] and "calibration_details.json" in err[0]
+
+
+def test_use_session_scan_says_so_and_checks(data, capsys, tmp_path):
+    """--use-session-scan: the targets come from the session's own scan (said in the progress), same verdict."""
+    out = tmp_path / "nodetails"
+    out.mkdir()
+    shutil.copy(data["cal"], out / "calibration.yaml")
+    rc = main(["check", str(data["shifted"]), "--calibration", str(out / "calibration.yaml"), "--use-session-scan"])
+    captured = capsys.readouterr()
+    assert rc == 1 and "DRIFT" in captured.out and "targets from the session scan" in captured.out
+    assert "--use-session-scan; slower" in captured.err

@@ -75,7 +75,8 @@ def calibration_targets(details, path="calibration_details.json") -> BodyTargets
 
 
 def session_targets(session, progress=None) -> BodyTargets:
-    """Targets found in the session's own scan and registered to the body frame (slower: reads the scan)."""
+    """Targets found in the session's own scan and registered to the body frame (slower: reads the scan).
+    ``progress(done, total)`` as :func:`lasercal.scan.read.read_scan` calls it (not a message callback)."""
     from .scan_side import register_session
 
     side = register_session(session, progress)
@@ -108,7 +109,7 @@ def power_up_check(session, calibration, details=None, *, tolerance_m: float = 0
     if use_session_scan:
         say("targets: reading and registering the session's scan (--use-session-scan; slower than the "
             "calibration record)")
-        targets = session_targets(session, progress)
+        targets = session_targets(session)
     elif details is None:
         raise InputError("no calibration details to take the targets from", path=str(details_path),
                          fix="check against the output folder of lasercal calibrate (it writes the details beside "
