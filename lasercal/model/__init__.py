@@ -6,6 +6,7 @@ the file, the dotted key and the fix. Writers are atomic (temp file + fsync + re
 
 from .calibration import (CameraResult, CaptureResult, Calibration, calibration_from_dict, load_calibration,
                           write_calibration)
+from .details import DETAILS_NAME, CalibrationDetails, load_details, write_details
 from .intrinsics import camera_from_info, load_camera_info, write_camera_info
 from .robot import CameraSpec, Fiducial, PanTiltSpec, Robot, load_robot, robot_from_dict
 from .session import SCAN_EXTENSIONS, Capture, Session, load_session, session_from_dict, write_session
@@ -14,9 +15,10 @@ from .yamlio import (Fields, pose_field, read_pose, read_yaml, require_finite, w
                      write_yaml_atomic)
 
 __all__ = [
-    "Calibration", "CameraResult", "CameraSpec", "Capture", "CaptureResult", "Fiducial", "Fields", "PanTiltSpec",
-    "Robot", "SCAN_EXTENSIONS", "Session", "TargetSpec", "calibration_from_dict", "camera_from_info",
-    "load_calibration", "load_camera_info", "load_robot", "load_session", "parse_target_spec", "pose_field",
-    "read_pose", "read_yaml", "require_finite", "robot_from_dict", "session_from_dict", "write_bytes_atomic",
-    "write_calibration", "write_camera_info", "write_json_atomic", "write_session", "write_yaml_atomic",
+    "Calibration", "calibration_from_dict", "CalibrationDetails", "camera_from_info", "CameraResult", "CameraSpec",
+    "Capture", "CaptureResult", "DETAILS_NAME", "Fiducial", "Fields", "load_calibration", "load_camera_info",
+    "load_details", "load_robot", "load_session", "PanTiltSpec", "parse_target_spec", "pose_field", "read_pose",
+    "read_yaml", "require_finite", "Robot", "robot_from_dict", "SCAN_EXTENSIONS", "Session", "session_from_dict",
+    "TargetSpec", "write_bytes_atomic", "write_calibration", "write_camera_info", "write_details",
+    "write_json_atomic", "write_session", "write_yaml_atomic",
 ]
