@@ -2,8 +2,9 @@
 
 Reads OUT_DIR/calibration.yaml and, when present, OUT_DIR/calibration_details.json; writes OUT_DIR/report.html
 (one self-contained file: images embedded, no external resources) and OUT_DIR/report.png (a one-page summary:
-pose table, residuals per capture, top view of the scene). What the details file lacks is shown as "not available".
-`lasercal calibrate` writes the same report by default.
+pose table, residuals per capture, top view of the scene). Without the details file its sections are shown as
+"not available"; a details file that does not read (another schema_version, edited by hand) is an error naming the
+key. `lasercal calibrate` writes the same report by default.
 """
 
 from __future__ import annotations

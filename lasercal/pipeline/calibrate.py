@@ -100,15 +100,8 @@ def calibrate(session, progress: Callable[[str], None] | None = None) -> Calibra
     log.note(f"joint: chi2/dof {res.chi2_reduced:.2f}, {len(res.outliers)} outliers, {res.time_s:.2f} s")
     degeneracy, loo = _diagnose(problem, res, log)
     calibration = _calibration(session.robot, side, problem, res)
-    details = _details(session, side, targets, images, problem, res, Diagnostics(
-        warnings=tuple(log.warnings), skipped=tuple(SkippedImage(i.capture, i.camera, i.reason) for i in images
-                                                    if not i.used),
-        outliers=tuple(Outlier(problem.observations[i].capture, problem.observations[i].camera,
-                               targets.ids[problem.observations[i].target], float(np.hypot(*res.residuals_px[i])))
-                       for i in res.outliers),
-        chi2_reduced=float(res.chi2_reduced), variance_factors={c: float(f) for c, f in factors.items()},
-        loo_px={targets.ids[p.target]: float(p.rms_px) for p in loo},
-        degeneracy=tuple(Degeneracy(w.code, w.subject, w.message) for w in degeneracy)))
+    diagnostics = _diagnostics(log, images, targets, problem, res, factors, degeneracy, loo)
+    details = _details(session, side, targets, images, problem, res, diagnostics)
     return CalibrationRun(calibration, details, log.lines, log.warnings, problem, res, side)
 
 
@@ -550,6 +543,20 @@ def _capture_details(session, images: list[_Image], problem, res, ids) -> dict[s
         cameras={cam: _image_details(by_key[(cap.id, cam)], ids, residuals.get((cap.id, cam), {}),
                                      fits.get((cap.id, cam))) for cam in cap.images})
         for cap in session.captures}
+
+
+def _diagnostics(log: _Log, images: list[_Image], targets: BodyTargets, problem, res, factors, degeneracy, loo
+                 ) -> Diagnostics:
+    """Warnings, skipped images, outliers, the fit's chi2, variance factors, leave-one-out errors, degeneracy."""
+    obs = problem.observations
+    return Diagnostics(
+        warnings=tuple(log.warnings),
+        skipped=tuple(SkippedImage(i.capture, i.camera, i.reason) for i in images if not i.used),
+        outliers=tuple(Outlier(obs[i].capture, obs[i].camera, targets.ids[obs[i].target],
+                               float(np.hypot(*res.residuals_px[i]))) for i in res.outliers),
+        chi2_reduced=float(res.chi2_reduced), variance_factors={c: float(f) for c, f in factors.items()},
+        loo_px={targets.ids[p.target]: float(p.rms_px) for p in loo},
+        degeneracy=tuple(Degeneracy(w.code, w.subject, w.message) for w in degeneracy))
 
 
 def _details(session, side, targets: BodyTargets, images, problem, res, diagnostics: Diagnostics
