@@ -20,6 +20,7 @@ import numpy as np
 
 from ..errors import DegenerateError, InputError, LasercalError
 from ..geometry.pose import AXES, perturb, rot_y, rot_z
+from ..model.details import DETAILS_NAME
 from .observe import BodyTargets, ObserveOptions, detector_targets, observe_capture
 
 GATE_RAD = 0.035
@@ -63,7 +64,7 @@ def load_check_details(calibration_path):
     return load_details(path)
 
 
-def calibration_targets(details, path="calibration_details.json") -> BodyTargets:
+def calibration_targets(details, path=DETAILS_NAME) -> BodyTargets:
     """The refined targets of a calibration's details record (:class:`CalibrationDetails`, read from ``path``)."""
     if not details.targets:
         raise InputError("has no targets", path=str(path), key="targets",
@@ -88,7 +89,7 @@ def session_targets(session, progress=None) -> BodyTargets:
 
 def power_up_check(session, calibration, details=None, *, tolerance_m: float = 0.002,
                    tolerance_rad: float = 0.001, use_session_scan: bool = False, estimate_fixed: bool = True,
-                   details_path="calibration_details.json", progress: Callable[[str], None] | None = None
+                   details_path=DETAILS_NAME, progress: Callable[[str], None] | None = None
                    ) -> CheckResult:
     """Check ``session`` (a few captures after power-up) against ``calibration``.
 
