@@ -1,7 +1,7 @@
 """Scan and picked-point readers (lasercal.scan.read, lasercal.scan.picks) and ``lasercal scan-info``.
 
-Real files (tests/data, with their licences and SOURCE.md) must load with their exact counts; synthetic files written
-in tmp_path with pye57, libE57 nodes, open3d, laspy and plain text must round-trip in float64 (sub-micrometre at UTM
+Real files (read in place from ../shared/realdata through the ``realdata`` fixture of conftest.py; skipped when
+absent) must load with their exact counts; synthetic files written in tmp_path with pye57, libE57 nodes, open3d, laspy and plain text must round-trip in float64 (sub-micrometre at UTM
 scale); every bad input must raise InputError naming the file.
 """
 
@@ -19,9 +19,19 @@ from lasercal.cli import main
 from lasercal.errors import InputError
 from lasercal.scan import looks_like_millimetres, read_picks, read_scan
 
-DATA = Path(__file__).parent / "data"
-PUMP = DATA / "e57_pump" / "pumpAVisualReferenceImage.e57"
-LIBE57 = DATA / "e57_libe57format_testdata"
+PUMP_FILE = "pumpAVisualReferenceImage.e57"   # in the real-data folder e57_pump
+
+
+@pytest.fixture(scope="module")
+def pump(realdata):
+    """The real pump scan (pye57's test file): one organised scan of 155 201 points."""
+    return realdata("e57_pump") / PUMP_FILE
+
+
+@pytest.fixture(scope="module")
+def libe57(realdata):
+    """The libE57Format test-data folder."""
+    return realdata("e57_libe57format_testdata")
 
 UTM = np.array([345678.125, 5234567.875, 312.25])  # a georeferenced origin: UTM easting/northing, height (m)
 
@@ -49,8 +59,8 @@ def room_points(rng, n, size_m=(10.0, 8.0, 3.0)):
 
 # --- real files ----------------------------------------------------------------------------------------------------
 
-def test_pump_scan_exact_counts_grid_and_fields():
-    scan = read_scan(PUMP)
+def test_pump_scan_exact_counts_grid_and_fields(pump):
+    scan = read_scan(pump)
     assert scan.n_points == 155_201
     assert len(scan.parts) == 1
     part = scan.parts[0]
@@ -76,11 +86,11 @@ def test_pump_scan_exact_counts_grid_and_fields():
     assert image.shape == (1074, 345) and np.isfinite(image).sum() == 155_201
 
 
-def test_pump_scan_matches_pye57_own_reader():
+def test_pump_scan_matches_pye57_own_reader(pump):
     import pye57
 
-    ref = pye57.E57(str(PUMP)).read_scan(0, intensity=True, colors=True, row_column=True)
-    scan = read_scan(PUMP)
+    ref = pye57.E57(str(pump)).read_scan(0, intensity=True, colors=True, row_column=True)
+    scan = read_scan(pump)
     np.testing.assert_array_equal(scan.points[:, 0], ref["cartesianX"])
     np.testing.assert_array_equal(scan.points[:, 2], ref["cartesianZ"])
     np.testing.assert_array_equal(scan.color[:, 1], ref["colorGreen"])
@@ -95,8 +105,8 @@ def test_pump_scan_matches_pye57_own_reader():
     # 16-bit colour (0..65535) written by las2e57: pye57's read_scan_raw fails on it (uint8 buffers).
     ("3rdParty/las2e57/ColourRepresentation.e57", "scan0", 153, 254),
 ])
-def test_libe57format_files(relpath, name, n_points, color_max):
-    scan = read_scan(LIBE57 / relpath)
+def test_libe57format_files(libe57, relpath, name, n_points, color_max):
+    scan = read_scan(libe57 / relpath)
     assert scan.n_points == n_points
     assert [p.name for p in scan.parts] == [name]
     assert scan.parts[0].grid is None
@@ -107,19 +117,29 @@ def test_libe57format_files(relpath, name, n_points, color_max):
         assert scan.color.dtype == np.uint8 and int(scan.color.max()) == color_max
 
 
-def test_bunny_double_and_scaled_integer_agree():
-    a = read_scan(LIBE57 / "reference/bunnyDouble.e57").points
-    b = read_scan(LIBE57 / "reference/bunnyInt32.e57").points
+def test_bunny_double_and_scaled_integer_agree(libe57):
+    a = read_scan(libe57 / "reference/bunnyDouble.e57").points
+    b = read_scan(libe57 / "reference/bunnyInt32.e57").points
     np.testing.assert_allclose(a, b, atol=1e-6)  # bunnyInt32 stores 1e-6 m integers
     extent = np.ptp(a, axis=0)
     assert 0.1 < extent.max() < 0.3  # the Stanford bunny, in metres
 
 
-def test_e57_with_only_images_is_an_input_error():
-    path = LIBE57 / "self/PinholeImageWithDistortionParameters.e57"
+def test_e57_with_only_images_is_an_input_error(libe57):
+    path = libe57 / "self/PinholeImageWithDistortionParameters.e57"
     with pytest.raises(InputError, match="no 3D scan") as err:
         read_scan(path)
     assert str(path) in str(err.value)
+
+
+def test_realdata_folder_follows_the_environment_variable(tmp_path, monkeypatch):
+    from conftest import REALDATA_ENV, realdata_dir
+
+    (tmp_path / "e57_pump").mkdir()
+    monkeypatch.setenv(REALDATA_ENV, str(tmp_path))
+    assert realdata_dir("e57_pump") == tmp_path / "e57_pump"
+    with pytest.raises(pytest.skip.Exception, match="'thermal_board_czha626' not found"):
+        realdata_dir("thermal_board_czha626")
 
 
 # --- synthetic E57 -------------------------------------------------------------------------------------------------
@@ -297,9 +317,9 @@ def test_e57_pose_read_by_name_not_child_order(tmp_path):
     assert scan.parts[0].name == "scan0"  # no name in the file
 
 
-def test_progress_is_reported():
+def test_progress_is_reported(pump):
     calls = []
-    read_scan(PUMP, progress=lambda done, total: calls.append((done, total)))
+    read_scan(pump, progress=lambda done, total: calls.append((done, total)))
     assert calls and calls[-1] == (155_201, 155_201)
 
 
@@ -448,11 +468,24 @@ def test_large_metric_site_is_not_taken_for_millimetres():
 
 # --- bad input -----------------------------------------------------------------------------------------------------
 
+def _good_e57(path, n=60_000):
+    """A valid single-scan E57 of ``n`` points (several data pages) to damage."""
+    import pye57
+
+    rng = np.random.default_rng(12)
+    p = room_points(rng, n).astype(np.float32)
+    e57 = pye57.E57(str(path), mode="w")
+    e57.write_scan_raw({"cartesianX": p[:, 0], "cartesianY": p[:, 1], "cartesianZ": p[:, 2],
+                        "intensity": rng.uniform(0.1, 0.9, n).astype(np.float32)}, name="good")
+    e57.close()
+    return path
+
+
 def _bad_files(tmp_path):
     """name -> path of a file read_scan must refuse."""
     files = {}
     half = tmp_path / "half.e57"
-    raw = PUMP.read_bytes()
+    raw = _good_e57(tmp_path / "good.e57").read_bytes()
     half.write_bytes(raw[: len(raw) // 2])
     files["truncated e57"] = half
     flipped = bytearray(raw)
@@ -521,8 +554,8 @@ def test_scan_info_bad_input_is_one_error_line(tmp_path, capsys, case):
 
 # --- scan-info -----------------------------------------------------------------------------------------------------
 
-def test_scan_info_json_pump(capsys):
-    assert main(["scan-info", str(PUMP), "--json"]) == 0
+def test_scan_info_json_pump(pump, capsys):
+    assert main(["scan-info", str(pump), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert list(out) == ["points", "scans"]
     assert out["points"] == 155_201
@@ -533,8 +566,8 @@ def test_scan_info_json_pump(capsys):
     assert entry["T_file_scan"] == {"xyz_m": [0.0, 0.0, 0.0], "quat_xyzw": [0.0, 0.0, 0.0, 1.0]}
 
 
-def test_scan_info_table(capsys):
-    assert main(["scan-info", str(PUMP)]) == 0
+def test_scan_info_table(pump, capsys):
+    assert main(["scan-info", str(pump)]) == 0
     out = capsys.readouterr().out
     assert "155201 valid points in 1 scan(s)" in out and "1074 x 345" in out and "pumpA" in out
 
@@ -600,6 +633,8 @@ def test_picks_missing_or_empty_file(tmp_path):
         read_picks(tmp_path / "empty.txt")
 
 
-def test_tests_data_copies_carry_licences():
-    assert (DATA / "e57_pump" / "LICENSE_pye57_repo").is_file()
-    assert (LIBE57 / "LICENSE").is_file() and (LIBE57 / "reference" / "README.md").is_file()
+def test_real_data_is_read_in_place_not_copied(pump, libe57):
+    """Files from other projects stay in ../shared/realdata with their licences; no copy lives under tests/."""
+    assert (pump.parent / "LICENSE_pye57_repo").is_file()
+    assert (libe57 / "LICENSE").is_file() and (libe57 / "reference" / "README.md").is_file()
+    assert not list(Path(__file__).parent.rglob("*.e57"))

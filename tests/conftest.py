@@ -1,0 +1,51 @@
+"""What every test module shares: the real-data folders and the test lanes.
+
+Real data (public files from other projects: E57 scans, thermal and visible board images) is never copied into this
+repository. It is read in place from ``../shared/realdata`` beside the project root (the layout of CI and of the
+development worktrees), or from the folder the environment variable ``LASERCAL_REALDATA`` names. A test asks for a
+folder through the ``realdata`` fixture::
+
+    def test_pump(realdata):
+        scan = read_scan(realdata("e57_pump") / "pumpAVisualReferenceImage.e57")
+
+and is skipped, naming the folder and where it was looked for, when the folder is absent (a user's own clone).
+
+Lanes: ``make test`` runs everything (what CI runs); ``make test-fast`` leaves out the tests marked
+``@pytest.mark.slow`` (``pytest -m "not slow"``), for the edit-run loop. Mark a test slow when it takes more than a
+few seconds on a loaded 2-core machine (``pytest --durations=30`` lists them); the fast lane stays under 2 minutes.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REALDATA_ENV = "LASERCAL_REALDATA"
+"""Environment variable naming the real-data folder when it is not ``../shared/realdata`` from the project root."""
+
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+
+
+def realdata_root() -> Path:
+    """The real-data folder: ``$LASERCAL_REALDATA`` if set, else ``<project root>/../shared/realdata``."""
+    env = os.environ.get(REALDATA_ENV)
+    if env:
+        return Path(env).expanduser()
+    return PROJECT_ROOT.parent / "shared" / "realdata"
+
+
+def realdata_dir(name: str) -> Path:
+    """``<real-data folder>/<name>``; skips the calling test, naming the folder, when it is not there."""
+    path = realdata_root() / name
+    if not path.is_dir():
+        pytest.skip(f"real data folder '{name}' not found at {path} (set {REALDATA_ENV} to the folder that holds "
+                    f"it, or check out ../shared beside the project)")
+    return path
+
+
+@pytest.fixture(scope="session")
+def realdata():
+    """``realdata(name) -> Path`` of one real-data folder (see the module docstring); skips when it is absent."""
+    return realdata_dir
