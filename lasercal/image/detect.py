@@ -458,6 +458,30 @@ def _similarity(P, C):
     return A, mc - mp @ A.T
 
 
+# Thresholds of the prediction mode. Radii are relative to the predicted radius; distances in px.
+EXPECTED_SEED_RADII = (0.6, 1.5)
+"""Candidates (and quadrant fits) are searched from 0.6x the smallest to 1.5x the largest predicted radius: room for
+the error of the nominal range and lens scale, and for the coarse radii of the seeds."""
+COMPATIBLE_RADII = (0.6, 1.6)
+"""A blob candidate can be a prediction's target when its seed radius is 0.6-1.6x the predicted radius."""
+BLOB_NEAR_SADDLE = 1.8
+"""A blob seed within 1.8 seed radii of a saddle seed is a quadrant of a checkerboard, not a blob."""
+CONSENSUS_TOL_PX = (6.0, 0.2)
+"""Consensus on the common image motion: a predicted target agrees with a shift when a compatible candidate lies
+within max(6 px, 0.2 x the gate) of it."""
+MATCH_TOL_PX = (4.0, 0.1)
+"""After the similarity fit has removed the common motion, a prediction takes a candidate within
+max(4 px, 0.1 x the gate) of its corrected place."""
+MAX_SCALE_CHANGE = 0.2
+"""A fitted similarity whose area scale is off 1 by more than 20 % is degenerate: keep the shift only."""
+ROI_MARGIN = (1.5, 2.0)
+"""Seeds are looked for within the gate + 1.5 predicted radii + 2 px of each prediction (the whole target)."""
+SAME_FEATURE = 0.5
+"""Two detections closer than half the larger radius are one image feature: the nearer prediction keeps it."""
+FIT_SLACK_PX = 2.0
+"""A fitted centre may lie up to 2 px beyond the match tolerance from its corrected prediction (seed to fit)."""
+
+
 def _detect_expected(ctx: _Context, kinds, exp: list[ExpectedTarget], gate: float) -> list[Detection]:
     if not exp:
         return []
@@ -468,28 +492,31 @@ def _detect_expected(ctx: _Context, kinds, exp: list[ExpectedTarget], gate: floa
     blob_kinds = [k for k in ("sphere", "circle") if k in kinds]
     roi = np.zeros((H, W), np.uint8)
     for e in exp:
-        cv2.circle(roi, (int(round(e.uv[0])), int(round(e.uv[1]))), int(gate + 1.5 * e.radius_px + 2), 1, -1)
+        cv2.circle(roi, (int(round(e.uv[0])), int(round(e.uv[1]))),
+                   int(gate + ROI_MARGIN[0] * e.radius_px + ROI_MARGIN[1]), 1, -1)
     roi = roi.astype(bool)
     cands = []   # (uv, r, family, polarity)
     rb = [e.radius_px for e, f in zip(exp, fam) if f in (None, "blob")]
     if rb and blob_kinds:
-        blob_c = _blob_candidates(ctx, 0.6 * min(rb), 1.5 * max(rb), roi)
+        blob_c = _blob_candidates(ctx, EXPECTED_SEED_RADII[0] * min(rb), EXPECTED_SEED_RADII[1] * max(rb), roi)
         cands += [(c, r, "blob", pol) for c, r, pol in blob_c]
     rq = [e.radius_px for e, f in zip(exp, fam) if f in (None, "board")]
     if rq and "checkerboard" in kinds:
-        cands += [(s, None, "board", 0.0) for s in _saddle_candidates(ctx, 0.6 * min(rq), 1.5 * max(rq), roi)]
+        cands += [(s, None, "board", 0.0) for s in _saddle_candidates(ctx, EXPECTED_SEED_RADII[0] * min(rq),
+                                                                     EXPECTED_SEED_RADII[1] * max(rq), roi)]
     # quadrants of a checkerboard look like blobs to the DoG: a blob seed right next to a saddle is not a blob
     sad = [c[0] for c in cands if c[2] == "board"]
-    cands = [c for c in cands if c[2] == "board" or not any(np.hypot(*(c[0] - s)) < 1.8 * c[1] for s in sad)]
+    cands = [c for c in cands if c[2] == "board" or not any(np.hypot(*(c[0] - s)) < BLOB_NEAR_SADDLE * c[1]
+                                                            for s in sad)]
 
     def compatible(i, j):
         c, r, f, _ = cands[j]
         if fam[i] is not None and fam[i] != f:
             return False
-        return r is None or 0.6 * R[i] <= r <= 1.6 * R[i]
+        return r is None or COMPATIBLE_RADII[0] * R[i] <= r <= COMPATIBLE_RADII[1] * R[i]
 
     # consensus on the common motion: every compatible (prediction, candidate) pair proposes a shift
-    tol1 = max(6.0, 0.2 * gate)
+    tol1 = max(CONSENSUS_TOL_PX[0], CONSENSUS_TOL_PX[1] * gate)
     C = np.array([c[0] for c in cands]) if cands else np.zeros((0, 2))
     comp = np.array([[compatible(i, j) for j in range(len(cands))] for i in range(len(exp))], bool).reshape(
         len(exp), len(cands))
@@ -518,13 +545,13 @@ def _detect_expected(ctx: _Context, kinds, exp: list[ExpectedTarget], gate: floa
             ii, jj = ii[m], jj[m]
             if len(ii) >= 3:
                 A, t = _similarity(P[ii], C[jj])
-                if abs(np.linalg.det(A) - 1) > 0.2:   # a degenerate fit; keep the shift
+                if abs(np.linalg.det(A) - 1) > MAX_SCALE_CHANGE:   # a degenerate fit; keep the shift
                     A, t = np.eye(2), np.mean(C[jj] - P[ii], axis=0)
             elif len(ii):
                 A, t = np.eye(2), np.mean(C[jj] - P[ii], axis=0)
-            tol = max(4.0, 0.1 * gate)
+            tol = max(MATCH_TOL_PX[0], MATCH_TOL_PX[1] * gate)
     Q = P @ A.T + t
-    tol = max(4.0, 0.1 * gate) if best is not None else gate
+    tol = max(MATCH_TOL_PX[0], MATCH_TOL_PX[1] * gate) if best is not None else gate
     if len(cands):
         D = np.where(comp, np.hypot(*(C[None] - Q[:, None]).transpose(2, 0, 1)), np.inf)
         ii, jj = linear_sum_assignment(np.minimum(D, 1e6))
@@ -559,19 +586,20 @@ def _detect_expected(ctx: _Context, kinds, exp: list[ExpectedTarget], gate: floa
             if res is None:
                 continue
             kind, f, _ = res
-            if np.hypot(*(f.uv - Q[i])) > tol + 2:
+            if np.hypot(*(f.uv - Q[i])) > tol + FIT_SLACK_PX:
                 continue
             out.append(_blob_detection(ctx, kind, f, others, e.radius_px * np.sqrt(abs(np.linalg.det(A))), extra))
         elif fi == "board":
-            fit = _fit_board(ctx, seed, 0.6 * e.radius_px, 1.5 * e.radius_px, e.radius_px)
-            if fit is None or np.hypot(*(fit.uv - Q[i])) > tol + 2:
+            fit = _fit_board(ctx, seed, EXPECTED_SEED_RADII[0] * e.radius_px, EXPECTED_SEED_RADII[1] * e.radius_px,
+                             e.radius_px)
+            if fit is None or np.hypot(*(fit.uv - Q[i])) > tol + FIT_SLACK_PX:
                 continue
             out.append(_board_detection(ctx, fit, e.radius_px * np.sqrt(abs(np.linalg.det(A))), extra))
     # one detection per image feature: two predictions on one blob keep the nearer one
     out.sort(key=lambda d: np.hypot(*(d.uv - Q[d.extra["expected_index"]])))
     kept = []
     for d in out:
-        if any(np.hypot(*(d.uv - k.uv)) < 0.5 * max(d.radius_px, k.radius_px) for k in kept):
+        if any(np.hypot(*(d.uv - k.uv)) < SAME_FEATURE * max(d.radius_px, k.radius_px) for k in kept):
             continue
         kept.append(d)
     return kept
