@@ -5,7 +5,6 @@ targets 5-10 m away, some outside the view; detections are the in-view projectio
 thermal, 0.15 px visible), with a few missing and a few spurious. Nominal poses are 3-5 deg and 0.1-0.2 m off.
 """
 
-import time
 from pathlib import Path
 
 import numpy as np
@@ -187,17 +186,13 @@ def test_nominal_matching_is_correct_and_honest(cameras, name):
 def test_p3p_search_without_nominal(cameras, name):
     cam, s = cameras[name], NOISE_PX[name]
     rng = np.random.default_rng({"thermal": 21, "visible": 22}[name])
-    worst_s = 0.0
     for _ in range(8):
         sc = make_scene(rng, cam, s)
-        t0 = time.perf_counter()
         r = match_detections(sc["uv"], sc["points_body"], cam, None, uv_cov=sc["uv_cov"])
-        worst_s = max(worst_s, time.perf_counter() - t0)
         correct, n_missed = check_pairs(r, sc["truth"])
         assert r.method == "p3p" and not r.ambiguous
         assert correct and n_missed == 0
         assert np.all(np.abs(P.deviation(r.T_body_cam, sc["T_body_cam"])) < 4 * r.pnp.sigma)
-    assert worst_s < 5.0
 
 
 def test_unusable_nominal_falls_back_to_p3p(cameras):

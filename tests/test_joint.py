@@ -9,7 +9,6 @@ with 0.2 mrad encoder noise. The initial values are off by 3 deg / 0.1 m.
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
@@ -163,9 +162,7 @@ def scene():
 @pytest.fixture(scope="module")
 def solved(scene):
     problem, truth, _ = make_problem(1, scene=scene)
-    t0 = time.perf_counter()
-    result = solve_joint(problem)
-    return problem, truth, result, time.perf_counter() - t0
+    return problem, truth, solve_joint(problem)
 
 
 def test_projection_batch_matches_camera_model():
@@ -241,7 +238,7 @@ def test_gauge_full_rank_and_the_four_fixed_components_are_invisible(scene):
 
 def test_recovery_and_absolute_goals(solved):
     """No pose return: errors within 4 reported sigmas per axis, and the absolute goals (mm, mrad)."""
-    problem, truth, result, elapsed = solved
+    problem, truth, result = solved
     E = pose_errors(result, truth)
     for key, (e, s) in E.items():
         assert np.all(np.abs(e / s) < 4.0), f"{key}: normalised errors {np.abs(e / s).max(axis=0)}"
@@ -255,7 +252,6 @@ def test_recovery_and_absolute_goals(solved):
     assert result.chi2_reduced == pytest.approx(1.0, abs=0.15)
     assert result.per_camera["thermal"].rms_px < 2 * SIGMA_THERMAL_PX * np.sqrt(2)
     assert result.per_camera["visible"].rms_px < 2 * SIGMA_VISIBLE_PX * np.sqrt(2)
-    assert elapsed < 2.0, f"joint solve took {elapsed:.2f} s"
     assert result.success and result.n_iterations > 0
 
 
@@ -272,7 +268,7 @@ def test_encoder_mode(scene):
 
 
 def test_pose_cov_at_angles_matches_crb_at_truth(solved):
-    problem, truth, result, _ = solved
+    problem, truth, result = solved
     bound = crb(problem, truth, inliers=result.inliers)
     for pan, tilt in UNSEEN_ANGLES:
         _, C_est = result.pose_cov("thermal", pan, tilt)

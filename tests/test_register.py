@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import re
-import time
 from pathlib import Path
 
 import numpy as np
@@ -155,18 +154,14 @@ def test_fit_rigid_full_covariance_matches_monte_carlo_without_matching():
 
 # --- matching ---------------------------------------------------------------------------------------------------------
 
-def test_matching_is_fast_for_40_targets_and_8_fiducials():
+def test_matching_40_targets_and_8_fiducials():
+    """The case tools/bench_speed.py times (against an exhaustive triple search)."""
     rng = np.random.default_rng(3)
     fiducials = np.vstack([ROAZ2, [[0.9, -0.95, 0.55], [-1.1, -1.02, 1.45]]])
     pts, _, T_true, truth = make_scan(rng, fiducials, np.arange(8), n_extra=32)
     assert len(pts) == 40
-    elapsed = []
-    for _ in range(3):
-        t0 = time.perf_counter()
-        match = match_fiducials(pts, fiducials)
-        elapsed.append(time.perf_counter() - t0)
+    match = match_fiducials(pts, fiducials)
     assert match.matches == truth
-    assert min(elapsed) < 0.2, elapsed
     assert np.linalg.norm(deviation(match.T_body_scan, T_true)[3:]) < 0.005
 
 

@@ -18,7 +18,6 @@ still below the 0.03 px perspective offset in a corner of the thermal camera, wh
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
@@ -340,13 +339,12 @@ def test_determinism_for_a_seed():
                                   thermal_counts(t, np.random.default_rng(7)))
 
 
-def test_full_thermal_render_is_fast():
+def test_full_thermal_render_with_truth():
+    """The case tools/bench_speed.py times: a second render (warm ray cache) returns the same image."""
     scene, wall, hot = _scene()
     for i in range(6):
         scene.add_sphere(_point_at_pixel(DISTORTED, (40 + 45 * i, 60 + 20 * i), 5.0), SPHERE_RADIUS_M, hot)
-    render_thermal_clean(scene, DISTORTED, T_BODY_CAM)               # warm the per-camera ray cache
-    t0 = time.perf_counter()
+    first = render_thermal_clean(scene, DISTORTED, T_BODY_CAM)        # builds the per-camera ray cache
     image, truth = render_thermal_clean(scene, DISTORTED, T_BODY_CAM, return_truth=True)
-    elapsed = time.perf_counter() - t0
     assert isinstance(truth, RenderTruth) and image.shape == (240, 320)
-    assert elapsed < 2.0, elapsed                                    # ~0.1 s unloaded; loose for shared CI
+    np.testing.assert_array_equal(image, first)
