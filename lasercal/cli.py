@@ -5,7 +5,8 @@ arguments; heavy libraries (numpy, OpenCV, open3d) are imported inside the comma
 ``lasercal --help`` and ``lasercal --version`` answer at once.
 
 Known errors (:class:`lasercal.errors.LasercalError`) become one ``error: ...`` line on stderr and exit status 2;
-anything else is a bug and shows its traceback.
+anything else is a bug and shows its traceback. The command line stamped into every file a command writes is built
+here once, from the arguments parsed, as ``args.command_line`` (:func:`lasercal.provenance.command_line`).
 """
 
 from __future__ import annotations
@@ -17,8 +18,8 @@ import sys
 from . import __version__
 
 # Subcommand modules under lasercal/commands, in the order --help lists them.
-COMMANDS = ["simulate", "validate", "scan_info", "scan_targets", "register", "sync", "intrinsics", "calibrate", "pose", "export",
-            "report", "repeatability", "check", "history"]
+COMMANDS = ["simulate", "validate", "scan_info", "scan_targets", "register", "sync", "intrinsics", "calibrate", "pose",
+            "export", "report", "repeatability", "check", "history"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -40,12 +41,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; ``argv`` the arguments after the program name (default ``sys.argv[1:]``). Returns the exit
+    status."""
+    argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
     from .errors import LasercalError
+    from .provenance import command_line
+
+    args.command_line = command_line(argv)
 
     try:
         rc = args.func(args)

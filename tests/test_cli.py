@@ -56,3 +56,32 @@ def test_unknown_error_shows_traceback(monkeypatch):
     monkeypatch.setattr(v, "run", boom)
     with pytest.raises(RuntimeError, match="a bug"):
         main(["validate", "x"])
+
+
+def test_command_line_is_built_once_from_the_parsed_arguments(monkeypatch):
+    """main() stamps the arguments it parsed (shell-quoted), whatever the host process's own sys.argv is."""
+    import lasercal.commands.validate as v
+    from lasercal.provenance import command_line
+
+    seen = []
+    monkeypatch.setattr(v, "run", lambda args: seen.append(args.command_line) or 0)
+    monkeypatch.setattr(sys, "argv", ["/usr/bin/pytest", "-q", "tests"])
+    assert main(["validate", "my session"]) == 0
+    assert seen == ["lasercal validate 'my session'"]
+    monkeypatch.setattr(sys, "argv", ["/venv/bin/lasercal", "validate", "a b"])
+    assert main() == 0 and seen[-1] == "lasercal validate 'a b'"
+    # a library writer without a command names the process it runs in
+    assert command_line() == "lasercal validate 'a b'"
+    monkeypatch.setattr(sys, "argv", ["/site/lasercal/__main__.py", "export", "x"])
+    assert command_line() == "lasercal export x"
+    monkeypatch.setattr(sys, "argv", ["tools/bench_check.py", "--repeat", "3"])
+    assert command_line().endswith("tools/bench_check.py --repeat 3") and not command_line().startswith("lasercal")
+
+
+def test_no_command_rebuilds_its_command_line():
+    """The provenance is built in lasercal.provenance only: no module reads sys.argv for it."""
+    from pathlib import Path
+
+    package = Path(__file__).resolve().parents[1] / "lasercal"
+    readers = sorted(str(p.relative_to(package)) for p in package.rglob("*.py") if "sys.argv" in p.read_text())
+    assert readers == ["cli.py", "provenance.py"], readers

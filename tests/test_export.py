@@ -368,7 +368,7 @@ def test_tf2_folder_params_and_launch(cal, tmp_path, capsys):
                                                     "static_transforms.yaml"]
     params = yaml.safe_load((d / "static_transforms.yaml").read_text())
     edges = {}
-    for node, entry in params.items():
+    for entry in params.values():
         p = entry["ros__parameters"]
         t, r = p["translation"], p["rotation"]
         assert all(isinstance(v, float) for v in [*t.values(), *r.values()])
@@ -572,3 +572,50 @@ def test_merge_joint_override(cal, tmp_path, capsys):
     for pan, tilt in ANGLES[:3]:
         T = urdf_T(tmp_path / "m.urdf", "thermal_optical", {"ptu_pan": pan, "ptu_tilt": tilt})
         assert np.abs(T - c.T_body_cam("thermal", pan, tilt)).max() < TOL
+
+
+# --- the library call behind the command --------------------------------------------------------------------------
+
+def _without_time(data: bytes) -> bytes:
+    """The content with the export time blanked (the two renders may fall in different seconds)."""
+    return re.sub(rb"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ", b"TIME", data)
+
+
+@pytest.mark.parametrize("argv, names", [
+    (["--format", "tf2"], ["static_transforms.launch.py", "static_transforms.sh", "static_transforms.yaml"]),
+    (["--format", "camera_info"], ["thermal.yaml", "visible.yaml"]),
+    (["--format", "json"], None),
+])
+def test_render_export_is_what_the_command_writes(cal, tmp_path, capsys, argv, names):
+    """render_export gives the command's files as bytes, writes nothing, and stamps the command line it is given."""
+    from lasercal.export.render import ExportOptions, render_export
+
+    path, _ = cal
+    out = tmp_path / ("folder" if names else "export.json")
+    run_ok([path, *argv, "--out", out], capsys)
+    before = sorted(p.name for p in tmp_path.rglob("*"))
+    fmt = argv[1]
+    command = f"lasercal export {path} --format {fmt} --out {out}"
+    rendered = render_export(path, ExportOptions(format=fmt), out=out, command=command)
+    assert sorted(p.name for p in tmp_path.rglob("*")) == before           # nothing written
+    assert rendered.folder == bool(names)
+    if names:
+        assert sorted(rendered.files) == names
+        for name, content in rendered.files.items():
+            assert _without_time(content) == _without_time((out / name).read_bytes()), name
+    else:
+        assert list(rendered.files) == [""]
+        assert _without_time(rendered.files[""]) == _without_time(out.read_bytes())
+        assert json.loads(rendered.files[""])["exported"]["command"] == command
+    # the command's own files name the command that ran, with its arguments
+    written = (out / names[0]).read_text() if names else out.read_text()
+    assert f"export {path} --format {fmt} --out {out}" in written
+
+
+def test_render_export_refuses_options_of_another_format(cal):
+    from lasercal.errors import InputError
+    from lasercal.export.render import ExportOptions, render_export
+
+    path, _ = cal
+    with pytest.raises(InputError, match="--part does not apply to --format json"):
+        render_export(path, ExportOptions(format="json", part="cmd"))

@@ -298,7 +298,10 @@ def test_cli_writes_registration_yaml_and_json(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("content, expected", [
-    ("id,x,y,z\nT1,1,2,3\nT2,2,3,4\nT3,5,5,5\n", r"line 1: .*lacks column\(s\) sx, sy, sz"),
+    ("id,x,y,z,sx\nT1,1,2,3,0.001\nT2,2,3,4,0.001\nT3,5,5,5,0.001\n", r"line 1: .*lacks column\(s\) sy, sz"),
+    ("", r"no header line id,x,y,z,sx,sy,sz \(the file is empty\)"),
+    ("Point #1,1,2,3\nPoint #2,2,3\n", r"line 2: coordinates .* are not numbers"),
+    ("1.0 2.0 3.0\n2.0 3.0 4.0\n", r"has 2 target\(s\); at least 3"),
     ("id,x,y,z,sx,sy,sz\nT1,1,2,3,0.001,0.001,0.001\nT2,2,abc,4,0.001,0.001,0.001\nT3,5,5,5,0.001,0.001,0.001\n",
      r"line 3: column 'y' is 'abc', not a number"),
     ("id,x,y,z,sx,sy,sz\nT1,1,2,3,0.001,0.001,0.001\nT2,2,3,4,0.001,0.001,0.001\n", r"has 2 target\(s\); at least 3"),
@@ -313,6 +316,31 @@ def test_cli_bad_csv_names_file_line_and_fix(tmp_path, capsys, content, expected
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and str(csv) in err and ";" in err and len(err.splitlines()) == 1
     assert re.search(expected, err), err
+
+
+@pytest.mark.parametrize("form", ["label", "index", "plain", "csv"])
+def test_cli_reads_cloudcompare_point_lists(tmp_path, capsys, form):
+    """A CloudCompare point list (or a CSV id,x,y,z) registers like the scan-targets CSV, with --pick-sigma-m."""
+    rng = np.random.default_rng(33)
+    pts, cov, T_true, truth = make_scan(rng, ROAZ2, np.arange(6))
+    lines = {"label": [f"Point #{k + 1},{p[0]:.12f},{p[1]:.12f},{p[2]:.12f}" for k, p in enumerate(pts)],
+             "index": [f"{k},{p[0]:.12f},{p[1]:.12f},{p[2]:.12f}" for k, p in enumerate(pts)],
+             "plain": [f"{p[0]:.12f} {p[1]:.12f} {p[2]:.12f}" for p in pts],
+             "csv": ["id,x,y,z"] + [f"T{k:02d},{p[0]:.12f},{p[1]:.12f},{p[2]:.12f}" for k, p in enumerate(pts)]}[form]
+    picks = tmp_path / "picks.txt"
+    picks.write_text("\n".join(lines) + "\n")
+    assert main(["register", str(picks), "--robot", str(ROBOT), "--json", "--pick-sigma-m", "0.001"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    ids = {"label": [f"Point #{k + 1}" for k in range(len(pts))], "index": [str(k) for k in range(len(pts))],
+           "plain": [f"P{k + 1}" for k in range(len(pts))], "csv": [f"T{k:02d}" for k in range(len(pts))]}[form]
+    assert doc["matches"] == {IDS[f]: ids[s] for f, s in truth.items()}
+    from lasercal.geometry.pose import T_from_xyz_quat
+    T = T_from_xyz_quat(doc["T_body_scan"]["xyz_m"], doc["T_body_scan"]["quat_xyzw"])
+    sigma = np.array([doc["sigma_at_fiducials"][k] for k in ("x_m", "y_m", "z_m", "roll_rad", "pitch_rad", "yaw_rad")])
+    assert np.all(sigma[:3] > 0.0003)      # the 1 mm pick sigma, not the scan's 0.7 mm fits, sets the uncertainty
+    assert np.linalg.norm(deviation(T, T_true)[3:]) < 0.005
+    assert main(["register", str(picks), "--robot", str(ROBOT), "--pick-sigma-m", "0"]) == 2
+    assert "--pick-sigma-m 0.0 must be positive" in capsys.readouterr().err
 
 
 def test_cli_symmetric_scan_exits_2(tmp_path, capsys):

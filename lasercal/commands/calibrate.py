@@ -67,8 +67,7 @@ def run(args) -> int:
 
     session = load_session(args.session)
     result = calibrate(session, progress)
-    command = " ".join(["lasercal", *sys.argv[1:]]) if sys.argv and "lasercal" in sys.argv[0] else \
-        "lasercal calibrate " + " ".join([args.session, "--out", args.out])
+    command = args.command_line
     inputs = {"session.yaml": session.path, "robot": session.robot.path, "scan": session.scan_file}
     for name, cam in session.robot.cameras.items():
         inputs[f"intrinsics:{name}"] = cam.intrinsics_path

@@ -72,7 +72,6 @@ def summary_lines(check) -> list[str]:
 
 def run(args) -> int:
     import json
-    import shlex
     from pathlib import Path
 
     from ..errors import InputError
@@ -113,16 +112,13 @@ def update_history(args, session, cal, check, data, lines) -> int:
     """Add the check and the corrected calibration as versions of ``args.update``; returns the calibration's
     version number."""
     import json
-    import shlex
     from pathlib import Path
 
     from ..model.calibration import calibration_yaml_bytes
     from ..model.history import add_version, input_hashes
     from ..pipeline.check import corrected_calibration
 
-    command = shlex.join(["lasercal", *sys.argv[1:]]) if sys.argv and "lasercal" in sys.argv[0] else \
-        shlex.join(["lasercal", "check", str(args.session), "--calibration", str(args.calibration), "--update",
-                    str(args.update)])
+    command = args.command_line
     inputs = {"session.yaml": session.path, "calibration": Path(args.calibration)}
     for cap in session.captures:
         for cam, p in cap.images.items():

@@ -66,7 +66,6 @@ def register(subparsers) -> None:
 def run(args) -> int:
     import datetime as dt
     import json
-    import shlex
     import sys
     import time
     from pathlib import Path
@@ -99,8 +98,7 @@ def run(args) -> int:
     result = calibrate(views, board, size, model=args.model, max_views=args.max_views, selection=args.selection,
                        outlier_factor=args.outlier_factor, name=name)
 
-    command = shlex.join(["lasercal", *sys.argv[1:]]) if sys.argv[1:2] == ["intrinsics"] else \
-        shlex.join(["lasercal", "intrinsics", *map(str, args.images), "--board", args.board, "--out", args.out])
+    command = args.command_line
     now = dt.datetime.now(dt.timezone.utc).replace(tzinfo=None).isoformat(timespec="seconds") + "Z"
     header = [f"lasercal intrinsics of camera '{name}' ({args.model}) from {len(paths)} images of {board}",
               f"RMS reprojection error {result.rms_px:.4f} px over {len(result.used)} views",

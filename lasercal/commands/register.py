@@ -1,10 +1,11 @@
 """Register the scan to the robot's body frame through the fiducials on the hull.
 
-TARGETS.csv is the target list written by 'lasercal scan-targets': a header line id,x,y,z,sx,sy,sz, then one
-target a line (scan frame, metres; sx, sy, sz are standard deviations; coordinates may be UTM-scale). Which
-targets are the robot's fiducials is found from their distance pattern, without an initial guess; a symmetric
-fiducial layout is refused with the fiducial to move. The fit weights every target by its covariance and the
-fiducials' body coordinates by --sigma-body-m.
+TARGETS is the target list written by 'lasercal scan-targets': a header line id,x,y,z,sx,sy,sz, then one target a
+line (scan frame, metres; sx, sy, sz are standard deviations; coordinates may be UTM-scale). A CloudCompare
+"point list picking" export (x,y,z / index,x,y,z / label,x,y,z) or a CSV id,x,y,z of picked points is read too,
+every coordinate with the standard deviation --pick-sigma-m. Which targets are the robot's fiducials is found from
+their distance pattern, without an initial guess; a symmetric fiducial layout is refused with the fiducial to move.
+The fit weights every target by its covariance and the fiducials' body coordinates by --sigma-body-m.
 
 Prints a summary ("matched 5 of 6 fiducials, RMS 0.8 mm, worst F3 1.4 mm") and, with --out, writes YAML:
 schema_version, generated {time, lasercal_version, command}, robot, body_frame, targets, T_body_scan {xyz_m,
@@ -20,14 +21,16 @@ from __future__ import annotations
 
 import argparse
 
-REQUIRED_COLUMNS = ("id", "x", "y", "z", "sx", "sy", "sz")
-_CSV_FIX = "write a header line id,x,y,z,sx,sy,sz and one target a line (metres), as 'lasercal scan-targets' does"
+PICK_SIGMA_M = 0.003
+"""Default --pick-sigma-m: a point picked by hand in CloudCompare (about the scan's point spacing at 5-10 m; the
+same value as a session's picked targets, lasercal.pipeline.scan_side.PICK_SIGMA_M)."""
 
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser("register", help="register the scan to the body frame through the fiducials",
                                    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("targets", metavar="TARGETS.csv", help="scan targets: CSV id,x,y,z,sx,sy,sz (scan frame, m)")
+    parser.add_argument("targets", metavar="TARGETS", help="scan targets: CSV id,x,y,z,sx,sy,sz (scan frame, m), or "
+                        "a CloudCompare point list / CSV id,x,y,z of picked points")
     parser.add_argument("--robot", required=True, metavar="ROBOT.yaml", help="robot description with the fiducials")
     parser.add_argument("--out", metavar="FILE.yaml", help="write the registration here (atomically)")
     parser.add_argument("--json", action="store_true", help="print the registration as one JSON object")
@@ -37,83 +40,9 @@ def register(subparsers) -> None:
                              "centres and 1 mm CAD coordinates)")
     parser.add_argument("--sigma-body-m", type=float, default=0.001,
                         help="standard deviation of the fiducials' body coordinates, m (default 0.001)")
+    parser.add_argument("--pick-sigma-m", type=float, default=PICK_SIGMA_M,
+                        help=f"picked points only: standard deviation of each coordinate, m (default {PICK_SIGMA_M})")
     parser.set_defaults(func=run)
-
-
-def read_targets_csv(path):
-    """Read a scan-targets CSV.
-
-    Returns ``(ids, xyz_scan, sigma_scan)``: list of str, (N, 3) float64 metres, (N, 3) float64 standard deviations.
-    Raises :class:`InputError` naming the file, the line and the fix for a missing column, a value that is not a
-    positive / finite number, a duplicate id or fewer than 3 targets.
-    """
-    from pathlib import Path
-
-    import numpy as np
-
-    from ..errors import InputError
-
-    path = Path(path)
-    try:
-        text = path.read_bytes().decode("utf-8-sig")
-    except FileNotFoundError:
-        raise InputError("file not found", path=str(path),
-                         fix="give the CSV written by 'lasercal scan-targets'") from None
-    except IsADirectoryError:
-        raise InputError("is a folder, expected a CSV file", path=str(path), fix="give the file inside it") from None
-    except UnicodeDecodeError:
-        raise InputError("not a UTF-8 text file", path=str(path), fix=_CSV_FIX) from None
-    columns = None
-    ids, xyz, sigma, line_of = [], [], [], {}
-    for lineno, line in enumerate(text.splitlines(), start=1):
-        stripped = line.strip()
-        if not stripped or stripped.startswith("#"):
-            continue
-        tokens = [t.strip().strip('"') for t in stripped.split(",")]
-        if columns is None:
-            names = [t.lower() for t in tokens]
-            missing = [c for c in REQUIRED_COLUMNS if c not in names]
-            if missing:
-                raise InputError(f"line {lineno}: header {stripped[:80]!r} lacks column(s) {', '.join(missing)}",
-                                 path=str(path), fix=_CSV_FIX)
-            columns = {c: names.index(c) for c in REQUIRED_COLUMNS}
-            width = len(names)
-            continue
-        if len(tokens) != width:
-            raise InputError(f"line {lineno}: {len(tokens)} value(s) but the header has {width} columns",
-                             path=str(path), fix=_CSV_FIX)
-        values = {}
-        for c in REQUIRED_COLUMNS[1:]:
-            tok = tokens[columns[c]]
-            try:
-                v = float(tok)
-            except ValueError:
-                raise InputError(f"line {lineno}: column '{c}' is {tok!r}, not a number", path=str(path),
-                                 fix=_CSV_FIX) from None
-            if not np.isfinite(v):
-                raise InputError(f"line {lineno}: column '{c}' is {tok!r}, not a finite number", path=str(path),
-                                 fix=_CSV_FIX)
-            if c.startswith("s") and v <= 0:
-                raise InputError(f"line {lineno}: standard deviation '{c}' is {v}, must be positive", path=str(path),
-                                 fix="give each target's standard deviations in metres (e.g. 0.0007)")
-            values[c] = v
-        tid = tokens[columns["id"]]
-        if not tid:
-            raise InputError(f"line {lineno}: empty id", path=str(path), fix="give every target an id")
-        if tid in line_of:
-            raise InputError(f"line {lineno}: id {tid!r} already used on line {line_of[tid]}", path=str(path),
-                             fix="give every target its own id")
-        line_of[tid] = lineno
-        ids.append(tid)
-        xyz.append([values["x"], values["y"], values["z"]])
-        sigma.append([values["sx"], values["sy"], values["sz"]])
-    if columns is None:
-        raise InputError("no header line id,x,y,z,sx,sy,sz (the file is empty)", path=str(path), fix=_CSV_FIX)
-    if len(ids) < 3:
-        raise InputError(f"has {len(ids)} target(s); at least 3 (the fiducials) are needed", path=str(path),
-                         fix="check that 'lasercal scan-targets' found the fiducial spheres (--kind, --diameter) "
-                             "and that they are visible from the scanner")
-    return ids, np.array(xyz, dtype=np.float64), np.array(sigma, dtype=np.float64)
 
 
 def registration_document(reg, robot, targets_path, target_ids, command: str, time: str) -> dict:
@@ -168,17 +97,15 @@ def _summary(reg, robot, targets_path, target_ids) -> list[str]:
 
 
 def run(args) -> int:
-    import datetime as dt
     import json
-    import shlex
     import sys
     from pathlib import Path
 
-    import numpy as np
-
     from ..errors import InputError
     from ..model import load_robot, write_yaml_atomic
+    from ..provenance import utc_timestamp
     from ..scan.register import DEFAULT_TOL_M, register_scan
+    from ..scan.target_list import read_target_list
 
     if args.tol_m is None:
         args.tol_m = DEFAULT_TOL_M
@@ -187,17 +114,19 @@ def run(args) -> int:
     if not args.sigma_body_m > 0:
         raise InputError(f"--sigma-body-m {args.sigma_body_m} must be positive",
                          fix="give the standard deviation of the fiducials' CAD coordinates in metres, e.g. 0.001")
+    if not args.pick_sigma_m > 0:
+        raise InputError(f"--pick-sigma-m {args.pick_sigma_m} must be positive",
+                         fix="give the standard deviation of a picked point in metres, e.g. 0.003")
     robot = load_robot(args.robot)
     targets_path = Path(args.targets)
-    target_ids, xyz_scan, sigma_scan = read_targets_csv(targets_path)
-    cov_scan = np.zeros((len(xyz_scan), 3, 3))
-    cov_scan[:, [0, 1, 2], [0, 1, 2]] = sigma_scan ** 2
+    targets = read_target_list(targets_path, args.pick_sigma_m)
+    target_ids = targets.ids
     # register_scan fits about the targets' own mean, so UTM-scale float64 coordinates lose nothing.
-    reg = register_scan(xyz_scan, cov_scan, robot.fiducials, tol_m=args.tol_m, sigma_body_m=args.sigma_body_m)
+    reg = register_scan(targets.xyz_scan_m, targets.cov_scan, robot.fiducials, tol_m=args.tol_m,
+                        sigma_body_m=args.sigma_body_m)
 
-    command = shlex.join(["lasercal", *sys.argv[1:]]) if sys.argv[1:2] == ["register"] else \
-        shlex.join(["lasercal", "register", str(args.targets), "--robot", str(args.robot)])
-    now = dt.datetime.now(dt.timezone.utc).replace(tzinfo=None).isoformat(timespec="seconds") + "Z"
+    command = args.command_line
+    now = utc_timestamp()
     doc = registration_document(reg, robot, targets_path, target_ids, command, now)
     if args.out:
         from .. import __version__

@@ -19,13 +19,13 @@ directly.
 from __future__ import annotations
 
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
 
 from .. import __version__
 from ..errors import InputError
+from ..provenance import command_line, utc_timestamp
 
 R_LINK_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 """Rotation of an optical frame (z forward, x right, y down) in its body-aligned link (x forward, y left, z up):
@@ -110,14 +110,11 @@ def check_angles(pan_rad, tilt_rad) -> tuple[float, float]:
 
 
 def header_lines(kind: str, calibration_path=None, command: str | None = None) -> list[str]:
-    """Provenance lines for a file header: what it is, from which calibration, version and command."""
-    import datetime as _dt
-    import shlex
-
-    now = _dt.datetime.now(_dt.timezone.utc).replace(tzinfo=None).isoformat(timespec="seconds") + "Z"
+    """Provenance lines for a file header: what it is, from which calibration, version and command (None: this
+    process's, :func:`lasercal.provenance.command_line`)."""
     if command is None:
-        command = shlex.join(["lasercal", *sys.argv[1:]])
-    lines = [f"{kind}, exported {now} by lasercal {__version__}"]
+        command = command_line()
+    lines = [f"{kind}, exported {utc_timestamp()} by lasercal {__version__}"]
     if calibration_path is not None:
         lines.append(f"from {Path(calibration_path)}")
     lines.append(f"command: {command}")

@@ -11,7 +11,6 @@ a robot description is available.
 
 from __future__ import annotations
 
-import datetime as _dt
 import json
 import re
 
@@ -20,6 +19,7 @@ import numpy as np
 from .. import __version__
 from ..geometry.pose import AXES, deviation_from_dict, pose_dict, xyz_rpy_from_T
 from ..model.yamlio import to_plain
+from ..provenance import command_line, utc_timestamp
 from . import COVARIANCE_ORDER, camera_covariance, select_cameras
 
 SCHEMA_VERSION = 1
@@ -33,13 +33,14 @@ def _pose(T) -> dict:
 
 def export_dict(cal, robot=None, *, cameras=None, pan_rad: float = 0.0, tilt_rad: float = 0.0,
                 calibration_path=None, command: str | None = None) -> dict:
-    """The JSON document as plain Python values (key order fixed)."""
+    """The JSON document as plain Python values (key order fixed); ``command`` None names this process
+    (:func:`lasercal.provenance.command_line`)."""
     names = select_cameras(cal, cameras, calibration_path)
-    now = _dt.datetime.now(_dt.timezone.utc).replace(tzinfo=None).isoformat(timespec="seconds") + "Z"
     doc = {
         "schema_version": SCHEMA_VERSION,
         "kind": "lasercal calibration export",
-        "exported": {"time": now, "lasercal_version": __version__, "command": command,
+        "exported": {"time": utc_timestamp(), "lasercal_version": __version__,
+                     "command": command if command is not None else command_line(),
                      "calibration": str(calibration_path) if calibration_path is not None else None,
                      "robot_description": str(robot.path) if robot is not None else None},
         "conventions": {

@@ -120,7 +120,7 @@ def urdf_from_calibration(cal, *, cameras=None, camera_links: bool = True, xacro
     ns = f' xmlns:xacro="{XACRO_NS}"' if xacro else ""
     out.append(f'<robot name="{escape(cal.robot)}"{ns}>')
     if xacro:
-        for name, _, _, _, origin, _, limits, lstem in joints:
+        for _name, _, _, _, origin, _, limits, lstem in joints:
             if isinstance(origin, _Origin):
                 xyz, rpy = xyz_rpy_text(origin.T)
                 out.append(f'  <xacro:property name="{origin.stem}_xyz" value="{xyz}"/>')

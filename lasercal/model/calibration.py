@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import datetime as _dt
 import shlex
-import sys
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Sequence
@@ -25,6 +24,7 @@ from .. import __version__
 from ..errors import InputError
 from ..geometry.pantilt import PanTiltChain
 from ..geometry.pose import AXES, pose_dict
+from ..provenance import command_line
 from .yamlio import (Fields, check_schema_version, identifier, pose_field, read_pose, read_yaml, require_finite,
                      write_bytes_atomic, yaml_bytes)
 
@@ -221,11 +221,12 @@ def calibration_yaml_bytes(calibration: Calibration, command: str | Sequence[str
                            path="calibration.yaml") -> tuple[bytes, dict]:
     """The calibration.yaml content (header of time, version and command) and its ``generated`` block.
 
-    ``command``: the exact command line (a string or argv list); None keeps ``generated.command`` or uses sys.argv.
+    ``command``: the exact command line (a string or argv list); None keeps ``generated.command`` or names this
+    process (:func:`lasercal.provenance.command_line`).
     Raises :class:`ValidationError` naming the key if any value is NaN / inf or the result would not load back.
     """
     if command is None:
-        command = calibration.generated.get("command") or shlex.join(["lasercal", *sys.argv[1:]])
+        command = calibration.generated.get("command") or command_line()
     elif not isinstance(command, str):
         command = shlex.join([str(a) for a in command])
     now = _dt.datetime.now(_dt.timezone.utc).replace(tzinfo=None).isoformat(timespec="seconds") + "Z"
