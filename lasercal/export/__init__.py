@@ -1,7 +1,9 @@
 """Export a calibration to the robot stack: URDF / xacro, ROS 2 static transforms, camera_info, Kalibr, OpenCV, JSON.
 
 One module per target format (``urdf``, ``tf2``, ``camera_info``, ``kalibr``, ``opencv``, ``json_export``), each a
-pure function ``Calibration (+ Robot for intrinsics) -> text``; :mod:`lasercal.commands.export` is the thin CLI.
+pure function ``Calibration (+ Robot for intrinsics) -> text``. Start at :func:`lasercal.export.render.render_export`:
+one export of a calibration file to ``{file name: bytes}`` (the format dispatch and option checks);
+:mod:`lasercal.commands.export` only prints or writes what it returns.
 This module holds what they share: frame names of the exported trees, the fixed link -> optical rotation, number
 formatting, where the intrinsics come from, and the per-camera covariance.
 
