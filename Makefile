@@ -1,5 +1,7 @@
-# lasercal: `make demo` sets everything up and calibrates the bundled demo session; `make test` sets up and tests.
-.PHONY: setup demo test bench clean-venv
+# lasercal: `make demo` sets everything up and calibrates the bundled demo session; `make test` sets up and runs the
+# whole test suite (what CI runs); `make test-fast` the fast lane for development (no tests marked slow);
+# `make lint` checks the code with ruff (its rules are in pyproject.toml).
+.PHONY: setup demo test test-fast lint bench clean-venv
 
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -12,6 +14,12 @@ demo: setup
 
 test: setup
 	@$(PY) -m pytest -q
+
+test-fast: setup
+	@$(PY) -m pytest -q -m "not slow"
+
+lint: setup
+	@$(PY) -m ruff check .
 
 clean-venv:
 	rm -rf $(VENV)

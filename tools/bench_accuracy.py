@@ -418,7 +418,6 @@ def perturbed_start(problem, truth, rng, angle_rad: float, dist_m: float) -> dic
 def _stat_poses(result, truth, problem, unseen, registration=None):
     """{kind: [(error (6,), sigma (6,), key)]} for the fixed cameras, the chain at unseen angles and the per-capture
     joint poses of the pan-tilt camera; sigma with the registration term when ``registration`` is given."""
-    import numpy as np
 
     from lasercal.geometry.pose import deviation
     from lasercal.solve.covariance import sigma6
@@ -657,7 +656,6 @@ def _write_json_atomic(path: Path, data: dict) -> None:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    import numpy as np
 
     import lasercal
 
