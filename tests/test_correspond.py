@@ -94,7 +94,8 @@ def check_pairs(result, truth):
 
 # --- PnP -----------------------------------------------------------------------------------------------------------
 
-def test_pixel_jacobian_matches_finite_differences(cameras, rng=np.random.default_rng(1)):
+def test_pixel_jacobian_matches_finite_differences(cameras):
+    rng = np.random.default_rng(1)
     cam = cameras["visible"]
     for _ in range(20):
         sc = make_scene(rng, cam, 0.0)

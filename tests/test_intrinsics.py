@@ -16,7 +16,7 @@ from lasercal.geometry.camera import CameraModel
 from lasercal.geometry.pose import T_from_R_t, look_at
 from lasercal.image.boards import find_board, parse_board
 from lasercal.image.intrinsics import BoardView, calibrate
-from lasercal.image.load import read_image, to_detection_u8
+from lasercal.image.load import to_detection_u8
 from lasercal.sim.render import (ThermalOptions, VisibleOptions, render_thermal_clean, render_visible_clean,
                                  thermal_counts, visible_gray)
 from lasercal.sim.scene import Scene

@@ -35,6 +35,7 @@ VISIBLE = CameraModel(1278, 958, [[1200.0, 0, 638.5], [0, 1201.0, 478.5], [0, 0,
                       [-0.21, 0.12, 0.0002, 0.0001, -0.02], name="visible")
 OPTICAL_RPY = (-np.pi / 2, 0.0, -np.pi / 2)   # optical frame (z forward) -> body-like frame (x forward)
 
+INIT_ANGLE_RAD = np.radians(3.0)            # start of the solve: 3 deg off the truth
 CAPTURE_ANGLES = [(p, t) for t in (-0.10, 0.06) for p in (-0.32, -0.16, 0.0, 0.16, 0.32)]
 UNSEEN_ANGLES = [(0.24, -0.02), (-0.08, 0.10), (-0.40, -0.14), (0.05, -0.06)]
 
@@ -80,7 +81,7 @@ class Scene:
 
 
 def make_problem(seed: int, *, encoders=False, scene: Scene | None = None, outlier_fraction=0.0, loss="huber",
-                 init_angle_rad=np.radians(3.0), init_dist_m=0.1, epipolar=False,
+                 init_angle_rad=INIT_ANGLE_RAD, init_dist_m=0.1, epipolar=False,
                  sigma_thermal_px=SIGMA_THERMAL_PX, sigma_visible_px=SIGMA_VISIBLE_PX, sigma_target_m=SIGMA_TARGET_M):
     """A JointProblem with its truth (JointState) and the ids of injected outlier observations."""
     scene = scene or Scene()
@@ -328,7 +329,7 @@ def test_outliers_robust(scene):
             errs[key][0].append(np.abs(pose_errors(r_clean, truth)[key][0]))
             errs[key][1].append(np.abs(pose_errors(r_dirty, truth)[key][0]))
     worst_ratio = 0.0
-    for key, (e_c, e_d) in errs.items():
+    for e_c, e_d in errs.values():
         e_c, e_d = np.concatenate(e_c), np.concatenate(e_d)
         for sl, floor in ((slice(0, 3), 1e-4), (slice(3, 6), 2e-5)):   # 0.1 mm, 0.02 mrad floors
             rms_d, rms_c = np.sqrt(np.mean(e_d[:, sl] ** 2)), np.sqrt(np.mean(e_c[:, sl] ** 2))

@@ -1,8 +1,9 @@
 """Scan and picked-point readers (lasercal.scan.read, lasercal.scan.picks) and ``lasercal scan-info``.
 
 Real files (read in place from ../shared/realdata through the ``realdata`` fixture of conftest.py; skipped when
-absent) must load with their exact counts; synthetic files written in tmp_path with pye57, libE57 nodes, open3d, laspy and plain text must round-trip in float64 (sub-micrometre at UTM
-scale); every bad input must raise InputError naming the file.
+absent) must load with their exact counts; synthetic files written in tmp_path with pye57, libE57 nodes, open3d,
+laspy and plain text must round-trip in float64 (sub-micrometre at UTM scale); every bad input must raise InputError
+naming the file.
 """
 
 from __future__ import annotations
@@ -36,8 +37,9 @@ def libe57(realdata):
 UTM = np.array([345678.125, 5234567.875, 312.25])  # a georeferenced origin: UTM easting/northing, height (m)
 
 
-def random_pose(rng, origin=np.zeros(3), spread_m=20.0):
-    """(quat_wxyz (4,), translation (3,), T (4, 4)) of a random non-identity pose near ``origin``."""
+def random_pose(rng, origin=None, spread_m=20.0):
+    """(quat_wxyz (4,), translation (3,), T (4, 4)) of a random non-identity pose near ``origin`` (default 0)."""
+    origin = np.zeros(3) if origin is None else origin
     R = Rotation.from_rotvec(rng.normal(size=3) * 0.8)
     x, y, z, w = R.as_quat()
     t = origin + rng.uniform(-spread_m, spread_m, 3)
@@ -206,7 +208,7 @@ def test_e57_multi_scan_poses_round_trip_float64(tmp_path, origin):
                 "intensity": rng.uniform(0.1, 0.9, n).astype(np.float32)}
         valid = np.ones(n, bool)
         if k == 1:  # the second scan: organised, with invalid returns to drop
-            rows, cols = 30, 50
+            rows = 30                # x 50 columns: the 1500 points
             data["rowIndex"] = (np.arange(n) % rows).astype(np.uint16)
             data["columnIndex"] = (np.arange(n) // rows).astype(np.uint16)
             state = np.zeros(n, np.int8)
@@ -222,7 +224,7 @@ def test_e57_multi_scan_poses_round_trip_float64(tmp_path, origin):
     assert [p.name for p in scan.parts] == ["setup0", "setup1"]
     assert [p.n_points for p in scan.parts] == [2000, 1380]
     assert scan.n_points == 3380 and scan.points.dtype == np.float64
-    for part, sl, (quat_wxyz, T, p_file, data, valid) in zip(scan.parts, scan.part_slices(), truth):
+    for part, sl, (_, T, p_file, _, _) in zip(scan.parts, scan.part_slices(), truth):
         np.testing.assert_allclose(part.T_file_scan, T, atol=1e-12)
         assert np.abs(part.points - p_file).max() < 1e-6  # metres, also at 5 000 km northing
         assert np.shares_memory(part.points, scan.points)

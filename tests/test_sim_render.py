@@ -224,7 +224,7 @@ def test_shadow_segments_match_plain_raycast():
     rng = np.random.default_rng(3)
     scene, wall, hot = _scene()
     scene.add_rect([4.0, 0.0, 0.0], [1, 0, 0], [0, 1, 0], 5.0, 5.0, wall, owner="floor")
-    for i in range(12):
+    for _ in range(12):
         scene.add_sphere(rng.uniform([2, -1.5, 0.2], [7, 1.5, 2.0]), rng.uniform(0.03, 0.3), hot)
         scene.add_disk(rng.uniform([2, -1.5, 0.2], [7, 1.5, 2.0]), rng.normal(size=3), rng.uniform(0.03, 0.3), hot)
     scene.add_cylinder([3.0, 0.5, 0.0], [0, 0, 1], 0.2, 1.5, hot)
