@@ -102,7 +102,8 @@ def run(args) -> int:
     from ..export.render import render_export
     from ..model.yamlio import write_bytes_atomic
 
-    rendered = render_export(args.calibration, options_from_args(args), out=args.out, command=args.command_line)
+    rendered = render_export(args.calibration, options_from_args(args), out=args.out or None,
+                             command=args.command_line)
     for line in rendered.messages:
         print(line, file=sys.stderr)
     if not args.out:
