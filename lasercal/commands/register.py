@@ -21,10 +21,6 @@ from __future__ import annotations
 
 import argparse
 
-PICK_SIGMA_M = 0.003
-"""Default --pick-sigma-m: a point picked by hand in CloudCompare (about the scan's point spacing at 5-10 m; the
-same value as a session's picked targets, lasercal.pipeline.scan_side.PICK_SIGMA_M)."""
-
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser("register", help="register the scan to the body frame through the fiducials",
@@ -40,8 +36,9 @@ def register(subparsers) -> None:
                              "centres and 1 mm CAD coordinates)")
     parser.add_argument("--sigma-body-m", type=float, default=0.001,
                         help="standard deviation of the fiducials' body coordinates, m (default 0.001)")
-    parser.add_argument("--pick-sigma-m", type=float, default=PICK_SIGMA_M,
-                        help=f"picked points only: standard deviation of each coordinate, m (default {PICK_SIGMA_M})")
+    parser.add_argument("--pick-sigma-m", type=float, default=None,
+                        help="picked points only: standard deviation of each coordinate, m (default 0.003, "
+                             "lasercal.pipeline.scan_side.PICK_SIGMA_M, as for a session's picked targets)")
     parser.set_defaults(func=run)
 
 
@@ -114,6 +111,10 @@ def run(args) -> int:
     if not args.sigma_body_m > 0:
         raise InputError(f"--sigma-body-m {args.sigma_body_m} must be positive",
                          fix="give the standard deviation of the fiducials' CAD coordinates in metres, e.g. 0.001")
+    if args.pick_sigma_m is None:
+        from ..pipeline.scan_side import PICK_SIGMA_M
+
+        args.pick_sigma_m = PICK_SIGMA_M
     if not args.pick_sigma_m > 0:
         raise InputError(f"--pick-sigma-m {args.pick_sigma_m} must be positive",
                          fix="give the standard deviation of a picked point in metres, e.g. 0.003")
