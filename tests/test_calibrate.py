@@ -18,6 +18,8 @@ from lasercal.geometry.pose import T_from_pose_dict, T_from_xyz_quat, deviation,
 from lasercal.model import load_calibration
 from lasercal.model.history import versions
 
+pytestmark = pytest.mark.slow   # end-to-end calibrations of simulated sessions
+
 DEMO = Path(__file__).resolve().parents[1] / "scans" / "roaz2_demo"
 
 

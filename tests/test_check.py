@@ -20,6 +20,8 @@ from lasercal.sim.pantilt import PanTiltOptions
 from lasercal.sim.session import SimOptions, simulate_session
 from simhelpers import thermal_robot
 
+pytestmark = pytest.mark.slow   # a calibration session and power-up sessions are simulated and calibrated
+
 ROOT = Path(__file__).resolve().parents[1]
 SEED = 11
 SHIFT_RAD = 0.004
@@ -66,7 +68,8 @@ def test_shift_recovered_and_flagged(data, capsys):
     dev = shifted["cameras"]["thermal"]["deviation"]
     assert set(dev) == {"x_m", "y_m", "z_m", "roll_rad", "pitch_rad", "yaw_rad"}
     assert shifted["pan_tilts"]["ptu"]["sigma"]["pan_offset_rad"] < 0.001  # resolves the tolerance
-    print(f"recovered pan offset {pan * 1e3:.4f} mrad (true 4), clean {clean['pan_tilts']['ptu']['pan_offset_rad'] * 1e3:.4f}")
+    print(f"recovered pan offset {pan * 1e3:.4f} mrad (true 4), "
+          f"clean {clean['pan_tilts']['ptu']['pan_offset_rad'] * 1e3:.4f}")
     assert shifted["time_s"]["total"] > 0  # reported; the 2 s goal is measured by tools/bench_check.py
 
 

@@ -111,6 +111,7 @@ def test_pixel_jacobian_matches_finite_differences(cameras):
         assert np.abs(J[front] - Jn[front]).max() < 1e-3      # px per m or rad; |J| ~ 1e3
 
 
+@pytest.mark.slow
 def test_pnp_covariance_is_honest(cameras):
     """Over 200 noisy copies of one scene per camera, errors / sigma have unit spread on every axis."""
     rng = np.random.default_rng(7)
@@ -159,6 +160,7 @@ def test_pnp_refuses_degenerate_input(cameras):
 
 # --- matching ------------------------------------------------------------------------------------------------
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["thermal", "visible"])
 def test_nominal_matching_is_correct_and_honest(cameras, name):
     """~100 random scenes: all pairs right, pose errors within the stated sigma, covariance honest."""
@@ -183,6 +185,7 @@ def test_nominal_matching_is_correct_and_honest(cameras, name):
     assert np.all((ratio > 0.8) & (ratio < 1.2)), ratio
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["thermal", "visible"])
 def test_p3p_search_without_nominal(cameras, name):
     cam, s = cameras[name], NOISE_PX[name]
@@ -205,6 +208,7 @@ def test_unusable_nominal_falls_back_to_p3p(cameras):
     assert r.method == "p3p" and check_pairs(r, sc["truth"]) == (True, 0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["nominal", "p3p"])
 def test_thirty_percent_spurious(cameras, method):
     cam = cameras["thermal"]
@@ -242,6 +246,7 @@ def grid_scene(camera, T_body_cam, rows, cols, spacing_m, depth_m, noise_px, rng
     return P.transform_points(T_body_cam, p_cam), uv_det, seen
 
 
+@pytest.mark.slow
 def test_repeated_grid_is_flagged_with_nominal(cameras):
     """A grid wider than the view, spaced finer than the nominal gate: shifted poses explain the image equally."""
     cam = cameras["thermal"]

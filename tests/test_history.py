@@ -47,6 +47,7 @@ def test_versions_accumulate_and_publish(tmp_path):
     assert v3.meta["command"] == "z" and v3.meta["files"] == ["calibration.yaml"] and v2.meta["version"] == 2
 
 
+@pytest.mark.slow
 def test_writer_killed_mid_write_leaves_previous_version_intact(tmp_path):
     add_version(tmp_path, "calibrate", {"calibration.yaml": b"good\n"}, {"command": "first"},
                 current={"calibration.yaml": "calibration.yaml"})
@@ -69,6 +70,7 @@ def test_writer_killed_mid_write_leaves_previous_version_intact(tmp_path):
     assert v.number == 2
 
 
+@pytest.mark.slow
 def test_two_writers_at_once(tmp_path):
     a, b = run_child(tmp_path, "a", 6), run_child(tmp_path, "b", 6)
     assert a.wait(timeout=120) == 0 and b.wait(timeout=120) == 0

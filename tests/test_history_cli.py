@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from lasercal.cli import main
 from lasercal.geometry.pantilt import PanTiltChain
@@ -23,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from tests.report_fixture import build_report_fixture  # noqa: E402
 
 
+@pytest.mark.slow
 def test_history_table_json_plot(tmp_path, capsys):
     out = build_report_fixture(tmp_path / "out", seed=2)
     cal = load_calibration(out / "calibration.yaml")

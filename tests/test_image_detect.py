@@ -22,6 +22,8 @@ from lasercal.geometry.pose import T_from_pose_dict, invert, perturb, transform_
 from lasercal.image.detect import ExpectedTarget, detect_targets
 from lasercal.model import load_camera_info
 
+pytestmark = pytest.mark.slow   # every demo image is detected for the module
+
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "scans" / "roaz2_demo"
 

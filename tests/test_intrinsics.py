@@ -133,6 +133,7 @@ def test_board_spec_errors():
 
 # --- rendered boards -----------------------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_thermal_corners_detected_and_accurate():
     found, errs = 0, []
     for img, truth in _views("thermal"):
@@ -150,6 +151,7 @@ def test_thermal_corners_detected_and_accurate():
     assert np.sqrt((all_err ** 2).mean()) < 0.15 and all_err.max() < 0.5
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("modality", ["thermal", "visible"])
 def test_intrinsics_recovered_within_sigma(modality):
     camera = THERMAL if modality == "thermal" else VISIBLE
@@ -163,6 +165,7 @@ def test_intrinsics_recovered_within_sigma(modality):
     _check_within_sigma(result, camera, modality)
 
 
+@pytest.mark.slow
 def test_cli_thermal(tmp_path, capsys):
     from lasercal.model.intrinsics import load_camera_info
 
@@ -190,6 +193,7 @@ def test_cli_thermal(tmp_path, capsys):
 
 # --- bad input -----------------------------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_cli_board_never_found(tmp_path, capsys):
     img, _ = _views("thermal")[0]
     paths = []
@@ -205,6 +209,7 @@ def test_cli_board_never_found(tmp_path, capsys):
     assert not (tmp_path / "c.yaml").exists()
 
 
+@pytest.mark.slow
 def test_cli_bad_files(tmp_path, capsys):
     good = tmp_path / "a.png"
     cv2.imwrite(str(good), np.full((240, 320), 29000, np.uint16))
@@ -252,6 +257,7 @@ def test_outlier_view_rejected():
     _check_within_sigma(result, THERMAL, "outlier test")
 
 
+@pytest.mark.slow
 def test_frame_selection_within_noise_of_all():
     rng = np.random.default_rng(4)
     views = _synthetic_views(120, rng)        # 300 views: selection 0.6 s, calibrating all 300 ~27 s
@@ -272,6 +278,7 @@ def test_frame_selection_within_noise_of_all():
     _check_within_sigma(sel, THERMAL, "selected")
 
 
+@pytest.mark.slow
 def test_std_matches_own_jacobian_and_equidistant_runs():
     rng = np.random.default_rng(5)
     views = _synthetic_views(20, rng)

@@ -176,6 +176,7 @@ def test_projection_batch_matches_camera_model():
         assert np.abs(J - J_ref).max() < 1e-9
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("encoders", [False, True])
 def test_analytic_jacobian_matches_finite_differences(scene, encoders):
     problem, truth, _ = make_problem(2, scene=scene, encoders=encoders, epipolar=True)
@@ -214,6 +215,7 @@ def test_chain_pose_jacobian_matches_finite_differences(scene):
     assert np.abs(G_angles - Ga_fd).max() < 1e-6
 
 
+@pytest.mark.slow
 def test_gauge_full_rank_and_the_four_fixed_components_are_invisible(scene):
     """The 14-parameter chain gives a full-rank Jacobian; the 4 fixed components leave every residual unchanged."""
     problem, truth, _ = make_problem(3, scene=scene)
@@ -237,6 +239,7 @@ def test_gauge_full_rank_and_the_four_fixed_components_are_invisible(scene):
     assert len(CHAIN_FREE) == 14 and sorted(set(range(18)) - set(CHAIN_FREE)) == [2, 5, 7, 10]
 
 
+@pytest.mark.slow
 def test_recovery_and_absolute_goals(solved):
     """No pose return: errors within 4 reported sigmas per axis, and the absolute goals (mm, mrad)."""
     problem, truth, result = solved
@@ -256,6 +259,7 @@ def test_recovery_and_absolute_goals(solved):
     assert result.success and result.n_iterations > 0
 
 
+@pytest.mark.slow
 def test_encoder_mode(scene):
     problem, truth, _ = make_problem(5, scene=scene, encoders=True)
     result = solve_joint(problem)
@@ -268,6 +272,7 @@ def test_encoder_mode(scene):
     assert result.captures[k]["thermal"].angles is not None
 
 
+@pytest.mark.slow
 def test_pose_cov_at_angles_matches_crb_at_truth(solved):
     problem, truth, result = solved
     bound = crb(problem, truth, inliers=result.inliers)
@@ -311,6 +316,7 @@ def test_covariance_honesty(scene):
         assert np.all(np.abs(rms - 1) < 0.25), f"{key} both modes: RMS(e / sigma) {rms}"
 
 
+@pytest.mark.slow
 def test_outliers_robust(scene):
     """30% of the observations are wrong matches 1-30 px off: the robust fit finds them; the error stays within
     1.2x of the clean solve's: RMS over three seeded problems and over the poses of each kind, per axis group
@@ -337,6 +343,7 @@ def test_outliers_robust(scene):
     assert worst_ratio < 1.2
 
 
+@pytest.mark.slow
 def test_precise_detections_far_start_and_gross_outliers(scene):
     """The ROAZ II regime: thermal detections of 0.008 px, visible 0.03 px, targets 0.2 mm, a start 3 deg / 0.1 m
     off (hundreds of pixels: tens of thousands of sigmas). Clean: no good detection rejected (a 4-sigma test rejects
@@ -355,6 +362,7 @@ def test_precise_detections_far_start_and_gross_outliers(scene):
                 assert np.all(np.abs(e / s) < 4.5), f"{seed=} {fraction=} {key}: {np.abs(e / s).max(axis=0)}"
 
 
+@pytest.mark.slow
 def test_linear_loss_and_finite_difference_mode_agree(scene):
     problem, truth, _ = make_problem(21, scene=scene, init_angle_rad=np.radians(0.5), init_dist_m=0.02)
     a = solve_joint(problem, own_estimates=False)
@@ -363,6 +371,7 @@ def test_linear_loss_and_finite_difference_mode_agree(scene):
         assert np.abs(deviation(a.T_body_cam("thermal", pan, tilt), b.T_body_cam("thermal", pan, tilt))).max() < 1e-6
 
 
+@pytest.mark.slow
 def test_epipolar_pairs_are_diagnostics_by_default(scene):
     problem, truth, _ = make_problem(22, scene=scene, epipolar=True, init_angle_rad=np.radians(0.5),
                                      init_dist_m=0.02)
@@ -409,6 +418,7 @@ def test_degeneracy_warnings(scene):
     assert {"coplanar_centred", "small_coverage"} <= codes
 
 
+@pytest.mark.slow
 def test_block_conditions_and_cross_validation(scene):
     problem, truth, _ = make_problem(41, scene=scene, init_angle_rad=np.radians(0.5), init_dist_m=0.02)
     result = solve_joint(problem, own_estimates=False)

@@ -80,6 +80,7 @@ def _run_pairing():
     return n_right, n_wrong, n_amb
 
 
+@pytest.mark.slow
 def test_pairing_makes_no_wrong_pair():
     _, n_wrong, _ = _run_pairing()
     assert n_wrong == 0
@@ -87,6 +88,7 @@ def test_pairing_makes_no_wrong_pair():
 
 
 
+@pytest.mark.slow
 def test_pairing_recall():
     n_right, _, _ = _run_pairing()
     assert n_right >= 92   # 94 of 96 measured; 2 stay flagged ambiguous (never wrong)

@@ -110,6 +110,7 @@ def test_recovers_T_body_scan_over_random_utm_poses(n_visible):
     assert 4.3 < np.mean(chi2) < 7.7, np.mean(chi2)
 
 
+@pytest.mark.slow
 def test_covariance_is_honest_over_200_trials():
     """Fixed geometry, fresh noise: empirical std per axis within 20 % of the predicted sigma (std-of-std ~5 %)."""
     rng = np.random.default_rng(7)

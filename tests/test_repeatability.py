@@ -22,6 +22,8 @@ from lasercal.sim.pantilt import PanTiltOptions
 from lasercal.sim.session import SimOptions, simulate_session
 from simhelpers import thermal_robot
 
+pytestmark = pytest.mark.slow   # repeatability sessions are simulated and calibrated
+
 ROOT = Path(__file__).resolve().parents[1]
 JITTER_RAD = 0.004
 SEED = 5

@@ -24,6 +24,8 @@ from lasercal.report import write_report
 from lasercal.report.figures import png_size
 from lasercal.report.html import SECTIONS
 
+pytestmark = pytest.mark.slow   # reports of calibrations are written and rendered
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools"))
 sys.path.insert(0, str(ROOT))

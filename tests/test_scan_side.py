@@ -35,6 +35,7 @@ def registration_error(T_body_scan, T_true, points_body):
     return np.abs(moved - points_body).max(), np.abs(deviation(T_body_scan, T_true)[3:]).max()
 
 
+@pytest.mark.slow
 def test_demo_registration_against_truth(side, truth):
     """All six fiducials found by their distance pattern; the registration error is within 4 reported sigma per
     axis (at the fiducials' centroid, where its covariance is well conditioned), and small in absolute terms: at
@@ -56,6 +57,7 @@ def test_demo_registration_against_truth(side, truth):
     assert err_m < 0.003 and err_rad < 0.001
 
 
+@pytest.mark.slow
 def test_demo_scene_targets_in_body_frame(side, truth):
     """Scene targets mapped into the body frame land on the true centres of targets of their kind: spheres within
     2.5 mm (detection noise of 30-70-point spheres plus the registration's lever arm at 10 m); flat targets, whose

@@ -24,6 +24,8 @@ from lasercal.sim.layout import (add_checkerboard_target, add_disk_target, add_g
 from lasercal.sim.scanner import ScannerOptions, simulate_scan
 from lasercal.sim.scene import Scene
 
+pytestmark = pytest.mark.slow   # scans are simulated and searched for the module
+
 SIGMA_M = 0.002
 DIAMETER_M = 0.145
 BOARD_M = 0.2

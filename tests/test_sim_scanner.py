@@ -154,6 +154,7 @@ def test_invalid_returns_stay_in_grid():
     assert grid_shape(ScannerOptions()) == (4167, 10000)
 
 
+@pytest.mark.slow
 def test_deterministic_for_a_seed():
     scene, grey, white = _scene()
     scene.add_rect([0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], 50.0, 50.0, grey, owner="floor")
@@ -188,6 +189,7 @@ def _georeferenced_scans():
     return scans
 
 
+@pytest.mark.slow
 def test_e57_round_trip_georeferenced(tmp_path):
     pye57 = pytest.importorskip("pye57")
     scans = _georeferenced_scans()

@@ -19,6 +19,8 @@ from lasercal.sim.session import SimOptions, simulate_session
 
 from pathlib import Path
 
+pytestmark = pytest.mark.slow   # a whole session is simulated for the module
+
 REPO = Path(__file__).resolve().parents[1]
 ROBOT = str(REPO / "robots" / "roaz2.yaml")
 OPTS = SimOptions(seed=3, n_captures=3, scan_step_deg=0.08, write_ply=True)
