@@ -2,8 +2,8 @@
 
 The test suite holds no wall-clock assertion (a loaded CI machine made them fail by chance); the speed goals live
 here. Each case runs on the same synthetic input as its test and is timed against a baseline that does comparable
-work on the same input, interleaved with it (best of ``--repeat`` runs of each), so that the load of a shared
-machine cancels in the ratio:
+work on the same input, interleaved with it (best of ``--repeat`` blocks of each, a block at least 0.25 s of
+calls), so that the load of a shared machine cancels in the ratio:
 
 - joint: ``solve_joint`` on the 12-capture problem of tests/test_joint.py (robust start, outlier rounds, each
   capture's own estimate, covariances), against OpenCV's iterative ``solvePnP`` of every capture and camera of
@@ -18,9 +18,10 @@ machine cancels in the ratio:
 - selection: D-optimal choice of 24 of 120 board views (tests/test_intrinsics.py), against Zhang's calibration of
   all 120.
 
-A ratio is ``case / baseline`` (lower is better). The goals are regression guards: the ratios measured on
-2026-12-17 on the shared 2-core machine (load average about 10; joint 235-397, render 29-33, fiducials 0.0036,
-p3p 13, selection 0.19-0.32) with about a factor 2 of room. A goal missed is exit status 1.
+A ratio is ``case / baseline`` (lower is better). The goals are regression guards: the ratios measured over five
+runs on 2026-12-17 on the shared 2-core machine at load averages 8-15 (joint 235-1110: its baseline is a few ms,
+so the load moves it most; render 28-36; fiducials 0.0036-0.0087; p3p 8.7-13; selection 0.19-0.32), with about a
+factor 2 of room over the worst. A goal missed is exit status 1.
 
     .venv/bin/python tools/bench_speed.py [--repeat 3] [--only joint,render] [--json out/bench/bench_speed.json]
 """
@@ -34,34 +35,48 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))     # the tests' own scene builders (their modules import each other)
 
 GOALS = {  # case -> highest acceptable case / baseline ratio (see the module docstring)
-    "joint": 800.0,
+    "joint": 2000.0,
     "render": 60.0,
-    "fiducials": 0.01,   # the distance-pattern search: two orders of magnitude under the exhaustive one
+    "fiducials": 0.02,   # the distance-pattern search: fifty times under the exhaustive one
     "p3p": 30.0,
     "selection": 0.6,    # choosing 24 views and calibrating with them: well under calibrating with all 120
 }
 
 
-def best_of(fn, repeat: int) -> float:
-    times = []
-    for _ in range(repeat):
-        t = time.perf_counter()
+MIN_BLOCK_S = 0.25
+"""A timing covers at least 0.25 s (a short call is repeated in a block and its mean taken): a call of a few ms
+timed alone measures the scheduler of a loaded machine more than the call."""
+
+
+def calls_per_block(fn) -> int:
+    """How many calls of ``fn`` make a block of at least :data:`MIN_BLOCK_S` (from one timed call)."""
+    t = time.perf_counter()
+    fn()
+    return max(1, int(np.ceil(MIN_BLOCK_S / max(time.perf_counter() - t, 1e-6))))
+
+
+def time_block(fn, n: int) -> float:
+    """Mean seconds of one call of ``fn`` over a block of ``n`` calls."""
+    t = time.perf_counter()
+    for _ in range(n):
         fn()
-        times.append(time.perf_counter() - t)
-    return min(times)
+    return (time.perf_counter() - t) / n
 
 
 def interleaved(case, baseline, repeat: int) -> tuple[float, float]:
-    """Best times of ``case`` and ``baseline``, run alternately so that load changes hit both."""
+    """Best times of ``case`` and ``baseline`` (per call), run alternately so that load changes hit both."""
+    n_case, n_base = calls_per_block(case), calls_per_block(baseline)
     t_case, t_base = [], []
     for _ in range(repeat):
-        t_case.append(best_of(case, 1))
-        t_base.append(best_of(baseline, 1))
+        t_case.append(time_block(case, n_case))
+        t_base.append(time_block(baseline, n_base))
     return min(t_case), min(t_base)
 
 
@@ -69,7 +84,6 @@ def interleaved(case, baseline, repeat: int) -> tuple[float, float]:
 
 def case_joint():
     import cv2
-    import numpy as np
     from test_joint import make_problem
 
     from lasercal.solve.joint import solve_joint
@@ -97,7 +111,6 @@ def case_joint():
 
 def case_render():
     import cv2
-    import numpy as np
     from test_sim_render import DISTORTED, SPHERE_RADIUS_M, T_BODY_CAM, _point_at_pixel, _scene
 
     from lasercal.sim.render import render_thermal_clean
@@ -117,7 +130,6 @@ def case_render():
 
 
 def case_fiducials():
-    import numpy as np
     from test_register import ROAZ2, make_scan
 
     from lasercal.scan.register import DEFAULT_TOL_M, match_fiducials
@@ -153,7 +165,6 @@ def case_fiducials():
 
 
 def case_p3p():
-    import numpy as np
     from test_correspond import NOISE_PX, ROBOTS, make_scene
 
     from lasercal.model import load_camera_info
@@ -175,7 +186,6 @@ def case_p3p():
 
 
 def case_selection():
-    import numpy as np
     from test_intrinsics import BOARD, _synthetic_views
 
     from lasercal.image.intrinsics import calibrate
@@ -206,7 +216,6 @@ def main() -> int:
     print("| case | what | s | baseline | s | ratio | goal |\n|---|---|---|---|---|---|---|")
     for name in names:
         case, baseline, what, what_base = CASES[name]()
-        case()                                            # warm caches and imports outside the timing
         t_case, t_base = interleaved(case, baseline, args.repeat)
         ratio = t_case / t_base
         ok = ratio <= GOALS[name]
