@@ -75,7 +75,7 @@ def _inside(cam, uv, r, margin=3.0):
 
 def _matches(runs, modality):
     rows = []   # (kind, err (2,), sigma (2,))
-    for name, cam, tr, dets, _ in runs:
+    for name, _cam, tr, dets, _ in runs:
         if name != modality:
             continue
         for d in dets:
@@ -87,7 +87,7 @@ def _matches(runs, modality):
 
 def test_no_false_detections(demo_runs):
     """Every detection lies on a target (within 1 px of some target's projected centre) and has its kind."""
-    for name, cam, tr, dets, all_uv in demo_runs:
+    for name, _cam, tr, dets, all_uv in demo_runs:
         for d in dets:
             dist = np.hypot(*(all_uv - d.uv).T)
             assert np.nanmin(dist) < 1.0, f"{name}: false detection {d.kind} at {d.uv}"
@@ -101,7 +101,7 @@ def test_thermal_recall(demo_runs):
     for name, cam, tr, dets, _ in demo_runs:
         if name != "thermal":
             continue
-        for tid, (uv, kind, r) in tr.items():
+        for tid, (uv, _kind, r) in tr.items():
             if not _inside(cam, uv, r):
                 continue
             need += 1

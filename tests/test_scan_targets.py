@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from lasercal.geometry.pose import T_from_R_t, invert, rot_z, transform_points
+from lasercal.geometry.pose import T_from_R_t, rot_z, transform_points
 from lasercal.scan.read import Scan, ScanPart
 from lasercal.scan.targets import detect_targets
 from lasercal.sim.layout import (add_checkerboard_target, add_disk_target, add_ground_and_walls, add_sphere_target,
