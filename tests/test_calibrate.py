@@ -20,6 +20,8 @@ from lasercal.model import load_calibration
 from lasercal.model.details import load_details
 from lasercal.model.history import versions
 
+pytestmark = pytest.mark.slow   # end-to-end calibrations of simulated sessions
+
 DEMO = Path(__file__).resolve().parents[1] / "scans" / "roaz2_demo"
 
 

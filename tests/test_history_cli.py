@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from demo_output import calibrated_demo, copy_output
 from lasercal.cli import main
@@ -19,6 +20,8 @@ from lasercal.model.calibration import calibration_yaml_bytes
 from lasercal.model.history import add_version
 
 
+
+@pytest.mark.slow
 def test_history_table_json_plot(tmp_path, tmp_path_factory, capsys):
     out = copy_output(calibrated_demo(tmp_path_factory), tmp_path / "out", ("calibration.yaml",))
     cal = load_calibration(out / "calibration.yaml")

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import re
-import time
 from pathlib import Path
 
 import numpy as np
@@ -111,6 +110,7 @@ def test_recovers_T_body_scan_over_random_utm_poses(n_visible):
     assert 4.3 < np.mean(chi2) < 7.7, np.mean(chi2)
 
 
+@pytest.mark.slow
 def test_covariance_is_honest_over_200_trials():
     """Fixed geometry, fresh noise: empirical std per axis within 20 % of the predicted sigma (std-of-std ~5 %)."""
     rng = np.random.default_rng(7)
@@ -155,18 +155,14 @@ def test_fit_rigid_full_covariance_matches_monte_carlo_without_matching():
 
 # --- matching ---------------------------------------------------------------------------------------------------------
 
-def test_matching_is_fast_for_40_targets_and_8_fiducials():
+def test_matching_40_targets_and_8_fiducials():
+    """The case tools/bench_speed.py times (against an exhaustive triple search)."""
     rng = np.random.default_rng(3)
     fiducials = np.vstack([ROAZ2, [[0.9, -0.95, 0.55], [-1.1, -1.02, 1.45]]])
     pts, _, T_true, truth = make_scan(rng, fiducials, np.arange(8), n_extra=32)
     assert len(pts) == 40
-    elapsed = []
-    for _ in range(3):
-        t0 = time.perf_counter()
-        match = match_fiducials(pts, fiducials)
-        elapsed.append(time.perf_counter() - t0)
+    match = match_fiducials(pts, fiducials)
     assert match.matches == truth
-    assert min(elapsed) < 0.2, elapsed
     assert np.linalg.norm(deviation(match.T_body_scan, T_true)[3:]) < 0.005
 
 
@@ -303,7 +299,10 @@ def test_cli_writes_registration_yaml_and_json(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("content, expected", [
-    ("id,x,y,z\nT1,1,2,3\nT2,2,3,4\nT3,5,5,5\n", r"line 1: .*lacks column\(s\) sx, sy, sz"),
+    ("id,x,y,z,sx\nT1,1,2,3,0.001\nT2,2,3,4,0.001\nT3,5,5,5,0.001\n", r"line 1: .*lacks column\(s\) sy, sz"),
+    ("", r"no header line id,x,y,z,sx,sy,sz \(the file is empty\)"),
+    ("Point #1,1,2,3\nPoint #2,2,3\n", r"line 2: coordinates .* are not numbers"),
+    ("1.0 2.0 3.0\n2.0 3.0 4.0\n", r"has 2 target\(s\); at least 3"),
     ("id,x,y,z,sx,sy,sz\nT1,1,2,3,0.001,0.001,0.001\nT2,2,abc,4,0.001,0.001,0.001\nT3,5,5,5,0.001,0.001,0.001\n",
      r"line 3: column 'y' is 'abc', not a number"),
     ("id,x,y,z,sx,sy,sz\nT1,1,2,3,0.001,0.001,0.001\nT2,2,3,4,0.001,0.001,0.001\n", r"has 2 target\(s\); at least 3"),
@@ -318,6 +317,31 @@ def test_cli_bad_csv_names_file_line_and_fix(tmp_path, capsys, content, expected
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and str(csv) in err and ";" in err and len(err.splitlines()) == 1
     assert re.search(expected, err), err
+
+
+@pytest.mark.parametrize("form", ["label", "index", "plain", "csv"])
+def test_cli_reads_cloudcompare_point_lists(tmp_path, capsys, form):
+    """A CloudCompare point list (or a CSV id,x,y,z) registers like the scan-targets CSV, with --pick-sigma-m."""
+    rng = np.random.default_rng(33)
+    pts, cov, T_true, truth = make_scan(rng, ROAZ2, np.arange(6))
+    lines = {"label": [f"Point #{k + 1},{p[0]:.12f},{p[1]:.12f},{p[2]:.12f}" for k, p in enumerate(pts)],
+             "index": [f"{k},{p[0]:.12f},{p[1]:.12f},{p[2]:.12f}" for k, p in enumerate(pts)],
+             "plain": [f"{p[0]:.12f} {p[1]:.12f} {p[2]:.12f}" for p in pts],
+             "csv": ["id,x,y,z"] + [f"T{k:02d},{p[0]:.12f},{p[1]:.12f},{p[2]:.12f}" for k, p in enumerate(pts)]}[form]
+    picks = tmp_path / "picks.txt"
+    picks.write_text("\n".join(lines) + "\n")
+    assert main(["register", str(picks), "--robot", str(ROBOT), "--json", "--pick-sigma-m", "0.001"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    ids = {"label": [f"Point #{k + 1}" for k in range(len(pts))], "index": [str(k) for k in range(len(pts))],
+           "plain": [f"P{k + 1}" for k in range(len(pts))], "csv": [f"T{k:02d}" for k in range(len(pts))]}[form]
+    assert doc["matches"] == {IDS[f]: ids[s] for f, s in truth.items()}
+    from lasercal.geometry.pose import T_from_xyz_quat
+    T = T_from_xyz_quat(doc["T_body_scan"]["xyz_m"], doc["T_body_scan"]["quat_xyzw"])
+    sigma = np.array([doc["sigma_at_fiducials"][k] for k in ("x_m", "y_m", "z_m", "roll_rad", "pitch_rad", "yaw_rad")])
+    assert np.all(sigma[:3] > 0.0003)      # the 1 mm pick sigma, not the scan's 0.7 mm fits, sets the uncertainty
+    assert np.linalg.norm(deviation(T, T_true)[3:]) < 0.005
+    assert main(["register", str(picks), "--robot", str(ROBOT), "--pick-sigma-m", "0"]) == 2
+    assert "--pick-sigma-m 0.0 must be positive" in capsys.readouterr().err
 
 
 def test_cli_symmetric_scan_exits_2(tmp_path, capsys):

@@ -29,6 +29,8 @@ from lasercal.report.figures import png_size
 from lasercal.report.html import SECTIONS
 from report_fixture import edge_case_output
 
+pytestmark = pytest.mark.slow   # reports of calibrations are written and rendered
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools"))
 
