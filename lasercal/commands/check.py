@@ -73,7 +73,6 @@ def summary_lines(check) -> list[str]:
 
 def run(args) -> int:
     import json
-    from pathlib import Path
 
     from ..errors import InputError
     from ..model import load_calibration, load_session

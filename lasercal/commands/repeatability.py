@@ -104,7 +104,7 @@ def deviations_png(result, size_in=(12.0, 7.0)) -> bytes:
                     ax.hlines(sgn * scale * g.tolerance[i], x[0] - 0.4, x[-1] + 0.4, colors="#cc3333",
                               linestyles="dashed", lw=0.8)
         x0 += g.n + 1
-    for pi, (label, axis, unit) in enumerate(TABLE_ROWS):
+    for pi, (label, _axis, unit) in enumerate(TABLE_ROWS):
         ax = axs.flat[pi]
         ax.set_title(f"{label} ({'mrad' if unit == 'rad' else 'mm'})", fontsize=10)
         ax.axhline(0, color="#999999", lw=0.6)

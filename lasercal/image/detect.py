@@ -401,7 +401,8 @@ def _board_detection(ctx: _Context, fit, half_pred, extra) -> Detection:
         flags.append("border")
     if half_pred is not None and not 0.65 * half_pred <= hs <= 1.5 * half_pred:
         flags.append("size")
-    return Detection(uv=fit.uv, cov=fit.cov, kind="checkerboard", radius_px=hs, score=float(abs(fit.contrast) / ctx.noise),
+    return Detection(uv=fit.uv, cov=fit.cov, kind="checkerboard", radius_px=hs,
+                     score=float(abs(fit.contrast) / ctx.noise),
                      flags=tuple(flags), extra={"fit": fit, **extra})
 
 
@@ -539,7 +540,7 @@ def _detect_expected(ctx: _Context, kinds, exp: list[ExpectedTarget], gate: floa
     if best is not None:
         t = best[2]
         tol = tol1
-        for it in range(3):
+        for _ in range(3):
             Q = P @ A.T + t
             D = np.where(comp, np.hypot(*(C[None] - Q[:, None]).transpose(2, 0, 1)), np.inf)
             ii, jj = linear_sum_assignment(np.minimum(D, 1e6))
@@ -562,7 +563,6 @@ def _detect_expected(ctx: _Context, kinds, exp: list[ExpectedTarget], gate: floa
         match = {}
     others = [o for o in blob_c] if rb and blob_kinds else []
     out: list[Detection] = []
-    used = set(match.values())
     for i, e in enumerate(exp):
         extra = {"expected_index": i}
         j = match.get(i)

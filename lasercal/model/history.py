@@ -83,7 +83,8 @@ def locked(out_dir: Path, timeout_s: float = 600.0) -> Iterator[None]:
             except BlockingIOError:
                 if time.monotonic() - start > timeout_s:
                     raise InputError("another lasercal run holds the lock", path=str(out_dir / ".lock"),
-                                     fix="wait for it to finish (or remove the lock file if no run is active)")
+                                     fix="wait for it to finish (or remove the lock file if no run is active)"
+                                     ) from None
                 time.sleep(0.05)
         yield
     finally:

@@ -65,7 +65,8 @@ def _stamp(f: Fields):
     try:
         return iso_stamp(value)
     except (ValueError, TypeError):
-        raise f.error("stamp", f"{value!r} is not an ISO 8601 date and time", fix="write e.g. 2026-12-12T10:00:00.000Z")
+        raise f.error("stamp", f"{value!r} is not an ISO 8601 date and time",
+                      fix="write e.g. 2026-12-12T10:00:00.000Z") from None
 
 
 def _capture(f: Fields, robot: Robot) -> Capture:

@@ -490,7 +490,7 @@ def fit_rigid(points_scan, points_body, cov_scan=None, sigma_body_m: float = 0.0
     t = bc - R @ qc
 
     it = 0
-    for it in range(1, max_iterations + 1):
+    for it in range(1, max_iterations + 1):  # noqa: B007 (the count is reported after the loop)
         W = weights(R)
         Rq = q @ R.T
         r = Rq + t - b
@@ -543,7 +543,8 @@ class Registration:
     to propagate: the FORMATS.md translation is the rotation error times a lever arm of kilometres, whose
     second-order term (|drot|^2 |lever| / 2, metres) swamps the millimetre-thin direction of ``cov``, so ``cov``
     is right axis by axis but its Mahalanobis norm is not meaningful there. ``matches`` {fiducial id: scan
-    target index}; ``residuals_m`` {fiducial id: norm of ``T_body_scan @ p_scan - p_body`` (m)}; ``rms_m``; ``worst`` (fiducial id, residual m);
+    target index}; ``residuals_m`` {fiducial id: norm of ``T_body_scan @ p_scan - p_body`` (m)}; ``rms_m``;
+    ``worst`` (fiducial id, residual m);
     ``unmatched_fiducials`` ids not found; ``warnings``: messages for a person; ``chi2_per_dof``: the weighted
     residual against the stated noise (~1 when the noise model is right; 3 fiducials leave 3 degrees of
     freedom); ``tol_m`` the matching tolerance used; ``fit`` the full :class:`RigidFit`.
