@@ -1,6 +1,8 @@
 """lasercal validate: check a calibration session (robot file, scan, images) without calibrating.
 
-Exit 0 when every capture can be used, 1 when some images will be skipped, 2 on bad input.
+Exit 0 when every capture can be used, 1 when some images will be skipped, 2 on bad input. Picked image points
+(a capture's ``picks:``) are checked too: an unknown id, a point outside the image, a duplicate id or fewer points
+than a pose needs is one ``error:`` line each, naming the file and line, and exit 2.
 """
 
 from __future__ import annotations
@@ -29,4 +31,10 @@ def run(args) -> int:
         print(json.dumps(asdict(report), indent=2))
     else:
         print("\n".join(report.lines()))
+    if report.pick_issues:
+        import sys
+
+        for issue in report.pick_issues:
+            print(f"error: {issue}", file=sys.stderr)
+        return 2
     return 1 if report.skipped else 0

@@ -3,14 +3,20 @@
 Paths in the file are relative to session.yaml. Pan-tilt angles are radians as reported (or commanded, for a unit
 without encoders). Image files are not checked at load: a missing image is reported and skipped by the calibration
 (see :meth:`Session.missing_images`).
+
+Picked image points (FORMATS.md): per capture, optional ``picks: {camera: picks/c001_thermal.csv}``; each camera
+with picks must also have an image in that capture. The files are read when used (``lasercal validate`` checks
+them, :mod:`lasercal.model.picks` reads them), so a broken picks file never stops ``lasercal pick`` from opening
+the session to fix it. ``pick_sigma_px`` (optional, top level) is the picking sigma of picks without ``su,sv``.
 """
 
 from __future__ import annotations
 
 import difflib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
+from .picks import DEFAULT_PICK_SIGMA_PX
 from .robot import Robot, load_robot
 from .targets import TargetSpec, parse_target_spec
 from .yamlio import Fields, check_schema_version, identifier, iso_stamp, read_yaml, resolve, write_yaml_atomic
@@ -22,12 +28,14 @@ SESSION_FILE = "session.yaml"
 @dataclass(frozen=True)
 class Capture:
     """One capture. ``stamp``: UTC ISO 8601 ending in Z, or None. ``pan_tilt``: ``{ptu: (pan_rad, tilt_rad)}``.
-    ``images``: ``{camera: absolute image path}`` (may not exist)."""
+    ``images``: ``{camera: absolute image path}`` (may not exist). ``picks``: ``{camera: absolute picks CSV path}``
+    (FORMATS.md "Picked image points"; where a camera has picks, they are its observations in this capture)."""
 
     id: str
     stamp: str | None
     pan_tilt: dict[str, tuple[float, float]]
     images: dict[str, Path]
+    picks: dict[str, Path] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, eq=False)
@@ -45,6 +53,8 @@ class Session:
     scan_target_specs: tuple[TargetSpec, ...] = ()
     """Every target kind in the scene: ``scan.targets`` may be one spec (FORMATS.md) or a list of specs (a site
     with spheres, quadrant targets and heated disks); ``scan_targets`` is the first."""
+    pick_sigma_px: float = DEFAULT_PICK_SIGMA_PX
+    """Standard deviation (px) of an image pick whose file gives no ``su,sv`` (session.yaml ``pick_sigma_px``)."""
 
     def capture(self, capture_id: str) -> Capture:
         """The capture with this id (KeyError if absent)."""
@@ -73,6 +83,7 @@ def _capture(f: Fields, robot: Robot) -> Capture:
     stamp = _stamp(f)
     pf = f.sub("pan_tilt", required=False)
     images_f = f.sub("images")
+    picks_f = f.sub("picks", required=False)
     f.done()
     images = {}
     for cam, rel in images_f.mapping.items():
@@ -102,7 +113,16 @@ def _capture(f: Fields, robot: Robot) -> Capture:
         if mount != "body" and mount not in pan_tilt:
             raise f.error("pan_tilt", f"capture '{cid}' images camera '{cam}' on pan-tilt '{mount}' but gives no "
                           f"angles for it", fix=f"add pan_tilt: {{{mount}: {{pan_rad: P, tilt_rad: T}}}}")
-    return Capture(cid, stamp, pan_tilt, images)
+    picks = {}
+    if picks_f is not None:
+        for cam in picks_f.mapping:
+            if str(cam) not in images:
+                raise picks_f.error(str(cam), f"capture '{cid}' has picks for '{cam}' but no image of it",
+                                    fix=f"add images: {{{cam}: path/to/image.png}} to capture '{cid}' (picks are "
+                                        f"points of that image), or remove the picks entry")
+            picks[str(cam)] = resolve(f.path, picks_f.req(cam, str))
+        picks_f.done()
+    return Capture(cid, stamp, pan_tilt, images, picks)
 
 
 def session_from_dict(data, path) -> Session:
@@ -111,6 +131,10 @@ def session_from_dict(data, path) -> Session:
     f = Fields(data, path)
     check_schema_version(f)
     description = f.opt("description", str)
+    pick_sigma_px = f.opt("pick_sigma_px", float, DEFAULT_PICK_SIGMA_PX)
+    if not 0.01 <= pick_sigma_px <= 50.0:
+        raise f.error("pick_sigma_px", f"{pick_sigma_px} px is not a plausible picking sigma",
+                      fix="give the standard deviation of a hand-picked image point in px, e.g. 1.0")
     robot_path = resolve(path, f.req("robot", str))
     if not robot_path.is_file():
         raise f.error("robot", f"robot file {robot_path} not found", fix="the path is relative to session.yaml")
@@ -150,7 +174,8 @@ def session_from_dict(data, path) -> Session:
                           fix="give every capture a unique id")
         seen[c.id] = i
         captures.append(c)
-    return Session(path, path.parent, robot_path, robot, scan_file, targets, tuple(captures), description, specs)
+    return Session(path, path.parent, robot_path, robot, scan_file, targets, tuple(captures), description, specs,
+                   pick_sigma_px)
 
 
 def load_session(path_or_dir) -> Session:

@@ -243,6 +243,27 @@ def calibrate(session, progress: Callable[[str], None] | None = None) -> Calibra
             entry = {"image": str(path), "status": "skipped", "reason": None, "detections": [], "reprojected": {},
                      "residuals_px": {}, "rms_px": None, "T_body_cam": None}
             cd["cameras"][cam_name] = entry
+            if cam_name in cap.picks:  # --- picked image points (issue 15): the picks are the observations ---------
+                from .picks import picks_as_observations
+
+                picked, pnp, why = picks_as_observations(
+                    cap, cam_name, camera, ids, tb, tcov, session.pick_sigma_px,
+                    [t.id for i, t in enumerate(side.targets) if i not in side.scene])
+                warnings += [f"{cap.id}/{cam_name}: pick left out: {i.text()}" for i in picked.issues if i.line]
+                entry["detections"] = picked.details()
+                if why is not None:
+                    entry["reason"] = why
+                    skipped.append((cap.id, cam_name, why))
+                    note(f"{cap.id}/{cam_name}: skipped: {why}")
+                    continue
+                for ti, uv, cov in picked.rows:
+                    observations.append(Observation(cap.id, cam_name, ti, uv, cov))
+                    verified.append(True)
+                pnp_poses[cam_name].append((pnp.T_body_cam, *(cap.pan_tilt.get(spec.mount) or (0.0, 0.0))))
+                entry["status"] = "ok"
+                note(f"{cap.id}/{cam_name}: {picked.n_read} picked, {len(picked.ids)} used (picks, PnP RMS "
+                     f"{pnp.rms_px:.3f} px)")
+                continue
             try:
                 if spec.mount == "body":
                     T_nom = spec.nominal_T_body_cam
@@ -358,6 +379,7 @@ def calibrate(session, progress: Callable[[str], None] | None = None) -> Calibra
     res = _solve_staged(problem, verified, note)
     # second pass: pan-tilt images skipped on the drawings' predictions, predicted again from the solved chain
     retry = [(c, cam) for c, cam, why in skipped if robot.cameras[cam].mount != "body"
+             and cam not in session.capture(c).picks  # picked images are never detected (issue 15)
              and ("detected" in why or "associated" in why)]
     added = []
     for cid, cam in retry:

@@ -140,6 +140,20 @@ def power_up_check(session, calibration, details: dict | None = None, *, toleran
             spec = robot.cameras[cam]
             camera = spec.intrinsics
             mount = calibration.cameras[cam].mount
+            if cam in cap.picks:  # --- picked image points (issue 15): the picks are the observations -------------
+                from .picks import picked_observation
+
+                picked = picked_observation(cap, cam, camera, targets.ids, session.pick_sigma_px)
+                for ti, uv, cov in picked.rows:
+                    observations.append(PowerupObservation(cap.id, cam, ti, uv, cov))
+                warnings += [f"{cap.id}/{cam}: pick left out: {i.text()}" for i in picked.issues if i.line]
+                captures[cap.id][cam] = f"{len(picked.ids)} picked targets of {picked.n_read} in {picked.path.name}"
+                if picked.ids:
+                    mounts[cam] = mount
+                    if mount != "body":
+                        angles.setdefault(cap.id, {})[mount] = tuple(cap.pan_tilt[mount])
+                say(f"{cap.id}/{cam}: {captures[cap.id][cam]}")
+                continue
             try:
                 pan_tilt = cap.pan_tilt[mount] if mount != "body" else (0.0, 0.0)
                 T_pred = calibration.T_body_cam(cam, *pan_tilt)

@@ -1,7 +1,9 @@
 """Check a session before calibrating it: every file there, readable, and consistent with the robot.
 
 Returns a report instead of printing; problems that make the session unusable raise InputError, problems that only
-cost a capture (a missing image, a wrong size) are listed so the calibration can skip them with a count.
+cost a capture (a missing image, a wrong size) are listed so the calibration can skip them with a count. Picked
+image points are checked file by file (:func:`lasercal.pipeline.picks.session_pick_issues`): each problem is an
+issue naming the file and line, which the command prints as an ``error:`` line.
 """
 
 from __future__ import annotations
@@ -24,6 +26,10 @@ class SessionReport:
     captures: int
     images_ok: int
     skipped: list = field(default_factory=list)
+    pick_issues: list = field(default_factory=list)
+    """``FILE: line N: message; fix`` of every problem of the picks files (empty: all usable)"""
+    picks_files: int = 0
+    picks_ids_checked: bool = False
 
     def lines(self) -> list[str]:
         out = [f"session {self.session}: robot {self.robot}, {self.captures} captures, "
@@ -34,6 +40,9 @@ class SessionReport:
             out.append(f"camera {name}: {c['modality']}, {c['width']}x{c['height']}, mount {c['mount']}")
         for cid, cam, why in self.skipped:
             out.append(f"skipped {cid}/{cam}: {why}")
+        if self.picks_files:
+            out.append(f"picks: {self.picks_files} file(s), {len(self.pick_issues)} problem(s)"
+                       + ("" if self.picks_ids_checked else " (ids not checked against the scan: --no-scan)"))
         return out
 
 
@@ -71,8 +80,21 @@ def validate_session(session, read_scan_points: bool = True) -> SessionReport:
                 skipped.append((cap.id, cam_name, why))
             else:
                 ok += 1
+    pick_issues, n_picks, ids_checked = _pick_issues(session, read_scan_points)
     cams = {n: {"modality": c.modality, "width": c.intrinsics.width, "height": c.intrinsics.height,
                 "mount": c.mount} for n, c in robot.cameras.items()}
     return SessionReport(session=str(session.path), robot=robot.name, scan_file=str(session.scan_file),
                          scan_points=n_points, cameras=cams, captures=len(session.captures), images_ok=ok,
-                         skipped=skipped)
+                         skipped=skipped, pick_issues=pick_issues, picks_files=n_picks,
+                         picks_ids_checked=ids_checked)
+
+
+def _pick_issues(session, read_scan: bool) -> tuple[list[str], int, bool]:
+    """(issue texts, number of picks files, whether ids were checked against the scan targets)."""
+    from .picks import scan_target_ids, session_pick_issues
+
+    n = sum(len(c.picks) for c in session.captures)
+    if not n:
+        return [], 0, False
+    ids = scan_target_ids(session, read_scan=read_scan)
+    return [i.text() for i in session_pick_issues(session, ids)], n, ids is not None
