@@ -86,25 +86,25 @@ class Guard:
                     return await _plain(400, "bad Content-Length")(scope, receive, send)
         if length is not None and length > MAX_BODY_BYTES:
             return await _plain(413, f"request body over {MAX_BODY_BYTES} bytes")(scope, receive, send)
-        seen = 0
-
-        async def bounded():
-            nonlocal seen
+        body, more = b"", True         # read the (small) body here, counted as it arrives, then replay it
+        while more:
             message = await receive()
-            if message["type"] == "http.request":
-                seen += len(message.get("body", b""))
-                if seen > MAX_BODY_BYTES:
-                    raise _TooLarge()
-            return message
+            if message["type"] != "http.request":
+                return                                   # the client went away
+            body += message.get("body", b"")
+            more = message.get("more_body", False)
+            if len(body) > MAX_BODY_BYTES:
+                return await _plain(413, f"request body over {MAX_BODY_BYTES} bytes")(scope, receive, send)
+        replayed = False
 
-        try:
-            await self.app(scope, bounded, send)
-        except _TooLarge:
-            await _plain(413, f"request body over {MAX_BODY_BYTES} bytes")(scope, receive, send)
+        async def replay():
+            nonlocal replayed
+            if not replayed:
+                replayed = True
+                return {"type": "http.request", "body": body, "more_body": False}
+            return await receive()
 
-
-class _TooLarge(Exception):
-    pass
+        await self.app(scope, replay, send)
 
 
 def _static(name: str) -> bytes:
