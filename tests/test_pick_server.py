@@ -131,7 +131,7 @@ TRAVERSALS = ["/files/../b/secret.txt", "/files/../../etc/passwd", "/files/%2e%2
 def test_path_traversal_and_symlinks_are_404(sessions, servers, path):
     sa, _ = servers
     status, data = request(sa, "GET", tok(sa, path))
-    assert status in (404, 400), (path, status)
+    assert status == 404, (path, status)
     assert SECRET.encode() not in data and b"root:" not in data
 
 

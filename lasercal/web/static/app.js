@@ -138,7 +138,8 @@ function drawPano(ctx, v) {
     const on = t.id === active;
     if (t.source === "detected") mark(ctx, v, p[0], p[1], {color: on ? "#fff" : "#4cf", r: 7, label: t.id});
     else mark(ctx, v, p[0], p[1], {color: on ? "#fff" : "#e6c", r: 4, fill: true,
-                                   label: t.id + (t.snapped ? " (snapped)" : "")});
+                                   label: t.id + (t.snapped ? ` (snapped, σ ${(t.sigma_m * 1000).toFixed(1)} mm)`
+                                                            : "")});
   }
   const d = v.drag;
   if (d && d.hit && d.at) mark(ctx, v, d.at[0], d.at[1], {color: "#ff0", r: 5});
@@ -293,8 +294,13 @@ function apply(state) {
     const p = c.pose || {};
     let text = `${c.picks.length} picks; ` + (c.detections === null ? "detecting targets…" :
                                               `${c.detections.length} detected (snap)`) + "\n" + (p.status || "");
-    for (const [id, r] of Object.entries(p.residuals || {}))
-      text += `\n  ${id}: ${r.px.toFixed(2)} px` + (r.suspect ? "  ← check this pick" : "");
+    const sigma = q => q.sigma_px ? `σ ${q.sigma_px[0].toFixed(2)}, ${q.sigma_px[1].toFixed(2)} px (snapped)`
+                                  : `σ ${state.sigma.image_px} px (default)`;
+    for (const q of c.picks) {
+      const r = (p.residuals || {})[q.id];
+      text += `\n  ${q.id} (${q.uv[0].toFixed(2)}, ${q.uv[1].toFixed(2)}) ${sigma(q)}` +
+              (r ? `, residual ${r.px.toFixed(2)} px` + (r.suspect ? "  ← check this pick" : "") : "");
+    }
     el.textContent = text;
   }
   renderLabels(); redraw();
