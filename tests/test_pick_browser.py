@@ -25,7 +25,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 import browser  # noqa: E402  (tools/browser.py)
 
-ARTIFACTS = ROOT / "tests" / "artifacts"
+ARTIFACTS = ROOT / "out" / "test-artifacts"
 
 
 @pytest.fixture(scope="module")
@@ -135,7 +135,7 @@ def test_place_snap_drag_delete_save_reload(served, chromium):
         # 5. save
         page.click("#save")
         page.wait_for_function("document.getElementById('saved').textContent === 'saved'")
-        ARTIFACTS.mkdir(exist_ok=True)
+        ARTIFACTS.mkdir(parents=True, exist_ok=True)
         page.screenshot(path=str(ARTIFACTS / "pick_workbench.png"))
 
         # the files
