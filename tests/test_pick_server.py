@@ -343,3 +343,17 @@ def test_journal_restores_unsaved_picks_after_a_crash(bench_session):
     wb2.save()
     wb3 = Workbench(load_session(bench_session))
     assert wb3.saved and [p.id for p in wb3.image_picks[("c003", "thermal")]] == ["S05"]
+
+
+def test_a_malformed_picks_file_is_one_error_and_is_not_overwritten(tmp_path, capsys):
+    """``lasercal pick`` on a session whose picks file is broken: exit 2 with the file and line; the file stays."""
+    from lasercal.cli import main
+
+    s = make_session(tmp_path / "s", {"c001"})
+    f = s / "picks" / "c001_thermal.csv"
+    f.write_text(f.read_text() + "S01,1,2,,\n" * 2)
+    before = f.read_bytes()
+    assert main(["pick", str(s), "--port", "0", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and str(f) in err and "duplicate id" in err
+    assert f.read_bytes() == before

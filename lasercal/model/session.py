@@ -6,8 +6,8 @@ without encoders). Image files are not checked at load: a missing image is repor
 
 Picked image points (FORMATS.md): per capture, optional ``picks: {camera: picks/c001_thermal.csv}``; each camera
 with picks must also have an image in that capture. The files are read when used (``lasercal validate`` checks
-them, :mod:`lasercal.model.picks` reads them), so a broken picks file never stops ``lasercal pick`` from opening
-the session to fix it. ``pick_sigma_px`` (optional, top level) is the picking sigma of picks without ``su,sv``.
+them all and lists every problem, :mod:`lasercal.model.picks` reads them), not when the session is loaded.
+``pick_sigma_px`` (optional, top level) is the picking sigma of picks without ``su,sv``.
 """
 
 from __future__ import annotations

@@ -89,7 +89,11 @@ class Workbench:
         self.images = {(c.id, cam): path for c in session.captures for cam, path in c.images.items()}
         self._display: dict = {}
         self._detections: dict = {}
-        self._detect_threads: dict = {}
+        self._detect_jobs: dict = {}
+        from concurrent.futures import ThreadPoolExecutor
+
+        # one image at a time: detection is CPU-bound and the page must stay responsive
+        self._detector = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lasercal-detect")
         self.journal_path = self.picks_dir / JOURNAL_NAME
         self.scan_picks, self.image_picks, restored = self._load_picks()
         if restored:
@@ -119,10 +123,9 @@ class Workbench:
         images = {}
         for cap in self.session.captures:
             for cam, path in cap.picks.items():
-                try:
-                    images[(cap.id, cam)] = [replace(p, line=0) for p in read_image_picks(path).picks]
-                except InputError as exc:
-                    self.message = f"not loaded: {exc}"
+                # a malformed file stops here (InputError with file and line): opening without it and saving
+                # would overwrite the picks it holds
+                images[(cap.id, cam)] = [replace(p, line=0) for p in read_image_picks(path).picks]
         return scan, images, False
 
     # --- targets --------------------------------------------------------------------------------------------------
@@ -180,7 +183,7 @@ class Workbench:
 
     def _start_detection(self, key, img) -> None:
         """Detect the image's targets in the background (for snapping); :meth:`detections` is None until done."""
-        if key in self._detect_threads:
+        if key in self._detect_jobs:
             return
         spec = self.session.robot.cameras[key[1]]
         sizes = {s.kind: s.diameter_m or s.size_m for s in (self.session.scan_target_specs or
@@ -199,13 +202,13 @@ class Workbench:
             with self.lock:
                 self._detections[key] = dets
 
-        t = threading.Thread(target=run, name=f"detect-{key[0]}-{key[1]}", daemon=True)
-        self._detect_threads[key] = t
-        t.start()
+        self._detect_jobs[key] = self._detector.submit(run)
 
-    def wait_for_detections(self, timeout_s: float = 120.0) -> None:
-        for t in list(self._detect_threads.values()):
-            t.join(timeout_s)
+    def wait_for_detections(self, timeout_s: float = 300.0) -> None:
+        """Block until every detection started so far has finished (tests, scripts)."""
+        from concurrent.futures import wait
+
+        wait(list(self._detect_jobs.values()), timeout=timeout_s)
 
     def detections(self, capture: str, camera: str):
         with self.lock:
