@@ -202,7 +202,6 @@ def test_save_writes_only_the_picks_files(tmp_path, sessions):
     outside = {p.name for p in tmp_path.iterdir()}
     srv = Server(Workbench(load_session(s))).start()
     try:
-        pano = srv.server.config.app.app  # noqa: F841  (the app is guarded; requests go through the socket)
         status, data = request(srv, "POST", tok(srv, "/api/scan-pick"),
                                json.dumps({"part": 0, "x": 640.0, "y": 200.0, "snap": False}).encode())
         assert status == 200, data

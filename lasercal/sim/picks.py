@@ -84,7 +84,7 @@ def picked_session(sim_dir, out_dir, noise: PickNoise = PickNoise(), picked_capt
     for cap in session["captures"]:
         cid = cap["id"]
         picked = picked_captures is None or cid in picked_captures
-        for cam, rel in cap["images"].items():
+        for rel in cap["images"].values():
             src, dst = sim_dir / rel, out_dir / rel
             if picked and blank_images:
                 _blank(src, dst, rng)
