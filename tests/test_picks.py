@@ -249,8 +249,9 @@ def test_picks_only_session_cannot_be_detected(tmp_path, picks_dir, capsys):
     assert not (tmp_path / "out" / "calibration.yaml").exists()
 
 
-def test_a_wrong_pick_is_left_out_with_its_line(tmp_path, picks_dir):
-    """An id that is no scan target costs that pick only: the calibration runs, the warning names file and line."""
+def test_a_wrong_pick_is_left_out_and_too_few_skip_the_capture(tmp_path, picks_dir):
+    """An id that is no scan target costs that pick only (the warning names file and line); an image with 3
+    picks is skipped with the reason, and the rest calibrates."""
     from lasercal.pipeline.calibrate import calibrate
 
     s = edited_session(tmp_path, picks_dir, lambda d: None)
@@ -258,18 +259,11 @@ def test_a_wrong_pick_is_left_out_with_its_line(tmp_path, picks_dir):
     lines = f.read_text().splitlines()
     lines[3] = "NOPE," + lines[3].split(",", 1)[1]
     f.write_text("\n".join(lines) + "\n")
+    f3 = s / "picks" / "c003_thermal.csv"
+    f3.write_text("\n".join(f3.read_text().splitlines()[:4]) + "\n")
     run = calibrate(load_session(s))
     assert any(f"{f}: line 4: id 'NOPE' is not a scan target" in w for w in run.warnings), run.warnings
     assert run.details["captures"]["c002"]["cameras"]["thermal"]["status"] == "ok"
-
-
-def test_too_few_picks_skip_the_capture(tmp_path, picks_dir):
-    from lasercal.pipeline.calibrate import calibrate
-
-    s = edited_session(tmp_path, picks_dir, lambda d: None)
-    f = s / "picks" / "c003_thermal.csv"
-    f.write_text("\n".join(f.read_text().splitlines()[:4]) + "\n")
-    run = calibrate(load_session(s))
     skipped = {(d["capture"], d["camera"]): d["reason"] for d in run.details["diagnostics"]["skipped"]}
     assert "a pose needs 4" in skipped[("c003", "thermal")]
     assert "c003" not in run.calibration.captures
