@@ -32,7 +32,7 @@ from ..model.calibration import Calibration, CameraResult, CaptureResult
 from ..model.details import (CalibrationDetails, CameraDetails, CameraFit, CaptureDetails, Degeneracy,
                              DetectionDetails, Diagnostics, FiducialFit, ImageDetails, JointDetails, Outlier,
                              ScanDetails, SkippedImage, TargetDetails)
-from .observe import BodyTargets, CaptureObservation, ObserveOptions, detector_targets, observe_capture
+from .observe import BodyTargets, CaptureObservation, ObserveOptions, detector_targets, observe, observe_capture
 
 ANGLE_SIGMA_RAD = {True: 0.0005, False: 0.002}
 """Prior sigma of the reached pan/tilt angle around the session's value: with encoders the reading is good to about
@@ -89,10 +89,13 @@ def calibrate(session, progress: Callable[[str], None] | None = None) -> Calibra
     Raises InputError / DegenerateError when nothing can be solved; captures or cameras that fail are skipped and
     listed in the details.
     """
+    from .picks import read_session_picks
+
     log = _Log(progress)
+    read_session_picks(session)
     side = _scan_side(session, log)
     targets = _scene_targets(side, session)
-    images = _observe_captures(session, targets, log)
+    images = _observe_captures(session, targets, log, tuple(side.fiducial_index))
     problem, verified = _joint_problem(session, images, targets, log)
     res = _solve_staged(problem, verified, log.note)
     res, problem = _second_pass(session, images, targets, problem, res, log)
@@ -212,17 +215,19 @@ def _distinct_enough(pairs) -> bool:
     return len(pairs) >= MIN_PREDICTED and len({t for _, t in pairs}) == len(pairs)
 
 
-def _first_look(session, capture, camera: str, path, targets: BodyTargets, detector, log: _Log) -> _Image:
+def _first_look(session, capture, camera: str, path, targets: BodyTargets, detector, log: _Log,
+                fiducial_ids=()) -> _Image:
     """One image observed from the nominal pose, and whether (and with which pairs) it enters the joint fit."""
     robot = session.robot
     image = _Image(capture.id, camera, path)
     spec = robot.cameras[camera]
     try:
-        obs = observe_capture(capture.id, spec, path, _nominal_T_body_cam(robot, spec, capture), targets, detector,
-                              FIRST_PASS)
+        obs = observe(capture, spec, _nominal_T_body_cam(robot, spec, capture), targets, detector, FIRST_PASS,
+                      pick_sigma_px=session.pick_sigma_px, fiducial_ids=fiducial_ids)
     except (LasercalError, OSError) as exc:
         return image.skip(str(exc), log)
     image.observation = obs
+    log.warnings += list(obs.warnings)
     for n in obs.notes:
         log.note(f"{capture.id}/{camera}: {n}")
     if len(obs.points) < MIN_PREDICTED:
@@ -246,10 +251,11 @@ def _first_look(session, capture, camera: str, path, targets: BodyTargets, detec
     return image
 
 
-def _observe_captures(session, targets: BodyTargets, log: _Log) -> list[_Image]:
-    """Every image of every capture, in the session's order (the first pass)."""
+def _observe_captures(session, targets: BodyTargets, log: _Log, fiducial_ids=()) -> list[_Image]:
+    """Every image of every capture, in the session's order (the first pass; a camera's picks where a capture has
+    them, ``fiducial_ids`` only naming picks that name a fiducial)."""
     detector = detector_targets(session)
-    return [_first_look(session, cap, camera, path, targets, detector, log)
+    return [_first_look(session, cap, camera, path, targets, detector, log, fiducial_ids)
             for cap in session.captures for camera, path in cap.images.items()]
 
 

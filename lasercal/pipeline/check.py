@@ -21,7 +21,7 @@ import numpy as np
 from ..errors import DegenerateError, InputError, LasercalError
 from ..geometry.pose import AXES, perturb, rot_y, rot_z
 from ..model.details import DETAILS_NAME
-from .observe import BodyTargets, ObserveOptions, detector_targets, observe_capture
+from .observe import BodyTargets, ObserveOptions, detector_targets, observe
 
 GATE_RAD = 0.035
 """How far (about 2 deg of pose change) a target may be from its predicted image position."""
@@ -99,8 +99,10 @@ def power_up_check(session, calibration, details=None, *, tolerance_m: float = 0
     when the captures cannot determine the offsets (the CLI's "could not check", exit 2).
     """
     from ..solve.powerup import PowerupProblem, solve_powerup
+    from .picks import read_session_picks
 
     say = progress or (lambda msg: None)
+    read_session_picks(session)
     times = {}
     t0 = time.perf_counter()
     robot = session.robot
@@ -157,22 +159,25 @@ def _observe(session, calibration, targets: BodyTargets, say):
     observations, mounts, angles, captures = [], {}, {}, {}
     for cap in session.captures:
         captures[cap.id] = {}
-        for cam, path in cap.images.items():
+        for cam in cap.images:
             if cam not in calibration.cameras:
                 captures[cap.id][cam] = "skipped: not in the calibration"
                 continue
             mount = calibration.cameras[cam].mount
             try:
                 pan_tilt = cap.pan_tilt[mount] if mount != "body" else (0.0, 0.0)
-                obs = observe_capture(cap.id, robot.cameras[cam], path, calibration.T_body_cam(cam, *pan_tilt),
-                                      targets, detector, OBSERVE)
+                obs = observe(cap, robot.cameras[cam], calibration.T_body_cam(cam, *pan_tilt), targets, detector,
+                              OBSERVE, pick_sigma_px=session.pick_sigma_px, require_pose=False)
             except (LasercalError, OSError) as exc:
                 captures[cap.id][cam] = f"skipped: {exc}"
                 continue
             pairs = obs.predicted_pairs()
             observations += [PowerupObservation(cap.id, cam, t, obs.points[p].uv, obs.points[p].cov)
                              for p, t in pairs]
-            captures[cap.id][cam] = f"{len(pairs)} targets of {obs.n_predicted} predicted"
+            captures[cap.id][cam] = (f"{len(pairs)} picked targets" if cam in cap.picks
+                                     else f"{len(pairs)} targets of {obs.n_predicted} predicted")
+            for w in obs.warnings:
+                say(w)
             mounts[cam] = mount
             if mount != "body":
                 angles.setdefault(cap.id, {})[mount] = tuple(pan_tilt)

@@ -15,7 +15,8 @@ The result, a :class:`CaptureObservation`, holds rows of image points (:class:`I
 source) and the match; it does not decide whether the image is used: each job applies its own acceptance rule
 (``calibrate`` wants a PnP-verified match or at least 3 distinct predicted targets; ``check`` takes every
 associated point). Hand-picked image points (a ``picks`` CSV per capture and camera) are rows with source
-``"picked"`` and their target from the pick's id: the same record, without another copy of the flow.
+``"picked"`` and their target from the pick's id (:func:`observe_picks`): the same record, without another copy of
+the flow; :func:`observe` chooses between the two for a capture and camera.
 
 :func:`detector_targets` resolves the session's target specs into what the detector looks for (kinds and sizes),
 once for every job. Nothing here prints: what happened on the way is in ``CaptureObservation.notes``.
@@ -133,7 +134,8 @@ class CaptureObservation:
 
     capture, camera, image : which image; T_body_cam : (4, 4) the pose the targets were predicted from;
     n_predicted : targets predicted in view; points : the valid image points, in order;
-    match : the PnP match of ``points`` to the targets (MatchResult), or None (too few points, or it failed);
+    match : the PnP match of ``points`` to the targets (MatchResult; for picks, their PnP with method "picked"), or
+    None (too few points, or it failed);
     notes : what happened on the way (whole-image fallback, a failed match), for the log
     """
 
@@ -145,6 +147,8 @@ class CaptureObservation:
     points: tuple[ImagePoint, ...]
     match: object = None
     notes: tuple[str, ...] = ()
+    warnings: tuple[str, ...] = ()
+    """things the user should fix that did not stop the observation (a pick with an unknown id, say)"""
 
     @property
     def verified(self) -> bool:
@@ -259,3 +263,50 @@ def observe_capture(capture: str, spec, image_path, T_body_cam: np.ndarray, targ
             notes.append(f"PnP matching failed ({exc}); using the predictions")
     return CaptureObservation(capture, spec.name, Path(image_path), np.asarray(T_body_cam, float), len(expected),
                               points, match, tuple(notes))
+
+
+# --- picked image points -------------------------------------------------------------------------------------------
+
+def observe_picks(capture, spec, targets: BodyTargets, pick_sigma_px: float, *, fiducial_ids=(),
+                  require_pose: bool = True) -> CaptureObservation:
+    """A camera's hand-picked image points in one capture as its observation (FORMATS.md "Picked image points").
+
+    ``capture`` is the session's :class:`lasercal.model.Capture` (its ``picks[spec.name]`` file is read strictly: a
+    malformed file raises InputError naming the file and line). Each pick is an :class:`ImagePoint` with source
+    ``"picked"`` and its target from the pick's id; no image is read and nothing is detected. With ``require_pose``
+    the picks must give the capture's own pose (PnP, :func:`lasercal.pipeline.picks.picked_pose`): too few usable
+    picks or no pose from them raise DegenerateError with the reason, and the pose is the observation's ``match``
+    (method ``"picked"``). Picks left out one by one (unknown id, outside the image) are in ``warnings``.
+    """
+    from ..solve.correspond import MatchResult
+    from .picks import picked_observation, picked_pose
+
+    picked = picked_observation(capture, spec.name, spec.intrinsics, targets.ids, pick_sigma_px, fiducial_ids)
+    points = tuple(ImagePoint(picked.uv[k], picked.cov[k], "picked", "picked", int(t))
+                   for k, t in enumerate(picked.target_index))
+    warnings = tuple(f"{capture.id}/{spec.name}: pick left out: {i.text()}" for i in picked.issues if i.line)
+    match = None
+    if require_pose:
+        if not picked.enough:
+            raise DegenerateError(picked.reason, fix=f"pick at least 4 targets spread over the image in "
+                                                     f"{picked.path.name}")
+        pnp, why = picked_pose(picked, spec.intrinsics, targets.xyz_body, targets.cov_body)
+        if pnp is None:
+            raise DegenerateError(f"no pose from the picks in {picked.path.name}: {why}",
+                                  fix="check the picks' ids and pixels (lasercal validate SESSION)")
+        match = MatchResult(pairs=[(k, p.target) for k, p in enumerate(points)], unmatched_detections=[],
+                            unmatched_targets_in_view=[], pnp=pnp, method="picked", ambiguous=[], iterations=0)
+    return CaptureObservation(capture.id, spec.name, picked.path, np.full((4, 4), np.nan) if match is None
+                              else match.T_body_cam, len(points), points, match,
+                              (f"{picked.n_read} picked, {len(points)} used",), warnings)
+
+
+def observe(capture, spec, T_body_cam: np.ndarray, targets: BodyTargets, detector: DetectorTargets,
+            options: ObserveOptions, *, pick_sigma_px: float, fiducial_ids=(), require_pose: bool = True
+            ) -> CaptureObservation:
+    """The observation of camera ``spec`` in ``capture`` (a :class:`lasercal.model.Capture`): its picks when the
+    capture has picks for that camera (:func:`observe_picks`), else its image (:func:`observe_capture`)."""
+    if spec.name in capture.picks:
+        return observe_picks(capture, spec, targets, pick_sigma_px, fiducial_ids=fiducial_ids,
+                             require_pose=require_pose)
+    return observe_capture(capture.id, spec, capture.images[spec.name], T_body_cam, targets, detector, options)
