@@ -46,14 +46,24 @@ def test_known_error_is_one_line_exit_2(tmp_path, capsys):
     assert err.count("\n") == 1 and err.startswith("error: ") and "nowhere" in err
 
 
-def test_unknown_error_shows_traceback(monkeypatch):
-    """A bug is not dressed up as a user error: it propagates (Python prints the traceback, exit 1)."""
+def test_internal_error_is_one_line_with_the_traceback_in_a_log(monkeypatch, tmp_path, capsys):
+    """A bug is not dressed up as a user error, nor shown as a bare traceback: one line naming it an internal error,
+    exit 2, the traceback in a log file the line names; LASERCAL_DEBUG=1 lets it propagate."""
     import lasercal.commands.validate as v
 
     def boom(args):
         raise RuntimeError("a bug")
 
     monkeypatch.setattr(v, "run", boom)
+    monkeypatch.setenv("LASERCAL_LOG_DIR", str(tmp_path / "logs"))
+    assert main(["validate", "x"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: internal error in 'lasercal validate'")
+    assert "please report" in err and "Traceback" not in err
+    logs = list((tmp_path / "logs").iterdir())
+    assert len(logs) == 1 and str(logs[0]) in err
+    assert "RuntimeError: a bug" in logs[0].read_text() and "Traceback" in logs[0].read_text()
+    monkeypatch.setenv("LASERCAL_DEBUG", "1")
     with pytest.raises(RuntimeError, match="a bug"):
         main(["validate", "x"])
 

@@ -21,14 +21,41 @@ from typing import Any, Callable, Iterable, Mapping
 import numpy as np
 import yaml
 
-from ..errors import InputError, ValidationError
+from ..errors import InputError, ValidationError, excerpt
 from ..geometry.pose import T_from_xyz_quat, T_from_xyz_rpy
 
 # --- reading ---------------------------------------------------------------------------------------------------------
 
 
+YAML_MAX_DEPTH = 64
+"""Deepest nesting of mappings and lists read, aliases expanded (lasercal's own files nest 6 deep): PyYAML composes
+recursively, so a 10,000-deep document would otherwise end in a RecursionError."""
+YAML_MAX_NODES = 1_000_000
+"""Most values in one document with its aliases expanded (a calibration of 1,000 captures has about 100,000): a
+"billion laughs" document of 2 KB expands to 10^9 values and gigabytes as soon as anything walks it."""
+
+
 class _StrictLoader(yaml.SafeLoader):
-    """SafeLoader that rejects duplicate mapping keys (PyYAML silently keeps the last one)."""
+    """SafeLoader that rejects duplicate mapping keys (PyYAML silently keeps the last one), recursive aliases, and
+    documents nested deeper than :data:`YAML_MAX_DEPTH` or larger than :data:`YAML_MAX_NODES` with their aliases
+    (``*name``) expanded."""
+
+    _depth = 0
+
+    def compose_node(self, parent, index):
+        self._depth += 1
+        try:
+            if self._depth > YAML_MAX_DEPTH:
+                raise yaml.composer.ComposerError(None, None, f"nested more than {YAML_MAX_DEPTH} levels deep",
+                                                  self.peek_event().start_mark)
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+    def compose_document(self):
+        node = super().compose_document()
+        _check_expanded(node)
+        return node
 
     def construct_mapping(self, node, deep=False):
         if isinstance(node, yaml.MappingNode):
@@ -42,65 +69,117 @@ class _StrictLoader(yaml.SafeLoader):
                 if key in seen:
                     raise yaml.constructor.ConstructorError(
                         "while constructing a mapping", node.start_mark,
-                        f"found duplicate key {key!r} (first at line {seen[key].line + 1})", key_node.start_mark)
+                        f"found duplicate key {excerpt(key)} (first at line {seen[key].line + 1})", key_node.start_mark)
                 seen[key] = key_node.start_mark
         return super().construct_mapping(node, deep=deep)
+
+
+def _check_expanded(root) -> None:
+    """Raise ComposerError when the document, aliases expanded, is recursive, deeper than YAML_MAX_DEPTH or has
+    more than YAML_MAX_NODES values (counted over the node graph with memoisation: no expansion happens)."""
+    size: dict[int, tuple[int, int]] = {}
+    active: set[int] = set()
+    stack = [(root, False)]
+    while stack:
+        node, children_done = stack.pop()
+        key = id(node)
+        if children_done:
+            active.discard(key)
+            kids = _children(node)
+            n = 1 + sum(size[id(c)][0] for c in kids)
+            d = 1 + max((size[id(c)][1] for c in kids), default=0)
+            size[key] = (n, d)
+            if n > YAML_MAX_NODES or d > YAML_MAX_DEPTH:
+                what = (f"more than {YAML_MAX_NODES:,} values" if n > YAML_MAX_NODES
+                        else f"nested more than {YAML_MAX_DEPTH} levels deep")
+                raise yaml.composer.ComposerError(None, None, f"with its aliases (*name) expanded the document has "
+                                                  f"{what}", node.start_mark)
+            continue
+        if key in size:
+            continue
+        if key in active:
+            raise yaml.composer.ComposerError(None, None, "found a recursive alias (a value that contains itself)",
+                                              node.start_mark)
+        active.add(key)
+        stack.append((node, True))
+        stack.extend((c, False) for c in _children(node) if id(c) not in size)
+
+
+def _children(node) -> list:
+    if isinstance(node, yaml.SequenceNode):
+        return list(node.value)
+    if isinstance(node, yaml.MappingNode):
+        return [x for kv in node.value for x in kv]
+    return []
+
+
+def parse_yaml_text(text: str, path) -> object:
+    """Parse YAML text with the strict loader; InputError naming ``path``, the line and column for a syntax error,
+    an alias, too deep a nesting or a duplicate key."""
+    try:
+        return yaml.load(text, Loader=_StrictLoader)  # noqa: S506 (a SafeLoader subclass)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None) or getattr(e, "context_mark", None)
+        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
+        problem = str(getattr(e, "problem", None) or type(e).__name__)[:160]
+        if isinstance(e, yaml.composer.ComposerError) and ("alias" in problem or "nested" in problem):
+            raise InputError(f"YAML document refused at {where}{problem}", path=str(path),
+                             fix="write the values out, without anchors and aliases (&name, *name), as lasercal "
+                                 "writes its files") from None
+        raise InputError(f"YAML syntax error at {where}{problem}", path=str(path),
+                         fix="fix the YAML at that line (indentation, ':' and quoting)") from None
 
 
 def read_yaml(path) -> dict:
     """Parse a YAML file whose top level is a mapping.
 
-    Raises :class:`InputError` naming the file for a missing or unreadable file, a YAML syntax error (with line and
-    column) or duplicate keys, and :class:`ValidationError` if the top level is not a mapping.
+    Raises :class:`InputError` naming the file for a missing or unreadable file, one that is not a regular file
+    (a FIFO, a device) or larger than :data:`lasercal.model.files.TEXT_MAX_BYTES`, a YAML syntax error (with line
+    and column), an alias, nesting deeper than :data:`YAML_MAX_DEPTH` or duplicate keys, and
+    :class:`ValidationError` if the top level is not a mapping.
     """
+    from .files import read_text
+
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError("file not found", path=str(path), fix="check the path (relative paths are resolved from "
-                         "the file that names them, or from the current folder on the command line)") from None
-    except IsADirectoryError:
-        raise InputError("is a folder, expected a YAML file", path=str(path), fix="give the file inside it") from None
-    except UnicodeDecodeError as e:
-        raise InputError(f"not UTF-8 text ({e.reason} at byte {e.start})", path=str(path),
-                         fix="save the file as UTF-8 YAML") from None
-    except OSError as e:
-        raise InputError(f"cannot read file: {e.strerror}", path=str(path), fix="check permissions") from None
-    try:
-        data = yaml.load(text, Loader=_StrictLoader)  # noqa: S506 (a SafeLoader subclass)
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None) or getattr(e, "context_mark", None)
-        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
-        problem = getattr(e, "problem", None) or str(e)
-        raise InputError(f"YAML syntax error at {where}{problem}", path=str(path),
-                         fix="fix the YAML at that line (indentation, ':' and quoting)") from None
+    text = read_text(path, "YAML")
+    data = parse_yaml_text(text, path)
     if data is None:
         raise ValidationError("file is empty", path=str(path), fix="write the YAML document described in FORMATS.md")
     if not isinstance(data, dict):
-        raise ValidationError(f"top level is a {_type_name(data)}, expected a mapping of keys", path=str(path),
-                              fix="write 'key: value' lines at the top level")
+        raise ValidationError(f"top level is {_type_name(data)}, expected a mapping of keys (is this the YAML file "
+                              f"meant?)", path=str(path), fix="write 'key: value' lines at the top level")
     return data
 
 
 # --- strict schema ---------------------------------------------------------------------------------------------------
 
 def _type_name(v) -> str:
+    """What a value is, for a message: its type and at most a short excerpt (:func:`lasercal.errors.excerpt`)."""
     if v is None:
         return "null"
     if isinstance(v, bool):
         return f"bool ({v})"
     if isinstance(v, Mapping):
-        return "mapping"
+        return "a mapping"
     if isinstance(v, (list, tuple)):
-        return "list"
+        return "a list"
     if isinstance(v, str):
-        return f"string ({v!r})"
-    return f"{type(v).__name__} ({v!r})"
+        return f"a string ({excerpt(v)})"
+    if _is_number(v):
+        return f"a number ({excerpt(float(v) if isinstance(v, (float, np.floating)) else int(v))})"
+    return f"a {type(v).__name__}"
 
 
 def _is_number(v) -> bool:
     return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
 
+
+NUMBER_ABS_MAX = 1e12
+"""Largest magnitude of a number read from a file: no quantity lasercal reads in SI units comes near it (UTM
+northings are below 1e7 m, pixel counts below 1e9), while 1e308 overflows every product it enters ("SVD did not
+converge")."""
+INT_ABS_MAX = 2 ** 53
+"""Largest magnitude of an integer read from a file (exact in float64; counts and indices are far below)."""
 
 Checker = Callable[[Any, str, str], Any]
 """A custom type for :meth:`Fields.req`: ``check(value, path, key) -> converted value``, raising ValidationError."""
@@ -112,15 +191,24 @@ def _check_type(value, kind, path: str, key: str):
         if not _is_number(value):
             raise ValidationError(f"expected a number, got {_type_name(value)}", path=path, key=key,
                                   fix="write a plain number in SI units (true/false are not numbers)")
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:  # an integer beyond float range
+            value = math.inf
         if not math.isfinite(value):
-            raise ValidationError(f"expected a finite number, got {value}", path=path, key=key,
+            raise ValidationError(f"expected a finite number, got {excerpt(value)}", path=path, key=key,
                                   fix="replace .nan/.inf with a real value")
+        if abs(value) > NUMBER_ABS_MAX:
+            raise ValidationError(f"{value:g} is beyond +-{NUMBER_ABS_MAX:g}, no quantity in SI units", path=path,
+                                  key=key, fix="write the value in SI units (metres, radians, seconds)")
         return value
     if kind is int:
         if not isinstance(value, (int, np.integer)) or isinstance(value, (bool, np.bool_)):
             raise ValidationError(f"expected an integer, got {_type_name(value)}", path=path, key=key,
                                   fix="write a whole number")
+        if abs(int(value)) > INT_ABS_MAX:
+            raise ValidationError(f"integer {excerpt(int(value))} is beyond +-{INT_ABS_MAX:g}", path=path, key=key,
+                                  fix="write a plausible count or index")
         return int(value)
     if kind is bool:
         if not isinstance(value, bool):
@@ -217,7 +305,7 @@ class Fields:
         if name in self.mapping and self.mapping[name] is None:
             raise self.error(name, "has no value", fix=f"give '{name}' a value")
         if name not in self.mapping:
-            others = [str(k) for k in self.mapping if k not in self.known]
+            others = [str(k) for k in self.mapping if k not in self.known and len(str(k)) <= 60]
             close = difflib.get_close_matches(name, others, n=1, cutoff=0.6)
             hint = f" (found '{self.key(close[0])}' — a typo?)" if close else ""
             raise self.error(name, f"missing required key{hint}",
@@ -240,9 +328,10 @@ class Fields:
         """Raise for keys that no :meth:`req` / :meth:`opt` asked for."""
         for k in self.mapping:
             if k not in self.known:
-                close = difflib.get_close_matches(str(k), self.known, n=1, cutoff=0.6)
+                close = difflib.get_close_matches(str(k), self.known, n=1, cutoff=0.6) if len(str(k)) <= 60 else []
                 hint = f" — did you mean '{close[0]}'?" if close else ""
-                raise ValidationError(f"unknown key '{self.key(k)}'; known keys: {', '.join(self.known)}{hint}",
+                name = self.key(str(k)[:60] + ("..." if len(str(k)) > 60 else ""))
+                raise ValidationError(f"unknown key '{name}'; known keys: {', '.join(self.known)}{hint}",
                                       path=self.path, fix="remove or rename it (keys are case-sensitive)")
 
 
