@@ -253,10 +253,10 @@ def test_report_cli(demo_out, tmp_path):
 
 def test_missing_report_dependency_is_reported(tmp_path, monkeypatch, capsys):
     """lasercal calibrate writes its results, then says why report.html is missing (not silently)."""
-    from lasercal.commands.calibrate import write_report_or_say_why
+    from lasercal.commands.calibrate import report_maker
 
     monkeypatch.setitem(sys.modules, "lasercal.report.html", None)  # the import fails as without matplotlib
-    write_report_or_say_why(tmp_path)
+    assert report_maker(tmp_path) == (None, [])
     err = capsys.readouterr().err
     assert "report.html not written" in err and f"lasercal report {tmp_path}" in err
     assert not (tmp_path / "report.html").exists()

@@ -3,8 +3,14 @@
 Reads SESSION/session.yaml (robot, scan, captures), finds the targets in the scan and registers it to the body frame
 through the hull fiducials, detects and matches the targets in every image, and solves all cameras, the pan-tilt
 chain and the per-capture poses jointly. Writes OUT/calibration.yaml (FORMATS.md), OUT/calibration_details.json,
-OUT/calibration.log and OUT/report.html; every run is also kept as a version in OUT/history/ (nothing is ever
-overwritten).
+OUT/calibration.log and OUT/report.html; every run is kept as a version in OUT/history/ and published as one
+(OUT/current names it; the files at the top of OUT are links through it, switched together). Nothing is ever
+overwritten: a calibration.yaml found in OUT that lasercal did not write is kept in the history first.
+
+The output folder is checked before the work starts (not a file, writable, space). Exit status: 0 every camera
+calibrated; 3 a partial result, written and published but with a camera left out (the first line says which and
+why); 2 bad input or an output folder that cannot be written (nothing published); 130 interrupted (nothing
+published).
 """
 
 from __future__ import annotations
@@ -54,11 +60,13 @@ def run(args) -> int:
     from pathlib import Path
 
     from .. import __version__
+    from ..errors import EXIT_PARTIAL
     from ..model import load_session
     from ..model.calibration import calibration_yaml_bytes
     from ..model.details import DETAILS_NAME, Provenance, details_bytes
-    from ..model.history import add_version, input_hashes
+    from ..model.history import add_version, check_out_dir, input_hashes
     from ..pipeline.calibrate import calibrate
+    from ._common import left_out_cameras, warning_lines
 
     t0 = time.perf_counter()
 
@@ -66,7 +74,11 @@ def run(args) -> int:
         if not args.quiet:
             print(f"[{time.perf_counter() - t0:6.1f} s] {msg}", file=sys.stderr, flush=True)
 
+    out = Path(args.out)
+    check_out_dir(out)
     session = load_session(args.session)
+    image_bytes = sum(p.stat().st_size for c in session.captures for p in c.images.values() if p.is_file())
+    check_out_dir(out, need_bytes=0 if args.no_report else 2 * image_bytes)
     result = calibrate(session, progress)
     command = args.command_line
     inputs = {"session.yaml": session.path, "robot": session.robot.path, "scan": session.scan_file}
@@ -81,21 +93,42 @@ def run(args) -> int:
     files = {"calibration.yaml": cal_bytes,
              DETAILS_NAME: details_bytes(details),
              "calibration.log": ("\n".join(result.log + [f"warning: {w}" for w in result.warnings]) + "\n").encode()}
-    out = Path(args.out)
+    left_out = left_out_cameras(session.robot, result.calibration, result.details)
     meta = {"command": command, "inputs": hashes,
             "summary": {c: {"rms_px": r.rms_px} for c, r in result.calibration.cameras.items()}}
-    version = add_version(out, "calibrate", files, meta,
-                          current={k: k for k in files})
+    if left_out:
+        meta["partial"] = {c: why for c, why in left_out.items()}
+    make, report_names = None, []
     if not args.no_report:
-        write_report_or_say_why(out)
-    print("\n".join(summary_lines(result)))
-    for w in result.warnings:
-        print(f"warning: {w}", file=sys.stderr)
+        make, report_names = report_maker(out)
+    version = add_version(out, "calibrate", files, meta, publish=list(files) + report_names, make=make)
+    lines = summary_lines(result)
+    if left_out:
+        lines.insert(0, "PARTIAL RESULT: " + "; ".join(f"camera '{c}' left out ({why})" for c, why in left_out.items())
+                     + f" (exit status {EXIT_PARTIAL})")
+    print("\n".join(lines))
+    for line in warning_lines(result.warnings):
+        print(line, file=sys.stderr)
     diagnostics = result.details.diagnostics
     print(f"wrote {out / 'calibration.yaml'} (version {version.number}); {len(diagnostics.skipped)} images skipped, "
           f"{len(diagnostics.outliers)} outliers, {len(result.warnings)} warnings, "
           f"{time.perf_counter() - t0:.1f} s")
-    return 0
+    return EXIT_PARTIAL if left_out else 0
+
+
+def report_maker(out):
+    """``(make, names)`` for :func:`lasercal.model.history.add_version`: the report drawn into the version being
+    assembled (so it is published with its calibration), and the names it writes; ``(None, [])`` with a warning
+    when the report cannot be imported (matplotlib missing)."""
+    try:
+        from ..report import REPORT_HTML, REPORT_PNG
+        from ..report.html import write_report
+    except ImportError as exc:
+        print(f"warning: report.html not written: the report needs a module that is not installed ({exc}); "
+              f"install lasercal's dependencies (pip install -e .), then run 'lasercal report {out}'",
+              file=sys.stderr)
+        return None, []
+    return (lambda folder: write_report(folder, extra_dir=out)), [REPORT_HTML, REPORT_PNG]
 
 
 def write_report_or_say_why(out) -> None:

@@ -89,17 +89,22 @@ def run(args) -> int:
         v = getattr(args, name)
         if not v > 0:
             raise InputError(f"--{name.replace('_', '-')} {v}", fix="give a positive tolerance (m or rad)")
+    from ..model.history import check_out_dir, published_file
+
+    if args.update:
+        check_out_dir(args.update, option="--update")
     session = load_session(args.session)
-    cal = load_calibration(args.calibration)
-    det_path = details_path(args.calibration)
-    details = None if args.use_session_scan else load_check_details(args.calibration)
+    cal_path = published_file(args.calibration)  # one version's files, whatever is published meanwhile
+    cal = load_calibration(cal_path)
+    det_path = details_path(cal_path)
+    details = None if args.use_session_scan else load_check_details(cal_path)
     check = power_up_check(session, cal, details, tolerance_m=args.tolerance_m, tolerance_rad=args.tolerance_rad,
                            use_session_scan=args.use_session_scan, estimate_fixed=not args.no_fixed,
                            details_path=det_path, progress=progress)
     data = check_dict(check)
     lines = summary_lines(check)
     if args.update:
-        version = update_history(args, session, cal, check, data, lines)
+        version = update_history(args, session, cal, check, data, lines, det_path)
         lines.append(f"  kept as version {version} in {args.update}/history; corrected calibration at "
                      f"{args.update}/calibration.yaml")
         data["update"] = {"out": args.update, "calibration_version": version}
@@ -110,9 +115,11 @@ def run(args) -> int:
     return 1 if check.status == "drift" else 0
 
 
-def update_history(args, session, cal, check, data, lines) -> int:
+def update_history(args, session, cal, check, data, lines, det_path=None) -> int:
     """Add the check and the corrected calibration as versions of ``args.update``; returns the calibration's
-    version number."""
+    version number. The corrected calibration is published with the details of the calibration it corrects (the
+    refined targets the next check reads; ``det_path``, when that file exists), so a check against
+    ``OUT_DIR/calibration.yaml`` works next time."""
     import json
     from pathlib import Path
 
@@ -135,7 +142,13 @@ def update_history(args, session, cal, check, data, lines) -> int:
                           {"command": command, "inputs": hashes, "summary": summary})
     corrected = corrected_calibration(cal, check, fold_cameras=args.fold_cameras)
     cal_bytes, _ = calibration_yaml_bytes(corrected, command)
-    v = add_version(out, "calibrate", {"calibration.yaml": cal_bytes},
+    files = {"calibration.yaml": cal_bytes}
+    if det_path is not None and Path(det_path).is_file():
+        from ..model.details import DETAILS_NAME
+        from ..model.files import read_bytes
+
+        files[DETAILS_NAME] = read_bytes(det_path, "details")
+    v = add_version(out, "calibrate", files,
                     {"command": command, "inputs": hashes, "corrected_by_check": check_v.number,
-                     "summary": summary}, current={"calibration.yaml": "calibration.yaml"})
+                     "summary": summary}, publish=["calibration.yaml", "calibration_details.json"])
     return v.number

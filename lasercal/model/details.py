@@ -48,9 +48,12 @@ UV = vector(2)
 
 
 def details_path(out_or_calibration) -> Path:
-    """``calibration_details.json`` in an output folder, or beside the given ``calibration.yaml``."""
+    """``calibration_details.json`` in an output folder, or beside the given ``calibration.yaml`` (links resolved:
+    beside the published version's own file, so the pair read is one run's, :mod:`lasercal.model.history`)."""
+    import os
+
     p = Path(out_or_calibration)
-    return (p if p.is_dir() else p.parent) / DETAILS_NAME
+    return (p if p.is_dir() else Path(os.path.realpath(p)).parent) / DETAILS_NAME
 
 
 # --- the record ------------------------------------------------------------------------------------------------------

@@ -21,7 +21,7 @@ from typing import Any, Callable, Iterable, Mapping
 import numpy as np
 import yaml
 
-from ..errors import InputError, ValidationError, excerpt
+from ..errors import InputError, OutputError, ValidationError, excerpt
 from ..geometry.pose import T_from_xyz_quat, T_from_xyz_rpy
 
 # --- reading ---------------------------------------------------------------------------------------------------------
@@ -469,10 +469,10 @@ def _write_atomic(path, write: Callable[[Any], None], binary: bool = False) -> P
     path = Path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.p{os.getpid()}.", suffix=".tmp")
     except OSError as e:
-        raise InputError(f"cannot write: {e.strerror}", path=str(path),
-                         fix="check the folder and permissions") from None
+        raise OutputError(f"cannot write: {e.strerror}", path=str(path),
+                          fix="check the folder and permissions") from None
     try:
         with os.fdopen(fd, "wb" if binary else "w", **({} if binary else {"encoding": "utf-8", "newline": "\n"})) as f:
             write(f)
@@ -486,8 +486,8 @@ def _write_atomic(path, write: Callable[[Any], None], binary: bool = False) -> P
         except OSError:
             pass
         if isinstance(e, OSError):
-            raise InputError(f"cannot write: {e.strerror}", path=str(path),
-                             fix="check disk space and permissions") from e
+            raise OutputError(f"cannot write: {e.strerror}", path=str(path),
+                              fix="check disk space and permissions; the previous file, if any, is intact") from None
         raise
     try:  # make the rename durable; not possible on every platform
         dfd = os.open(path.parent, os.O_RDONLY)

@@ -164,9 +164,17 @@ class CaptureObservation:
         return list(self.match.pairs) if self.match is not None else self.predicted_pairs()
 
 
+DETECTION_SIGMA_MAX_PX = 20.0
+"""Largest standard deviation (px, along the worst axis) of a usable detection: scene targets 5-10 m away are tens
+of pixels apart, so a centre less certain than this cannot say which target it is. Kept in, one such detection
+(a quadrant fit that did not converge gave 26,000 px) sets the PnP inlier threshold and the ambiguity gate of the
+whole image to 10^5 px, and every detection of it is reported "ambiguous"."""
+
+
 def valid_detection(uv, cov) -> bool:
-    """The one validity test of a detection: a finite centre with a symmetric positive definite covariance (a fit
-    that did not converge cleanly can return a degenerate one: such a detection is dropped, not trusted)."""
+    """The one validity test of a detection: a finite centre with a symmetric positive definite covariance whose
+    sigma is at most :data:`DETECTION_SIGMA_MAX_PX` (a fit that did not converge cleanly can return a degenerate or
+    a meaningless one: such a detection is dropped, not trusted)."""
     cov = np.asarray(cov, float)
     if not (np.all(np.isfinite(uv)) and np.all(np.isfinite(cov)) and np.allclose(cov, cov.T, atol=1e-12)):
         return False
@@ -174,7 +182,7 @@ def valid_detection(uv, cov) -> bool:
         np.linalg.cholesky(cov)
     except np.linalg.LinAlgError:
         return False
-    return True
+    return float(np.linalg.eigvalsh(cov)[-1]) <= DETECTION_SIGMA_MAX_PX ** 2
 
 
 def expected_targets(camera, T_body_cam, targets: BodyTargets, sizes_m: dict) -> list:

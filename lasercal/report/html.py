@@ -68,9 +68,31 @@ class ReportInputs:
     robot: object | None = None
     notes: list = field(default_factory=list)
     repeatability: dict = field(default_factory=dict)
+    own_images: frozenset = frozenset()
+    """The session's own image files (resolved paths, from the session.yaml the details name): the only files the
+    report embeds, whatever else a details file points at."""
 
 
-def load_report_inputs(out_dir) -> ReportInputs:
+def session_images(session_file) -> frozenset:
+    """Resolved paths of every image a session.yaml names (empty when it cannot be read)."""
+    from ..errors import LasercalError
+    from ..model.yamlio import read_yaml
+
+    try:
+        data = read_yaml(session_file)
+    except LasercalError:
+        return frozenset()
+    base = Path(session_file).parent
+    out = set()
+    for cap in data.get("captures") or []:
+        images = cap.get("images") if isinstance(cap, dict) else None
+        for rel in (images.values() if isinstance(images, dict) else ()):
+            if isinstance(rel, str):
+                out.add(str((base / rel).resolve()))
+    return frozenset(out)
+
+
+def load_report_inputs(out_dir, extra_dir=None) -> ReportInputs:
     """Read OUT/calibration.yaml (required), OUT/calibration_details.json (optional) and OUT/repeatability_*.json.
 
     Raises :class:`InputError` when OUT or its calibration.yaml is missing, and the details reader's
@@ -87,15 +109,20 @@ def load_report_inputs(out_dir) -> ReportInputs:
     if not cal_path.is_file():
         raise InputError(f"has no {CALIBRATION_NAME}", path=str(out_dir),
                          fix="run 'lasercal calibrate SESSION --out OUT' first, or give the folder it wrote")
+    from ..model.history import published_file
+
+    cal_path = published_file(cal_path)  # the version's own file: the details beside it are of the same run
     inputs = ReportInputs(out_dir, load_calibration(cal_path))
-    det_path = out_dir / DETAILS_NAME
+    det_path = cal_path.parent / DETAILS_NAME
     if det_path.is_file():
         inputs.details = load_details(det_path)
+        inputs.own_images = session_images(inputs.details.session)
     else:
         inputs.notes.append(f"{DETAILS_NAME} is missing: detections, images, residuals and inputs are not shown")
     # repeatability results kept beside the calibration (lasercal repeatability ... --out OUT writes
-    # OUT/repeatability_<camera>.json)
-    for path in sorted(out_dir.glob("repeatability_*.json")):
+    # OUT/repeatability_<camera>.json); extra_dir: the output folder of a version being assembled
+    folders = [out_dir] + ([Path(extra_dir)] if extra_dir is not None else [])
+    for path in sorted(p for folder in folders for p in folder.glob("repeatability_*.json")):
         try:
             rep = json.loads(path.read_text())
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -107,8 +134,9 @@ def load_report_inputs(out_dir) -> ReportInputs:
     if robot_file is not None and Path(robot_file).is_file():
         try:
             inputs.robot = load_robot(robot_file)
-        except Exception as exc:  # the report still renders from the results alone
-            inputs.notes.append(f"robot file {robot_file} could not be read: {exc}")
+        except Exception as exc:  # the report still renders from the results alone (and quotes nothing of it)
+            inputs.notes.append(f"robot file {robot_file} could not be read ({type(exc).__name__}); the report is "
+                                f"drawn from the results alone")
     return inputs
 
 
@@ -573,11 +601,15 @@ def _shot(page: Page, cid: str, name: str) -> str:
         cap = (f"<b>{esc(cid)} · {esc(name)}</b> — <span class='bad'>{esc(status)}</span>: "
                f"{esc(str(c.reason or 'no reason given'))}")
         marks = figures.Marks()
-    if image and Path(image).is_file():
+    own = bool(image) and str(Path(image).resolve()) in page.inputs.own_images
+    if image and not own:
+        body = (f'<div class="placeholder">{esc("not shown: " + str(image)[:200] + " is not an image of the session")}'
+                '</div>')
+    elif image and Path(image).is_file():
         try:
             body = _img(figures.annotated_image_png(image, marks), f"{cid} {name}", "shot")
         except Exception as exc:  # unreadable image: say so, keep the report
-            body = f'<div class="placeholder">{esc(f"cannot draw {image}: {exc}")}</div>'
+            body = f'<div class="placeholder">{esc(f"cannot draw {image}: {str(exc)[:200]}")}</div>'
     else:
         what = esc("image not found: " + str(image)) if image else _na("no image")
         body = f'<div class="placeholder">{what}</div>'
@@ -865,14 +897,16 @@ def render_summary_png(page: Page) -> bytes:
                                page.capture_ids, series, joint, page.scene, footer, notes)
 
 
-def write_report(out_dir) -> Path:
+def write_report(out_dir, extra_dir=None) -> Path:
     """Write ``OUT/report.html`` (self-contained) and ``OUT/report.png`` (one-page summary); returns the HTML path.
 
-    Raises :class:`InputError` when OUT has no calibration.yaml (see :func:`load_report_inputs`).
+    ``extra_dir``: a further folder whose repeatability results are shown (the output folder, when ``out_dir`` is
+    a history version being assembled). Raises :class:`InputError` when OUT has no calibration.yaml (see
+    :func:`load_report_inputs`).
     """
     from ..model import write_bytes_atomic
 
-    inputs = load_report_inputs(out_dir)
+    inputs = load_report_inputs(out_dir, extra_dir)
     page = build_page(inputs)
     out_dir = Path(out_dir)
     html_path = write_bytes_atomic(out_dir / REPORT_HTML, render_html(page).encode("utf-8"))

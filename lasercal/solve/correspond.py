@@ -258,8 +258,9 @@ def _tight_gate(prob: _Problem, pnp: PnPResult, base_px: float | None = None) ->
         gate[front] += 3.0 * np.sqrt(np.clip(np.linalg.eigvalsh(S)[:, -1], 0, None))
     # a pose from few or badly placed points can have a huge covariance: a gate wider than a tenth of the image
     # verifies nothing (and would make every detection "ambiguous")
+    # (the base too: a threshold that large comes from a meaningless detection covariance, and means nothing)
     cap = 0.1 * float(np.hypot(prob.camera.width, prob.camera.height))
-    return np.minimum(gate, max(cap, prob.tight_px if base_px is None else base_px))
+    return np.minimum(gate, cap)
 
 
 def _refine(prob: _Problem, T_start, gate0, seen: set | None = None) -> _State | None:
