@@ -35,6 +35,7 @@ def test_history_table_json_plot(tmp_path, tmp_path_factory, capsys):
     moved = replace(cal, pan_tilts={"ptu": PanTiltChain(ch.T_body_pan @ rot_z(0.004), ch.T_pan_tilt, ch.T_tilt_cam)})
     add_version(out, "calibrate", {"calibration.yaml": calibration_yaml_bytes(moved, "t")[0]},
                 {"command": "t", "corrected_by_check": 2})
+    capsys.readouterr()  # what the demo's calibration printed, when this test ran it
     assert main(["history", str(out), "--json"]) == 0
     data = json.loads(capsys.readouterr().out)
     rows = data["versions"]

@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
+from .limits import check_decoded, check_image_file
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".pgm", ".ppm", ".pnm", ".bmp", ".jpg", ".jpeg", ".webp", ".exr")
 
@@ -43,6 +44,7 @@ def read_image(path, expect=None, gray: bool = True) -> np.ndarray:
         raise InputError("image file not found", path=str(path), fix="check the path and the shell glob")
     if path.is_dir():
         raise InputError("is a folder, expected an image file", path=str(path), fix="give the image files in it")
+    check_image_file(path)   # a regular file, its header's pixel count within bounds: before any allocation
     try:
         raw = np.fromfile(str(path), dtype=np.uint8)   # imdecode, unlike imread, copes with any file name
     except OSError as e:
@@ -51,6 +53,7 @@ def read_image(path, expect=None, gray: bool = True) -> np.ndarray:
     if img is None:
         raise InputError("not a readable image (corrupt, truncated or an unsupported format)", path=str(path),
                          fix="re-export it as PNG or TIFF, or leave it out")
+    check_decoded(path, img)
     if img.dtype not in (np.uint8, np.uint16):
         raise InputError(f"pixel type is {img.dtype}, expected 8- or 16-bit integers", path=str(path),
                          fix="convert it to an 8-bit or 16-bit PNG")

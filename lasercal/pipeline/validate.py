@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 
 
@@ -48,11 +47,15 @@ class SessionReport:
 
 def check_image(path, camera_spec) -> str | None:
     """None when the image can be used for ``camera_spec``, else the reason it cannot."""
+    from ..errors import LasercalError
+    from ..image.load import read_image
+
     if not path.exists():
         return f"missing image {path}"
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        return f"unreadable image {path}"
+    try:
+        img = read_image(path, gray=False)  # regular files only, pixel limits before decoding (image/limits.py)
+    except LasercalError as exc:
+        return str(exc)
     h, w = img.shape[:2]
     K = camera_spec.intrinsics
     if (w, h) != (K.width, K.height):

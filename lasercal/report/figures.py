@@ -371,9 +371,13 @@ def load_display_image(path) -> np.ndarray:
     """(H, W, 3) uint8 BGR for display: 16-bit thermal counts are stretched between the 1st and 99th percentile."""
     import cv2
 
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise OSError(f"cannot read image {path}")
+    from ..errors import LasercalError
+    from ..image.load import read_image
+
+    try:
+        img = read_image(path, gray=False)  # regular files only, pixel limits before decoding
+    except LasercalError as exc:
+        raise OSError(str(exc)) from None
     if img.ndim == 3 and img.shape[2] == 4:
         img = img[:, :, :3]
     if img.dtype != np.uint8:

@@ -31,6 +31,8 @@ from typing import Callable, Sequence
 import numpy as np
 
 from ..errors import InputError
+from ..model.files import check_regular
+from . import limits
 
 SCAN_EXTENSIONS = (".e57", ".ply", ".pcd", ".las", ".laz", ".xyz", ".txt", ".csv")
 """File extensions :func:`read_scan` reads (lower case)."""
@@ -176,6 +178,7 @@ def read_scan(path, progress: Progress | None = None, *, units: str = "auto") ->
     if path.is_dir():
         raise InputError("is a directory, not a scan file", path=str(path),
                          fix=f"give a scan file ({', '.join(SCAN_EXTENSIONS)})")
+    check_regular(path, "scan")
     ext = path.suffix.lower()
     readers = {".e57": _read_e57, ".ply": _read_open3d, ".pcd": _read_open3d, ".las": _read_las, ".laz": _read_las,
                ".xyz": _read_ascii, ".txt": _read_ascii, ".csv": _read_ascii}
@@ -413,6 +416,7 @@ def _read_e57_scans(e57, path: Path, progress: Progress | None, libe57) -> Scan:
     nodes = [data3d[i] for i in range(n_scans)]
     counts = [int(node["points"].childCount()) for node in nodes]
     total = sum(counts)
+    limits.check_e57_counts(path, [libe57.StructureNode(n["points"].prototype()) for n in nodes], counts)
     # One array for the points of every scan, filled in place and shrunk to the valid points at the end: the
     # concatenated cloud costs no copy, and the parts are views into it.
     points = np.empty((total, 3), dtype=np.float64)
@@ -645,6 +649,7 @@ def _read_open3d(path: Path, progress: Progress | None) -> Scan:
         except ValueError:
             width, height = 0, 1
         grid_shape = (height, width) if height > 1 and width > 0 else None
+    limits.check_ply(path) if ext == ".ply" else limits.check_pcd(path)
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         try:
             pcd = o3d.t.io.read_point_cloud(str(path))
@@ -697,6 +702,7 @@ def _read_open3d(path: Path, progress: Progress | None) -> Scan:
 def _read_las(path: Path, progress: Progress | None) -> Scan:
     import laspy
 
+    limits.check_las(path)
     try:
         las = laspy.read(str(path))
     except laspy.errors.LaspyException as exc:
