@@ -25,8 +25,9 @@ import numpy as np
 from ..errors import InputError
 
 KINDS = ("chessboard", "circles", "acircles", "charuco")
-_SPEC_HELP = ("use chessboard:COLSxROWS:SQUARE_M (inner corners, e.g. chessboard:9x6:0.05), circles:COLSxROWS:SPACING_M, "
-              "acircles:COLSxROWS:SPACING_M (circles may add :DIAMETER_M) or charuco:COLSxROWS:SQUARE_M:MARKER_M[:DICT]")
+_SPEC_HELP = ("use chessboard:COLSxROWS:SQUARE_M (inner corners, e.g. chessboard:9x6:0.05), "
+              "circles:COLSxROWS:SPACING_M, acircles:COLSxROWS:SPACING_M (circles may add :DIAMETER_M) or "
+              "charuco:COLSxROWS:SQUARE_M:MARKER_M[:DICT]")
 
 
 @dataclass(frozen=True)

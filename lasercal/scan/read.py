@@ -426,7 +426,7 @@ def _read_e57_scans(e57, path: Path, progress: Progress | None, libe57) -> Scan:
         done += counts[i]
     # Compact: move each scan's valid block next to the previous one (a no-op when nothing is invalid).
     write = 0
-    for piece, begin, n_valid in pieces:
+    for _piece, begin, n_valid in pieces:
         if begin != write:
             points[write:write + n_valid] = points[begin:begin + n_valid]
         write += n_valid
