@@ -119,6 +119,9 @@ def run(args) -> int:
     out = Path(args.out)
     targets = {(out / name if rendered.folder else out): content for name, content in rendered.files.items()}
     for path in targets:
+        if rendered.folder and out.resolve() not in path.resolve().parents:  # a name from a file is not a path
+            raise InputError(f"the file name {path.name[:60]!r} would be written outside {out}", path=str(out),
+                             key="--out", fix="rename the camera in the robot file and the calibration")
         if _same_file(path, args.calibration):
             raise InputError("would overwrite the calibration file itself", path=str(path), key="--out",
                              fix="give another folder")

@@ -29,7 +29,7 @@ from ..geometry.pantilt import PanTiltChain
 from ..geometry.pose import AXES, pose_dict
 from ..provenance import command_line
 from .yamlio import (Fields, check_schema_version, identifier, number_list, pose_field, read_pose, read_yaml,
-                     require_finite, write_bytes_atomic, yaml_bytes)
+                     require_finite, safe_name, write_bytes_atomic, yaml_bytes)
 
 CONTRACT_KEYS = ("schema_version", "robot", "body_frame", "generated", "T_body_scan", "cameras", "pan_tilts",
                  "captures")
@@ -193,6 +193,7 @@ def calibration_from_dict(data, path) -> Calibration:
     pf = f.sub("pan_tilts", required=False)
     if pf is not None:
         for name in pf.mapping:
+            safe_name(name, path, pf.key(str(name)))
             c = pf.sub(name)
             pan_tilts[str(name)] = PanTiltChain(**{k: pose_field(c.req(k, dict), path, c.key(k), allow_rpy=False)
                                                    for k in CHAIN_KEYS})
@@ -202,6 +203,7 @@ def calibration_from_dict(data, path) -> Calibration:
     cameras = {}
     cf = f.sub("cameras")
     for name in cf.mapping:
+        safe_name(name, path, cf.key(str(name)))
         c = cf.sub(name)
         frame, mount = c.req("frame", str), c.req("mount", str)
         T = c.opt("T_body_cam", dict)

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError, ValidationError
+from ..errors import InputError, ValidationError, excerpt
 from .yamlio import write_bytes_atomic
 
 DEFAULT_PICK_SIGMA_PX = 1.0
@@ -89,9 +89,9 @@ def _number(tok: str, path, lineno: int, name: str) -> float:
     try:
         value = float(tok)
     except ValueError:
-        raise _error(path, lineno, f"{name} = {tok!r} is not a number") from None
+        raise _error(path, lineno, f"{name} = {excerpt(tok, 20)} is not a number") from None
     if not math.isfinite(value):
-        raise _error(path, lineno, f"{name} = {tok!r} is not finite")
+        raise _error(path, lineno, f"{name} = {excerpt(tok, 20)} is not finite")
     return value
 
 
@@ -108,7 +108,8 @@ def image_picks_from_text(text: str, path) -> ImagePicks:
         if header is None:
             names = tuple(t.lower() for t in toks)
             if names not in (IMAGE_PICKS_HEADER, IMAGE_PICKS_HEADER_SIGMA):
-                raise _error(path, lineno, f"the header is {line[:60]!r}, expected 'id,u,v' or 'id,u,v,su,sv'")
+                raise _error(path, lineno, f"the first line is not the header 'id,u,v' or 'id,u,v,su,sv' (it has "
+                             f"{len(toks)} comma-separated field(s); is this the picks file meant?)")
             header = names
             continue
         if len(toks) != len(header):
@@ -133,7 +134,7 @@ def image_picks_from_text(text: str, path) -> ImagePicks:
                                  fix="give standard deviations in px, e.g. 0.8")
                 sigma = (su, sv)
         if pid in first_line:
-            raise _error(path, lineno, f"duplicate id {pid!r} (also on line {first_line[pid]})",
+            raise _error(path, lineno, f"duplicate id {excerpt(pid, 30)} (also on line {first_line[pid]})",
                          fix="pick each target once per image; delete one of the two lines")
         first_line[pid] = lineno
         picks.append(ImagePick(pid, (u, v), sigma, lineno))
@@ -145,15 +146,9 @@ def image_picks_from_text(text: str, path) -> ImagePicks:
 def read_image_picks(path) -> ImagePicks:
     """Read an image picks CSV strictly (InputError naming the file and line for anything wrong)."""
     path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError("picks file not found", path=str(path),
-                         fix="the path in the capture's 'picks' is relative to session.yaml") from None
-    except IsADirectoryError:
-        raise InputError("is a folder, expected a picks CSV", path=str(path), fix="name the CSV file") from None
-    except OSError as e:
-        raise InputError(f"cannot read: {e.strerror}", path=str(path), fix="check permissions") from None
+    from .files import read_bytes
+
+    raw = read_bytes(path, "picks CSV")  # regular files only (a FIFO is refused, not waited on), bounded size
     if b"\x00" in raw[:65536]:
         raise InputError("not a text file (it holds binary data)", path=str(path), fix=_IMAGE_FIX)
     try:
@@ -284,9 +279,11 @@ def journal_from_dict(data, path) -> PickJournal:
 def read_journal(path) -> PickJournal:
     path = Path(path)
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise _journal_error(path, f"cannot read the journal ({exc})") from None
+        from .files import read_text
+
+        data = json.loads(read_text(path, "journal"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, InputError) as exc:
+        raise _journal_error(path, f"cannot read the journal ({str(exc)[:120]})") from None
     if not isinstance(data, dict):
         raise _journal_error(path, "the journal is not a JSON object")
     return journal_from_dict(data, path)

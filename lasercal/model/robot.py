@@ -21,7 +21,7 @@ from ..geometry.pantilt import PanTiltChain
 from ..geometry.pose import AXES
 from .intrinsics import load_camera_info
 from .targets import TargetSpec, parse_target_spec
-from .yamlio import XYZ, Fields, check_schema_version, identifier, pose_field, read_yaml, resolve
+from .yamlio import XYZ, Fields, check_schema_version, identifier, pose_field, read_yaml, resolve, safe_name
 
 MODALITIES = ("visible", "thermal")
 COLLINEAR_RMS_M = 0.005
@@ -193,12 +193,12 @@ def robot_from_dict(data, path) -> Robot:
     pan_tilts = {}
     if pt is not None:
         for k in pt.mapping:
-            pan_tilts[str(k)] = _pan_tilt(str(k), pt.sub(k))
+            pan_tilts[safe_name(k, pt.path, pt.key(str(k)))] = _pan_tilt(str(k), pt.sub(k))
         pt.done()
     cf = f.sub("cameras")
     if not cf.mapping:
         raise cf.error(None, "has no cameras", fix="describe at least one camera")
-    cameras = {str(k): _camera(str(k), cf.sub(k), pan_tilts) for k in cf.mapping}
+    cameras = {safe_name(k, cf.path, cf.key(str(k))): _camera(str(k), cf.sub(k), pan_tilts) for k in cf.mapping}
     cf.done()
     rt = f.sub("repeatability_tolerance", required=False)
     tolerance = _tolerance(rt) if rt is not None else None

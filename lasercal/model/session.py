@@ -13,6 +13,7 @@ them all and lists every problem, :mod:`lasercal.model.picks` reads them), not w
 from __future__ import annotations
 
 import difflib
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -79,6 +80,19 @@ def _stamp(f: Fields):
                       fix="write e.g. 2026-12-12T10:00:00.000Z") from None
 
 
+ANGLE_MAX_RAD = 4 * math.pi
+"""Largest pan or tilt angle read (two turns either way): beyond it the number is not radians (degrees,
+encoder counts) or garbage, and the chain's trigonometry of 1e300 is meaningless."""
+
+
+def _angle(f: Fields, name: str) -> float:
+    value = f.req(name, float)
+    if abs(value) > ANGLE_MAX_RAD:
+        raise f.error(name, f"{value:g} rad is outside -{ANGLE_MAX_RAD:.4g}..{ANGLE_MAX_RAD:.4g} (two turns)",
+                      fix="give the angle the unit reports, in radians")
+    return value
+
+
 def _capture(f: Fields, robot: Robot) -> Capture:
     cid = f.req("id", identifier)
     stamp = _stamp(f)
@@ -106,7 +120,7 @@ def _capture(f: Fields, robot: Robot) -> Capture:
                 raise pf.error(str(name), f"pan-tilt '{name}' does not exist in robot '{robot.name}' "
                                f"(pan_tilts: {have})", fix="use the pan-tilt names of the robot file")
             a = pf.sub(name)
-            pan_tilt[str(name)] = (a.req("pan_rad", float), a.req("tilt_rad", float))
+            pan_tilt[str(name)] = (_angle(a, "pan_rad"), _angle(a, "tilt_rad"))
             a.done()
         pf.done()
     for cam in images:

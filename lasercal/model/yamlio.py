@@ -258,11 +258,31 @@ def number_list(value, path: str, key: str) -> np.ndarray:
     return np.array([_check_type(v, float, path, f"{key}[{i}]") for i, v in enumerate(items)], dtype=np.float64)
 
 
-def identifier(value, path: str, key: str) -> str:
-    """Checker for an id: a non-empty string, or an integer (YAML reads ``id: 1`` as int), returned as str."""
+NAME_MAX_CHARS = 64
+"""Longest id or name (camera, pan-tilt, capture, target): names become file names (``CAMERA.yaml``,
+``CAPTURE_CAMERA.csv``) and frame names."""
+
+
+def safe_name(value, path: str, key: str) -> str:
+    """Checker for a name that may become part of a file name (a camera, a pan-tilt unit, a capture id): a
+    non-empty string (or an integer, YAML reads ``id: 1`` as int) of at most :data:`NAME_MAX_CHARS` characters,
+    with no ``/`` or ``\\``, no control character and no leading ``.`` (``../../evilcam`` would write outside the
+    folder it is exported into)."""
     if isinstance(value, int) and not isinstance(value, bool):
-        return str(value)
-    return _check_type(value, str, path, key)
+        value = str(value)
+    value = _check_type(value, str, path, key)
+    bad = ("/" in value or "\\" in value or value.startswith(".") or len(value) > NAME_MAX_CHARS
+           or any(ord(ch) < 32 or ord(ch) == 127 for ch in value))
+    if bad:
+        raise ValidationError(f"the name {excerpt(value)} cannot be used: names become file names", path=path,
+                              key=key, fix=f"use letters, digits, '_', '-' (at most {NAME_MAX_CHARS} characters, no "
+                                           "'/', no leading '.')")
+    return value
+
+
+def identifier(value, path: str, key: str) -> str:
+    """Checker for an id: :func:`safe_name` (a string, or an integer read as one), returned as str."""
+    return safe_name(value, path, key)
 
 
 XYZ = vector(3)

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, excerpt
 
 _FIX = "write one point a line: 'x,y,z', 'index,x,y,z' or 'label,x,y,z' (CloudCompare), or a CSV with header id,x,y,z"
 
@@ -58,9 +58,11 @@ def read_picks(path) -> list[tuple[str, np.ndarray]]:
         Missing or empty file, a line that is not a point (file and line named), duplicate ids.
     """
     path = Path(path)
-    if not path.is_file():
+    from ..model.files import read_bytes
+
+    if not path.exists():
         raise InputError("no such file", path=str(path), fix="check the targets 'file' path (relative to session.yaml)")
-    raw = path.read_bytes()
+    raw = read_bytes(path, "picked points")
     if b"\x00" in raw[:65536]:
         raise InputError("not a text file (it holds binary data)", path=str(path), fix=_FIX)
     text = raw.decode("utf-8-sig", errors="replace")
@@ -88,7 +90,7 @@ def read_picks(path) -> list[tuple[str, np.ndarray]]:
             ident = toks[columns["id"]] if columns["id"] is not None else None
         else:
             if len(toks) < 3:
-                raise InputError(f"line {lineno}: {stripped[:60]!r} has {len(toks)} value(s), a point needs x y z",
+                raise InputError(f"line {lineno} has {len(toks)} value(s), a point needs x y z",
                                  path=str(path), fix=_FIX)
             xyz_tok = toks[-3:]
             lead = toks[:-3]
@@ -107,7 +109,8 @@ def read_picks(path) -> list[tuple[str, np.ndarray]]:
         if not ident:
             ident = f"P{len(picks) + 1}"
         if ident in lines_of:
-            raise InputError(f"line {lineno}: id {ident!r} already used on line {lines_of[ident]}", path=str(path),
+            raise InputError(f"line {lineno}: id {excerpt(ident, 30)} already used on line {lines_of[ident]}",
+                             path=str(path),
                              fix="give every picked point its own label")
         lines_of[ident] = lineno
         picks.append((ident, xyz))
@@ -128,6 +131,6 @@ def _header_columns(tokens: list[str], path: Path, lineno: int) -> dict:
 
     cols = {"id": find("id", "label", "name", "index", "point"), "x": find("x"), "y": find("y"), "z": find("z")}
     if cols["x"] is None or cols["y"] is None or cols["z"] is None:
-        raise InputError(f"line {lineno}: {', '.join(tokens)!r} is not a point and not a header with x, y, z columns",
+        raise InputError(f"line {lineno} ({len(tokens)} field(s)) is not a point and not a header with x, y, z columns",
                          path=str(path), fix=_FIX)
     return cols

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, excerpt
 
 REQUIRED_COLUMNS = ("id", "x", "y", "z", "sx", "sy", "sz")
 SIGMA_COLUMNS = ("sx", "sy", "sz")
@@ -83,13 +83,10 @@ def read_target_list(path, pick_sigma_m: float) -> TargetList:
 
 
 def _read_text(path: Path) -> str:
+    from ..model.files import read_bytes
+
     try:
-        return path.read_bytes().decode("utf-8-sig")
-    except FileNotFoundError:
-        raise InputError("file not found", path=str(path),
-                         fix="give the CSV written by 'lasercal scan-targets'") from None
-    except IsADirectoryError:
-        raise InputError("is a folder, expected a CSV file", path=str(path), fix="give the file inside it") from None
+        return read_bytes(path, "target list").decode("utf-8-sig")
     except UnicodeDecodeError:
         raise InputError("not a UTF-8 text file", path=str(path), fix=CSV_FIX) from None
 
@@ -108,7 +105,8 @@ def _read_csv(text: str, path: Path) -> tuple[list[str], np.ndarray, np.ndarray]
             names = [t.lower() for t in tokens]
             missing = [c for c in REQUIRED_COLUMNS if c not in names]
             if missing:
-                raise InputError(f"line {lineno}: header {stripped[:80]!r} lacks column(s) {', '.join(missing)}",
+                raise InputError(f"line {lineno}: the header ({len(stripped)} characters) lacks column(s) "
+                                 f"{', '.join(missing)}",
                                  path=str(path), fix=CSV_FIX)
             columns = {c: names.index(c) for c in REQUIRED_COLUMNS}
             width = len(names)
@@ -122,11 +120,11 @@ def _read_csv(text: str, path: Path) -> tuple[list[str], np.ndarray, np.ndarray]
             try:
                 v = float(tok)
             except ValueError:
-                raise InputError(f"line {lineno}: column '{c}' is {tok!r}, not a number", path=str(path),
+                raise InputError(f"line {lineno}: column '{c}' is {excerpt(tok, 20)}, not a number", path=str(path),
                                  fix=CSV_FIX) from None
             if not np.isfinite(v):
-                raise InputError(f"line {lineno}: column '{c}' is {tok!r}, not a finite number", path=str(path),
-                                 fix=CSV_FIX)
+                raise InputError(f"line {lineno}: column '{c}' is {excerpt(tok, 20)}, not a finite number",
+                                 path=str(path), fix=CSV_FIX)
             if c in SIGMA_COLUMNS and v <= 0:
                 raise InputError(f"line {lineno}: standard deviation '{c}' is {v}, must be positive", path=str(path),
                                  fix="give each target's standard deviations in metres (e.g. 0.0007)")
@@ -135,7 +133,8 @@ def _read_csv(text: str, path: Path) -> tuple[list[str], np.ndarray, np.ndarray]
         if not tid:
             raise InputError(f"line {lineno}: empty id", path=str(path), fix="give every target an id")
         if tid in line_of:
-            raise InputError(f"line {lineno}: id {tid!r} already used on line {line_of[tid]}", path=str(path),
+            raise InputError(f"line {lineno}: id {excerpt(tid, 30)} already used on line {line_of[tid]}",
+                             path=str(path),
                              fix="give every target its own id")
         line_of[tid] = lineno
         ids.append(tid)
