@@ -3,7 +3,8 @@
 Lists every version of OUT/history (calibrations and power-up checks) with, for a calibration, each camera's
 deviation from the first calibration (fixed cameras: T_body_cam; pan-tilt cameras: the chain at pan = tilt = 0),
 and for a check, its status, zero offsets and camera deviations. Writes the plot to OUT/history.png (--plot to
-choose another file); --json prints the rows.
+choose another file); --json prints the rows. A version whose files cannot be read is listed as DAMAGED (with why)
+and the exit status is 3 (a partial result); the others are shown as usual.
 """
 
 from __future__ import annotations
@@ -22,34 +23,55 @@ def register(sub) -> None:
 
 
 def history_rows(out_dir) -> list[dict]:
-    """One dict per version: version, kind, time, status, cameras {name: deviation dict}, offsets."""
-    import json
-
+    """One dict per version: version, kind, time, status, cameras {name: deviation dict}, offsets, note; a version
+    whose files cannot be read has ``damaged`` (why) and is otherwise empty."""
+    from ..errors import LasercalError
     from ..geometry.pose import deviation_dict, deviation
     from ..model import load_calibration
+    from ..model.files import read_text
     from ..model.history import versions
+
+    import json
 
     rows, ref = [], None
     for v in versions(out_dir):
         row = {"version": v.number, "kind": v.kind, "time": v.meta.get("time"), "status": None, "cameras": {},
                "offsets": {}, "note": ""}
-        if v.kind == "calibrate" and v.file("calibration.yaml").is_file():
-            cal = load_calibration(v.file("calibration.yaml"))
-            poses = {c: cal.T_body_cam(c, 0.0, 0.0) for c in cal.cameras}
-            ref = ref or poses
-            row["cameras"] = {c: deviation_dict(deviation(T, ref[c])) for c, T in poses.items() if c in ref}
-            if v.meta.get("corrected_by_check"):
-                row["note"] = f"corrected by check {v.meta['corrected_by_check']}"
-        elif v.kind == "check" and v.file("check.json").is_file():
-            data = json.loads(v.file("check.json").read_text())
-            row["status"] = data.get("status")
-            row["offsets"] = {p: {k: o[k] for k in ("pan_offset_rad", "tilt_offset_rad")}
-                              for p, o in (data.get("pan_tilts") or {}).items()}
-            row["cameras"] = {c: e["deviation"] for c, e in (data.get("cameras") or {}).items()
-                              if e.get("deviation")}
-            row["note"] = "deviations from the calibration checked"
         rows.append(row)
+        try:
+            if "unreadable" in v.meta:
+                raise ValueError(v.meta["unreadable"])
+            if v.kind == "calibrate" and v.file("calibration.yaml").is_file():
+                cal = load_calibration(v.file("calibration.yaml"))
+                poses = {c: cal.T_body_cam(c, 0.0, 0.0) for c in cal.cameras}
+                ref = ref or poses
+                row["cameras"] = {c: deviation_dict(deviation(T, ref[c])) for c, T in poses.items() if c in ref}
+                if v.meta.get("corrected_by_check"):
+                    row["note"] = f"corrected by check {v.meta['corrected_by_check']}"
+            elif v.kind == "check" and v.file("check.json").exists():
+                row.update(_check_row(json.loads(read_text(v.file("check.json"), "check result"))))
+                row["note"] = "deviations from the calibration checked"
+        except (LasercalError, ValueError, KeyError, TypeError, AttributeError) as exc:
+            why = str(exc) if isinstance(exc, (LasercalError, ValueError)) else f"incomplete ({type(exc).__name__})"
+            row.update(status=None, cameras={}, offsets={}, note=f"DAMAGED: {why[:200]}", damaged=why[:200])
     return rows
+
+
+def _check_row(data) -> dict:
+    """status, offsets and camera deviations of a check.json (KeyError / TypeError when it is incomplete)."""
+    if not isinstance(data, dict):
+        raise TypeError("check.json is not an object")
+    offsets = {str(p): {k: float(o[k]) for k in ("pan_offset_rad", "tilt_offset_rad")}
+               for p, o in (data.get("pan_tilts") or {}).items()}
+    cameras = {str(c): {a: float(e["deviation"][a]) for a in AXES} for c, e in (data.get("cameras") or {}).items()
+               if e.get("deviation")}
+    status = data.get("status")
+    if status not in ("pass", "drift"):
+        raise ValueError(f"check.json status is {str(status)[:20]!r}, not pass or drift")
+    return {"status": status, "offsets": offsets, "cameras": cameras}
+
+
+AXES = ("x_m", "y_m", "z_m", "roll_rad", "pitch_rad", "yaw_rad")
 
 
 def table_lines(rows) -> list[str]:
@@ -83,20 +105,30 @@ def run(args) -> int:
     from ..errors import InputError
     from ..model.yamlio import write_bytes_atomic
 
+    import sys
+
+    from ..errors import EXIT_PARTIAL
+
     rows = history_rows(args.out)
     if not rows:
         raise InputError("has no history versions", path=str(Path(args.out) / "history"),
                          fix="give the --out folder of lasercal calibrate")
+    damaged = [r for r in rows if r.get("damaged")]
+    for r in damaged:
+        print(f"warning: version {r['version']} ({r['kind']}) cannot be read: {r['damaged']}", file=sys.stderr)
     plot = None
     if not args.no_plot:
         from ..report.history_plot import history_png
 
         plot = Path(args.plot or Path(args.out) / "history.png")
-        write_bytes_atomic(plot, history_png(rows))
+        write_bytes_atomic(plot, history_png([r for r in rows if not r.get("damaged")]))
     if args.json:
         print(json.dumps({"versions": rows, "plot": str(plot) if plot else None}, indent=1))
     else:
+        if damaged:
+            print(f"PARTIAL: {len(damaged)} of {len(rows)} versions cannot be read (exit status {EXIT_PARTIAL}): "
+                  + ", ".join(str(r["version"]) for r in damaged))
         print("\n".join(table_lines(rows)))
         if plot:
             print(f"plot: {plot}")
-    return 0
+    return EXIT_PARTIAL if damaged else 0

@@ -83,6 +83,9 @@ def run(args) -> int:
     if not 0 <= lo < hi <= 100:
         raise InputError(f"--percentiles {lo:g} {hi:g} must satisfy 0 <= LOW < HIGH <= 100", key="--percentiles",
                          fix="e.g. --percentiles 1 99")
+    if not args.outlier_factor > 1.0:
+        raise InputError(f"--outlier-factor {args.outlier_factor:g} must be above 1 (a multiple of the median view "
+                         f"error)", key="--outlier-factor", fix="e.g. --outlier-factor 3 (the default)")
     paths = _expand(args.images)
     options = DetectOptions(blob_color={"auto": None, "dark": 0, "light": 255}[args.blobs])
     t0 = time.perf_counter()
@@ -98,6 +101,7 @@ def run(args) -> int:
     result = calibrate(views, board, size, model=args.model, max_views=args.max_views, selection=args.selection,
                        outlier_factor=args.outlier_factor, name=name)
 
+    refuse_implausible(result)
     command = args.command_line
     now = dt.datetime.now(dt.timezone.utc).replace(tzinfo=None).isoformat(timespec="seconds") + "Z"
     header = [f"lasercal intrinsics of camera '{name}' ({args.model}) from {len(paths)} images of {board}",
@@ -123,6 +127,26 @@ def run(args) -> int:
 
 
 # --- helpers -------------------------------------------------------------------------------------------------------
+
+
+def refuse_implausible(result) -> None:
+    """Raise DegenerateError (exit 2, nothing written) for intrinsics no real camera has: a principal point outside
+    the image or a focal length that is not positive. Weak views (few, or all facing the camera) give such results
+    with a small formal RMS; a warning would let them through into a robot's configuration. (The finer plausibility
+    tests live in :mod:`lasercal.image.intrinsics`.)"""
+    from ..errors import DegenerateError
+
+    c = result.camera
+    problems = []
+    if not (0.0 <= c.cx <= c.width and 0.0 <= c.cy <= c.height):
+        problems.append(f"principal point ({c.cx:.1f}, {c.cy:.1f}) px lies outside the {c.width}x{c.height} image")
+    if not (c.fx > 0 and c.fy > 0):
+        problems.append(f"focal length fx {c.fx:.1f}, fy {c.fy:.1f} px is not positive")
+    if problems:
+        raise DegenerateError("implausible intrinsics from " f"{len(result.used)} views: " + "; ".join(problems),
+                              fix="add views with the board tilted 20-45 deg and near the image corners (the views "
+                                  "given do not constrain the principal point); nothing was written")
+
 
 
 def _expand(items) -> list:
