@@ -20,7 +20,7 @@ from pathlib import Path
 from .picks import DEFAULT_PICK_SIGMA_PX
 from .robot import Robot, load_robot
 from .targets import TargetSpec, parse_target_spec
-from .yamlio import Fields, check_schema_version, identifier, iso_stamp, read_yaml, resolve, write_yaml_atomic
+from .yamlio import Fields, check_schema_version, iso_stamp, read_yaml, resolve, safe_name, write_yaml_atomic
 
 SCAN_EXTENSIONS = (".e57", ".ply", ".pcd", ".las", ".laz", ".xyz", ".txt", ".csv")
 SESSION_FILE = "session.yaml"
@@ -94,7 +94,7 @@ def _angle(f: Fields, name: str) -> float:
 
 
 def _capture(f: Fields, robot: Robot) -> Capture:
-    cid = f.req("id", identifier)
+    cid = f.req("id", safe_name)  # picks files are named CAPTURE_CAMERA.csv
     stamp = _stamp(f)
     pf = f.sub("pan_tilt", required=False)
     images_f = f.sub("images")

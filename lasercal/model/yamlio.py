@@ -281,8 +281,11 @@ def safe_name(value, path: str, key: str) -> str:
 
 
 def identifier(value, path: str, key: str) -> str:
-    """Checker for an id: :func:`safe_name` (a string, or an integer read as one), returned as str."""
-    return safe_name(value, path, key)
+    """Checker for an id: a non-empty string, or an integer (YAML reads ``id: 1`` as int), returned as str (use
+    :func:`safe_name` for an id that becomes part of a file name)."""
+    if isinstance(value, int) and not isinstance(value, bool):
+        return str(value)
+    return _check_type(value, str, path, key)
 
 
 XYZ = vector(3)
