@@ -36,7 +36,8 @@ def fake_run(session, left_out=(), tag: str = "fake") -> CalibrationRun:
         if name in left_out:
             continue
         if spec.mount == "body":
-            cameras[name] = CameraResult(spec.frame, "body", spec.nominal_T_body_cam, dict(SIGMA), 0.1, np.eye(6) * 1e-6)
+            cameras[name] = CameraResult(spec.frame, "body", spec.nominal_T_body_cam, dict(SIGMA), 0.1,
+                                         np.eye(6) * 1e-6)
         else:
             cameras[name] = CameraResult(spec.frame, spec.mount, None, None, 0.1)
     chains = {p: robot.pan_tilts[p].nominal for p in {c.mount for c in cameras.values() if c.mount != "body"}}

@@ -29,7 +29,7 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, excerpt
 
 # Why a frame was not paired (keys of SyncResult.summary()["dropped"][stream]["by_reason"]).
 DROP_REASONS = {
@@ -406,13 +406,14 @@ def read_stamps(path, unit: str = "auto") -> StampedStream:
 
 
 def _read_csv(path: Path, unit: str) -> StampedStream:
+    from ..model.files import read_bytes
+
+    raw = read_bytes(path, "stamp CSV")   # regular files only (a FIFO is refused, not waited on), bounded size
     try:
-        text = path.read_text(encoding="utf-8-sig")
+        text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as e:
         raise InputError(f"not UTF-8 text ({e.reason} at byte {e.start})", path=str(path),
                          fix="give a frame,stamp CSV file in UTF-8") from None
-    except OSError as e:
-        raise InputError(f"cannot read file: {e.strerror}", path=str(path), fix="check permissions") from None
     rows = []
     i_frame, i_stamp = 0, 1
     header_seen = False
@@ -426,13 +427,13 @@ def _read_csv(path: Path, unit: str) -> StampedStream:
             lower = [c.lower() for c in cells]
             if "frame" in lower or "stamp" in lower:
                 if "frame" not in lower or "stamp" not in lower:
-                    raise InputError(f"line {lineno}: header {s!r} lacks a "
+                    raise InputError(f"line {lineno}: the header lacks a "
                                      f"'{'frame' if 'frame' not in lower else 'stamp'}' column", path=str(path),
                                      fix="start the file with the header frame,stamp")
                 i_frame, i_stamp = lower.index("frame"), lower.index("stamp")
                 continue
         if len(cells) <= max(i_frame, i_stamp):
-            raise InputError(f"line {lineno}: {s!r} has {len(cells)} column(s)", path=str(path),
+            raise InputError(f"line {lineno} has {len(cells)} column(s), expected frame,stamp", path=str(path),
                              fix="give frame,stamp on every line")
         rows.append((lineno, cells[i_frame], cells[i_stamp]))
     if len(rows) < 2:
@@ -445,13 +446,14 @@ def _read_csv(path: Path, unit: str) -> StampedStream:
             iso[lineno] = t
             continue
         if not _NUMBER.match(value):
-            raise InputError(f"line {lineno}: stamp {value!r} is neither a number nor an ISO 8601 stamp",
+            raise InputError(f"line {lineno}: stamp {excerpt(value, 24)} is neither a number nor an ISO 8601 stamp",
                              path=str(path), fix="give seconds (1702371600.123) or ISO 8601 "
                              "(2026-12-12T10:00:00.123Z)")
         try:
             numeric[lineno] = Decimal(value)
         except InvalidOperation:  # pragma: no cover - the regex admits only valid decimals
-            raise InputError(f"line {lineno}: stamp {value!r}", path=str(path), fix="give a number") from None
+            raise InputError(f"line {lineno}: stamp {excerpt(value, 24)}", path=str(path),
+                             fix="give a number") from None
     detected = unit == "auto"
     unit_used = (detect_stamp_unit(list(numeric.values())) if numeric else "s") if detected else unit
     if numeric:
@@ -465,7 +467,8 @@ def _read_csv(path: Path, unit: str) -> StampedStream:
         k = int(bad[0])
         (l0, f0, v0), (l1, f1, v1) = rows[k], rows[k + 1]
         what = "duplicate stamp" if d[k] == 0 else "stamp goes back in time"
-        raise InputError(f"line {l1}: {what}: frame {f1!r} at {v1} after frame {f0!r} at {v0} (line {l0})",
+        raise InputError(f"line {l1}: {what}: frame {excerpt(f1, 24)} at {excerpt(v1, 24)} after frame "
+                         f"{excerpt(f0, 24)} at {excerpt(v0, 24)} (line {l0})",
                          path=str(path), fix="list the frames in capture order, each with its own stamp")
     return StampedStream(str(path), [f for _, f, _ in rows], stamps, unit_used, detected)
 

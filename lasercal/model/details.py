@@ -501,14 +501,13 @@ def load_details(path) -> CalibrationDetails:
     the dotted key) for content that does not follow the layout.
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
+    from .files import read_text
+
+    if not path.exists():
         raise InputError("file not found", path=str(path),
                          fix=f"give the output folder of lasercal calibrate (it writes {DETAILS_NAME} beside "
-                             "calibration.yaml), or re-run lasercal calibrate") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(f"cannot read file: {e}", path=str(path), fix=_FIX) from None
+                             "calibration.yaml), or re-run lasercal calibrate")
+    text = read_text(path, "calibration details")   # regular files only, bounded size, UTF-8
     try:
         data = json.loads(text)
     except json.JSONDecodeError as e:

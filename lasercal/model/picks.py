@@ -252,14 +252,14 @@ def journal_from_dict(data, path) -> PickJournal:
     """Strict reader of :meth:`PickJournal.to_dict` (ValidationError naming the file)."""
     try:
         if data.get("schema_version") != JOURNAL_SCHEMA_VERSION:
-            raise _journal_error(path, f"schema_version {data.get('schema_version')!r} is not "
+            raise _journal_error(path, f"schema_version {excerpt(data.get('schema_version'))} is not "
                                        f"{JOURNAL_SCHEMA_VERSION}")
         scan = []
         for p in data["scan"]:
             xyz = tuple(float(c) for c in p["xyz"])
             sig = p.get("sigma_m")
             if len(xyz) != 3 or not all(math.isfinite(c) for c in xyz) or not valid_pick_id(p["id"]):
-                raise _journal_error(path, f"scan pick {p!r} is malformed")
+                raise _journal_error(path, f"scan pick {excerpt(p)} is malformed")
             scan.append(ScanPick(p["id"], xyz, None if sig is None else float(sig), str(p.get("source", "click"))))
         images = {}
         for entry in data["images"]:
@@ -268,12 +268,12 @@ def journal_from_dict(data, path) -> PickJournal:
                 uv = tuple(float(x) for x in p["uv"])
                 sig = p.get("sigma_px")
                 if len(uv) != 2 or not all(math.isfinite(x) for x in uv) or not valid_pick_id(p["id"]):
-                    raise _journal_error(path, f"image pick {p!r} is malformed")
+                    raise _journal_error(path, f"image pick {excerpt(p)} is malformed")
                 picks.append(ImagePick(p["id"], uv, None if sig is None else tuple(float(x) for x in sig)))
             images[(str(entry["capture"]), str(entry["camera"]))] = tuple(picks)
         return PickJournal(tuple(scan), images, bool(data.get("saved", False)))
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
-        raise _journal_error(path, f"malformed journal ({exc})") from None
+        raise _journal_error(path, f"malformed journal ({type(exc).__name__}: {str(exc)[:80]})") from None
 
 
 def read_journal(path) -> PickJournal:

@@ -34,6 +34,7 @@ from .. import __version__
 from ..errors import InputError
 from ..geometry.pose import AXES, deviation, xyz_rpy_from_T
 from ..model.details import DETAILS_NAME, CalibrationDetails, ImageDetails
+from ..model.files import read_text
 from . import figures
 
 CALIBRATION_NAME = "calibration.yaml"
@@ -124,9 +125,9 @@ def load_report_inputs(out_dir, extra_dir=None) -> ReportInputs:
     folders = [out_dir] + ([Path(extra_dir)] if extra_dir is not None else [])
     for path in sorted(p for folder in folders for p in folder.glob("repeatability_*.json")):
         try:
-            rep = json.loads(path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            inputs.notes.append(f"{path.name} could not be read ({exc})")
+            rep = json.loads(read_text(path, "repeatability result"))
+        except (InputError, json.JSONDecodeError) as exc:
+            inputs.notes.append(f"{path.name} could not be read ({str(exc)[:160]})")
             continue
         if isinstance(rep, dict) and isinstance(rep.get("groups"), list):
             inputs.repeatability[str(rep.get("camera") or path.stem[len("repeatability_"):])] = rep["groups"]

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import os
+import struct
 from pathlib import Path
 
 from ..errors import InputError
@@ -204,12 +205,42 @@ def check_pcd(path) -> None:
 
 # --- LAS / LAZ -------------------------------------------------------------------------------------------------------
 
+LAS_VLR_HEADER_BYTES = 54
+"""Size of a variable length record's header (LAS 1.0-1.4): the least each VLR takes between header and points."""
+LAS_EVLR_HEADER_BYTES = 60
+"""Size of an extended VLR's header (LAS 1.4)."""
+
+
+def _check_las_records(path: Path) -> None:
+    """The header size, offset to the points and VLR / EVLR counts of a LAS public header must fit the file (a
+    spliced header claiming 842 million VLRs makes laspy loop and allocate for minutes)."""
+    size = path.stat().st_size
+    with open(path, "rb") as fh:
+        head = fh.read(375)
+    if len(head) < 227 or head[:4] != b"LASF":
+        return   # not a LAS header: laspy's own error line says why
+    header_bytes, offset, n_vlr = struct.unpack_from("<HII", head, 94)
+    if header_bytes > size or offset > size:
+        raise InputError(f"the header says {header_bytes} header bytes and points at byte {offset:,}, but the file "
+                         f"has {size:,} bytes", path=str(path), fix="the file is truncated or its header is wrong: "
+                         "export it again")
+    if header_bytes + n_vlr * LAS_VLR_HEADER_BYTES > max(offset, header_bytes):
+        raise _too_large(path, "variable length records", n_vlr,
+                         max(offset - header_bytes, 0) / LAS_VLR_HEADER_BYTES)
+    if head[25] >= 4 and len(head) >= 247:
+        evlr_start, n_evlr = struct.unpack_from("<QI", head, 235)
+        if n_evlr and evlr_start + n_evlr * LAS_EVLR_HEADER_BYTES > size:
+            raise _too_large(path, "extended variable length records", n_evlr,
+                             max(size - evlr_start, 0) / LAS_EVLR_HEADER_BYTES)
+
+
 def check_las(path) -> None:
     """The point count of a LAS header must fit the file (offset to the points + count x record length); for LAZ
     within :data:`LAZ_MAX_RATIO` of the file size."""
     import laspy
 
     path = Path(path)
+    _check_las_records(path)   # before laspy: it loops over (and allocates for) the header's VLR count as given
     try:
         with laspy.open(str(path)) as reader:
             header = reader.header
