@@ -104,6 +104,16 @@ def las_lying(path: Path, claimed: int = 4_000_000_000, real: int = 100) -> Path
     return path
 
 
+def las_many_vlrs(path: Path, claimed: int = 842_478_385) -> Path:
+    """A LAS 1.2 file of 100 points whose header claims ``claimed`` variable length records (found by the fuzzer:
+    laspy loops over the count as given, for minutes and gigabytes)."""
+    las_lying(path, claimed=100, real=100)
+    data = bytearray(path.read_bytes())
+    data[100:104] = struct.pack("<I", claimed)     # number of variable length records
+    path.write_bytes(bytes(data))
+    return path
+
+
 # --- E57 ----------------------------------------------------------------------------------------------------------
 
 def _crc32c_table():

@@ -143,6 +143,12 @@ def _(tmp, mp):
     return Case(["scan-info", str(hf.las_lying(tmp / "lie.las"))], 2, "4,000,000,000 points")
 
 
+@case("LAS header claiming 842 million variable length records")
+def _(tmp, mp):
+    return Case(["scan-info", str(hf.las_many_vlrs(tmp / "vlr.las"))], 2, "842,478,385 variable length records",
+                subprocess=True)
+
+
 @case("binary PLY of 100,000 vertices holding 10")
 def _(tmp, mp):
     return Case(["scan-info", str(hf.ply_lying(tmp / "lie.ply")), "--units", "m"], 2, "100,000 vertex")
