@@ -17,8 +17,9 @@ Two tiers:
    covariance; target priors = truth + noise of ``targets_cov``; angles = truth + the angle prior's noise. Solved
    with lasercal.solve.joint.solve_joint. Three variants: "clean"; "outliers" (30% of the detections replaced by
    random pixels or by the image of another target); "registration" (the target priors also moved by one common
-   rigid registration error drawn from the session's ``registration.cov_at_fiducials``, and the sigma with the
-   registration term added as calibrate does, ``_with_registration``).
+   rigid registration error drawn from the session's ``registration.cov_at_fiducials``; the fixed camera's and the
+   chain's pose and sigma are read back from calibration.yaml as ``lasercal calibrate`` writes it and
+   ``lasercal pose`` computes them, :func:`stored_calibration`).
 
 Definitions (per axis, pooled over the poses of a kind and the seeds): RMS error; mean reported sigma; CRB sigma
 (``crb(problem, true_state)``, the same Jacobian at the true parameters; for "outliers" at the surviving good
@@ -179,9 +180,9 @@ def unseen_angles(captured, n: int = 6, min_sep_rad: float = 0.03) -> list:
 
 
 def registration_jacobian(T_body_cam, centroid_body):
-    from lasercal.pipeline.calibrate import _registration_jacobian
+    from lasercal.geometry.lie import pivot_motion_jacobian
 
-    return _registration_jacobian(T_body_cam, centroid_body)
+    return pivot_motion_jacobian(T_body_cam[:3, 3], centroid_body)
 
 
 def with_registration(T_body_cam, cov6, reg_cov, centroid_body):
@@ -415,9 +416,32 @@ def perturbed_start(problem, truth, rng, angle_rad: float, dist_m: float) -> dic
     return out
 
 
+def stored_calibration(result, problem, registration):
+    """The solution as ``lasercal calibrate`` stores it, read back: calibration.yaml's bytes (the pipeline's
+    :func:`calibration_from_solution`, the registration's covariance ``(cov_at_fiducials, centroid_body)`` included)
+    loaded with the strict reader. Its ``pose_cov`` is what ``lasercal pose --json`` prints."""
+    from types import SimpleNamespace
+
+    import numpy as np
+    import yaml
+
+    from lasercal.model.calibration import calibration_from_dict, calibration_yaml_bytes
+    from lasercal.pipeline.calibrate import calibration_from_solution
+
+    robot = SimpleNamespace(name="bench", body_frame="base_link", path="bench.yaml",
+                            cameras={c: SimpleNamespace(frame=f"{c}_optical", mount=m)
+                                     for c, m in problem.mounts.items()})
+    reg = SimpleNamespace(T_body_scan=np.eye(4), rms_m=0.0, cov_at_fiducials=registration[0],
+                          centroid_body=registration[1])
+    content, _ = calibration_yaml_bytes(calibration_from_solution(robot, reg, problem, result), command="bench")
+    return calibration_from_dict(yaml.safe_load(content), "bench calibration.yaml")
+
+
 def _stat_poses(result, truth, problem, unseen, registration=None):
     """{kind: [(error (6,), sigma (6,), key)]} for the fixed cameras, the chain at unseen angles and the per-capture
-    joint poses of the pan-tilt camera; sigma with the registration term when ``registration`` is given."""
+    joint poses of the pan-tilt camera. With ``registration`` the sigma includes the registration term, and the
+    fixed cameras and the chain take pose and sigma from the calibration.yaml round trip
+    (:func:`stored_calibration`): exactly what ``lasercal pose`` reports."""
 
     from lasercal.geometry.pose import deviation
     from lasercal.solve.covariance import sigma6
@@ -425,15 +449,24 @@ def _stat_poses(result, truth, problem, unseen, registration=None):
     def sig(T, C):
         return sigma6(C if registration is None else with_registration(T, C, *registration))
 
+    stored = stored_calibration(result, problem, registration) if registration is not None else None
+
+    def pose(c, pan=None, tilt=None):
+        if stored is None:
+            T, C = result.pose_cov(c, pan, tilt)
+            return T, sig(T, C)
+        T, C = stored.pose_cov(c, pan or 0.0, tilt or 0.0)
+        return T, sigma6(C)
+
     out = {"visible": [], "chain_unseen": [], "capture_joint": []}
     for c, m in problem.mounts.items():
         if m == "body":
-            T, C = result.pose_cov(c)
-            out["visible"].append((deviation(T, truth.poses[c]), sig(T, C), c))
+            T, s = pose(c)
+            out["visible"].append((deviation(T, truth.poses[c]), s, c))
         else:
             for pan, tilt in unseen:
-                T, C = result.pose_cov(c, pan, tilt)
-                out["chain_unseen"].append((deviation(T, truth.chains[m].T_body_cam(pan, tilt)), sig(T, C),
+                T, s = pose(c, pan, tilt)
+                out["chain_unseen"].append((deviation(T, truth.chains[m].T_body_cam(pan, tilt)), s,
                                             f"{pan:.3f},{tilt:.3f}"))
             for k, cams in result.captures.items():
                 if c in cams:

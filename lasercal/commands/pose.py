@@ -1,6 +1,11 @@
-"""lasercal pose: T_body_cam of a calibrated camera; for a camera on a pan-tilt unit, at the given angles.
+"""lasercal pose: T_body_cam of a calibrated camera and its uncertainty; a pan-tilt camera at the given angles.
 
-Angles are as the unit reports them (radians). With --json prints one object {"xyz_m": [...], "quat_xyzw": [...]}.
+Angles are as the unit reports them (radians), any angles, captured or not. With --json prints one object
+{"xyz_m": [...], "quat_xyzw": [...], "sigma": {x_m, y_m, z_m, roll_rad, pitch_rad, yaw_rad}, "cov": 6x6}:
+T_body_cam, one standard deviation per axis and the 6x6 covariance (row-major nested lists, order x y z roll pitch
+yaw, metres and radians about the body axes, the scan registration's uncertainty included). A pan-tilt camera's
+covariance comes from its chain's covariance in calibration.yaml; a calibration written without it (an older
+lasercal) gives "sigma" and "cov" null and says so on stderr.
 """
 
 from __future__ import annotations
@@ -16,15 +21,18 @@ def register(sub) -> None:
     p.add_argument("--camera", required=True, help="camera name in the calibration")
     p.add_argument("--pan-rad", type=float, default=None, help="pan angle as reported by the unit (radians)")
     p.add_argument("--tilt-rad", type=float, default=None, help="tilt angle as reported by the unit (radians)")
-    p.add_argument("--json", action="store_true", help="print {xyz_m, quat_xyzw} as JSON")
+    p.add_argument("--json", action="store_true", help="print {xyz_m, quat_xyzw, sigma, cov} as JSON")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     import math
+    import sys
+
+    import numpy as np
 
     from ..errors import InputError
-    from ..geometry.pose import pose_dict, xyz_rpy_from_T
+    from ..geometry.pose import AXES, deviation_dict, pose_dict, xyz_rpy_from_T
     from ..model import load_calibration
 
     cal = load_calibration(args.calibration)
@@ -46,9 +54,15 @@ def run(args) -> int:
             raise InputError(f"camera '{args.camera}' is on pan-tilt '{mount}'", key="--pan-rad/--tilt-rad",
                              fix="give both angles, as the unit reports them, in radians")
         pan, tilt = args.pan_rad, args.tilt_rad
-    T = cal.T_body_cam(args.camera, pan, tilt)
+    T, cov = cal.pose_cov(args.camera, pan, tilt)
     d = pose_dict(T)
+    sigma = deviation_dict(np.sqrt(np.clip(np.diag(cov), 0.0, None))) if cov is not None else None
+    if cov is None:
+        print(f"warning: {args.calibration} has no covariance for camera '{args.camera}' (written by an older "
+              f"lasercal): no sigma; re-run lasercal calibrate to get it", file=sys.stderr)
     if args.json:
+        d["sigma"] = sigma
+        d["cov"] = np.asarray(cov, dtype=float).tolist() if cov is not None else None
         print(json.dumps(d))
     else:
         xyz, rpy = xyz_rpy_from_T(T)
@@ -57,4 +71,7 @@ def run(args) -> int:
         print("  xyz_m:     [" + ", ".join(f"{v:.6f}" for v in d["xyz_m"]) + "]")
         print("  quat_xyzw: [" + ", ".join(f"{v:.9f}" for v in d["quat_xyzw"]) + "]")
         print("  rpy_rad:   [" + ", ".join(f"{v:.9f}" for v in rpy) + "]  (URDF fixed axes x, y, z)")
+        if sigma is not None:
+            print("  sigma:     x y z " + " ".join(f"{sigma[k] * 1e3:.3f}" for k in AXES[:3]) + " mm, roll pitch yaw "
+                  + " ".join(f"{sigma[k] * 1e3:.3f}" for k in AXES[3:]) + " mrad (body axes, registration included)")
     return 0

@@ -174,17 +174,22 @@ def load_intrinsics_robot(cal, calibration_path=None, robot_path=None, cameras=(
 COVARIANCE_ORDER = ("x", "y", "z", "rotX", "rotY", "rotZ")
 
 
-def camera_covariance(cal, camera: str, calibration_path=None) -> tuple[np.ndarray | None, str]:
+def camera_covariance(cal, camera: str, calibration_path=None, pan_rad: float = 0.0,
+                      tilt_rad: float = 0.0) -> tuple[np.ndarray | None, str]:
     """(6, 6) covariance of ``T_body_cam`` of ``camera`` in REP 103 order and where it came from.
 
     Order x, y, z (metres, body axes) and rotX, rotY, rotZ (radians, the rotation vector of ``R @ R0^T``: a small
     rotation about the body = parent frame's axes), as geometry_msgs/PoseWithCovariance wants it. The calibration's
-    full covariance (:attr:`lasercal.model.CameraResult.cov`, the ``covariance`` block of calibration.yaml) when it
-    has one, else built diagonal from ``sigma`` (correlations unknown), else None.
+    full covariance when it has one (:meth:`lasercal.model.Calibration.pose_cov`: a fixed camera's ``covariance``
+    block, a pan-tilt camera's chain covariance at ``pan_rad``, ``tilt_rad``), else built diagonal from ``sigma``
+    (correlations unknown), else None.
     """
     res = cal.cameras[camera]
-    if res.cov is not None:
-        return np.asarray(res.cov, dtype=np.float64), "calibration covariance (extra.covariance)"
+    _, cov = cal.pose_cov(camera, pan_rad, tilt_rad)
+    if cov is not None:
+        if res.mount == "body":
+            return cov, "calibration covariance (covariance)"
+        return cov, f"pan-tilt chain covariance at the angles (pan_tilt_covariance.{res.mount})"
     if res.sigma is not None:
         from ..geometry.pose import deviation_from_dict
 

@@ -4,8 +4,9 @@ Each ``covariance`` is 36 numbers, row-major, order x, y, z, rotX, rotY, rotZ (R
 rotation in radians (the rotation vector of ``R @ R0^T``), both about the axes of the pose's parent frame (the body
 frame), which is the convention of PoseWithCovariance. ``covariance_source`` says where it came from: the
 calibration's own matrix (``extra.covariance``) or a diagonal built from the per-axis sigmas (correlations unknown).
-A pan-tilt camera's ``T_body_cam`` is given at ``at.pan_rad``, ``at.tilt_rad`` (its chain is in ``pan_tilts``);
-its covariance is the calibration's, as the calibration states it. Intrinsics (camera_info layout) are included when
+A pan-tilt camera's ``T_body_cam``, ``sigma`` and ``covariance`` are given at ``at.pan_rad``, ``at.tilt_rad``
+(what ``lasercal pose`` gives there), from its chain's covariance; the chain and that covariance (its parameters,
+jointly with the registration's rigid error) are in ``pan_tilts``. Intrinsics (camera_info layout) are included when
 a robot description is available.
 """
 
@@ -17,7 +18,7 @@ import re
 import numpy as np
 
 from .. import __version__
-from ..geometry.pose import AXES, deviation_from_dict, pose_dict, xyz_rpy_from_T
+from ..geometry.pose import AXES, deviation_dict, deviation_from_dict, pose_dict, xyz_rpy_from_T
 from ..model.yamlio import to_plain
 from ..provenance import command_line, utc_timestamp
 from . import COVARIANCE_ORDER, camera_covariance, select_cameras
@@ -64,13 +65,17 @@ def export_dict(cal, robot=None, *, cameras=None, pan_rad: float = 0.0, tilt_rad
     }
     for cam in names:
         res = cal.cameras[cam]
-        cov, source = camera_covariance(cal, cam, calibration_path)
+        cov, source = camera_covariance(cal, cam, calibration_path, pan_rad, tilt_rad)
         entry = {"frame": res.frame, "mount": res.mount, "parent_frame": cal.body_frame,
                  "T_body_cam": _pose(cal.T_body_cam(cam, pan_rad, tilt_rad))}
         if res.mount != "body":
             entry["at"] = {"pan_rad": float(pan_rad), "tilt_rad": float(tilt_rad)}
+        if cov is not None and (res.mount != "body" or res.sigma is None):
+            sigma = deviation_dict(np.sqrt(np.clip(np.diag(cov), 0.0, None)))
+        else:
+            sigma = res.sigma
         entry.update({
-            "sigma": {k: float(res.sigma[k]) for k in AXES} if res.sigma is not None else None,
+            "sigma": {k: float(sigma[k]) for k in AXES} if sigma is not None else None,
             "covariance": [float(v) for v in cov.ravel()] if cov is not None else None,
             "covariance_source": source,
             "rms_px": float(res.rms_px) if res.rms_px is not None else None,
@@ -83,6 +88,13 @@ def export_dict(cal, robot=None, *, cameras=None, pan_rad: float = 0.0, tilt_rad
             chain = cal.pan_tilts[res.mount]
             doc["pan_tilts"][res.mount] = {"camera": cam, **{k: _pose(getattr(chain, k))
                                                              for k in ("T_body_pan", "T_pan_tilt", "T_tilt_cam")}}
+            cc = cal.pan_tilt_cov.get(res.mount)
+            if cc is not None:
+                doc["pan_tilts"][res.mount]["covariance"] = {
+                    "parameters": list(cc.parameters),
+                    "registration_pivot_body_m": (None if cc.registration_pivot_body is None
+                                                  else [float(v) for v in cc.registration_pivot_body]),
+                    "matrix": [float(v) for v in np.asarray(cc.matrix).ravel()]}
     for cid, per_cam in cal.captures.items():
         doc["captures"][cid] = {}
         for cam, r in per_cam.items():

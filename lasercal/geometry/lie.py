@@ -187,6 +187,22 @@ def right_deviation(T, T0) -> tuple[np.ndarray, np.ndarray]:
     return log_so3(D[:3, :3]), D[:3, 3].copy()
 
 
+# --- a rigid motion about a pivot ---------------------------------------------------------------------------------
+
+def pivot_motion_jacobian(t_body_x, pivot_body) -> np.ndarray:
+    """(6, 6) d(deviation of a pose) / d(small rigid motion ``(v, w)`` of everything about ``pivot_body``).
+
+    A rigid motion ``p -> c + exp(w) (p - c) + v`` (``v`` metres, ``w`` a rotation vector about the body axes,
+    radians; ``c = pivot_body`` (3,)) moves a pose whose origin is at ``t_body_x`` (3,) by the per-axis deviation
+    ``[v + w x (t - c), w]`` to first order: rows x y z roll pitch yaw, columns v then w. It is how an error of the
+    scan registration (a rigid error of every scan target, its covariance taken at the fiducials' centroid) reaches
+    a camera pose that was fitted to those targets.
+    """
+    A = np.eye(6)
+    A[:3, 3:] = -skew(_vec(t_body_x, 3, "t_body_x") - _vec(pivot_body, 3, "pivot_body"))
+    return A
+
+
 # --- whitening ------------------------------------------------------------------------------------------------------
 
 def whitener(cov) -> np.ndarray:

@@ -5,11 +5,14 @@ the body frame; pan-tilt chains as in :mod:`lasercal.geometry.pantilt`. ``sigma`
 ``{x_m, y_m, z_m, roll_rad, pitch_rad, yaw_rad}`` (metres, radians about the body axes); ``rms_px`` is the RMS
 reprojection error in pixels. A camera on a pan-tilt has no fixed ``T_body_cam`` (None): evaluate its chain.
 
-Beyond the contract, lasercal writes two top-level keys after ``captures``, read into typed fields:
-``robot_file`` (the robot description the calibration was made with: :attr:`Calibration.robot_file`) and
-``covariance`` (``{order: COVARIANCE_ORDER_TEXT, <fixed camera>: 6x6}``: :attr:`CameraResult.cov`). Any other
-top-level key is kept as it is in ``Calibration.extra`` and written after those; so are further keys of
-``generated``; all other sections are strict. The writer refuses NaN / inf anywhere, and checks that what it writes
+Beyond the contract, lasercal writes three top-level keys after ``captures``, read into typed fields:
+``robot_file`` (the robot description the calibration was made with: :attr:`Calibration.robot_file`),
+``covariance`` (``{order: COVARIANCE_ORDER_TEXT, <fixed camera>: 6x6}``: :attr:`CameraResult.cov`) and
+``pan_tilt_covariance`` (per pan-tilt, the covariance of its chain's parameters jointly with the registration's
+rigid error: :class:`ChainCovariance`, :attr:`Calibration.pan_tilt_cov`), from which :meth:`Calibration.pose_cov`
+gives a pan-tilt camera's 6x6 covariance at any angles. Any other top-level key is kept as it is in
+``Calibration.extra`` and written after those; so are further keys of ``generated``; all other sections are
+strict. The writer refuses NaN / inf anywhere, and checks that what it writes
 loads back.
 """
 
@@ -25,20 +28,111 @@ import numpy as np
 
 from .. import __version__
 from ..errors import InputError
-from ..geometry.pantilt import PanTiltChain
+from ..geometry.lie import pivot_motion_jacobian
+from ..geometry.pantilt import CHAIN_COMPONENTS, PanTiltChain, chain_pose_jacobian_full
 from ..geometry.pose import AXES, pose_dict
 from ..provenance import command_line
 from .yamlio import (Fields, check_schema_version, identifier, number_list, pose_field, read_pose, read_yaml,
-                     require_finite, write_bytes_atomic, yaml_bytes)
+                     require_finite, vector, write_bytes_atomic, yaml_bytes)
 
 CONTRACT_KEYS = ("schema_version", "robot", "body_frame", "generated", "T_body_scan", "cameras", "pan_tilts",
                  "captures")
 CHAIN_KEYS = ("T_body_pan", "T_pan_tilt", "T_tilt_cam")
-TYPED_EXTRA_KEYS = ("robot_file", "covariance")
+TYPED_EXTRA_KEYS = ("robot_file", "covariance", "pan_tilt_covariance")
 """Top-level keys beyond the contract that have typed fields (never in ``Calibration.extra``)."""
 COVARIANCE_ORDER_TEXT = "x y z rotX rotY rotZ (REP 103), body axes"
 """``covariance.order``: rows and columns of every 6x6 block, metres and radians (a small rotation about the body
 axes, FORMATS.md deviation), as geometry_msgs/PoseWithCovariance orders them."""
+
+
+REGISTRATION_COMPONENTS = tuple(f"registration.{a}" for a in ("x", "y", "z", "roll", "pitch", "yaw"))
+"""The registration's rigid error as parameters of a :class:`ChainCovariance`: every scan target moved by
+``p -> c + exp(w) (p - c) + v`` about the pivot ``c`` (the fiducials' centroid), ``v`` (x y z, m) then ``w`` (roll
+pitch yaw, rad, body axes): the deviation of T_body_scan at the fiducials (scan/register.py ``cov_at_fiducials``)."""
+CHAIN_COVARIANCE_CONVENTION = ("right perturbation of each chain factor, T = T0 @ [exp(w), v] (rx ry rz: w, rad; "
+                               "tx ty tz: v, m; the factor's child frame); registration.*: rigid error of the scan "
+                               "targets about registration_pivot_body_m (x y z m, roll pitch yaw rad, body axes)")
+"""``pan_tilt_covariance.<ptu>.convention``: what the parameters of :class:`ChainCovariance` mean."""
+
+
+@dataclass(frozen=True, eq=False)
+class ChainCovariance:
+    """The covariance of one pan-tilt chain's parameters, jointly with the registration's rigid error.
+
+    parameters : names, each one of :data:`lasercal.geometry.pantilt.CHAIN_COMPONENTS` (a right perturbation of
+        that factor of the chain as stored in calibration.yaml) or of :data:`REGISTRATION_COMPONENTS`. Components
+        not listed are held fixed: the four gauge freedoms of a two-axis unit (a turn about / slide along each joint
+        axis), which no pose of the camera depends on.
+    matrix : (n, n) covariance of those parameters (m, rad), n = len(parameters)
+    registration_pivot_body : (3,) pivot of the registration components (body frame, m); None without them
+
+    The camera's pose covariance at angles (pan, tilt) is ``J C J^T`` with ``J`` (6, n) the derivative of its
+    per-axis deviation (x y z roll pitch yaw, body axes) with respect to the parameters: that of the chain
+    (:func:`lasercal.geometry.pantilt.chain_pose_jacobian_full`) and of the rigid motion about the pivot
+    (:func:`lasercal.geometry.lie.pivot_motion_jacobian`).
+    """
+
+    parameters: tuple[str, ...]
+    matrix: np.ndarray
+    registration_pivot_body: np.ndarray | None = None
+
+    def __post_init__(self):
+        M = np.asarray(self.matrix, dtype=np.float64)
+        n = len(self.parameters)
+        if M.shape != (n, n):
+            raise ValueError(f"matrix.shape={M.shape} but expected ({n}, {n}) for {n} parameters")
+        unknown = [p for p in self.parameters if p not in CHAIN_COMPONENTS and p not in REGISTRATION_COMPONENTS]
+        if unknown or len(set(self.parameters)) != n:
+            raise ValueError(f"parameters {list(self.parameters)} has unknown or repeated names {unknown}")
+        if self.has_registration and self.registration_pivot_body is None:
+            raise ValueError("registration components need registration_pivot_body")
+        object.__setattr__(self, "parameters", tuple(self.parameters))
+        object.__setattr__(self, "matrix", 0.5 * (M + M.T))
+        if self.registration_pivot_body is not None:
+            object.__setattr__(self, "registration_pivot_body",
+                               np.asarray(self.registration_pivot_body, dtype=np.float64).reshape(3))
+
+    @property
+    def has_registration(self) -> bool:
+        return any(p in REGISTRATION_COMPONENTS for p in self.parameters)
+
+    def jacobian(self, chain: PanTiltChain, pan_rad: float, tilt_rad: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(T_body_cam (4, 4), J (6, n))``: the camera pose at the angles and d(its deviation) / d(parameters)."""
+        T, G, _ = chain_pose_jacobian_full(chain, float(pan_rad), float(tilt_rad))
+        A = (pivot_motion_jacobian(T[:3, 3], self.registration_pivot_body) if self.has_registration else None)
+        cols = [G[:, CHAIN_COMPONENTS.index(p)] if p in CHAIN_COMPONENTS else A[:, REGISTRATION_COMPONENTS.index(p)]
+                for p in self.parameters]
+        return T, np.column_stack(cols)
+
+    def pose_cov(self, chain: PanTiltChain, pan_rad: float, tilt_rad: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(T_body_cam (4, 4), cov (6, 6))`` of the camera at the angles (as the unit reports them, rad)."""
+        T, J = self.jacobian(chain, pan_rad, tilt_rad)
+        cov = J @ self.matrix @ J.T
+        return T, 0.5 * (cov + cov.T)
+
+    def with_zero_offsets(self, pan_offset_rad: float, tilt_offset_rad: float) -> "ChainCovariance":
+        """The same covariance for the chain with zero offsets folded in (``T_body_pan' = T_body_pan Rz(a)``,
+        ``T_pan_tilt' = T_pan_tilt Ry(b)``, :func:`lasercal.pipeline.check.corrected_calibration`): a right
+        perturbation ``[exp(w), v]`` of a factor is ``[exp(R^T w), R^T v]`` of the factor times ``R``. ``Rz`` keeps
+        the pan gauge (rz, tz) and ``Ry`` the tilt gauge (ry, ty) apart from the free components, exactly."""
+        from ..geometry.pose import rot_y, rot_z
+
+        turn = {"T_body_pan": rot_z(float(pan_offset_rad))[:3, :3].T,
+                "T_pan_tilt": rot_y(float(tilt_offset_rad))[:3, :3].T}
+        n = len(self.parameters)
+        L = np.eye(n)
+        index = {p: i for i, p in enumerate(self.parameters)}
+        for factor, M in turn.items():
+            for kind in ("r", "t"):
+                names = [f"{factor}.{kind}{a}" for a in "xyz"]
+                for a, na in enumerate(names):
+                    for b, nb in enumerate(names):
+                        if na in index and nb in index:
+                            L[index[na], index[nb]] = M[a, b]
+                        elif (na in index) != (nb in index) and abs(M[a, b]) > 1e-15:
+                            raise ValueError(f"{nb} is held fixed but {factor} turned by the offset mixes it with "
+                                             f"{na}")
+        return ChainCovariance(self.parameters, L @ self.matrix @ L.T, self.registration_pivot_body)
 
 
 @dataclass(frozen=True, eq=False)
@@ -70,7 +164,8 @@ class CaptureResult:
 @dataclass(frozen=True, eq=False)
 class Calibration:
     """A calibration result. ``captures``: ``{capture_id: {camera: CaptureResult}}``; ``robot_file``: path of the
-    robot description it was made with (absolute, or relative to the calibration file's folder), or None."""
+    robot description it was made with (absolute, or relative to the calibration file's folder), or None;
+    ``pan_tilt_cov``: ``{pan-tilt: ChainCovariance}`` (the uncertainty of its cameras at any angles)."""
 
     robot: str
     body_frame: str
@@ -82,6 +177,7 @@ class Calibration:
     captures: dict[str, dict[str, CaptureResult]] = field(default_factory=dict)
     extra: dict = field(default_factory=dict)
     robot_file: str | None = None
+    pan_tilt_cov: dict[str, ChainCovariance] = field(default_factory=dict)
 
     def T_body_cam(self, camera: str, pan_rad: float = 0.0, tilt_rad: float = 0.0) -> np.ndarray:
         """(4, 4) calibrated T_body_cam; for a pan-tilt camera the chain at the given angles (radians)."""
@@ -92,6 +188,20 @@ class Calibration:
         if cam.mount == "body":
             return np.array(cam.T_body_cam, dtype=np.float64)
         return self.pan_tilts[cam.mount].T_body_cam(pan_rad, tilt_rad)
+
+    def pose_cov(self, camera: str, pan_rad: float = 0.0, tilt_rad: float = 0.0
+                 ) -> tuple[np.ndarray, np.ndarray | None]:
+        """``(T_body_cam (4, 4), cov (6, 6) or None)``: a camera's pose and its covariance (x y z m, roll pitch yaw
+        rad, body axes; the registration's uncertainty included), a pan-tilt camera at the given angles (as the unit
+        reports them, rad). None when the calibration has no covariance for it (written by an older lasercal)."""
+        T = self.T_body_cam(camera, pan_rad, tilt_rad)
+        cam = self.cameras[camera]
+        if cam.mount == "body":
+            return T, None if cam.cov is None else np.array(cam.cov, dtype=np.float64)
+        cc = self.pan_tilt_cov.get(cam.mount)
+        if cc is None:
+            return T, None
+        return cc.pose_cov(self.pan_tilts[cam.mount], pan_rad, tilt_rad)
 
     def to_dict(self) -> dict:
         """The FORMATS.md layout, in its key order (schema_version first), as plain Python values."""
@@ -123,11 +233,21 @@ class Calibration:
                 if cam.cov is not None}
         if covs:
             out["covariance"] = {"order": COVARIANCE_ORDER_TEXT, **covs}
+        if self.pan_tilt_cov:
+            out["pan_tilt_covariance"] = {name: _chain_cov_dict(cc) for name, cc in self.pan_tilt_cov.items()}
         for k, v in self.extra.items():
             if k in CONTRACT_KEYS or k in TYPED_EXTRA_KEYS:
                 raise ValueError(f"Calibration.extra key {k!r} collides with a FORMATS.md key or a typed field")
             out[k] = v
         return out
+
+
+def _chain_cov_dict(cc: ChainCovariance) -> dict:
+    d = {"convention": CHAIN_COVARIANCE_CONVENTION, "parameters": list(cc.parameters)}
+    if cc.registration_pivot_body is not None:
+        d["registration_pivot_body_m"] = [float(v) for v in cc.registration_pivot_body]
+    d["matrix"] = np.asarray(cc.matrix, dtype=np.float64).tolist()
+    return d
 
 
 def _pose(T, **extra) -> dict:
@@ -237,9 +357,56 @@ def calibration_from_dict(data, path) -> Calibration:
         pc.done()
     robot_file = f.opt("robot_file", str)
     cameras = _read_covariances(f, cameras, path)
+    pan_tilt_cov = _read_pan_tilt_covariances(f, pan_tilts, path)
     extra = {k: v for k, v in data.items() if k not in CONTRACT_KEYS and k not in TYPED_EXTRA_KEYS}
     return Calibration(robot, body_frame, generated, T_body_scan, rms_m, cameras, pan_tilts, captures, extra,
-                       robot_file)
+                       robot_file, pan_tilt_cov)
+
+
+def _square_matrix(f: Fields, name: str, n: int, path: str) -> np.ndarray:
+    """A list of ``n`` rows of ``n`` finite numbers, symmetric (to rounding) with a non-negative diagonal."""
+    key = f.key(name)
+    rows = [number_list(row, path, f"{key}[{i}]") for i, row in enumerate(f.req(name, list))]
+    if len(rows) != n or any(len(row) != n for row in rows):
+        raise f.error(name, f"is not a {n}x{n} matrix ({n} rows of {n} numbers)", fix="re-run lasercal calibrate")
+    M = np.array(rows, dtype=np.float64)
+    scale = max(float(np.abs(M).max(initial=0.0)), 1e-300)
+    if np.abs(M - M.T).max(initial=0.0) > 1e-9 * scale or (np.diag(M) < 0).any():
+        raise f.error(name, "is not a covariance matrix (not symmetric, or a negative variance)",
+                      fix="re-run lasercal calibrate")
+    return M
+
+
+def _read_pan_tilt_covariances(f: Fields, pan_tilts: dict, path: str) -> dict[str, ChainCovariance]:
+    """``pan_tilt_covariance: {<ptu>: {convention, parameters, registration_pivot_body_m, matrix}}`` (strict)."""
+    pf = f.sub("pan_tilt_covariance", required=False)
+    if pf is None:
+        return {}
+    out = {}
+    for name in pf.mapping:
+        if name not in pan_tilts:
+            raise pf.error(str(name), f"'{name}' is not a pan-tilt of the calibration (pan_tilts: "
+                           f"{', '.join(pan_tilts) or 'none'})", fix="re-run lasercal calibrate")
+        c = pf.sub(name)
+        convention = c.req("convention", str)
+        if convention != CHAIN_COVARIANCE_CONVENTION:
+            raise c.error("convention", f"is {convention!r}; this lasercal reads {CHAIN_COVARIANCE_CONVENTION!r}",
+                          fix="re-run lasercal calibrate")
+        params = c.req("parameters", list)
+        known = CHAIN_COMPONENTS + REGISTRATION_COMPONENTS
+        bad = [p for p in params if p not in known]
+        if bad or len(set(map(str, params))) != len(params):
+            raise c.error("parameters", f"has unknown or repeated names {bad or params}",
+                          fix=f"names are among: {', '.join(known)}")
+        pivot = c.opt("registration_pivot_body_m", vector(3))
+        if pivot is None and any(p in REGISTRATION_COMPONENTS for p in params):
+            raise c.error("registration_pivot_body_m", "is missing but parameters name registration components",
+                          fix="re-run lasercal calibrate")
+        matrix = _square_matrix(c, "matrix", len(params), path)
+        c.done()
+        out[str(name)] = ChainCovariance(tuple(map(str, params)), matrix, pivot)
+    pf.done()
+    return out
 
 
 def _read_covariances(f: Fields, cameras: dict, path: str) -> dict:

@@ -26,9 +26,10 @@ from typing import Callable
 import numpy as np
 
 from ..errors import DegenerateError, LasercalError
-from ..geometry.pantilt import PanTiltChain
-from ..geometry.pose import deviation_dict, invert, mean_pose, rot_y, rot_z, skew, transform_points
-from ..model.calibration import Calibration, CameraResult, CaptureResult
+from ..geometry.lie import pivot_motion_jacobian
+from ..geometry.pantilt import CHAIN_COMPONENTS, PanTiltChain
+from ..geometry.pose import deviation_dict, invert, mean_pose, rot_y, rot_z, transform_points
+from ..model.calibration import REGISTRATION_COMPONENTS, Calibration, CameraResult, CaptureResult, ChainCovariance
 from ..model.details import (CalibrationDetails, CameraDetails, CameraFit, CaptureDetails, Degeneracy,
                              DetectionDetails, Diagnostics, FiducialFit, ImageDetails, JointDetails, Outlier,
                              ScanDetails, SkippedImage, TargetDetails)
@@ -78,9 +79,10 @@ class CalibrationRun:
 
     def pose_sigma(self, camera: str, pan_rad: float = 0.0, tilt_rad: float = 0.0):
         """``(T_body_cam, sigma (6,))`` of a camera, a pan-tilt camera at the given angles, with the registration's
-        uncertainty included (x y z in m, roll pitch yaw in rad)."""
-        T, cov = self.result.pose_cov(camera, pan_rad, tilt_rad)
-        return T, np.sqrt(np.diag(_with_registration(T, cov, self.side.registration)))
+        uncertainty included (x y z in m, roll pitch yaw in rad): from the covariance calibration.yaml stores
+        (:meth:`lasercal.model.Calibration.pose_cov`, what ``lasercal pose`` prints)."""
+        T, cov = self.calibration.pose_cov(camera, pan_rad, tilt_rad)
+        return T, np.sqrt(np.clip(np.diag(cov), 0.0, None))
 
 
 def calibrate(session, progress: Callable[[str], None] | None = None) -> CalibrationRun:
@@ -102,7 +104,7 @@ def calibrate(session, progress: Callable[[str], None] | None = None) -> Calibra
     res, problem, factors = _variance_factors(problem, res, log.note)
     log.note(f"joint: chi2/dof {res.chi2_reduced:.2f}, {len(res.outliers)} outliers, {res.time_s:.2f} s")
     degeneracy, loo = _diagnose(problem, res, log)
-    calibration = _calibration(session.robot, side, problem, res)
+    calibration = calibration_from_solution(session.robot, side.registration, problem, res)
     diagnostics = _diagnostics(log, images, targets, problem, res, factors, degeneracy, loo)
     details = _details(session, side, targets, images, problem, res, diagnostics)
     return CalibrationRun(calibration, details, log.lines, log.warnings, problem, res, side)
@@ -162,11 +164,10 @@ def _registration_jacobian(T_body_cam: np.ndarray, centroid_body: np.ndarray) ->
     """d(camera pose deviation) / d(registration deviation at the fiducials' centroid).
 
     An error of the registration moves every scan target rigidly, by a small rotation ``w`` about the centroid c
-    and a shift ``v``; the best camera pose moves with them: translation ``v + w x (t_cam - c)``, rotation ``w``.
+    and a shift ``v``; the best camera pose moves with them: translation ``v + w x (t_cam - c)``, rotation ``w``
+    (:func:`lasercal.geometry.lie.pivot_motion_jacobian`).
     """
-    A = np.eye(6)
-    A[:3, 3:] = -skew(T_body_cam[:3, 3] - centroid_body)
-    return A
+    return pivot_motion_jacobian(T_body_cam[:3, 3], centroid_body)
 
 
 def _with_registration(T_body_cam, cov6, reg) -> np.ndarray:
@@ -464,10 +465,23 @@ def _diagnose(problem, res, log: _Log):
 
 # --- 7. result and details -----------------------------------------------------------------------------------------
 
-def _calibration(robot, side, problem, res) -> Calibration:
-    """The Calibration: fixed cameras and chains of the cameras seen, per-capture poses, covariances with the
-    registration's uncertainty."""
-    reg = side.registration
+def chain_covariance(res, ptu: str, reg) -> ChainCovariance:
+    """The covariance calibration.yaml keeps for pan-tilt ``ptu``: its chain's 14 free parameters (the joint solve's
+    block, right perturbations of the solved factors) and the registration's rigid error about the fiducials'
+    centroid (``reg.cov_at_fiducials``). The two are independent here: the joint solve takes the scan targets as
+    registered and the registration's error moves them all rigidly afterwards, as for the fixed cameras."""
+    from scipy.linalg import block_diag
+
+    from ..solve.covariance import CHAIN_FREE
+
+    names = tuple(CHAIN_COMPONENTS[i] for i in CHAIN_FREE) + REGISTRATION_COMPONENTS
+    matrix = block_diag(res.covariance.block(f"chain/{ptu}"), reg.cov_at_fiducials)
+    return ChainCovariance(names, matrix, reg.centroid_body)
+
+
+def calibration_from_solution(robot, reg, problem, res) -> Calibration:
+    """The Calibration of a joint solution: fixed cameras and chains of the cameras seen, per-capture poses,
+    covariances with the registration's (``reg``, a :class:`lasercal.scan.register.Registration`) uncertainty."""
     cameras = {}
     for name, spec in robot.cameras.items():
         if name not in problem.mounts:
@@ -482,6 +496,7 @@ def _calibration(robot, side, problem, res) -> Calibration:
         else:
             cameras[name] = CameraResult(spec.frame, spec.mount, None, None, rms)
     chains = {p: res.chains[p] for p in sorted({m for m in problem.mounts.values() if m != "body"})}
+    chain_covs = {p: chain_covariance(res, p, reg) for p in chains}
     captures = {}
     for cid, cams in res.captures.items():
         out = {}
@@ -494,7 +509,7 @@ def _calibration(robot, side, problem, res) -> Calibration:
         captures[cid] = out
     return Calibration(robot=robot.name, body_frame=robot.body_frame, generated={}, T_body_scan=reg.T_body_scan,
                        T_body_scan_rms_m=float(reg.rms_m), cameras=cameras, pan_tilts=chains, captures=captures,
-                       robot_file=str(robot.path))
+                       robot_file=str(robot.path), pan_tilt_cov=chain_covs)
 
 
 def _scan_details(session, side) -> ScanDetails:

@@ -255,9 +255,12 @@ def corrected_calibration(calibration, check: CheckResult, fold_cameras: bool = 
 
     res = check.result
     chains = dict(calibration.pan_tilts)
+    chain_covs = dict(calibration.pan_tilt_cov)
     for p, (a, b) in res.offsets.items():
         ch = chains[p]
         chains[p] = PanTiltChain(ch.T_body_pan @ rot_z(float(a)), ch.T_pan_tilt @ rot_y(float(b)), ch.T_tilt_cam)
+        if p in chain_covs:  # the chain's covariance follows its factors (exact: the offsets turn about the axes)
+            chain_covs[p] = chain_covs[p].with_zero_offsets(float(a), float(b))
     cameras = dict(calibration.cameras)
     folded = []
     if fold_cameras:
@@ -272,4 +275,4 @@ def corrected_calibration(calibration, check: CheckResult, fold_cameras: bool = 
                         for p, o in res.offsets.items()},
         "cameras_moved": folded,
         "note": "offsets folded into the chain: T_body_pan @ Rz(pan_offset), T_pan_tilt @ Ry(tilt_offset)"}
-    return replace(calibration, pan_tilts=chains, cameras=cameras, extra=extra)
+    return replace(calibration, pan_tilts=chains, cameras=cameras, extra=extra, pan_tilt_cov=chain_covs)

@@ -287,10 +287,56 @@ def _pose_cells(cal, name: str) -> tuple[list, str]:
     sig = cam.sigma or {}
     if T is None:
         return [(NA, None)] * 6, note
+    if cam.mount != "body":
+        sig = _chain_sigma(cal, name, 0.0, 0.0)
     xyz, rpy = xyz_rpy_from_T(T)
     cells = [(fmt_m(v), fmt_mm(sig.get(a))) for v, a in zip(xyz, AXES[:3])]
     cells += [(fmt_deg(v), fmt_mrad(sig.get(a))) for v, a in zip(rpy, AXES[3:])]
     return cells, note
+
+
+def _chain_sigma(cal, name: str, pan_rad: float, tilt_rad: float) -> dict:
+    """``{x_m .. yaw_rad}`` of a pan-tilt camera at the angles, from the calibration's chain covariance ({} when the
+    calibration has none)."""
+    from ..geometry.pose import deviation_dict
+
+    _, cov = cal.pose_cov(name, pan_rad, tilt_rad)
+    return {} if cov is None else deviation_dict(np.sqrt(np.clip(np.diag(cov), 0.0, None)))
+
+
+def _captured_extremes(details, ptu: str) -> list[tuple[str, float, float]]:
+    """``[(capture, pan, tilt)]``: the captures at the smallest and largest pan and tilt of ``ptu``, each once."""
+    if details is None:
+        return []
+    angles = [(cid, *c.pan_tilt[ptu]) for cid, c in details.captures.items() if ptu in c.pan_tilt]
+    if not angles:
+        return []
+    picks = [min(angles, key=lambda a: a[1]), max(angles, key=lambda a: a[1]),
+             min(angles, key=lambda a: a[2]), max(angles, key=lambda a: a[2])]
+    return list(dict.fromkeys(picks))
+
+
+def _chain_sigma_table(cal, details, ptu: str) -> str:
+    """The pan-tilt cameras' per-axis sigma at pan = tilt = 0 and at the captures of extreme pan and tilt."""
+    cams = [n for n, c in cal.cameras.items() if c.mount == ptu]
+    if not cams or ptu not in cal.pan_tilt_cov:
+        return ('<p class="note">No chain covariance in calibration.yaml (written by an older lasercal): the '
+                'sigma of the pan-tilt camera is not available; re-run lasercal calibrate.</p>')
+    rows = []
+    for name in cams:
+        for label, pan, tilt in [("pan = tilt = 0", 0.0, 0.0)] + [(f"capture {c}", p, t) for c, p, t in
+                                                                   _captured_extremes(details, ptu)]:
+            sig = _chain_sigma(cal, name, pan, tilt)
+            rows.append(f'<tr class="chain-sigma-row" data-camera="{esc(name)}"><td>{esc(name)}</td>'
+                        f'<td>{esc(label)}</td>{_cell(fmt_deg(pan))}{_cell(fmt_deg(tilt))}'
+                        + "".join(_cell(fmt_mm(sig.get(a))) for a in AXES[:3])
+                        + "".join(_cell(fmt_mrad(sig.get(a))) for a in AXES[3:]) + "</tr>")
+    return ('<table class="data chain-sigma"><thead><tr><th>camera</th><th>at</th><th>pan</th><th>tilt</th>'
+            '<th>σx</th><th>σy</th><th>σz</th><th>σroll</th><th>σpitch</th><th>σyaw</th></tr></thead><tbody>'
+            + "".join(rows) + '</tbody></table><p class="note">One standard deviation of the camera pose per axis '
+            '(mm along, mrad about the body axes) from the chain\'s covariance, the scan registration\'s included, '
+            'at pan = tilt = 0 and at the captures of smallest and largest pan and tilt: what <code>lasercal pose '
+            '--json</code> gives at those angles.</p>')
 
 
 def build_page(inputs: ReportInputs) -> Page:
@@ -454,7 +500,8 @@ def _poses(page: Page) -> str:
             f'<h3>Pan-tilt unit <code>{esc(pname)}</code></h3><p class="note">T_body_cam(pan, tilt) = T_body_pan · '
             'Rz(pan) · T_pan_tilt · Ry(tilt) · T_tilt_cam, angles as the unit reports them.</p>'
             '<table class="data chain"><thead><tr><th>link</th><th>x</th><th>y</th><th>z</th><th>roll</th>'
-            f'<th>pitch</th><th>yaw</th></tr></thead><tbody>{"".join(rows)}</tbody></table>')
+            f'<th>pitch</th><th>yaw</th></tr></thead><tbody>{"".join(rows)}</tbody></table>'
+            + _chain_sigma_table(cal, page.inputs.details, pname))
     # intrinsics
     irows = []
     for name, info in page.cameras.items():

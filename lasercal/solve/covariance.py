@@ -32,12 +32,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..geometry.lie import T_from_right_perturbation, rotation_about_axis, skew
-from ..geometry.pantilt import PanTiltChain
-
-CHAIN_COMPONENTS = tuple(f"{factor}.{c}" for factor in ("T_body_pan", "T_pan_tilt", "T_tilt_cam")
-                         for c in ("rx", "ry", "rz", "tx", "ty", "tz"))
-"""The 18 right-perturbation components of a chain: per factor a rotation vector then a translation."""
+from ..geometry.lie import T_from_right_perturbation
+from ..geometry.pantilt import (CHAIN_COMPONENTS, PanTiltChain, chain_pose_jacobian_full,  # noqa: F401
+                                chain_prefixes)
 
 CHAIN_GAUGE = (2, 5, 7, 10)
 """Indices into :data:`CHAIN_COMPONENTS` held fixed: T_body_pan.rz, T_body_pan.tz, T_pan_tilt.ry, T_pan_tilt.ty."""
@@ -47,7 +44,6 @@ CHAIN_FREE = np.array([i for i in range(18) if i not in CHAIN_GAUGE])
 
 E_Y = np.array([0.0, 1.0, 0.0])
 E_Z = np.array([0.0, 0.0, 1.0])
-
 
 def chain_components(params14) -> np.ndarray:
     """(14,) free chain parameters -> (6, 3) ``[w_pan, v_pan, w_tilt, v_tilt, w_cam, v_cam]`` (gauge ones zero)."""
@@ -64,41 +60,15 @@ def chain_from_params(chain0: PanTiltChain, params14) -> PanTiltChain:
                         chain0.T_tilt_cam @ T_from_right_perturbation(c[4], c[5]))
 
 
-def chain_prefixes(chain: PanTiltChain, pan_rad: float, tilt_rad: float) -> np.ndarray:
-    """(5, 4, 4) prefix products ``P1 = T_body_pan``, ``P2 = P1 Rz(pan)``, ``P3 = P2 T_pan_tilt``,
-    ``P4 = P3 Ry(tilt)``, ``P5 = P4 T_tilt_cam = T_body_cam``."""
-    P = np.empty((5, 4, 4))
-    P[0] = chain.T_body_pan
-    P[1] = P[0] @ rotation_about_axis(2, pan_rad)      # rot_z, without scipy's per-call overhead
-    P[2] = P[1] @ chain.T_pan_tilt
-    P[3] = P[2] @ rotation_about_axis(1, tilt_rad)     # rot_y
-    P[4] = P[3] @ chain.T_tilt_cam
-    return P
-
-
 def chain_pose_jacobian(chain: PanTiltChain, pan_rad: float, tilt_rad: float):
     """Derivative of the camera pose of a chain with respect to its free parameters and the joint angles.
 
     Returns ``(T_body_cam (4, 4), G_chain (6, 14), G_angles (6, 2))``: the per-axis deviation
     ``deviation(T(params), T(0))`` (order x, y, z, roll, pitch, yaw) to first order in the 14 free parameters of
-    :func:`chain_from_params` around ``chain`` and in ``(pan, tilt)``.
+    :func:`chain_from_params` around ``chain`` and in ``(pan, tilt)``
+    (:func:`lasercal.geometry.pantilt.chain_pose_jacobian_full`, restricted to :data:`CHAIN_FREE`).
     """
-    P = chain_prefixes(chain, pan_rad, tilt_rad)
-    T = P[4]
-    G = np.zeros((6, 18))
-
-    def block(j):  # right perturbation (eta, u) of prefix j: rows translation then rotation
-        R_j = P[j][:3, :3]
-        t_S = (np.linalg.inv(P[j]) @ T)[:3, 3]  # translation of S_j = P_j^-1 T
-        d_eta = np.vstack([-R_j @ skew(t_S), R_j])
-        d_u = np.vstack([R_j, np.zeros((3, 3))])
-        return d_eta, d_u
-
-    for k, j in enumerate((0, 2, 4)):
-        d_eta, d_u = block(j)
-        G[:, 6 * k:6 * k + 3] = d_eta
-        G[:, 6 * k + 3:6 * k + 6] = d_u
-    G_angles = np.column_stack([block(1)[0] @ E_Z, block(3)[0] @ E_Y])
+    T, G, G_angles = chain_pose_jacobian_full(chain, pan_rad, tilt_rad)
     return T, G[:, CHAIN_FREE], G_angles
 
 
