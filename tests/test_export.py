@@ -331,14 +331,17 @@ def _T_from_args(a):
 
 
 def _check_tree(edges, c):
-    """Compose the static edges {(parent, child): T} with the joint transforms and compare with the calibration."""
+    """Compose the static edges {(parent, child): T} with the URDF's joint transforms (T_body_pan Rz(pan) and
+    T_pan_tilt Ry(tilt), what robot_state_publisher publishes) and compare with the calibration."""
     def get(parent, child):
         return edges[(parent, child)]
 
     T_vis = get("base_link", "visible_link") @ get("visible_link", "visible_optical")
     assert np.abs(T_vis - c.T_body_cam("visible")).max() < TOL
+    assert not any(child in ("ptu_pan_link", "ptu_tilt_link") for _, child in edges)   # joints: not static
+    chain = c.pan_tilts["ptu"]
     for pan, tilt in ANGLES:
-        T = (get("base_link", "ptu_pan_base") @ rot_z(pan) @ get("ptu_pan_link", "ptu_tilt_base") @ rot_y(tilt)
+        T = (chain.T_body_pan @ rot_z(pan) @ chain.T_pan_tilt @ rot_y(tilt)
              @ get("ptu_tilt_link", "thermal_link") @ get("thermal_link", "thermal_optical"))
         assert np.abs(T - c.T_body_cam("thermal", pan, tilt)).max() < TOL
 
@@ -347,7 +350,7 @@ def _check_tree(edges, c):
 def test_tf2_command_lines_reproduce_transforms(cal, capsys, rotation):
     path, c = cal
     out, _ = run_ok([path, "--format", "tf2", "--rotation", rotation], capsys)
-    assert "robot state publisher" in out.replace("_", " ") or "joint states" in out
+    assert "robot_state_publisher" in out and "joint states" in out
     edges = {}
     for line in out.splitlines():
         if line.startswith("ros2 run"):
@@ -356,7 +359,7 @@ def test_tf2_command_lines_reproduce_transforms(cal, capsys, rotation):
             assert ("--qx" in argv) == (rotation == "quat") and ("--roll" in argv) == (rotation == "rpy")
             a = _stp_parser().parse_args(argv[4:-1])
             edges[(a.frame_id, a.child_frame_id)] = _T_from_args(a)
-    assert len(edges) == 6
+    assert len(edges) == 4
     _check_tree(edges, c)
 
 
@@ -375,17 +378,10 @@ def test_tf2_folder_params_and_launch(cal, tmp_path, capsys):
         edges[(p["frame_id"], p["child_frame_id"])] = T_from_xyz_quat([t["x"], t["y"], t["z"]],
                                                                       [r["x"], r["y"], r["z"], r["w"]])
     _check_tree(edges, c)
-    # launch file: valid Python, one launch_ros Node per transform with the flag arguments
+    # launch file: valid Python with generate_launch_description (run through launch's port in tests/test_ros2.py)
     tree = ast.parse((d / "static_transforms.launch.py").read_text())
-    nodes = [n for n in ast.walk(tree) if isinstance(n, ast.Call) and getattr(n.func, "id", "") == "Node"]
-    edges = {}
-    for n in nodes:
-        kw = {k.arg: ast.literal_eval(k.value) for k in n.keywords}
-        assert kw["package"] == "tf2_ros" and kw["executable"] == "static_transform_publisher"
-        a = _stp_parser().parse_args(kw["arguments"])
-        edges[(a.frame_id, a.child_frame_id)] = _T_from_args(a)
     assert "generate_launch_description" in {f.name for f in tree.body if isinstance(f, ast.FunctionDef)}
-    _check_tree(edges, c)
+    assert "tf2_ros::StaticTransformBroadcasterNode" in (d / "static_transforms.launch.py").read_text()
     # one part into one file
     run_ok([path, "--format", "tf2", "--part", "params", "--out", tmp_path / "p.yaml"], capsys)
     assert yaml.safe_load((tmp_path / "p.yaml").read_text()) == params
@@ -511,7 +507,8 @@ def test_errors(cal, bare_cal, tmp_path, capsys):
     run_error([bare, "--format", "kalibr", "--robot", tmp_path / "nope.yaml"], capsys, "not found", "--robot")
     run_error([path, "--format", "json", "--out", path], capsys, "calibration file itself")
     run_error([path, "--format", "camera_info", "--out", tmp_path / "x.yaml"], capsys, "one --camera NAME")
-    run_error([path, "--format", "tf2", "--pan-rad", "0.1"], capsys, "does not apply")
+    run_error([path, "--format", "tf2", "--pan-rad", "0.1"], capsys, "both angles")
+    run_error([path, "--format", "urdf", "--pan-rad", "0.1"], capsys, "does not apply")
     run_error([path, "--format", "urdf", "--into", tmp_path / "missing.urdf"], capsys, "missing.urdf", "cannot read")
     hand = tmp_path / "hand.urdf"
     hand.write_text(HAND_URDF)

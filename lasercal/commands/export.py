@@ -7,17 +7,30 @@ Formats:
                attaches the optical frame directly. --xacro (or --format xacro) writes xacro:property values.
                --into ROBOT.urdf writes the calibrated origins into an existing URDF instead, changing only the
                xyz/rpy of those joints' <origin> and keeping every other byte.
-  tf2          ROS 2 static transforms: --part cmd (static_transform_publisher command lines, the default on stdout),
-               params (parameters YAML), launch (Python launch file). --out DIR without --part writes all three:
-               DIR/static_transforms.sh, .yaml, .launch.py. Pan-tilt joints are not static: see the notes in them.
+  tf2          ROS 2 static transforms, frames as in the URDF: --part cmd (static_transform_publisher command
+               lines, the default on stdout), params (parameters of the composable
+               tf2_ros::StaticTransformBroadcasterNode), launch (Python launch file loading them into a component
+               container: ros2 launch ./static_transforms.launch.py). --out DIR without --part writes all three:
+               DIR/static_transforms.sh, .yaml, .launch.py. Pan-tilt joints come from robot_state_publisher (ros2),
+               or with --pan-rad/--tilt-rad are published static at those angles.
+  ros2         ROS 2 bring-up, --out DIR: DIR/<robot>.urdf and DIR/bringup.launch.py (robot_state_publisher with the
+               URDF; joint_state_publisher holds the pan-tilt joints at --pan-rad/--tilt-rad, launch arguments
+               <ptu>_pan_rad:=.. <ptu>_tilt_rad:=..; use_ptu_driver:=true leaves /joint_states to the PTU driver).
   camera_info  ROS camera_info YAML of each camera (stdout: one multi-document YAML; --out DIR: DIR/<camera>.yaml;
                --camera NAME --out FILE: one file).
   kalibr       Kalibr camchain (cam0 thermal, cam1 visible unless --camera gives the order); a pan-tilt camera at
                --pan-rad/--tilt-rad (default 0). plumb_bob k3 != 0 is refused unless --drop-k3.
   opencv       OpenCV FileStorage YAML per camera (K, D, T_body_cam), laid out like camera_info.
-  json         Everything, with 6x6 covariances in REP 103 order (x, y, z, rotX, rotY, rotZ).
+  mrcal        mrcal .cameramodel of one camera (--camera NAME --out FILE.cameramodel): intrinsics, and as mrcal's
+               extrinsics rt_cam_ref the camera in the body frame (a pan-tilt camera at --pan-rad/--tilt-rad).
+  json         Everything, with 6x6 covariances in REP 103 order (x, y, z, rotX, rotY, rotZ); a pan-tilt camera's
+               pose, sigma and covariance at --pan-rad/--tilt-rad.
+  autoware     Autoware sensor_kit_calibration.yaml layout: BODY_FRAME: {<camera>_link: {x, y, z, roll, pitch,
+               yaw}} (URDF convention; pan-tilt cameras at --pan-rad/--tilt-rad).
+  cloudcompare --out DIR: T_body_scan.txt (4x4, as CloudCompare's Apply transformation loads it), and the
+               targets, fiducials and camera frustums as PLY in the body frame (needs calibration_details.json).
 
-Intrinsics (camera_info, kalibr, opencv, json) come from the robot description: --robot robots/NAME.yaml, or the
+Intrinsics (camera_info, kalibr, opencv, mrcal, json) come from the robot description: --robot robots/NAME.yaml, or the
 calibration's robot_file key. --out never overwrites the calibration itself.
 """
 
@@ -26,7 +39,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-FORMATS = ("urdf", "xacro", "tf2", "camera_info", "kalibr", "opencv", "json")
+FORMATS = ("urdf", "xacro", "tf2", "ros2", "camera_info", "kalibr", "opencv", "mrcal", "json", "autoware",
+           "cloudcompare")
+"""lasercal.export.FORMATS (repeated here: the parser imports only argparse)."""
 
 
 def _pair(text: str) -> tuple[str, str]:
@@ -37,7 +52,8 @@ def _pair(text: str) -> tuple[str, str]:
 
 
 def register(sub) -> None:
-    p = sub.add_parser("export", help="export a calibration (URDF, tf2, camera_info, Kalibr, OpenCV, JSON)",
+    p = sub.add_parser("export", help="export a calibration (URDF, ROS 2, camera_info, Kalibr, OpenCV, mrcal, "
+                       "JSON, Autoware, CloudCompare)",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("calibration", help="OUT_DIR/calibration.yaml")
     p.add_argument("--format", required=True, choices=FORMATS, help="what to write")
@@ -46,10 +62,10 @@ def register(sub) -> None:
                    help="export only this camera (repeat for several; for kalibr the order is cam0, cam1, ...)")
     p.add_argument("--robot", metavar="R.yaml", help="robot description with the intrinsics (default: the "
                    "calibration's robot_file)")
-    p.add_argument("--pan-rad", type=float, default=None, help="kalibr/opencv/json: pan angle for a pan-tilt "
-                   "camera's pose, as the unit reports it (default 0)")
-    p.add_argument("--tilt-rad", type=float, default=None, help="kalibr/opencv/json: tilt angle (default 0)")
-    g = p.add_argument_group("urdf")
+    p.add_argument("--pan-rad", type=float, default=None, help="pan angle of a pan-tilt camera's pose, as the unit "
+                   "reports it (default 0; tf2: publish the joints static at these angles; not for urdf)")
+    p.add_argument("--tilt-rad", type=float, default=None, help="tilt angle (as --pan-rad)")
+    g = p.add_argument_group("urdf (and ros2)")
     g.add_argument("--xacro", action="store_true", help="write xacro with xacro:property values")
     g.add_argument("--into", metavar="ROBOT.urdf", help="write the calibrated origins into this URDF")
     g.add_argument("--joint", action="append", type=_pair, metavar="CAMERA=JOINT",

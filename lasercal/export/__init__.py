@@ -1,7 +1,8 @@
 """Export a calibration to the robot stack: URDF / xacro, ROS 2 static transforms, camera_info, Kalibr, OpenCV, JSON.
 
-One module per target format (``urdf``, ``tf2``, ``camera_info``, ``kalibr``, ``opencv``, ``json_export``), each a
-pure function ``Calibration (+ Robot for intrinsics) -> text``. Start at :func:`lasercal.export.render.render_export`:
+One module per target format (``urdf``, ``tf2``, ``ros2`` (bring-up: URDF + robot_state_publisher launch),
+``camera_info``, ``kalibr``, ``opencv``, ``mrcal``, ``json_export``, ``autoware``, ``cloudcompare``), each a pure
+function ``Calibration (+ Robot for intrinsics) -> text``. Start at :func:`lasercal.export.render.render_export`:
 one export of a calibration file to ``{file name: bytes}`` (the format dispatch and option checks);
 :mod:`lasercal.commands.export` only prints or writes what it returns.
 This module holds what they share: frame names of the exported trees, the fixed link -> optical rotation, number
@@ -37,8 +38,11 @@ RPY_LINK_OPTICAL = (-math.pi / 2, 0.0, -math.pi / 2)
 T_LINK_OPTICAL = np.eye(4)
 T_LINK_OPTICAL[:3, :3] = R_LINK_OPTICAL
 
-FORMATS = ("urdf", "xacro", "tf2", "camera_info", "kalibr", "opencv", "json")
-NEEDS_INTRINSICS = ("camera_info", "kalibr", "opencv")
+FORMATS = ("urdf", "xacro", "tf2", "ros2", "camera_info", "kalibr", "opencv", "mrcal", "json", "autoware",
+           "cloudcompare")
+NEEDS_INTRINSICS = ("camera_info", "kalibr", "opencv", "mrcal")
+FOLDER_FORMATS = ("ros2", "cloudcompare")
+"""Formats written as a folder of files (``--out DIR`` required)."""
 """Formats that need the cameras' intrinsics (from the robot description); json includes them when available."""
 
 
@@ -57,16 +61,6 @@ def pan_link(ptu: str) -> str:
 def tilt_link(ptu: str) -> str:
     """Link that turns with the tilt joint (the calibration's tilt frame rotated by ``Ry(tilt)``)."""
     return f"{ptu}_tilt_link"
-
-
-def pan_base(ptu: str) -> str:
-    """tf2 only: the calibration's pan frame at pan = 0 (parent of ``<ptu>_pan_link`` through the pan joint)."""
-    return f"{ptu}_pan_base"
-
-
-def tilt_base(ptu: str) -> str:
-    """tf2 only: the calibration's tilt frame at tilt = 0 (parent of ``<ptu>_tilt_link`` through the tilt joint)."""
-    return f"{ptu}_tilt_base"
 
 
 def use_camera_link(cal, camera: str, camera_links: bool) -> bool:

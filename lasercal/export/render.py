@@ -7,8 +7,8 @@ the files' content, whether they form a folder, and the messages the command pri
 Kalibr and JSON warnings). :mod:`lasercal.commands.export` only prints them or writes them atomically.
 
 Layout (as the command documents it): one output (``files[""]``) for stdout or one file; a folder of named files
-(``folder`` True) for ``tf2`` with ``--out`` and no part, and for several cameras of ``camera_info`` / ``opencv``
-with ``--out`` that is not a ``.yaml`` file.
+(``folder`` True) for ``tf2`` with ``--out`` and no part, for ``ros2`` and ``cloudcompare`` (``--out DIR``
+required), and for several cameras of ``camera_info`` / ``opencv`` with ``--out`` that is not a ``.yaml`` file.
 """
 
 from __future__ import annotations
@@ -18,7 +18,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..errors import InputError
-from . import FORMATS, NEEDS_INTRINSICS, check_angles, header_lines, load_intrinsics_robot, select_cameras
+from . import (FOLDER_FORMATS, FORMATS, NEEDS_INTRINSICS, check_angles, header_lines, load_intrinsics_robot,
+               select_cameras)
 
 
 @dataclass(frozen=True)
@@ -28,7 +29,9 @@ class ExportOptions:
     format : one of :data:`lasercal.export.FORMATS` ("xacro" is "urdf" with ``xacro``)
     cameras : camera names to export (None: all; for kalibr the order is cam0, cam1, ...)
     robot_path : robot description with the intrinsics (None: the calibration's robot_file)
-    pan_rad, tilt_rad : kalibr / opencv / json: the pan-tilt angles of a pan-tilt camera's pose, rad (None: 0)
+    pan_rad, tilt_rad : the pan-tilt angles of a pan-tilt camera's pose, rad (kalibr, opencv, mrcal, json,
+        autoware, cloudcompare: None is 0; tf2: None leaves the joints to robot_state_publisher, given publishes them
+        static at those angles; ros2: the joint state source's fixed angles, None is 0)
     xacro, into, joints, camera_links, pan_limits, tilt_limits, joint_effort, joint_velocity : URDF (``into``: an
         existing URDF to merge the calibrated origins into; ``joints``: camera -> the fixed joint carrying its pose;
         limits (lower, upper) rad; effort N m; velocity rad/s); ``camera_links`` also applies to tf2
@@ -104,6 +107,11 @@ def render_export(calibration_path, options: ExportOptions, out=None, command: s
 
     files: dict[str, str | bytes] = {}
     folder = False
+    if fmt in FOLDER_FORMATS:
+        if out is None or Path(out).suffix:
+            raise InputError(f"--format {fmt} writes a folder of files", key="--out",
+                             fix=f"give --out DIR (a folder name without an extension), e.g. --out {fmt}")
+        folder = True
 
     def per_camera(texts: dict[str, str], joiner):
         nonlocal folder
@@ -121,12 +129,42 @@ def render_export(calibration_path, options: ExportOptions, out=None, command: s
     elif fmt == "tf2":
         from . import tf2
 
-        kw = dict(cameras=camera_filter, camera_links=o.camera_links, rotation=o.rotation, header_lines=header)
+        kw = dict(cameras=camera_filter, camera_links=o.camera_links, rotation=o.rotation, header_lines=header,
+                  pan_rad=o.pan_rad if o.pan_rad is not None and o.tilt_rad is not None else None,
+                  tilt_rad=o.tilt_rad if o.pan_rad is not None and o.tilt_rad is not None else None)
+        if (o.pan_rad is None) != (o.tilt_rad is None):
+            raise InputError("tf2 publishes the pan-tilt joints at fixed angles only with both angles",
+                             key="--pan-rad/--tilt-rad", fix="give both, or neither (joints from robot_state_publisher)")
         if out is not None and o.part is None:
             folder = True
             files.update({tf2.FILE_NAMES[part]: tf2.render(cal, part, **kw) for part in tf2.PARTS})
         else:
             files[""] = tf2.render(cal, o.part or "cmd", **kw)
+    elif fmt == "ros2":
+        from . import ros2
+
+        files[ros2.urdf_name(cal)] = _urdf(cal, o, camera_filter, False, header, messages)
+        files[ros2.LAUNCH_NAME] = ros2.launch_py(cal, camera_filter, pan, tilt, header)
+    elif fmt == "mrcal":
+        from . import mrcal
+
+        if len(cameras) != 1:
+            raise InputError(f"a .cameramodel holds one camera; the calibration has {len(cameras)}",
+                             key="--camera", fix=f"give --camera NAME (one of: {', '.join(cameras)})")
+        cam = cameras[0]
+        files[""] = mrcal.cameramodel_text(cal, cam, robot.cameras[cam].intrinsics, pan_rad=pan, tilt_rad=tilt,
+                                           header_lines=header)
+    elif fmt == "autoware":
+        from . import autoware
+
+        files[""] = autoware.calibration_yaml(cal, camera_filter, pan, tilt, header)
+    elif fmt == "cloudcompare":
+        from ..model.details import details_path, load_details
+        from . import cloudcompare
+
+        dpath = details_path(calibration_path)
+        details = load_details(dpath) if dpath.is_file() else None
+        files.update(cloudcompare.export_files(cal, details, camera_filter, pan, tilt, header, dpath))
     elif fmt == "camera_info":
         from . import camera_info
 
@@ -163,16 +201,20 @@ def _refuse_options(o: ExportOptions, fmt: str, xacro: bool) -> None:
                          fix=f"use it with --format {allowed}, or leave it out")
 
     if fmt != "urdf":
-        for flag, v in (("--xacro", o.xacro), ("--into", o.into), ("--joint", o.joints),
-                        ("--pan-limits", o.pan_limits), ("--tilt-limits", o.tilt_limits)):
+        for flag, v in (("--xacro", o.xacro), ("--into", o.into), ("--joint", o.joints)):
             if v:
                 refuse(flag, "urdf")
+    if fmt not in ("urdf", "ros2"):
+        for flag, v in (("--pan-limits", o.pan_limits), ("--tilt-limits", o.tilt_limits)):
+            if v:
+                refuse(flag, "urdf or ros2")
     if fmt != "tf2" and o.part:
         refuse("--part", "tf2")
     if fmt != "kalibr" and (o.drop_k3 or o.rostopics):
         refuse("--drop-k3" if o.drop_k3 else "--rostopic", "kalibr")
-    if fmt in ("urdf", "tf2", "camera_info") and (o.pan_rad is not None or o.tilt_rad is not None):
-        refuse("--pan-rad/--tilt-rad", "kalibr, opencv or json (URDF and tf2 keep the joints)")
+    if fmt in ("urdf", "camera_info") and (o.pan_rad is not None or o.tilt_rad is not None):
+        refuse("--pan-rad/--tilt-rad", "tf2, ros2, kalibr, opencv, mrcal, json, autoware or cloudcompare (the URDF "
+               "keeps the joints)")
     if xacro and o.into:
         raise InputError("--into merges into a plain URDF; it cannot write xacro", key="--into",
                          fix="leave out --xacro, or export a new xacro without --into")

@@ -19,7 +19,6 @@ from ..errors import InputError
 from ..geometry.camera import CameraModel
 from ..geometry.pantilt import PanTiltChain
 from ..geometry.pose import AXES
-from .intrinsics import load_camera_info
 from .targets import TargetSpec, parse_target_spec
 from .yamlio import XYZ, Fields, check_schema_version, identifier, pose_field, read_yaml, resolve
 
@@ -149,7 +148,7 @@ def _camera(name: str, f: Fields, pan_tilts: dict[str, PanTiltSpec]) -> CameraSp
     if modality not in MODALITIES:
         raise f.error("modality", f"unknown modality {modality!r}", fix=f"use one of: {', '.join(MODALITIES)}")
     frame = f.req("frame", str)
-    intrinsics_path = resolve(f.path, f.req("intrinsics", str))
+    intrinsics_spec = f.req("intrinsics", str)
     mount = f.req("mount", str)
     nominal = f.opt("nominal", dict)
     f.done()
@@ -163,12 +162,24 @@ def _camera(name: str, f: Fields, pan_tilts: dict[str, PanTiltSpec]) -> CameraSp
     if mount != "body" and nominal is not None:
         raise f.error("nominal", f"camera '{name}' is on pan-tilt '{mount}', whose chain gives its nominal pose",
                       fix=f"remove it and put the camera's pose on the tilt in pan_tilts.{mount}.nominal.T_tilt_cam")
-    if not intrinsics_path.is_file():
-        raise f.error("intrinsics", f"camera_info file {intrinsics_path} not found",
-                      fix="the path is relative to the robot file; make one with 'lasercal intrinsics'")
-    intrinsics = load_camera_info(intrinsics_path)
+    intrinsics_path, intrinsics = _intrinsics(f, intrinsics_spec)
     T = pose_field(nominal, f.path, f.key("nominal")) if nominal is not None else None
     return CameraSpec(name, modality, frame, intrinsics_path, intrinsics, mount, T)
+
+
+def _intrinsics(f: Fields, spec: str):
+    """``(file, CameraModel)`` of a camera's ``intrinsics:`` entry, relative to the robot file: camera_info, OpenCV
+    FileStorage YAML/XML, Kalibr camchain ``file.yaml#cam0`` or mrcal ``.cameramodel``
+    (:func:`lasercal.model.intrinsics_files.read_intrinsics`)."""
+    from .intrinsics_files import read_intrinsics, split_spec
+
+    path = resolve(f.path, split_spec(spec)[0])
+    if not path.is_file():
+        raise f.error("intrinsics", f"intrinsics file {path} not found",
+                      fix="the path is relative to the robot file; a camera_info YAML (make one with 'lasercal "
+                          "intrinsics'), an OpenCV FileStorage YAML/XML, a Kalibr camchain.yaml#cam0 or an mrcal "
+                          ".cameramodel")
+    return path, read_intrinsics(spec, Path(f.path).parent)[1]
 
 
 def _tolerance(f: Fields) -> dict:
