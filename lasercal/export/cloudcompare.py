@@ -81,7 +81,8 @@ def export_files(cal, details, cameras=None, pan_rad: float = 0.0, tilt_rad: flo
     files = {"T_body_scan.txt": matrix_text(cal.T_body_scan)}
 
     ids = list(details.targets)
-    rows = [(*np.asarray(t.xyz_body, float), i, float(np.max(t.sigma_m))) for i, t in enumerate(details.targets.values())]
+    rows = [(*np.asarray(t.xyz_body, float), i, float(np.max(t.sigma_m)))
+            for i, t in enumerate(details.targets.values())]
     files["targets.ply"] = _ply(rows, [("double", "x"), ("double", "y"), ("double", "z"), ("int", "index"),
                                        ("float", "sigma_m")], comments=[*comments, "scene targets, body frame (m)"])
     files["targets.csv"] = "id,x,y,z,sx,sy,sz\n" + "".join(
@@ -110,7 +111,8 @@ def export_files(cal, details, cameras=None, pan_rad: float = 0.0, tilt_rad: flo
             labels.append(f"{cam} {label}")
     files["frustums.ply"] = _ply(vertices, [("double", "x"), ("double", "y"), ("double", "z"), ("uchar", "red"),
                                             ("uchar", "green"), ("uchar", "blue")], faces,
-                                 comments=[*comments, f"camera frustums, body frame (m), depth {num(FRUSTUM_DEPTH_M)} m",
+                                 comments=[*comments,
+                                           f"camera frustums, body frame (m), depth {num(FRUSTUM_DEPTH_M)} m",
                                            *[f"frustum {i}: {lab}" for i, lab in enumerate(labels)]])
     where = [f"pan-tilt cameras at pan {num(pan_rad)} rad, tilt {num(tilt_rad)} rad and at each capture"] if any(
         cal.cameras[c].mount != "body" for c in names) else []

@@ -134,7 +134,8 @@ def render_export(calibration_path, options: ExportOptions, out=None, command: s
                   tilt_rad=o.tilt_rad if o.pan_rad is not None and o.tilt_rad is not None else None)
         if (o.pan_rad is None) != (o.tilt_rad is None):
             raise InputError("tf2 publishes the pan-tilt joints at fixed angles only with both angles",
-                             key="--pan-rad/--tilt-rad", fix="give both, or neither (joints from robot_state_publisher)")
+                             key="--pan-rad/--tilt-rad",
+                             fix="give both, or neither (joints from robot_state_publisher)")
         if out is not None and o.part is None:
             folder = True
             files.update({tf2.FILE_NAMES[part]: tf2.render(cal, part, **kw) for part in tf2.PARTS})

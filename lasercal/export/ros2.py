@@ -28,8 +28,9 @@ from . import num, pan_link, select_cameras
 
 LAUNCH_NAME = "bringup.launch.py"
 
-LAUNCH_TEMPLATE = '''"""ROS 2 bring-up of the lasercal calibration of robot @ROBOT@: robot_state_publisher with @URDF@ (beside this
-file) and, unless use_ptu_driver:=true, joint_state_publisher holding the pan-tilt joints at fixed angles.
+LAUNCH_TEMPLATE = '''"""ROS 2 bring-up of the lasercal calibration of robot @ROBOT@: robot_state_publisher with
+@URDF@ (beside this file) and, unless use_ptu_driver:=true, joint_state_publisher holding the pan-tilt joints at
+fixed angles.
 
     ros2 launch ./bringup.launch.py
     ros2 launch ./bringup.launch.py @EXAMPLE@

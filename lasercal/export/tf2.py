@@ -160,8 +160,9 @@ def params_yaml(cal, transforms, header_lines=(), cameras=None, notes=()) -> str
     return _comment(header_lines) + _comment(usage) + stream.getvalue()
 
 
-LAUNCH_TEMPLATE = '''"""Static transforms of the lasercal calibration, as composable tf2_ros::StaticTransformBroadcasterNode
-components in one container: one component per entry of the parameters file (node name: ros__parameters).
+LAUNCH_TEMPLATE = '''"""Static transforms of the lasercal calibration, as composable
+tf2_ros::StaticTransformBroadcasterNode components in one container: one component per entry of the parameters file
+(node name: ros__parameters).
 
     ros2 launch ./static_transforms.launch.py                      # static_transforms.yaml beside this file
     ros2 launch ./static_transforms.launch.py params_file:=FILE    # another parameters file of that layout

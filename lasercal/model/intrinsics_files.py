@@ -249,7 +249,8 @@ def read_mrcal(path) -> CameraModel:
     lensmodel = model["lensmodel"]
     if lensmodel not in MRCAL_LENSMODELS:
         raise ValidationError(f"lens model {lensmodel!r} has no camera_info equivalent", path=str(path),
-                              key="lensmodel", fix=f"use one of {', '.join(MRCAL_LENSMODELS)} (mrcal-convert-lensmodel)")
+                              key="lensmodel",
+                              fix=f"use one of {', '.join(MRCAL_LENSMODELS)} (mrcal-convert-lensmodel)")
     info_model, n = MRCAL_LENSMODELS[lensmodel]
     intr = model["intrinsics"]
     if not (isinstance(intr, (list, tuple)) and len(intr) == 4 + n
