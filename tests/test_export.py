@@ -394,7 +394,7 @@ def test_camera_info_stdout_and_files(cal, robot_file, tmp_path, capsys):
     robot = load_robot(robot_file)
     out, _ = run_ok([path, "--format", "camera_info"], capsys)
     docs = list(yaml.safe_load_all(out))
-    assert [d["camera_name"] for d in docs] == [robot.cameras[n].intrinsics.name for n in c.cameras]
+    assert [d["camera_name"] for d in docs] == list(c.cameras)      # the calibration's names, as the OpenCV export
     run_ok([path, "--format", "camera_info", "--out", tmp_path / "ci"], capsys)
     for name in c.cameras:
         m = load_camera_info(tmp_path / "ci" / f"{name}.yaml")

@@ -2,6 +2,8 @@
 
 The intrinsics are those of the robot description (the calibration does not change them); each document is headed
 by a comment naming the camera's ``frame_id`` (its optical frame in the calibration), which the driver must publish.
+``camera_name`` is the camera's name in the calibration, as in every other export (OpenCV's ``camera_name``,
+the URDF's ``<camera>_link``), whatever name the robot's own intrinsics file gave it.
 """
 
 from __future__ import annotations
@@ -10,8 +12,12 @@ import io
 
 
 def camera_info_yaml(model, camera: str, frame: str, header_lines=()) -> str:
-    """One camera_info document for ``model`` (:class:`~lasercal.geometry.camera.CameraModel`)."""
+    """One camera_info document for ``model`` (:class:`~lasercal.geometry.camera.CameraModel`), named ``camera``."""
+    from dataclasses import replace
+
     from ..model.yamlio import _dump_yaml
+
+    model = replace(model, name=camera)
 
     stream = io.StringIO()
     for line in header_lines:

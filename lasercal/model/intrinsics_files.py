@@ -15,8 +15,8 @@
 Every reader gives a :class:`~lasercal.geometry.camera.CameraModel` in the OpenCV pixel convention (the centre of the
 top-left pixel is (0, 0), which all four formats share) and refuses what lasercal cannot represent with one error
 naming the file, the key and the fix. Which reader is used: ``#camN`` or a camchain layout -> Kalibr;
-``.cameramodel`` -> mrcal; ``.xml`` or a first line ``%YAML:1.0`` (OpenCV's directive, which YAML 1.1 readers refuse)
--> OpenCV; otherwise camera_info.
+``.cameramodel`` -> mrcal; ``.xml``, a first line ``%YAML:1.0`` (OpenCV's directive, which YAML readers refuse) or
+``!!opencv-matrix`` tags -> OpenCV; otherwise camera_info.
 """
 
 from __future__ import annotations
@@ -82,9 +82,11 @@ def read_intrinsics(spec: str, base: Path | None = None) -> tuple[Path, CameraMo
 # --- OpenCV FileStorage --------------------------------------------------------------------------------------------
 
 def _is_opencv_yaml(path: Path) -> bool:
+    """OpenCV's YAML: its ``%YAML:1.0`` directive (OpenCV 3/4), or matrices tagged ``!!opencv-matrix`` (OpenCV 5
+    writes ``%YAML 1.2``)."""
     with open(path, "rb") as f:
-        head = f.read(64).lstrip()
-    return head.startswith(b"%YAML:1.") or head.startswith(b"%YAML 1.0")
+        data = f.read(1 << 20)
+    return data.lstrip().startswith(b"%YAML:") or b"!!opencv-matrix" in data
 
 
 def _fs_node(fs, names: tuple[str, ...]):
