@@ -19,6 +19,8 @@ def register(sub) -> None:
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("session", help="session folder or its session.yaml")
     p.add_argument("--out", required=True, help="output folder (created; earlier results are kept in history/)")
+    p.add_argument("--robot", metavar="R.yaml", help="robot description to use instead of the one session.yaml names "
+                   "(a session copied away from its robot file)")
     p.add_argument("--no-report", action="store_true", help="do not write report.html")
     p.add_argument("--quiet", action="store_true", help="no progress messages")
     p.set_defaults(func=run)
@@ -60,13 +62,11 @@ def run(args) -> int:
     from ..model.history import add_version, input_hashes
     from ..pipeline.calibrate import calibrate
 
+    from ..progress import Reporter
+
     t0 = time.perf_counter()
-
-    def progress(msg):
-        if not args.quiet:
-            print(f"[{time.perf_counter() - t0:6.1f} s] {msg}", file=sys.stderr, flush=True)
-
-    session = load_session(args.session)
+    progress = Reporter(enabled=not args.quiet)   # timestamped messages, a bar per long step (stderr)
+    session = load_session(args.session, args.robot)
     result = calibrate(session, progress)
     command = args.command_line
     inputs = {"session.yaml": session.path, "robot": session.robot.path, "scan": session.scan_file}

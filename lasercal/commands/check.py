@@ -27,6 +27,7 @@ def register(sub) -> None:
     p.add_argument("session", help="session folder (or session.yaml) of the power-up captures")
     p.add_argument("--calibration", required=True, help="OUT_DIR/calibration.yaml to check against")
     p.add_argument("--json", action="store_true", help="print the result as JSON (FORMATS.md)")
+    p.add_argument("--robot", metavar="R.yaml", help="robot description to use instead of the one session.yaml names")
     p.add_argument("--tolerance-rad", type=float, default=0.001, help="per-axis angle tolerance (default 0.001)")
     p.add_argument("--tolerance-m", type=float, default=0.002, help="per-axis translation tolerance (default 0.002)")
     p.add_argument("--update", default=None, metavar="OUT_DIR",
@@ -89,7 +90,7 @@ def run(args) -> int:
         v = getattr(args, name)
         if not v > 0:
             raise InputError(f"--{name.replace('_', '-')} {v}", fix="give a positive tolerance (m or rad)")
-    session = load_session(args.session)
+    session = load_session(args.session, args.robot)
     cal = load_calibration(args.calibration)
     det_path = details_path(args.calibration)
     details = None if args.use_session_scan else load_check_details(args.calibration)

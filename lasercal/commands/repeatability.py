@@ -16,8 +16,6 @@ Exit 0 when measured (pass or fail is in the output), 2 for bad input; with --st
 from __future__ import annotations
 
 import argparse
-import sys
-import time
 
 TABLE_ROWS = (("Roll", "roll_rad", "rad"), ("Pitch", "pitch_rad", "rad"), ("Yaw", "yaw_rad", "rad"),
               ("P_x", "x_m", "m"), ("P_y", "y_m", "m"), ("P_z", "z_m", "m"))
@@ -30,6 +28,7 @@ def register(sub) -> None:
     p.add_argument("session", help="session folder (or its session.yaml) of repeated captures")
     p.add_argument("--calibration", required=True, help="OUT_DIR/calibration.yaml to compare with")
     p.add_argument("--camera", required=True, help="camera name")
+    p.add_argument("--robot", metavar="R.yaml", help="robot description to use instead of the one session.yaml names")
     p.add_argument("--json", action="store_true", help="print the result as JSON (FORMATS.md)")
     p.add_argument("--tolerance-m", type=float, default=None, help="allowed std of x, y, z (metres)")
     p.add_argument("--tolerance-rad", type=float, default=None, help="allowed std of roll, pitch, yaw (radians)")
@@ -125,11 +124,9 @@ def run(args) -> int:
     from ..model.yamlio import write_bytes_atomic
     from ..pipeline.repeatability import repeatability, resolve_tolerance, result_dict
 
-    t0 = time.perf_counter()
+    from ..progress import Reporter
 
-    def progress(msg):
-        if not args.quiet:
-            print(f"[{time.perf_counter() - t0:6.1f} s] {msg}", file=sys.stderr, flush=True)
+    progress = Reporter(enabled=not args.quiet)   # timestamped messages, a bar per long step (stderr)
 
     from ..errors import InputError
 
@@ -137,7 +134,7 @@ def run(args) -> int:
         v = getattr(args, name)
         if v is not None and not v > 0:
             raise InputError(f"--{name.replace('_', '-')} {v}", fix="give a positive tolerance (m or rad)")
-    session = load_session(args.session)
+    session = load_session(args.session, args.robot)
     cal = load_calibration(args.calibration)
     tol, src = resolve_tolerance(session.robot, args.tolerance_m, args.tolerance_rad)
     result = repeatability(session, cal, args.camera, tol, src, progress)

@@ -16,6 +16,7 @@ import difflib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..errors import InputError
 from .picks import DEFAULT_PICK_SIGMA_PX
 from .robot import Robot, load_robot
 from .targets import TargetSpec, parse_target_spec
@@ -126,8 +127,9 @@ def _capture(f: Fields, robot: Robot) -> Capture:
     return Capture(cid, stamp, pan_tilt, images, picks)
 
 
-def session_from_dict(data, path) -> Session:
-    """Validate a parsed session.yaml (read from ``path``); loads the robot it names."""
+def session_from_dict(data, path, robot_path=None) -> Session:
+    """Validate a parsed session.yaml (read from ``path``); loads the robot it names, or ``robot_path`` instead
+    (``--robot FILE``: a session copied away from its robot file)."""
     path = Path(path).resolve()
     f = Fields(data, path)
     check_schema_version(f)
@@ -136,9 +138,17 @@ def session_from_dict(data, path) -> Session:
     if not 0.01 <= pick_sigma_px <= 50.0:
         raise f.error("pick_sigma_px", f"{pick_sigma_px} px is not a plausible picking sigma",
                       fix="give the standard deviation of a hand-picked image point in px, e.g. 1.0")
-    robot_path = resolve(path, f.req("robot", str))
+    named = resolve(path, f.req("robot", str))
+    if robot_path is not None:
+        robot_path = Path(robot_path).expanduser().resolve()
+        if not robot_path.is_file():
+            raise InputError(f"robot file {robot_path} not found", path=str(robot_path), key="--robot",
+                             fix="give the robot description (robots/NAME.yaml)")
+    else:
+        robot_path = named
     if not robot_path.is_file():
-        raise f.error("robot", f"robot file {robot_path} not found", fix="the path is relative to session.yaml")
+        raise f.error("robot", f"robot file {robot_path} not found",
+                      fix="the path is relative to session.yaml; for a session copied elsewhere give --robot FILE")
     robot = load_robot(robot_path)
     s = f.sub("scan")
     scan_file = resolve(path, s.req("file", str))
@@ -179,12 +189,13 @@ def session_from_dict(data, path) -> Session:
                    pick_sigma_px)
 
 
-def load_session(path_or_dir) -> Session:
-    """Read and validate a session: ``SESSION_DIR`` (its session.yaml) or the path of the YAML file itself."""
+def load_session(path_or_dir, robot_path=None) -> Session:
+    """Read and validate a session: ``SESSION_DIR`` (its session.yaml) or the path of the YAML file itself;
+    ``robot_path`` replaces the robot file the session names (``--robot FILE``)."""
     path = Path(path_or_dir)
     if path.is_dir():
         path = path / SESSION_FILE
-    return session_from_dict(read_yaml(path), path)
+    return session_from_dict(read_yaml(path), path, robot_path)
 
 
 def write_session(path, session: dict, header_lines=("lasercal calibration session",)) -> Path:

@@ -120,6 +120,12 @@ class _Log:
         self.warnings: list[str] = []
         self._say = progress or (lambda msg: None)
 
+    def bar(self, label: str):
+        """A ``(done, total)`` bar for a long step (:func:`lasercal.progress.bar_of`: silent for a plain callback)."""
+        from ..progress import bar_of
+
+        return bar_of(self._say, label)
+
     def note(self, msg: str) -> None:
         self.lines.append(msg)
         self._say(msg)
@@ -256,8 +262,13 @@ def _observe_captures(session, targets: BodyTargets, log: _Log, fiducial_ids=())
     """Every image of every capture, in the session's order (the first pass; a camera's picks where a capture has
     them, ``fiducial_ids`` only naming picks that name a fiducial)."""
     detector = detector_targets(session)
-    return [_first_look(session, cap, camera, path, targets, detector, log, fiducial_ids)
-            for cap in session.captures for camera, path in cap.images.items()]
+    todo = [(cap, camera, path) for cap in session.captures for camera, path in cap.images.items()]
+    images = []
+    with log.bar("observing images") as bar:
+        for k, (cap, camera, path) in enumerate(todo):
+            images.append(_first_look(session, cap, camera, path, targets, detector, log, fiducial_ids))
+            bar(k + 1, len(todo))
+    return images
 
 
 # --- 3. the joint problem, solved in stages ------------------------------------------------------------------------

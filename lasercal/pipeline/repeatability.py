@@ -86,12 +86,13 @@ def repeatability(session, calibration, camera: str, tolerance=None, tolerance_s
     if mount != "body" and mount not in calibration.pan_tilts:
         raise InputError(f"the calibration has no pan-tilt '{mount}' for camera '{camera}'", key="--calibration",
                          fix="re-run lasercal calibrate with captures of this camera")
-    if run is None:
-        run = calibrate(session, progress)
     caps = [c for c in session.captures if camera in c.images]
     if not caps:
         raise InputError(f"no capture of the session images camera '{camera}'", path=str(session.path),
                          fix="choose a camera the session has images of")
+    _require_a_repeated_position(session, caps, camera, mount)
+    if run is None:
+        run = calibrate(session, progress)
     skipped, own = [], {}
     for cap in caps:
         cp = (run.result.captures.get(cap.id) or {}).get(camera)
@@ -120,6 +121,20 @@ def repeatability(session, calibration, camera: str, tolerance=None, tolerance_s
                               f"({len(skipped)} skipped: " + "; ".join(f"{c}: {r}" for c, r in skipped) + ")",
                               fix="repeat captures at the same commanded position with at least 4 targets in view")
     return RepeatabilityResult(camera, mount, groups, skipped, tolerance_source, run)
+
+
+def _require_a_repeated_position(session, caps, camera: str, mount: str) -> None:
+    """Refuse at once (before calibrating) a session in which no pan-tilt position of ``camera`` is captured twice
+    (a fixed camera: fewer than two captures): a repeatability test needs repeated captures."""
+    planned = group_by_angles({c.id: (None if mount == "body" else tuple(c.pan_tilt[mount])) for c in caps})
+    if max(len(g) for g in planned) >= 2:
+        return
+    where = (f"{len(caps)} capture" if mount == "body" else
+             f"{len(caps)} captures, each at its own pan-tilt position (none within 5 mrad of another)")
+    raise DegenerateError(f"the session has no repeated position of camera '{camera}': {where}",
+                          path=str(session.path),
+                          fix="capture the camera several times at the same commanded pan-tilt position (a fixed "
+                              "camera: at least two captures), or use lasercal calibrate for this session")
 
 
 def result_dict(result: RepeatabilityResult, session_path: str, calibration_path: str) -> dict:
