@@ -11,7 +11,6 @@ lasercal) gives "sigma" and "cov" null and says so on stderr.
 from __future__ import annotations
 
 import argparse
-import json
 
 
 def register(sub) -> None:
@@ -26,6 +25,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    import json
     import math
     import sys
 
