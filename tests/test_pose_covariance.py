@@ -230,3 +230,33 @@ def test_sigma_at_unseen_angles_is_honest_through_calibration_yaml():
           f"{np.round(rms_chain, 3)} (slack {slack:.2f})")
     assert np.all(np.abs(rms - 1) <= slack), rms
     assert np.any(rms_chain - 1 > slack), f"the registration term does not matter here: {rms_chain}"
+
+
+# --- the report's pose table on a real calibrate output -------------------------------------------------------------
+
+@pytest.mark.slow
+def test_report_gives_the_pan_tilt_sigma_at_zero_and_at_the_captured_extremes(tmp_path_factory):
+    import re
+
+    from demo_output import calibrated_demo
+
+    from lasercal.report.html import build_page, fmt_mm, fmt_mrad, load_report_inputs, render_html
+
+    out = calibrated_demo(tmp_path_factory)
+    inputs = load_report_inputs(out)
+    html = render_html(build_page(inputs))
+    cal, details = inputs.calibration, inputs.details
+    row = re.search(r'<tr class="pose-row" data-camera="thermal">.*?</tr>', html, re.S).group(0)
+    assert "n/a" not in row and "not available" not in row
+    _, C0 = cal.pose_cov("thermal", 0.0, 0.0)
+    assert fmt_mm(np.sqrt(C0[0, 0])) in row and fmt_mrad(np.sqrt(C0[5, 5])) in row
+    rows = re.findall(r'<tr class="chain-sigma-row" data-camera="thermal">(.*?)</tr>', html, re.S)
+    pans = [c.pan_tilt["ptu"][0] for c in details.captures.values()]
+    tilts = [c.pan_tilt["ptu"][1] for c in details.captures.values()]
+    assert rows[0].count("pan = tilt = 0") == 1 and len(rows) >= 3
+    for pan, tilt in [(min(pans), None), (max(pans), None), (None, min(tilts)), (None, max(tilts))]:
+        cid = next(k for k, c in details.captures.items()
+                   if (pan is None or c.pan_tilt["ptu"][0] == pan) and (tilt is None or c.pan_tilt["ptu"][1] == tilt))
+        r = next(r for r in rows if f"capture {cid}" in r)
+        _, C = cal.pose_cov("thermal", *details.captures[cid].pan_tilt["ptu"])
+        assert fmt_mrad(np.sqrt(C[5, 5])) in r
