@@ -1,0 +1,494 @@
+"""Chessboard corners as X-junctions, and the board grid grown from them: boards OpenCV's finders miss.
+
+OpenCV's finders need the whole board in view. Real views are often partial: the board cut by the image border, a
+fiducial marker printed over the centre corners, a hand or a reflection over part of it, a steep inclination that
+merges the far squares. This module finds the corners a view has and labels them consistently, the way the
+iterative detectors for coded infrared targets and libcbdetect (Geiger et al., ICRA 2012) do:
+
+1. :func:`x_corner_candidates` -- saddle points of the image: the scale-normalised Hessian determinant
+   ``-sigma^4 det(H)`` at three smoothing scales (an X-junction is a saddle, an edge has one zero curvature, a blob
+   two of one sign), local maxima above a noise floor; each is kept when a ring around it crosses exactly four
+   edges lying on two lines through it (the two edge directions are kept with it).
+2. :func:`grow_grid` -- from the strongest candidate whose four edge neighbours are found along its edge
+   directions (a 3 x 3 seed), the grid grows one position at a time: a homography fitted to the grid's nearest
+   labelled corners (a local plane-to-image map: perspective exactly, lens distortion to first order over a few
+   squares) predicts the next position; the nearest candidate there is taken when it is within a third of the local
+   square and the four squares around it alternate with the parity of its grid position (sampled at the predicted
+   square centres). Positions without a candidate (hidden under a marker or an occluder) stay empty, and the grid
+   grows past them from the other sides.
+
+Labels are grid coordinates ``(i, j)`` consistent within the view (origin and direction arbitrary), which is what
+intrinsics need: each view has its own board pose. :func:`lasercal.image.chessboard.find_chessboard` turns them into
+board coordinates and, when the board carries an ArUco marker, fixes the origin from it.
+
+Pixels are OpenCV's (the centre of the top-left pixel is (0, 0)).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+HESSIAN_SCALES_PX = (1.0, 2.0, 3.5, 6.0)
+"""Smoothing scales of the saddle response: corners sharp to blurred by ~6 px (4x upscaled thermal video), squares
+from ~8 px (the smallest ring below must fit inside them) up."""
+
+NOISE_RESPONSE_GAIN = 1.1
+"""Standard deviation of the saddle response of unit white noise, times s^2 (measured, see x_corner_candidates)."""
+
+RESPONSE_NOISE_MULTIPLE = 8.0
+"""A saddle response must exceed this many standard deviations of the response of the image noise alone."""
+
+RING_SAMPLES = 48
+RING_RADIUS_SCALES = 2.0
+"""The verification ring's radius, in smoothing scales: outside the blurred core, inside the four squares."""
+
+LINE_ANGLE_TOL_RAD = np.radians(25.0)
+"""Opposite edge crossings of the ring must be pi apart within this: the two edges are lines through the corner
+(off-centre seeds and perspective bend the crossings by a few degrees)."""
+
+NEIGHBOUR_CONE_RAD = np.radians(18.0)
+"""A seed's edge neighbour lies within this angle of the seed's edge direction."""
+
+DIRECTION_MATCH_RAD = np.radians(22.0)
+"""Edge directions of neighbouring corners agree within this (perspective turns them slowly across a board)."""
+
+ACCEPT_RADIUS_SQUARES = 0.33
+"""A candidate is taken for a predicted grid position when it lies within this fraction of the local square."""
+
+GRID_RING_SQUARES = 0.3
+"""Radius of the grid-scale verification ring, in local squares: inside the four squares around a corner even at
+70 deg inclination, outside its blurred core."""
+
+EDGE_PHASE_TOL_RAD = np.radians(20.0)
+"""... its sign changes lie within this board angle of the four edge directions."""
+
+MIN_RING_RADIUS_PX = 1.5
+"""A ring (ellipse) narrower than this in the image cannot be sampled outside the blurred core of the corner."""
+
+PARITY_MIN_FRACTION = 0.35
+"""The four squares around an accepted corner alternate with at least this fraction of the grid's median contrast."""
+
+MIN_GRID_CORNERS = 9
+"""Fewer corners than a 3 x 3 block do not determine a view's board pose with the intrinsics."""
+
+
+@dataclass(frozen=True)
+class XCorner:
+    """A saddle point of the image.
+
+    uv : (2,) px (integer-pixel peak refined by a quadratic fit of the response)
+    edge_angles_rad : (2,) directions of the two edges through it, in [0, pi)
+    strength : scale-normalised saddle response (image units squared)
+    scale_px : smoothing scale it was found at
+    """
+
+    uv: np.ndarray
+    edge_angles_rad: np.ndarray
+    strength: float
+    scale_px: float
+
+
+@dataclass(frozen=True)
+class GrownGrid:
+    """Corners labelled by grid coordinates.
+
+    uv : (N, 2) float64 px
+    ij : (N, 2) int grid coordinates (i along the first edge direction of the seed), origin at the minimum
+    contrast : median alternation of the squares around the corners, image units (sign removed)
+    reason : "" when the grid is usable, else why not (e.g. it has more corners than the board)
+    """
+
+    uv: np.ndarray
+    ij: np.ndarray
+    contrast: float
+    reason: str = ""
+
+
+# --- candidates --------------------------------------------------------------------------------------------------
+
+
+def x_corner_candidates(gray: np.ndarray, scales_px=HESSIAN_SCALES_PX, max_candidates: int = 1500,
+                        noise: float | None = None) -> list[XCorner]:
+    """Saddle points of ``gray`` ((H, W) uint8 / uint16 / float), strongest first; see the module docstring."""
+    f = np.asarray(gray, dtype=np.float32)
+    if f.ndim != 2:
+        raise ValueError(f"{f.shape=} but expected (H, W)")
+    noise = float(noise) if noise is not None else _noise(f)
+    found: list[tuple[float, int, int, float]] = []
+    smoothed = {}
+    for s in scales_px:
+        g = cv2.GaussianBlur(f, (0, 0), s)
+        smoothed[s] = g
+        gxx = cv2.Sobel(g, cv2.CV_32F, 2, 0, ksize=3)
+        gyy = cv2.Sobel(g, cv2.CV_32F, 0, 2, ksize=3)
+        gxy = cv2.Sobel(g, cv2.CV_32F, 1, 1, ksize=3) / 4.0
+        resp = -(gxx * gyy - gxy * gxy) * s ** 4
+        # white noise alone gives a response of standard deviation ~ noise^2 / s^2 (measured: 0.74, 0.98, 1.08
+        # noise^2 / s^2 at s = 1.5, 3, 6 px for these Sobel kernels)
+        noise_resp = NOISE_RESPONSE_GAIN * noise ** 2 / s ** 2
+        win = 2 * int(np.ceil(s)) + 1
+        peak = (resp >= cv2.dilate(resp, np.ones((win, win), np.uint8))) & (resp > RESPONSE_NOISE_MULTIPLE *
+                                                                            noise_resp)
+        ys, xs = np.nonzero(peak)
+        found += [(float(resp[y, x]), int(x), int(y), s) for y, x in zip(ys, xs)]
+        smoothed[(s, "resp")] = resp
+    if not found:
+        return []
+    found.sort(reverse=True)
+    H, W = f.shape
+    out: list[XCorner] = []
+    taken = np.zeros((0, 2))
+    for strength, x, y, s in found:
+        if len(out) >= max_candidates:
+            break
+        if len(taken) and np.min(np.hypot(taken[:, 0] - x, taken[:, 1] - y)) < max(2.0, s):
+            continue                        # the same saddle at another scale
+        uv = _refine_peak(smoothed[(s, "resp")], x, y)
+        r = RING_RADIUS_SCALES * s + 1.0
+        if not (r <= uv[0] <= W - 1 - r and r <= uv[1] <= H - 1 - r):
+            continue
+        angles = ring_edge_angles(smoothed[s], uv, r, noise)
+        if angles is None:
+            continue
+        out.append(XCorner(uv, angles, strength, s))
+        taken = np.vstack([taken, uv])
+    return out
+
+
+def ring_edge_angles(img: np.ndarray, uv, radius_px: float, noise: float = 0.0) -> np.ndarray | None:
+    """(2,) directions in [0, pi) of the two edges through ``uv``, from a ring of radius ``radius_px`` that must
+    cross exactly four edges lying on two lines through the point (an X-junction); None otherwise."""
+    t = np.arange(RING_SAMPLES) * (2 * np.pi / RING_SAMPLES)
+    pts = np.column_stack([uv[0] + radius_px * np.cos(t), uv[1] + radius_px * np.sin(t)]).astype(np.float32)
+    ring = cv2.remap(np.asarray(img, np.float32), pts[:, 0].reshape(-1, 1), pts[:, 1].reshape(-1, 1),
+                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel().astype(np.float64)
+    ring -= np.median(ring)
+    c1 = abs(np.sum(ring * np.exp(-1j * t)))
+    c2 = abs(np.sum(ring * np.exp(-2j * t)))
+    if not (c2 > 1.5 * c1 and c2 > 4.0 * noise * np.sqrt(RING_SAMPLES)):
+        return None
+    sign = np.sign(ring)
+    sign[sign == 0] = 1
+    crossings = np.nonzero(sign != np.roll(sign, -1))[0]
+    if len(crossings) != 4:
+        return None
+    # sub-sample crossing angles by linear interpolation between the samples around each sign change
+    a = []
+    for k in crossings:
+        k1 = (k + 1) % RING_SAMPLES
+        frac = ring[k] / (ring[k] - ring[k1])
+        a.append((t[k] + frac * (2 * np.pi / RING_SAMPLES)) % (2 * np.pi))
+    a = np.sort(np.array(a))
+    d13 = _wrap(a[2] - a[0] - np.pi)
+    d24 = _wrap(a[3] - a[1] - np.pi)
+    if abs(d13) > LINE_ANGLE_TOL_RAD or abs(d24) > LINE_ANGLE_TOL_RAD:
+        return None
+    e1 = (a[0] + d13 / 2) % np.pi
+    e2 = (a[1] + d24 / 2) % np.pi
+    if _line_angle(e1, e2) < np.radians(20.0):     # both crossings pairs on one line: not a junction
+        return None
+    return np.array([e1, e2])
+
+
+# --- grid ----------------------------------------------------------------------------------------------------------
+
+
+def grow_grid(image: np.ndarray, corners: list[XCorner], max_extent: tuple[int, int] | None = None,
+              max_seeds: int = 12) -> GrownGrid | None:
+    """The largest consistent grid grown from ``corners`` (see the module docstring), or None.
+
+    image : the image the candidates came from (for the square-parity test)
+    max_extent : (cols, rows) of the board's inner corners: a grid wider than the board in both orientations is
+        returned with ``reason`` set (wrong board spec or a grid that jumped rows)
+    max_seeds : seeds tried (strongest first) when the first grid does not cover most candidates
+    """
+    if len(corners) < MIN_GRID_CORNERS:
+        return None
+    img = cv2.GaussianBlur(np.asarray(image, np.float32), (0, 0), 1.0)
+    uv = np.array([c.uv for c in corners])
+    tree = cKDTree(uv)
+    best: dict | None = None
+    used_as_seed = 0
+    for k in range(len(corners)):
+        if used_as_seed >= max_seeds:
+            break
+        if best is not None and k in best["members"]:
+            continue
+        seed = _seed(k, corners, uv, tree)
+        if seed is None:
+            continue
+        used_as_seed += 1
+        grid = _grow(seed, corners, uv, tree, img)
+        if grid is not None and (best is None or len(grid["members"]) > len(best["members"])):
+            best = grid
+            if len(best["members"]) >= 0.8 * len(corners):
+                break
+    if best is None or len(best["members"]) < MIN_GRID_CORNERS:
+        return None
+    ij = np.array(list(best["labels"].keys()), dtype=int)
+    idx = np.array(list(best["labels"].values()), dtype=int)
+    ij = ij - ij.min(axis=0)
+    span = ij.max(axis=0) + 1
+    reason = ""
+    if max_extent is not None:
+        cols, rows = max_extent
+        if not ((span[0] <= cols and span[1] <= rows) or (span[0] <= rows and span[1] <= cols)):
+            reason = (f"a grid of {span[0]}x{span[1]} corners was found, more than the board's {cols}x{rows} "
+                      f"inner corners")
+    if len(np.unique(ij[:, 0])) < 3 or len(np.unique(ij[:, 1])) < 3:
+        reason = reason or f"the corners found span {span[0]}x{span[1]} positions (need 3 rows and 3 columns)"
+    return GrownGrid(uv[idx].astype(np.float64), ij, float(best["contrast"]), reason)
+
+
+def _seed(k: int, corners, uv, tree):
+    """A 3 x 3 seed around candidate k: {(i, j): candidate} with (i, j) in {-1, 0, 1}^2, or None."""
+    c = corners[k]
+    dirs = [np.array([np.cos(a), np.sin(a)]) for a in c.edge_angles_rad]
+    near_d, near_i = tree.query(uv[k], k=min(len(uv), 30))
+    labels = {(0, 0): k}
+    steps = []
+    for axis, d in enumerate(dirs):
+        found = []
+        for sgn in (1, -1):
+            best = None
+            for dist, j in zip(np.atleast_1d(near_d), np.atleast_1d(near_i)):
+                if j == k or dist < 2.0 or not np.isfinite(dist):
+                    continue
+                v = (uv[j] - uv[k]) / dist
+                if np.arccos(np.clip(sgn * v @ d, -1, 1)) > NEIGHBOUR_CONE_RAD:
+                    continue
+                if not _directions_match(corners[j].edge_angles_rad, c.edge_angles_rad):
+                    continue
+                best = (dist, j)
+                break                                   # nearest first
+            if best is None:
+                return None
+            found.append(best)
+        (d_plus, j_plus), (d_minus, j_minus) = found
+        if max(d_plus, d_minus) > 1.6 * min(d_plus, d_minus):
+            return None
+        e = (1, 0) if axis == 0 else (0, 1)
+        labels[e] = j_plus
+        labels[(-e[0], -e[1])] = j_minus
+        steps.append(0.5 * (d_plus + d_minus))
+    # diagonals: predicted by the parallelogram rule, the nearest candidate within the tolerance
+    for di in (-1, 1):
+        for dj in (-1, 1):
+            p = uv[labels[(di, 0)]] + uv[labels[(0, dj)]] - uv[k]
+            dist, j = tree.query(p)
+            if dist < ACCEPT_RADIUS_SQUARES * min(steps) and j not in labels.values():
+                labels[(di, dj)] = int(j)
+    if len(labels) < 7:
+        return None
+    return labels
+
+
+def _grow(labels: dict, corners, uv, tree, img) -> dict | None:
+    labels = dict(labels)
+    H_all = _homography(labels, uv)
+    if H_all is None:
+        return None
+    for q, k in list(labels.items()):
+        pred = _predict(q, labels, uv, min_points=5)
+        if pred is None or not _x_at_grid_scale(img, uv[k], q, pred[3]):
+            if q == (0, 0):
+                return None
+            del labels[q]
+    if len(labels) < 6:
+        return None
+    sign, contrast = _parity_sign(labels, uv, img)
+    if sign == 0:
+        return None
+    members = set(labels.values())
+    for reach in (1, 2, 1):
+        grew = True
+        while grew:
+            grew = False
+            frontier = _frontier(labels, reach)
+            for q in frontier:
+                if q in labels:
+                    continue
+                pred = _predict(q, labels, uv)
+                if pred is None:
+                    continue
+                p, square_px, dirs, H = pred
+                dist, j = tree.query(p)
+                j = int(j)
+                if dist > ACCEPT_RADIUS_SQUARES * square_px or j in members:
+                    continue
+                if not _directions_match(corners[j].edge_angles_rad, dirs):
+                    continue
+                if not _x_at_grid_scale(img, uv[j], q, H):
+                    continue
+                s = _square_alternation(q, labels, uv, img, uv[j])
+                if s is None or np.sign(s) != sign * (-1) ** (q[0] + q[1]) or abs(s) < PARITY_MIN_FRACTION * contrast:
+                    continue
+                labels[q] = j
+                members.add(j)
+                grew = True
+    return {"labels": labels, "members": members, "contrast": contrast}
+
+
+def _x_at_grid_scale(img, p, q, H) -> bool:
+    """The point p is an X-junction of the grid's squares at grid position q: on a circle of GRID_RING_SQUARES
+    squares around q on the board (an ellipse in the image, through the local homography H, shifted onto p) the
+    image changes sign exactly at the four edge directions, within EDGE_PHASE_TOL_RAD (a corner beside a marker's
+    quiet zone or an occluder has one square cut, and its edges miss the point)."""
+    t = np.arange(RING_SAMPLES) * (2 * np.pi / RING_SAMPLES) + np.pi / RING_SAMPLES
+    ring_ij = np.column_stack([q[0] + GRID_RING_SQUARES * np.cos(t), q[1] + GRID_RING_SQUARES * np.sin(t)])
+    pts = _apply_h(H, ring_ij) - _apply_h(H, np.array([q], float))[0] + np.asarray(p)
+    h, w = img.shape
+    if not np.all(np.isfinite(pts)) or pts.min() < 0 or pts[:, 0].max() > w - 1 or pts[:, 1].max() > h - 1:
+        return False
+    radii = np.linalg.norm(pts - p, axis=1)
+    if radii.min() < MIN_RING_RADIUS_PX:
+        return False
+    ring = cv2.remap(img, pts[:, 0].astype(np.float32).reshape(-1, 1), pts[:, 1].astype(np.float32).reshape(-1, 1),
+                     cv2.INTER_LINEAR).ravel().astype(np.float64)
+    ring -= np.median(ring)
+    sign = np.sign(ring)
+    sign[sign == 0] = 1
+    k = np.nonzero(sign != np.roll(sign, -1))[0]
+    if len(k) != 4:
+        return False
+    crossings = (t[k] + np.pi / RING_SAMPLES) % (2 * np.pi)
+    phase = np.abs(_wrap(4 * crossings) / 4)           # distance to the nearest multiple of pi/2
+    return bool(np.all(phase <= EDGE_PHASE_TOL_RAD))
+
+
+def _frontier(labels: dict, reach: int) -> list:
+    """Unlabelled grid positions within ``reach`` of a labelled one, most labelled neighbours first."""
+    counts: dict = {}
+    for (i, j) in labels:
+        for di in range(-reach, reach + 1):
+            for dj in range(-reach, reach + 1):
+                q = (i + di, j + dj)
+                if q not in labels:
+                    counts[q] = counts.get(q, 0) + 1
+    return sorted(counts, key=lambda q: -counts[q])
+
+
+def _predict(q, labels: dict, uv, radius: int = 2, min_points: int = 6):
+    """Predicted pixel of grid position q from a homography of the labelled corners within ``radius`` grid steps
+    (widened to 3 when too few), the local square size (px), the two local edge directions (angles) and the
+    homography (grid -> pixels)."""
+    for r in (radius, radius + 1):
+        near = [(ij, k) for ij, k in labels.items() if max(abs(ij[0] - q[0]), abs(ij[1] - q[1])) <= r]
+        if len(near) >= min_points:
+            break
+    else:
+        return None
+    ij = np.array([n[0] for n in near], float)
+    if len(np.unique(ij[:, 0])) < 2 or len(np.unique(ij[:, 1])) < 2:
+        return None
+    H = _fit_h(ij, uv[[n[1] for n in near]])
+    if H is None:
+        return None
+    pts = _apply_h(H, np.array([q, (q[0] + 1, q[1]), (q[0], q[1] + 1)], float))
+    if not np.all(np.isfinite(pts)):
+        return None
+    e1, e2 = pts[1] - pts[0], pts[2] - pts[0]
+    square = min(np.linalg.norm(e1), np.linalg.norm(e2))
+    dirs = np.array([np.arctan2(e1[1], e1[0]) % np.pi, np.arctan2(e2[1], e2[0]) % np.pi])
+    return pts[0], square, dirs, H
+
+
+def _square_alternation(q, labels: dict, uv, img, at_uv=None) -> float | None:
+    """(a + c) / 2 - (b + d) / 2 of the image at the centres of the four squares around grid position q (a, c the
+    (+, +) and (-, -) squares), predicted by the local homography; None when it cannot be predicted."""
+    near = [(ij, k) for ij, k in labels.items() if max(abs(ij[0] - q[0]), abs(ij[1] - q[1])) <= 2]
+    if len(near) < 4:
+        return None
+    ij = np.array([n[0] for n in near], float)
+    H = _fit_h(ij, uv[[n[1] for n in near]])
+    if H is None:
+        return None
+    centres = _apply_h(H, np.array([(q[0] + 0.5, q[1] + 0.5), (q[0] - 0.5, q[1] - 0.5),
+                                    (q[0] + 0.5, q[1] - 0.5), (q[0] - 0.5, q[1] + 0.5)]))
+    if at_uv is not None:   # centre the squares on the candidate itself
+        centres = centres - _apply_h(H, np.array([q], float))[0] + np.asarray(at_uv)
+    h, w = img.shape
+    if not (np.all(centres >= 0) and np.all(centres[:, 0] <= w - 1) and np.all(centres[:, 1] <= h - 1)):
+        return None
+    vals = cv2.remap(img, centres[:, 0].astype(np.float32).reshape(-1, 1),
+                     centres[:, 1].astype(np.float32).reshape(-1, 1), cv2.INTER_LINEAR).ravel()
+    return float((vals[0] + vals[1]) / 2 - (vals[2] + vals[3]) / 2)
+
+
+def _parity_sign(labels: dict, uv, img) -> tuple[int, float]:
+    """The sign s with alternation(q) ~ s (-1)^(i + j) over the seed, and the seed's median |alternation|."""
+    vals = []
+    for q in labels:
+        a = _square_alternation(q, labels, uv, img)
+        if a is not None:
+            vals.append(a * (-1) ** (q[0] + q[1]))
+    if len(vals) < 4:
+        return 0, 0.0
+    vals = np.array(vals)
+    sign = int(np.sign(np.median(vals)))
+    if np.mean(np.sign(vals) == sign) < 0.8:
+        return 0, 0.0
+    return sign, float(np.median(np.abs(vals)))
+
+
+def _homography(labels: dict, uv):
+    ij = np.array(list(labels.keys()), float)
+    return _fit_h(ij, uv[list(labels.values())])
+
+
+def _fit_h(ij: np.ndarray, pts: np.ndarray):
+    """Homography grid -> pixels by normalised DLT (least squares); None when degenerate."""
+    if len(ij) < 4:
+        return None
+    H, _ = cv2.findHomography(ij.astype(np.float64), pts.astype(np.float64), 0)
+    if H is None or not np.all(np.isfinite(H)):
+        return None
+    return H
+
+
+def _apply_h(H, pts: np.ndarray) -> np.ndarray:
+    p = np.column_stack([pts, np.ones(len(pts))]) @ H.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return p[:, :2] / p[:, 2:3]
+
+
+def _directions_match(a, b) -> bool:
+    """The two edge directions of one corner match those of another (in either order), within tolerance."""
+    a, b = np.asarray(a), np.asarray(b)
+    straight = max(_line_angle(a[0], b[0]), _line_angle(a[1], b[1]))
+    crossed = max(_line_angle(a[0], b[1]), _line_angle(a[1], b[0]))
+    return min(straight, crossed) <= DIRECTION_MATCH_RAD
+
+
+def _line_angle(a: float, b: float) -> float:
+    """Angle between two undirected lines given by their angles, in [0, pi/2]."""
+    d = abs((a - b) % np.pi)
+    return min(d, np.pi - d)
+
+
+def _wrap(a):
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def _refine_peak(resp: np.ndarray, x: int, y: int) -> np.ndarray:
+    """Sub-pixel peak of the response by a separable parabola through the 3 x 3 neighbourhood."""
+    h, w = resp.shape
+    if not (0 < x < w - 1 and 0 < y < h - 1):
+        return np.array([x, y], float)
+    def vertex(m, c, p):
+        den = m - 2 * c + p
+        return 0.0 if den >= 0 else float(np.clip(0.5 * (m - p) / den, -0.5, 0.5))
+    dx = vertex(resp[y, x - 1], resp[y, x], resp[y, x + 1])
+    dy = vertex(resp[y - 1, x], resp[y, x], resp[y + 1, x])
+    return np.array([x + dx, y + dy], float)
+
+
+def _noise(f: np.ndarray) -> float:
+    """Per-pixel noise std from the MAD of horizontal neighbour differences (at least a quarter grey level)."""
+    d = np.diff(f[::2, :], axis=1).ravel()
+    mad = float(np.median(np.abs(d - np.median(d))))
+    return max(1.4826 * mad / np.sqrt(2), 0.25)
