@@ -2,8 +2,10 @@
 
 Board specs (sizes in metres):
 
-- ``chessboard:COLSxROWS:SQUARE_M`` — COLSxROWS are *inner corners* per row and column, OpenCV's ``patternSize``
-  (a board of 10 x 7 squares is ``9x6``).
+- ``chessboard:COLSxROWS:SQUARE_M[:DICT]`` — COLSxROWS are *inner corners* per row and column, OpenCV's
+  ``patternSize`` (a board of 10 x 7 squares is ``9x6``). DICT names the ArUco dictionary of a marker printed over
+  the board's centre (its centre on the board's centre, its x axis along the rows): partial views are then labelled
+  on the board (needed for stereo), not only consistently within the view.
 - ``circles:COLSxROWS:SPACING_M`` — symmetric grid of COLS circles per row, ROWS rows, centre spacing.
 - ``acircles:COLSxROWS:SPACING_M`` — OpenCV's asymmetric grid (``4x11`` for the OpenCV sample): point (i, j) at
   ``((2 i + j % 2) * SPACING_M, j * SPACING_M)``.
@@ -17,7 +19,7 @@ OpenCV's point order. Image points are pixels, centre of the top-left pixel at (
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -39,6 +41,7 @@ class BoardSpec:
     marker_m : ArUco marker side (charuco only), metres
     dictionary : ArUco dictionary name (charuco only)
     diameter_m : circle diameter (circles, acircles; optional, used to correct the perspective bias of blob centres)
+    centre_marker : chessboard only: ArUco dictionary name of a marker printed over the board's centre, or ""
     """
 
     kind: str
@@ -48,6 +51,7 @@ class BoardSpec:
     marker_m: float = 0.0
     dictionary: str = "DICT_5X5_100"
     diameter_m: float = 0.0
+    centre_marker: str = ""
 
     @property
     def pattern_size(self) -> tuple[int, int]:
@@ -86,6 +90,8 @@ class BoardSpec:
 
     def __str__(self) -> str:
         extra = f":{self.marker_m:g}:{self.dictionary}" if self.kind == "charuco" else ""
+        if self.centre_marker:
+            extra = f":{self.centre_marker}"
         return f"{self.kind}:{self.cols}x{self.rows}:{self.pitch_m:g}{extra}"
 
 
@@ -97,7 +103,7 @@ def parse_board(spec: str, key: str = "--board") -> BoardSpec:
     if kind not in KINDS:
         raise InputError(f"unknown board kind {parts[0]!r} in {text!r}", key=key, fix=_SPEC_HELP)
     # fields after the kind: size, then numbers (pitch; charuco: square, marker; circles: spacing[, diameter])
-    n_min, n_max = {"chessboard": (2, 2), "circles": (2, 3), "acircles": (2, 3), "charuco": (3, 4)}[kind]
+    n_min, n_max = {"chessboard": (2, 3), "circles": (2, 3), "acircles": (2, 3), "charuco": (3, 4)}[kind]
     if not n_min <= len(parts) - 1 <= n_max:
         raise InputError(f"{text!r} has {len(parts) - 1} fields after '{kind}:'", key=key, fix=_SPEC_HELP)
     m = re.fullmatch(r"(\d+)[xX](\d+)", parts[1])
@@ -108,7 +114,7 @@ def parse_board(spec: str, key: str = "--board") -> BoardSpec:
     if cols < 2 or rows < 2 or (kind == "charuco" and min(cols, rows) < 3):
         raise InputError(f"board {cols}x{rows} is too small in {text!r}", key=key,
                          fix="give at least 2 points per row and column (3x3 squares for charuco)")
-    numbers = parts[2:4] if kind == "charuco" else parts[2:]
+    numbers = parts[2:4] if kind == "charuco" else parts[2:3] if kind == "chessboard" else parts[2:]
     sizes = []
     for s in numbers:
         try:
@@ -123,22 +129,28 @@ def parse_board(spec: str, key: str = "--board") -> BoardSpec:
                              fix="sizes are in metres: 50 mm is 0.05")
         sizes.append(v)
     if kind == "chessboard":
-        return BoardSpec(kind, cols, rows, sizes[0])
+        marker = _dictionary_name(parts[3], text, key) if len(parts) > 3 else ""
+        return BoardSpec(kind, cols, rows, sizes[0], centre_marker=marker)
     if kind != "charuco":
         diameter = sizes[1] if len(sizes) > 1 else 0.0
         if diameter and diameter >= sizes[0] * (2 if kind == "acircles" else 1):
             raise InputError(f"circle diameter {diameter:g} m does not fit the spacing {sizes[0]:g} m in {text!r}",
                              key=key, fix="circles:COLSxROWS:SPACING_M[:DIAMETER_M]")
         return BoardSpec(kind, cols, rows, sizes[0], diameter_m=diameter)
-    dictionary = parts[4].upper() if len(parts) > 4 else "DICT_5X5_100"
-    aruco = _aruco()
-    if not dictionary.startswith("DICT_") or not hasattr(aruco, dictionary):
-        names = ", ".join(n for n in dir(aruco) if n.startswith("DICT_") and n.upper() == n)
-        raise InputError(f"unknown ArUco dictionary {dictionary!r} in {text!r}", key=key, fix=f"use one of {names}")
+    dictionary = _dictionary_name(parts[4], text, key) if len(parts) > 4 else "DICT_5X5_100"
     if sizes[1] >= sizes[0]:
         raise InputError(f"marker {sizes[1]:g} m must be smaller than the square {sizes[0]:g} m in {text!r}", key=key,
                          fix="charuco:COLSxROWS:SQUARE_M:MARKER_M, e.g. charuco:8x6:0.04:0.03")
     return BoardSpec(kind, cols, rows, sizes[0], marker_m=sizes[1], dictionary=dictionary)
+
+
+def _dictionary_name(name: str, text: str, key: str) -> str:
+    dictionary = name.upper()
+    aruco = _aruco()
+    if not dictionary.startswith("DICT_") or not hasattr(aruco, dictionary):
+        names = ", ".join(n for n in dir(aruco) if n.startswith("DICT_") and n.upper() == n)
+        raise InputError(f"unknown ArUco dictionary {name!r} in {text!r}", key=key, fix=f"use one of {names}")
+    return dictionary
 
 
 def _aruco():
@@ -158,23 +170,43 @@ class Detection:
 
     image_points : (N, 2) float64 pixels
     object_points : (N, 3) float64 board-frame points, metres (same order)
-    method : which detector found them (e.g. "findChessboardCornersSB")
+    method : which detector found them (e.g. "findChessboardCornersSB+saddle fit")
+    point_ids : (N,) int indices into ``board.object_points()`` when the points are the board's own (a whole board,
+        a ChArUco board, or a partial chessboard fixed by its marker); None when the labels are consistent within
+        this view only (a partial chessboard: its own origin; fine for intrinsics, not for stereo)
+    fit_rms_px : chessboards: RMS residual of the board's smooth image fit (a bound on the view's corner noise), px;
+        NaN when not measured
     """
 
     image_points: np.ndarray
     object_points: np.ndarray
     method: str
+    point_ids: np.ndarray | None = None
+    fit_rms_px: float = float("nan")
+
+    @property
+    def complete(self) -> bool:
+        return self.point_ids is not None and len(self.point_ids) == len(np.unique(self.point_ids))
+
+
+@dataclass(frozen=True)
+class BoardSearch:
+    """What a search for the board in one image gave: ``detection`` or None, and ``reason`` when None ("board not
+    found", or why the corners found were rejected)."""
+
+    detection: Detection | None
+    reason: str = ""
 
 
 @dataclass(frozen=True)
 class DetectOptions:
     """Detector settings.
 
-    chessboard_method : "auto" (findChessboardCornersSB, else findChessboardCorners; both refined by cornerSubPix),
-        "sb" or "classic"
+    chessboard_method : "auto" (OpenCV's finders, then X-junctions for partial boards), "opencv" (OpenCV's finders
+        only: whole boards), "xcorners" (X-junctions only)
     blob_color : circles: 0 dark circles on light, 255 light (hot) circles on dark, None tries both
     min_blob_area_px : smallest circle area accepted, pixels (low for 320 x 240 thermal)
-    upscale_below_px : images narrower than this are also searched at 2x and 3x
+    upscale_below_px : circle grids and ChArUco in images narrower than this are also searched at 2x and 3x
     """
 
     chessboard_method: str = "auto"
@@ -184,18 +216,19 @@ class DetectOptions:
 
 
 def detect_board(gray_u8: np.ndarray, board: BoardSpec, options: DetectOptions | None = None,
-                 refine_u8: np.ndarray | None = None, use_sb: bool = True) -> Detection | None:
-    """Find ``board`` in an 8-bit image (see :func:`lasercal.image.load.to_detection_u8`); None when not found.
+                 refine_u8: np.ndarray | None = None, use_sb: bool = True, partial: bool = True) -> BoardSearch:
+    """Find ``board`` in an 8-bit image (see :func:`lasercal.image.load.to_detection_u8`).
 
-    Chessboards: ``findChessboardCornersSB`` (finds more blurred, low-contrast thermal boards), else
-    ``findChessboardCorners``; the corners of either are refined by ``cornerSubPix`` on ``refine_u8`` (default: the
+    Chessboards: :func:`lasercal.image.chessboard.find_chessboard` (OpenCV's finders, then X-junctions for partial
+    views when ``partial``; refined and checked there), on ``refine_u8`` for the sub-pixel step (default: the
     detection image; give a plain percentile stretch when detecting on a CLAHE image: CLAHE's local tone mapping
-    moves corners by ~0.1 px). Small images (< ``options.upscale_below_px`` wide) are also searched at 2x and 3x
-    (cubic) when not found at 1x, by the classic detector only (OpenCV's detectors need squares of more than ~10 px;
-    SB is slow on upscaled images and found no extra board there in our tests). ``use_sb`` False skips SB. Circles:
-    ``findCirclesGrid`` with a :class:`cv2.SimpleBlobDetector` looking for dark or light blobs. ChArUco:
-    ``cv2.aruco.CharucoDetector``.
+    moves corners). ``use_sb`` False skips ``findChessboardCornersSB``. Circles: ``findCirclesGrid`` with a
+    :class:`cv2.SimpleBlobDetector` looking for dark or light blobs, checked by :func:`grid_consistent`. ChArUco:
+    ``cv2.aruco.CharucoDetector``. Small images (< ``options.upscale_below_px`` wide) are also searched at 2x and
+    3x for circle grids and ChArUco boards.
     """
+    from .chessboard import find_chessboard
+
     options = options or DetectOptions()
     img = np.asarray(gray_u8)
     if img.dtype != np.uint8 or img.ndim != 2:
@@ -203,37 +236,41 @@ def detect_board(gray_u8: np.ndarray, board: BoardSpec, options: DetectOptions |
     refine = img if refine_u8 is None else np.asarray(refine_u8)
     if refine.shape != img.shape:
         raise ValueError(f"{refine.shape=} but the detection image is {img.shape}")
+    if board.kind == "chessboard":
+        method = options.chessboard_method
+        if method not in ("auto", "opencv", "xcorners"):
+            raise ValueError(f"chessboard_method={method!r} but expected 'auto', 'opencv' or 'xcorners'")
+        found = find_chessboard(img, board, refine, use_opencv=method != "xcorners", use_sb=use_sb,
+                                use_xcorners=partial and method != "opencv")
+        if not found.found:
+            return BoardSearch(None, found.reason)
+        obj = np.column_stack([found.ij * board.pitch_m, np.zeros(len(found.ij))]).astype(np.float64)
+        ids = (found.ij[:, 1] * board.cols + found.ij[:, 0]).astype(np.int64) if found.absolute else None
+        return BoardSearch(Detection(found.uv, obj, f"{found.method}+{found.refinement}", ids, found.fit_rms_px))
     scales = (1, 2, 3) if img.shape[1] < options.upscale_below_px else (1,)
     for scale in scales:
         big = img if scale == 1 else cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_CUBIC)
-        if board.kind == "chessboard":
-            found = _find_chessboard(big, board, options, use_sb=use_sb and scale == 1)
-        elif board.is_circles:
-            found = _find_circles(big, board, options)
-        else:
-            found = _find_charuco(big, board)
+        found = _find_circles(big, board, options) if board.is_circles else _find_charuco(big, board)
         if found is None:
             continue
-        uv, obj, method = found
+        uv, obj, ids, method = found
         if scale != 1:   # pixel centres: u_big = scale * (u + 1/2) - 1/2
             uv = (uv + 0.5) / scale - 0.5
             method += f" at {scale}x"
-        if board.kind == "chessboard":
-            uv = refine_corners(refine, uv, board)
-        elif board.kind == "charuco":
+        if board.kind == "charuco":
             uv = _refine_points(refine, uv)
-        if board.kind != "charuco" and not grid_consistent(uv, obj):
-            continue          # a corner refined onto the wrong feature: try the next scale / variant
-        return Detection(uv, obj, method)
-    return None
+        elif not grid_consistent(uv, obj):
+            continue          # a blob centre on the wrong feature: try the next scale
+        return BoardSearch(Detection(uv, obj, method, ids))
+    return BoardSearch(None, "board not found")
 
 
 def grid_consistent(uv: np.ndarray, object_points: np.ndarray) -> bool:
     """False when some point of a full grid is off the smooth image of the board.
 
     A cubic polynomial from board to image coordinates absorbs perspective and lens distortion over one board
-    (residuals <= 0.25 px on rendered thermal and visible boards); a corner that cornerSubPix pulled onto a
-    neighbouring edge is off by pixels (3-4 px residuals seen). Threshold: max(1 px, 8 x median residual).
+    (residuals <= 0.25 px on rendered thermal and visible boards); a point on the wrong feature is off by pixels.
+    Threshold: max(1 px, 8 x median residual).
     """
     xy = np.asarray(object_points, dtype=np.float64)[:, :2]
     span = np.ptp(xy, axis=0)
@@ -246,43 +283,10 @@ def grid_consistent(uv: np.ndarray, object_points: np.ndarray) -> bool:
     return bool(r.max() <= max(1.0, 8.0 * float(np.median(r))))
 
 
-def _find_chessboard(img, board, options, use_sb: bool = True):
-    # Measured on rendered boards with known corners (tests/test_intrinsics.py): findChessboardCornersSB's corners
-    # are 0.1-0.4 px off on blurred thermal boards (0.1 px on sharp visible ones) even with CALIB_CB_ACCURACY;
-    # cornerSubPix on either detector's output brings them to 0.05-0.1 px. So the detectors locate, cornerSubPix
-    # refines. The classic detector is the fallback (fast when it succeeds, slow when it fails on large images).
-    n = board.n_points
-    if options.chessboard_method in ("auto", "sb") and (use_sb or options.chessboard_method == "sb"):
-        ok, c = cv2.findChessboardCornersSB(img, board.pattern_size,
-                                            flags=cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE)
-        if ok and c is not None and len(c) == n:
-            return c.reshape(-1, 2).astype(np.float64), board.object_points(), "findChessboardCornersSB+cornerSubPix"
-    if options.chessboard_method in ("auto", "classic"):
-        ok, c = cv2.findChessboardCorners(img, board.pattern_size,
-                                          flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
-        if ok and c is not None and len(c) == n:
-            return c.reshape(-1, 2).astype(np.float64), board.object_points(), "findChessboardCorners+cornerSubPix"
-    return None
-
-
 def _refine_points(img, uv, win: int = 3) -> np.ndarray:
     c = np.asarray(uv, dtype=np.float32).reshape(-1, 1, 2)
     criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-3)
     return cv2.cornerSubPix(img, c, (win, win), (-1, -1), criteria).reshape(-1, 2).astype(np.float64)
-
-
-def refine_corners(img: np.ndarray, corners, board: BoardSpec) -> np.ndarray:
-    """(N, 2) chessboard corners refined by ``cornerSubPix``. Half-window 0.55 x the smallest corner spacing (2 to
-    12 px): measured best on rendered blurred thermal boards (larger windows reach the neighbouring corners, smaller
-    ones see too little of the blurred edges)."""
-    c = np.asarray(corners, dtype=np.float32).reshape(-1, 1, 2)
-    grid = c.reshape(board.rows, board.cols, 2)
-    spacing = min(np.linalg.norm(np.diff(grid, axis=0), axis=2).min(),
-                  np.linalg.norm(np.diff(grid, axis=1), axis=2).min())
-    win = int(np.clip(round(0.55 * spacing), 2, 12))
-    criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-3)
-    c = cv2.cornerSubPix(img, c, (win, win), (-1, -1), criteria)
-    return c.reshape(-1, 2).astype(np.float64)
 
 
 def blob_detector(blob_color: int, min_area_px: float = 8.0, max_area_px: float = 1e6):
@@ -315,7 +319,7 @@ def _find_circles(img, board, options):
             ok, centers = cv2.findCirclesGrid(img, board.pattern_size, flags=flags | extra, blobDetector=detector)
             if ok and centers is not None and len(centers) == len(obj):
                 name = f"findCirclesGrid({'light' if color == 255 else 'dark'} blobs)"
-                return centers.reshape(-1, 2).astype(np.float64), obj, name
+                return centers.reshape(-1, 2).astype(np.float64), obj, np.arange(len(obj)), name
     return None
 
 
@@ -330,40 +334,62 @@ def _find_charuco(img, board):
     if cb.checkCharucoCornersCollinear(ids.reshape(-1, 1).astype(np.int32)):
         return None
     obj = board.object_points()[ids]
-    return corners.reshape(-1, 2).astype(np.float64), obj, "CharucoDetector"
+    return corners.reshape(-1, 2).astype(np.float64), obj, ids, "CharucoDetector"
 
 
 def find_board(image: np.ndarray, board: BoardSpec, *, percentiles=(1.0, 99.0), invert: bool = False,
-               clahe: bool = False, options: DetectOptions | None = None, try_variants: bool | None = None):
+               clahe: bool = False, options: DetectOptions | None = None,
+               try_variants: bool = False) -> Detection | None:
+    """:func:`search_board`'s detection (None when not found or rejected)."""
+    return search_board(image, board, percentiles=percentiles, invert=invert, clahe=clahe, options=options,
+                        try_variants=try_variants).detection
+
+
+def search_board(image: np.ndarray, board: BoardSpec, *, percentiles=(1.0, 99.0), invert: bool = False,
+                 clahe: bool = False, options: DetectOptions | None = None,
+                 try_variants: bool = False) -> BoardSearch:
     """Find ``board`` in a raw image (8- or 16-bit, (H, W)): preprocess with
     :func:`lasercal.image.load.to_detection_u8` and :func:`detect_board`.
 
-    With ``try_variants`` (default: for images narrower than ``options.upscale_below_px``, where each attempt is
-    cheap), a board not found with the given ``invert`` / ``clahe`` is searched again with CLAHE and with the
-    opposite polarity: a heated board with cold (low-emissivity) squares on a cold border needs the inversion that
-    gives OpenCV's detectors their light border, and a low-contrast board under vignetting needs CLAHE. Corners are
-    always refined on the plain stretch (no CLAHE). Returns a :class:`Detection` (``method`` names the variant) or
-    None.
+    With ``try_variants`` (the thermal detection aids; default off), a board that OpenCV's finders miss with the given ``invert`` / ``clahe`` is searched again with CLAHE
+    and with the opposite polarity: a heated board with cold (low-emissivity) squares on a cold border needs the
+    inversion that gives OpenCV's detectors their light border, and a low-contrast board under vignetting needs
+    CLAHE. Partial views (X-junctions, which see either polarity) are searched last, once, on the plain stretch.
+    Corners are always refined on the plain stretch (no CLAHE). Returns a :class:`BoardSearch` (``method`` names
+    the variant).
     """
     from .load import to_detection_u8
 
     options = options or DetectOptions()
     img = np.asarray(image)
-    if try_variants is None:
-        try_variants = img.shape[1] < options.upscale_below_px
     refine = to_detection_u8(img, percentiles=percentiles)
     variants = [(invert, clahe)]
     if try_variants:
         variants += [(invert, True), (not invert, clahe), (not invert, True)]
-    seen = set()
+    chessboard = board.kind == "chessboard"
+    tried = []
+    reason = ""
     for inv, cl in variants:
-        if (inv, cl) in seen:
+        if (inv, cl) in tried:
             continue
-        seen.add((inv, cl))
+        tried.append((inv, cl))
         gray = to_detection_u8(img, percentiles=percentiles, clahe=cl, invert=inv)
-        det = detect_board(gray, board, options, refine_u8=refine, use_sb=len(seen) == 1)   # SB: first variant
-        if det is not None:
+        opts = replace(options, chessboard_method="opencv") if chessboard and options.chessboard_method == "auto" \
+            else options
+        if chessboard and options.chessboard_method == "xcorners":
+            break
+        found = detect_board(gray, board, opts, refine_u8=refine, use_sb=len(tried) == 1)   # SB: first variant
+        if found.detection is not None:
             tags = [t for t, on in (("inverted", inv), ("CLAHE", cl)) if on]
+            det = found.detection
             method = det.method + (f" ({', '.join(tags)})" if tags else "")
-            return Detection(det.image_points, det.object_points, method)
-    return None
+            return BoardSearch(replace(det, method=method))
+        if found.reason != "board not found":
+            reason = reason or found.reason
+    if chessboard and options.chessboard_method in ("auto", "xcorners"):
+        found = detect_board(refine, board, replace(options, chessboard_method="xcorners"), refine_u8=refine)
+        if found.detection is not None:
+            return found
+        if found.reason != "board not found":
+            reason = reason or found.reason
+    return BoardSearch(None, reason or "board not found")

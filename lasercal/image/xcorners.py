@@ -138,60 +138,91 @@ def x_corner_candidates(gray: np.ndarray, scales_px=HESSIAN_SCALES_PX, max_candi
         smoothed[(s, "resp")] = resp
     if not found:
         return []
-    found.sort(reverse=True)
     H, W = f.shape
+    img8 = f if f.dtype == np.uint8 else None
+    if np.asarray(gray).dtype == np.uint8:
+        img8 = np.asarray(gray)
+    else:
+        lo, hi = float(f.min()), float(f.max())
+        img8 = np.clip((f - lo) * (255.0 / max(hi - lo, 1e-6)), 0, 255).astype(np.uint8)
+    criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.05)
+    cands: list[tuple[float, np.ndarray, float, np.ndarray]] = []
+    for s in scales_px:
+        peaks = sorted((c for c in found if c[3] == s), reverse=True)[:4 * max_candidates]
+        if not peaks:
+            continue
+        # Hessian peaks of skewed junctions (steep views) lie pixels off the junction: re-centre them on it by
+        # cornerSubPix (gradients orthogonal to the point's direction) before the ring test
+        pts = np.array([[x, y] for _, x, y, _ in peaks], np.float32).reshape(-1, 1, 2)
+        win = max(2, int(round(2 * s)))
+        inside = ((pts[:, 0, 0] > win + 1) & (pts[:, 0, 0] < W - win - 2) & (pts[:, 0, 1] > win + 1) &
+                  (pts[:, 0, 1] < H - win - 2))
+        if inside.any():
+            pts[inside] = cv2.cornerSubPix(img8, np.ascontiguousarray(pts[inside]), (win, win), (-1, -1), criteria)
+        pts = pts.reshape(-1, 2).astype(np.float64)
+        r = RING_RADIUS_SCALES * s + 1.0
+        ok_pos = (pts[:, 0] >= r) & (pts[:, 0] <= W - 1 - r) & (pts[:, 1] >= r) & (pts[:, 1] <= H - 1 - r)
+        ok_pos &= np.hypot(pts[:, 0] - [p[1] for p in peaks], pts[:, 1] - [p[2] for p in peaks]) <= 2 * r
+        idx = np.nonzero(ok_pos)[0]
+        angles = ring_edge_angles_batch(smoothed[s], pts[idx], r, noise)
+        for k, a in zip(idx, angles):
+            if a is not None:
+                cands.append((peaks[k][0], pts[k], s, a))
+    cands.sort(key=lambda c: -c[0])
     out: list[XCorner] = []
-    taken = np.zeros((0, 2))
-    for strength, x, y, s in found:
+    cells: dict = {}
+    for strength, uv, s, a in cands:
+        cell = (int(uv[0]) // 8, int(uv[1]) // 8)
+        near = [out[k].uv for dx in (-1, 0, 1) for dy in (-1, 0, 1) for k in cells.get((cell[0] + dx, cell[1] + dy),
+                                                                                          ())]
+        if near and min(np.hypot(*(q - uv)) for q in near) < max(2.0, s):
+            continue                        # the same junction at another scale, or two peaks on one junction
+        cells.setdefault(cell, []).append(len(out))
+        out.append(XCorner(uv, a, strength, s))
         if len(out) >= max_candidates:
             break
-        if len(taken) and np.min(np.hypot(taken[:, 0] - x, taken[:, 1] - y)) < max(2.0, s):
-            continue                        # the same saddle at another scale
-        uv = _refine_peak(smoothed[(s, "resp")], x, y)
-        r = RING_RADIUS_SCALES * s + 1.0
-        if not (r <= uv[0] <= W - 1 - r and r <= uv[1] <= H - 1 - r):
-            continue
-        angles = ring_edge_angles(smoothed[s], uv, r, noise)
-        if angles is None:
-            continue
-        out.append(XCorner(uv, angles, strength, s))
-        taken = np.vstack([taken, uv])
     return out
 
 
 def ring_edge_angles(img: np.ndarray, uv, radius_px: float, noise: float = 0.0) -> np.ndarray | None:
     """(2,) directions in [0, pi) of the two edges through ``uv``, from a ring of radius ``radius_px`` that must
     cross exactly four edges lying on two lines through the point (an X-junction); None otherwise."""
+    return ring_edge_angles_batch(img, np.asarray(uv, float).reshape(1, 2), radius_px, noise)[0]
+
+
+def ring_edge_angles_batch(img: np.ndarray, uv: np.ndarray, radius_px: float, noise: float = 0.0) -> list:
+    """:func:`ring_edge_angles` for (N, 2) points at once."""
     t = np.arange(RING_SAMPLES) * (2 * np.pi / RING_SAMPLES)
-    pts = np.column_stack([uv[0] + radius_px * np.cos(t), uv[1] + radius_px * np.sin(t)]).astype(np.float32)
-    ring = cv2.remap(np.asarray(img, np.float32), pts[:, 0].reshape(-1, 1), pts[:, 1].reshape(-1, 1),
-                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel().astype(np.float64)
-    ring -= np.median(ring)
-    c1 = abs(np.sum(ring * np.exp(-1j * t)))
-    c2 = abs(np.sum(ring * np.exp(-2j * t)))
-    if not (c2 > 1.5 * c1 and c2 > 4.0 * noise * np.sqrt(RING_SAMPLES)):
-        return None
-    sign = np.sign(ring)
-    sign[sign == 0] = 1
-    crossings = np.nonzero(sign != np.roll(sign, -1))[0]
-    if len(crossings) != 4:
-        return None
-    # sub-sample crossing angles by linear interpolation between the samples around each sign change
-    a = []
-    for k in crossings:
+    mx = (uv[:, 0:1] + radius_px * np.cos(t)[None, :]).astype(np.float32)
+    my = (uv[:, 1:2] + radius_px * np.sin(t)[None, :]).astype(np.float32)
+    rings = cv2.remap(np.asarray(img, np.float32), mx, my, cv2.INTER_LINEAR,
+                      borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+    # the level between the two colours (a median would sit on the wider colour of a skewed junction)
+    lo, hi = np.percentile(rings, [10, 90], axis=1)
+    rings -= (0.5 * (lo + hi))[:, None]
+    c1 = np.abs(rings @ np.exp(-1j * t))
+    c2 = np.abs(rings @ np.exp(-2j * t))
+    ok = (c2 > 1.5 * c1) & (c2 > 4.0 * noise * np.sqrt(RING_SAMPLES))
+    sign = np.where(rings >= 0, 1, -1)
+    change = sign != np.roll(sign, -1, axis=1)
+    ok &= change.sum(axis=1) == 4
+    out: list = [None] * len(uv)
+    step = 2 * np.pi / RING_SAMPLES
+    for n in np.nonzero(ok)[0]:
+        ring = rings[n]
+        k = np.nonzero(change[n])[0]
         k1 = (k + 1) % RING_SAMPLES
-        frac = ring[k] / (ring[k] - ring[k1])
-        a.append((t[k] + frac * (2 * np.pi / RING_SAMPLES)) % (2 * np.pi))
-    a = np.sort(np.array(a))
-    d13 = _wrap(a[2] - a[0] - np.pi)
-    d24 = _wrap(a[3] - a[1] - np.pi)
-    if abs(d13) > LINE_ANGLE_TOL_RAD or abs(d24) > LINE_ANGLE_TOL_RAD:
-        return None
-    e1 = (a[0] + d13 / 2) % np.pi
-    e2 = (a[1] + d24 / 2) % np.pi
-    if _line_angle(e1, e2) < np.radians(20.0):     # both crossings pairs on one line: not a junction
-        return None
-    return np.array([e1, e2])
+        a = np.sort((t[k] + ring[k] / (ring[k] - ring[k1]) * step) % (2 * np.pi))
+        d13 = _wrap(a[2] - a[0] - np.pi)
+        d24 = _wrap(a[3] - a[1] - np.pi)
+        if abs(d13) > LINE_ANGLE_TOL_RAD or abs(d24) > LINE_ANGLE_TOL_RAD:
+            continue
+        e1 = (a[0] + d13 / 2) % np.pi
+        e2 = (a[1] + d24 / 2) % np.pi
+        if _line_angle(e1, e2) < np.radians(20.0):     # both crossing pairs on one line: not a junction
+            continue
+        out[n] = np.array([e1, e2])
+    return out
 
 
 # --- grid ----------------------------------------------------------------------------------------------------------
@@ -349,7 +380,8 @@ def _x_at_grid_scale(img, p, q, H) -> bool:
         return False
     ring = cv2.remap(img, pts[:, 0].astype(np.float32).reshape(-1, 1), pts[:, 1].astype(np.float32).reshape(-1, 1),
                      cv2.INTER_LINEAR).ravel().astype(np.float64)
-    ring -= np.median(ring)
+    lo, hi = np.percentile(ring, [10, 90])
+    ring -= 0.5 * (lo + hi)
     sign = np.sign(ring)
     sign[sign == 0] = 1
     k = np.nonzero(sign != np.roll(sign, -1))[0]

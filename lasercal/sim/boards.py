@@ -91,6 +91,9 @@ class BoardImaging:
     jpeg_quality : JPEG-compress the 8-bit output at this quality (None: no compression)
     vignetting : visible: relative darkening at the image corners
     occluders : :class:`Occluder` ellipses drawn in front of the board
+    square_jitter : standard deviation of a per-square level offset (a sun-heated board is not heated evenly: in
+        thermal_board_czha626 two dark squares at one corner read 103 and 125 grey levels); it moves the intensity
+        saddle of a corner off the geometric corner while the edges stay in place
     """
 
     modality: str = "visible"
@@ -109,6 +112,7 @@ class BoardImaging:
     jpeg_quality: int | None = None
     vignetting: float = 0.0
     occluders: tuple = field(default_factory=tuple)
+    square_jitter: float = 0.0
 
 
 def thermal_imaging(contrast_k: float = 2.0, *, output: str = "u8", netd_k: float = 0.06, blur_sigma_px: float = 1.0,
@@ -155,7 +159,7 @@ def render_board(camera: CameraModel, T_cam_board, board: BoardSpec, imaging: Bo
     S = int(imaging.supersample)
     rays = _sample_rays(low.width, low.height, low.K.tobytes(), low.dist.tobytes(), low.distortion_model, S)
     xy, front = _board_coordinates(rays, T)
-    tex = _Texture(board, imaging, marker, margin_squares)
+    tex = _Texture(board, imaging, marker, margin_squares, rng)
     level = tex(xy)
     level[~front] = np.nan
     bg = _background(low.width, low.height, S, imaging, rng)
@@ -234,13 +238,17 @@ def random_board_pose(camera: CameraModel, board: BoardSpec, rng: np.random.Gene
 class _Texture:
     """The board's level at board-plane points (x, y) metres (board frame of the module docstring)."""
 
-    def __init__(self, board: BoardSpec, imaging: BoardImaging, marker: MarkerSpec | None, margin_squares: float):
+    def __init__(self, board: BoardSpec, imaging: BoardImaging, marker: MarkerSpec | None, margin_squares: float,
+                 rng: np.random.Generator):
         self.p = board.pitch_m
         self.cols, self.rows = board.cols, board.rows
         self.dark, self.light = imaging.dark, imaging.light
         self.border = imaging.light if imaging.border is None else imaging.border
         self.margin = margin_squares * self.p
         self.marker = marker
+        self.jitter = None
+        if imaging.square_jitter > 0:
+            self.jitter = rng.normal(0.0, imaging.square_jitter, (board.rows + 1, board.cols + 1)).astype(np.float32)
         if marker is not None:
             aruco = cv2.aruco
             dictionary = aruco.getPredefinedDictionary(getattr(aruco, marker.dictionary))
@@ -259,6 +267,10 @@ class _Texture:
         m = self.margin / self.p
         in_squares = (i >= -1) & (i < self.cols) & (j >= -1) & (j < self.rows)
         in_board = (x >= -1 - m) & (x < self.cols + m) & (y >= -1 - m) & (y < self.rows + m)
+        if self.jitter is not None:
+            jj = np.clip(j + 1, 0, self.rows).astype(np.intp)
+            ii = np.clip(i + 1, 0, self.cols).astype(np.intp)
+            level += self.jitter[jj, ii]
         level[~in_squares] = self.border
         if self.marker is not None:
             self._draw_marker(xy, level)

@@ -1,0 +1,299 @@
+"""Find a chessboard's inner corners in one 8-bit image: whole boards, partial ones, and checks that reject wrong ones.
+
+:func:`find_chessboard` tries, in order of cost,
+
+1. ``cv2.findChessboardCorners`` (the classic detector: fast when it succeeds, on sharp visible boards),
+2. ``cv2.findChessboardCornersSB`` (the sector-based detector: blurred and low-contrast thermal boards; no
+   ``CALIB_CB_NORMALIZE_IMAGE``, which lost 34 of the 47 real LWIR views of thermal_board_czha626),
+3. X-junctions and a grid grown from them (:mod:`lasercal.image.xcorners`): boards cut by the border, under a
+   marker or an occluder, steeply inclined -- the corners the view has, labelled consistently within the view,
+   or, when the board carries an ArUco marker over its centre (``chessboard:COLSxROWS:SQUARE_M:DICT``), labelled
+   on the board from the marker's position and orientation.
+
+The corners are then refined (:mod:`lasercal.image.corner_refine`: several refinements, the best-fitting kept) and
+checked (:func:`grid_problem`): every cell of the grid must be a convex quadrilateral of the same orientation as the
+others (a mirrored, folded or shuffled grid has some that are not), spacing along rows and columns changes smoothly
+(perspective and distortion change it slowly; a skipped or repeated row jumps), and the corners fit the board's
+smooth image (:func:`lasercal.image.corner_refine.smooth_fit_rms`) with no corner off it by more than
+``MISPLACED_CORNER_PX`` (a corner refined onto a neighbouring feature). A whole-board detection also must not be
+part of a larger board: X-junctions just outside it mean the spec counts fewer corners than the board has (a
+sub-board spec), and the view is rejected with that reason rather than trusted.
+
+Grid positions ``ij`` are (column, row) of the board's inner corners, OpenCV's order ``k = row * cols + col``.
+Pixels are OpenCV's (the centre of the top-left pixel is (0, 0)).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from . import xcorners
+from .corner_refine import refine_corners, smooth_fit_residuals
+
+CLASSIC_FLAGS = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
+SB_FLAGS = 0
+"""Measured on thermal_board_czha626 (47 real LWIR views): SB without flags 47/47, with NORMALIZE_IMAGE 13/47, with
+NORMALIZE_IMAGE | EXHAUSTIVE 34/47; ACCURACY changed the calibration by 0.3 px in fx at 3x the time."""
+
+MISPLACED_CORNER_PX = 1.0
+MISPLACED_CORNER_SIGMAS = 6.0
+"""A corner off the board's smooth image by more than both (px; robust standard deviations of the others) was
+placed on the wrong feature."""
+
+MAX_PRUNED_FRACTION = 0.1
+"""A grid grown from X-junctions may lose up to this fraction of its corners as misplaced; more is a bad view."""
+
+SPACING_STEP_LIMIT = 0.3
+"""Neighbouring spacings along a row or column differ by at most this fraction (perspective and distortion change
+them by a few percent per square; a skipped or repeated row changes them by 50 % or more)."""
+
+OUTSIDE_X_FRACTION = 0.5
+"""A whole-board detection with X-junctions at this fraction of the positions just outside one of its sides is
+part of a larger board."""
+
+
+@dataclass(frozen=True)
+class ChessboardFind:
+    """The result of :func:`find_chessboard`.
+
+    uv : (N, 2) float64 px, or None when nothing usable was found
+    ij : (N, 2) int (column, row) board positions of the corners (see ``absolute``)
+    absolute : True when ``ij`` are the board's own positions (a whole board in OpenCV's order, or fixed by the
+        marker); False when they are consistent within this view only (origin and direction arbitrary)
+    method : the detector ("findChessboardCorners", "findChessboardCornersSB", "x-junctions", "... + marker")
+    refinement : the sub-pixel refinement kept
+    fit_rms_px : RMS residual of the board's smooth image fit after refinement (the view's corner noise bound)
+    reason : when ``uv`` is None, why (not found, or found and rejected by the checks)
+    """
+
+    uv: np.ndarray | None
+    ij: np.ndarray | None
+    absolute: bool = False
+    method: str = ""
+    refinement: str = ""
+    fit_rms_px: float = float("nan")
+    reason: str = ""
+
+    @property
+    def found(self) -> bool:
+        return self.uv is not None
+
+
+def find_chessboard(gray: np.ndarray, board, refine_gray: np.ndarray | None = None, *, use_opencv: bool = True,
+                    use_sb: bool = True, use_xcorners: bool = True) -> ChessboardFind:
+    """Find ``board`` (a chessboard :class:`~lasercal.image.boards.BoardSpec`) in ``gray`` ((H, W) uint8); corners
+    are refined on ``refine_gray`` (default ``gray``; a plain stretch when ``gray`` is CLAHE-equalised). See the
+    module docstring."""
+    img = np.asarray(gray)
+    if img.dtype != np.uint8 or img.ndim != 2:
+        raise ValueError(f"{img.dtype=}, {img.shape=} but expected (H, W) uint8")
+    refine = img if refine_gray is None else np.asarray(refine_gray)
+    reasons = []
+    if use_opencv:
+        whole = find_whole_board(img, board, use_sb=use_sb)
+        if whole is not None:
+            uv, method = whole
+            ij = grid_positions(board)
+            found = _refined_and_checked(refine, uv, ij, True, method, board, prune=False)
+            if found.found:
+                larger = _part_of_larger_board(refine, found.uv, found.ij, board)
+                if larger:
+                    return ChessboardFind(None, None, reason=larger)
+                return found
+            reasons.append(found.reason)
+    if use_xcorners:
+        found = find_partial_board(img, board, refine)
+        if found.found:
+            return found
+        if found.reason:
+            reasons.append(found.reason)
+    return ChessboardFind(None, None, reason="; ".join(r for r in reasons if r) or "board not found")
+
+
+def find_whole_board(img: np.ndarray, board, use_sb: bool = True):
+    """(uv (N, 2), detector name) from OpenCV's finders, or None."""
+    n = board.n_points
+    ok, c = cv2.findChessboardCorners(img, board.pattern_size, flags=CLASSIC_FLAGS)
+    if ok and c is not None and len(c) == n:
+        return c.reshape(-1, 2).astype(np.float64), "findChessboardCorners"
+    if use_sb:
+        ok, c = cv2.findChessboardCornersSB(img, board.pattern_size, flags=SB_FLAGS)
+        if ok and c is not None and len(c) == n:
+            return c.reshape(-1, 2).astype(np.float64), "findChessboardCornersSB"
+    return None
+
+
+def find_partial_board(img: np.ndarray, board, refine: np.ndarray | None = None) -> ChessboardFind:
+    """The corners a view has, from X-junctions (see the module docstring)."""
+    refine = img if refine is None else refine
+    candidates = xcorners.x_corner_candidates(img)
+    grid = xcorners.grow_grid(img, candidates, max_extent=board.pattern_size)
+    if grid is None:
+        return ChessboardFind(None, None, reason="board not found")
+    if grid.reason:
+        return ChessboardFind(None, None, reason=grid.reason)
+    ij = _orient_to_board(grid.ij, board)
+    method = "x-junctions"
+    absolute = False
+    if getattr(board, "centre_marker", ""):
+        fixed = marker_positions(img, grid.uv, ij, board)
+        if fixed is not None:
+            ij, absolute, method = fixed, True, "x-junctions + marker"
+    return _refined_and_checked(refine, grid.uv, ij, absolute, method, board, prune=True)
+
+
+def grid_positions(board) -> np.ndarray:
+    """(cols * rows, 2) int (column, row) of the board's corners in OpenCV's order."""
+    k = np.arange(board.cols * board.rows)
+    return np.column_stack([k % board.cols, k // board.cols])
+
+
+def _orient_to_board(ij: np.ndarray, board) -> np.ndarray:
+    """Grid coordinates with the longer extent along the board's longer side (a label consistent within the view),
+    origin at 0."""
+    ij = ij - ij.min(axis=0)
+    span = ij.max(axis=0) + 1
+    fits = span[0] <= board.cols and span[1] <= board.rows
+    if not fits:
+        ij = ij[:, ::-1]
+    return ij
+
+
+def _refined_and_checked(refine_img, uv, ij, absolute, method, board, prune: bool) -> ChessboardFind:
+    ref = refine_corners(refine_img, uv, ij, detector_label=method)
+    uv_r, ij_r = ref.uv, np.asarray(ij)
+    bad = misplaced_corners(uv_r, ij_r)
+    if bad.any():
+        if not prune or bad.mean() > MAX_PRUNED_FRACTION:
+            res, _ = smooth_fit_residuals(uv_r, ij_r)
+            worst = float(np.linalg.norm(res, axis=1).max())
+            return ChessboardFind(None, None, reason=f"{int(bad.sum())} of {len(uv_r)} corners off the board's image "
+                                                      f"by up to {worst:.1f} px (misplaced corners)")
+        uv_r, ij_r = uv_r[~bad], ij_r[~bad]
+        if len(uv_r) < xcorners.MIN_GRID_CORNERS:
+            return ChessboardFind(None, None, reason="too few corners left after removing misplaced ones")
+    problem = grid_problem(uv_r, ij_r)
+    if problem:
+        return ChessboardFind(None, None, reason=problem)
+    fit = smooth_fit_residuals(uv_r, ij_r)
+    rms = float(np.sqrt((fit[0] ** 2).sum() / max(fit[1], 1)))
+    return ChessboardFind(uv_r, ij_r, absolute, method, ref.method, rms)
+
+
+def misplaced_corners(uv: np.ndarray, ij: np.ndarray) -> np.ndarray:
+    """(N,) bool: corners off the board's smooth image by more than MISPLACED_CORNER_PX and MISPLACED_CORNER_SIGMAS
+    robust standard deviations."""
+    res, _ = smooth_fit_residuals(uv, ij)
+    r = np.linalg.norm(res, axis=1)
+    sigma = 1.4826 * float(np.median(r)) / 1.18        # median of a 2D Rayleigh radius is 1.18 sigma
+    return r > max(MISPLACED_CORNER_PX, MISPLACED_CORNER_SIGMAS * sigma)
+
+
+def grid_problem(uv: np.ndarray, ij: np.ndarray) -> str:
+    """Why the labelled corners cannot be a planar board's image, or "" when they can (see the module docstring).
+
+    uv : (N, 2) px; ij : (N, 2) integer grid positions (unique)
+    """
+    uv = np.asarray(uv, float)
+    ij = np.asarray(ij, int)
+    index = {tuple(q): k for k, q in enumerate(ij)}
+    if len(index) != len(ij):
+        return "two corners share one board position"
+    signs, concave = [], 0
+    for (i, j), k in index.items():
+        quad = [index.get(q) for q in ((i, j), (i + 1, j), (i + 1, j + 1), (i, j + 1))]
+        if None in quad:
+            continue
+        p = uv[quad]
+        e = np.roll(p, -1, axis=0) - p
+        cross = e[:, 0] * np.roll(e, -1, axis=0)[:, 1] - e[:, 1] * np.roll(e, -1, axis=0)[:, 0]
+        if not (np.all(cross > 0) or np.all(cross < 0)):
+            concave += 1
+            continue
+        signs.append(np.sign(cross[0]))
+    if concave:
+        return f"{concave} cells of the grid are not convex quadrilaterals (corners out of order)"
+    if signs and len(set(signs)) > 1:
+        n_minor = min(signs.count(1.0), signs.count(-1.0))
+        return f"{n_minor} of {len(signs)} cells are mirrored against the others (corners out of order)"
+    worst = 0.0
+    for axis in (0, 1):
+        step = np.zeros(2, int)
+        step[axis] = 1
+        for (i, j), k in index.items():
+            a, b = index.get((i + step[0], j + step[1])), index.get((i + 2 * step[0], j + 2 * step[1]))
+            if a is None or b is None:
+                continue
+            d1, d2 = np.linalg.norm(uv[a] - uv[k]), np.linalg.norm(uv[b] - uv[a])
+            if min(d1, d2) <= 0:
+                return "two corners coincide"
+            worst = max(worst, abs(np.log(d2 / d1)))
+    if worst > np.log1p(SPACING_STEP_LIMIT):
+        return (f"corner spacing jumps by {100 * (np.exp(worst) - 1):.0f} % between neighbouring squares "
+                "(a skipped or repeated row or column)")
+    return ""
+
+
+def _part_of_larger_board(img, uv, ij, board) -> str:
+    """A reason when X-junctions continue the grid beyond one of its sides (the spec counts fewer corners than the
+    board has), else ""."""
+    blurred = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 1.0)
+    H, _ = cv2.findHomography(ij.astype(np.float64), uv, 0)
+    if H is None:
+        return ""
+    cols, rows = board.cols, board.rows
+    sides = {"left": [(-1, j) for j in range(rows)], "right": [(cols, j) for j in range(rows)],
+             "top": [(i, -1) for i in range(cols)], "bottom": [(i, rows) for i in range(cols)]}
+    labels = {tuple(q): k for k, q in enumerate(ij)}
+    for name, positions in sides.items():
+        hits = tested = 0
+        for q in positions:
+            near = [(p, k) for p, k in labels.items() if max(abs(p[0] - q[0]), abs(p[1] - q[1])) <= 2]
+            if len(near) < 4:
+                continue
+            Hl, _ = cv2.findHomography(np.array([n[0] for n in near], float), uv[[n[1] for n in near]], 0)
+            if Hl is None:
+                continue
+            p = xcorners._apply_h(Hl, np.array([q], float))[0]
+            h, w = img.shape
+            if not (0 <= p[0] <= w - 1 and 0 <= p[1] <= h - 1):
+                continue
+            tested += 1
+            hits += bool(xcorners._x_at_grid_scale(blurred, p, q, Hl))
+        if tested >= 2 and hits >= OUTSIDE_X_FRACTION * tested:
+            return (f"the board continues beyond the {cols}x{rows} corners found ({hits} of {tested} positions past "
+                    f"its {name} side are corners too): the spec counts fewer inner corners than the board has")
+    return ""
+
+
+def marker_positions(img, uv, ij, board):
+    """Board positions of grid corners ``ij`` (consistent within the view) fixed by the ArUco marker printed over
+    the board's centre (its centre on the board's centre, its x axis along the board's columns); None when no
+    marker is found or it does not sit on the grid as expected."""
+    aruco = cv2.aruco
+    dictionary = aruco.getPredefinedDictionary(getattr(aruco, board.centre_marker))
+    corners, ids, _ = aruco.ArucoDetector(dictionary, aruco.DetectorParameters()).detectMarkers(img)
+    if ids is None or len(ids) == 0:
+        return None
+    m = np.asarray(corners[0], float).reshape(4, 2)
+    H, _ = cv2.findHomography(uv, ij.astype(np.float64), 0)          # pixels -> grid
+    if H is None:
+        return None
+    m_grid = xcorners._apply_h(H, m)
+    centre = m_grid.mean(axis=0)
+    ax = (m_grid[1] - m_grid[0]) + (m_grid[2] - m_grid[3])
+    ay = (m_grid[3] - m_grid[0]) + (m_grid[2] - m_grid[1])
+    A = np.array([np.round(ax / np.linalg.norm(ax)), np.round(ay / np.linalg.norm(ay))])   # grid -> board axes
+    if abs(round(np.linalg.det(A))) != 1 or np.abs(np.abs(A).sum(axis=1) - 1).max() > 0:
+        return None
+    board_centre = np.array([(board.cols - 1) / 2, (board.rows - 1) / 2])
+    offset = board_centre - A @ centre
+    if np.abs(offset - np.round(offset)).max() > 0.3:
+        return None
+    out = (ij @ A.T + np.round(offset)).astype(int)
+    if out.min() < 0 or np.any(out.max(axis=0) > [board.cols - 1, board.rows - 1]):
+        return None
+    return out
