@@ -15,7 +15,7 @@ from lasercal.cli import main
 from lasercal.geometry.camera import CameraModel
 from lasercal.geometry.pose import T_from_R_t, look_at
 from lasercal.image.boards import find_board, parse_board
-from lasercal.image.intrinsics import BoardView, calibrate
+from lasercal.image.intrinsics import BoardView, IntrinsicsOptions, calibrate
 from lasercal.image.load import read_image, to_detection_u8
 from lasercal.sim.render import (ThermalOptions, VisibleOptions, render_thermal_clean, render_visible_clean,
                                  thermal_counts, visible_gray)
@@ -197,11 +197,12 @@ def test_cli_board_never_found(tmp_path, capsys):
         p = tmp_path / f"t{k}.png"
         cv2.imwrite(str(p), img)
         paths.append(str(p))
-    rc = main(["intrinsics", *paths, "--board", "chessboard:10x7:0.05", "--out", str(tmp_path / "c.yaml"),
-               "--thermal"])
+    # a spec with fewer corners than the board: every view holds a larger grid, none is taken
+    rc = main(["intrinsics", *paths, "--board", "chessboard:4x3:0.05", "--out", str(tmp_path / "c.yaml"),
+               "--thermal", "--quiet"])
     err = capsys.readouterr().err
-    assert rc == 2 and err.startswith("error: ") and len(err.strip().splitlines()) == 1
-    assert "t0.png" in err and "COLSxROWS" in err and "--invert" in err
+    assert rc == 2 and err.startswith("error: ") and len(err.strip().splitlines()) == 1, err
+    assert "t0.png" in err and "COLSxROWS" in err and "--invert" in err and "fewer inner corners" in err, err
     assert not (tmp_path / "c.yaml").exists()
 
 
@@ -210,13 +211,10 @@ def test_cli_bad_files(tmp_path, capsys):
     cv2.imwrite(str(good), np.full((240, 320), 29000, np.uint16))
     odd = tmp_path / "odd.png"
     cv2.imwrite(str(odd), np.full((480, 640), 29000, np.uint16))
-    eight = tmp_path / "eight.png"
-    cv2.imwrite(str(eight), np.full((240, 320), 100, np.uint8))
     broken = tmp_path / "broken.png"
     broken.write_bytes(b"\x89PNG\r\n\x1a\n not really")
     base = ["--board", "chessboard:9x6:0.05", "--out", str(tmp_path / "c.yaml")]
     cases = [([good, good.with_name("b.png"), odd], "odd.png", "640x480"),
-             ([good, eight], "eight.png", "16-bit"),
              ([good, broken], "broken.png", "not a readable image"),
              ([good, tmp_path / "missing.png"], "missing.png", "not found")]
     cv2.imwrite(str(good.with_name("b.png")), np.full((240, 320), 29000, np.uint16))
@@ -247,7 +245,7 @@ def test_outlier_view_rejected():
     bad = views[4]
     views[4] = BoardView(bad.name, bad.image_points + rng.normal(0, 1.5, bad.image_points.shape), bad.object_points)
     views.append(BoardView("blank"))
-    result = calibrate(views, BOARD, (320, 240))
+    result = calibrate(views, BOARD, (320, 240), IntrinsicsOptions(bootstrap=0))
     assert {r.name: r.reason for r in result.rejected} == {"f004": "outlier", "blank": "board not found"}
     _check_within_sigma(result, THERMAL, "outlier test")
 
@@ -255,8 +253,8 @@ def test_outlier_view_rejected():
 def test_frame_selection_within_noise_of_all():
     rng = np.random.default_rng(4)
     views = _synthetic_views(120, rng)        # 300 views: selection 0.6 s, calibrating all 300 ~27 s
-    full = calibrate(views, BOARD, (320, 240))
-    sel = calibrate(views, BOARD, (320, 240), max_views=24)
+    full = calibrate(views, BOARD, (320, 240), IntrinsicsOptions(bootstrap=0))
+    sel = calibrate(views, BOARD, (320, 240), IntrinsicsOptions(max_views=24, bootstrap=0))
     s = sel.selection
     print(f"selection: {s.n_selected} of {s.n_candidates} in {s.seconds:.2f} s (calibrate total {sel.seconds:.2f} s, "
           f"all {s.n_candidates}: {full.seconds:.2f} s), log det ratio {s.logdet_ratio:.2f}")
@@ -267,7 +265,7 @@ def test_frame_selection_within_noise_of_all():
               f"sigma(all) {full.std[key]:.3f}")
         assert abs(diff) < 3 * sel.std[key]
     # D-optimal beats the same number of evenly spaced views on the determinant of the covariance
-    even = calibrate(views[::5], BOARD, (320, 240))
+    even = calibrate(views[::5], BOARD, (320, 240), IntrinsicsOptions(bootstrap=0))
     assert np.linalg.slogdet(sel.covariance)[1] < np.linalg.slogdet(even.covariance)[1]
     _check_within_sigma(sel, THERMAL, "selected")
 
@@ -275,10 +273,10 @@ def test_frame_selection_within_noise_of_all():
 def test_std_matches_own_jacobian_and_equidistant_runs():
     rng = np.random.default_rng(5)
     views = _synthetic_views(20, rng)
-    r = calibrate(views, BOARD, (320, 240))
+    r = calibrate(views, BOARD, (320, 240), IntrinsicsOptions(bootstrap=0))
     own = np.sqrt(np.diag(r.covariance))
     opencv = np.array([r.std[k] for k in r.param_names])
     assert np.allclose(own, opencv, rtol=0.05), (own, opencv)
     fish = CameraModel(320, 240, THERMAL.K, [0.02, -0.01, 0.003, 0.0], "equidistant")
-    rf = calibrate(_synthetic_views(20, rng, camera=fish), BOARD, (320, 240), model="equidistant")
+    rf = calibrate(_synthetic_views(20, rng, camera=fish), BOARD, (320, 240), IntrinsicsOptions(model="equidistant", bootstrap=0))
     _check_within_sigma(rf, fish, "equidistant")

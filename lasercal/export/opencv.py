@@ -30,6 +30,47 @@ def _string(s: str) -> str:
     return '"' + str(s).replace("\\", "\\\\").replace('"', '\\"') + '"'
 
 
+def intrinsics_yaml(model, *, header_lines=(), fields=(), time_text: str | None = None) -> str:
+    """One FileStorage document (``%YAML:1.0``) with a camera's intrinsics only, as OpenCV's
+    samples/cpp/calibration.cpp writes them: ``calibration_time``, ``image_width``, ``image_height``,
+    ``camera_name``, ``camera_matrix``, ``distortion_model``, ``distortion_coefficients``, then ``fields``:
+    (name, value) pairs in order, a value being an int, a float, a string or an array (written as a matrix; 1-D
+    arrays as a column), e.g. ``nr_of_frames``, ``square_size``, ``avg_reprojection_error``,
+    ``per_view_reprojection_errors``. ``cv2.FileStorage`` reads it."""
+    now = time_text or _dt.datetime.now(_dt.timezone.utc).strftime("%a %b %d %H:%M:%S %Y")
+    out = ["%YAML:1.0", "---"]
+    out += [f"# {line}" for line in header_lines]
+    out += [f"calibration_time: {_string(now)}"]
+    out += _camera_lines(model)
+    for name, value in fields:
+        out += _field(name, value)
+    return "\n".join(out) + "\n"
+
+
+def _camera_lines(model) -> list[str]:
+    out = [f"image_width: {int(model.width)}", f"image_height: {int(model.height)}",
+           f"camera_name: {_string(model.name)}"]
+    if model.distortion_model == "equidistant":
+        out.append("fisheye_model: 1")
+    out += _matrix("camera_matrix", model.K)
+    out.append(f"distortion_model: {_string(model.distortion_model)}")
+    out += _matrix("distortion_coefficients", np.asarray(model.dist).reshape(-1, 1))
+    return out
+
+
+def _field(name: str, value) -> list[str]:
+    if isinstance(value, (bool, np.bool_)):
+        return [f"{name}: {int(value)}"]
+    if isinstance(value, (int, np.integer)):
+        return [f"{name}: {int(value)}"]
+    if isinstance(value, (float, np.floating)):
+        return [f"{name}: {_real(value)}"]
+    if isinstance(value, str):
+        return [f"{name}: {_string(value)}"]
+    arr = np.asarray(value, dtype=np.float64)
+    return _matrix(name, arr.reshape(-1, 1) if arr.ndim == 1 else arr)
+
+
 def opencv_yaml(cal, camera: str, model, *, pan_rad: float = 0.0, tilt_rad: float = 0.0, header_lines=()) -> str:
     """One FileStorage document (``%YAML:1.0``) for ``camera`` with intrinsics ``model`` (CameraModel)."""
     res = cal.cameras[camera]

@@ -47,8 +47,9 @@ MAX_PRUNED_FRACTION = 0.1
 """A grid grown from X-junctions may lose up to this fraction of its corners as misplaced; more is a bad view."""
 
 SPACING_STEP_LIMIT = 0.3
-"""Neighbouring spacings along a row or column differ by at most this fraction (perspective and distortion change
-them by a few percent per square; a skipped or repeated row changes them by 50 % or more)."""
+"""Neighbouring spacings along a row or column differ by at most this fraction, plus four standard deviations of
+the corner noise (perspective and distortion change them by a few percent per square; a skipped or repeated row
+changes them by 50 % or more)."""
 
 OUTSIDE_X_FRACTION = 0.5
 """A whole-board detection with X-junctions at this fraction of the positions just outside one of its sides is
@@ -219,7 +220,9 @@ def grid_problem(uv: np.ndarray, ij: np.ndarray) -> str:
     if signs and len(set(signs)) > 1:
         n_minor = min(signs.count(1.0), signs.count(-1.0))
         return f"{n_minor} of {len(signs)} cells are mirrored against the others (corners out of order)"
-    worst = 0.0
+    res, _ = smooth_fit_residuals(uv, ij)
+    sigma = 1.4826 * float(np.median(np.linalg.norm(res, axis=1))) / 1.18    # corner noise per coordinate, px
+    worst, worst_ratio = 0.0, 1.0
     for axis in (0, 1):
         step = np.zeros(2, int)
         step[axis] = 1
@@ -230,9 +233,12 @@ def grid_problem(uv: np.ndarray, ij: np.ndarray) -> str:
             d1, d2 = np.linalg.norm(uv[a] - uv[k]), np.linalg.norm(uv[b] - uv[a])
             if min(d1, d2) <= 0:
                 return "two corners coincide"
-            worst = max(worst, abs(np.log(d2 / d1)))
-    if worst > np.log1p(SPACING_STEP_LIMIT):
-        return (f"corner spacing jumps by {100 * (np.exp(worst) - 1):.0f} % between neighbouring squares "
+            # the difference of two spacings has noise 2 sigma: allow 4 of those beside the smooth change
+            excess = abs(d2 - d1) - SPACING_STEP_LIMIT * min(d1, d2) - 8.0 * sigma
+            if excess > worst:
+                worst, worst_ratio = excess, max(d1, d2) / min(d1, d2)
+    if worst > 0:
+        return (f"corner spacing jumps by {100 * (worst_ratio - 1):.0f} % between neighbouring squares "
                 "(a skipped or repeated row or column)")
     return ""
 

@@ -1,16 +1,30 @@
-"""Camera intrinsics from views of a planar board (Zhang's method through OpenCV), with diagnostics.
+"""Camera intrinsics from views of a planar board (Zhang's method through OpenCV), with honest diagnostics.
 
 :func:`calibrate` takes the board points found in each image (pixels, OpenCV convention: the centre of the top-left
 pixel is (0, 0)) and returns an :class:`IntrinsicsResult`: the camera model, the RMS and per-view reprojection errors,
-the standard deviations of the intrinsics, the views rejected and why, and, for large sets, which views were chosen.
+the standard deviations of the intrinsics (analytic, and a bootstrap over the views), the views rejected and why,
+and, for large sets, which views were chosen. Options are one record, :class:`IntrinsicsOptions`.
 
-- Pinhole models (``plumb_bob``: k1 k2 p1 p2 k3; ``rational_polynomial``: k1 k2 p1 p2 k3 k4 k5 k6) are solved by
-  ``cv2.calibrateCameraExtended``, ``equidistant`` (k1..k4) by ``cv2.fisheye.calibrate``.
-- Standard deviations are ``sqrt(diag(s^2 (J^T J)^-1))`` with ``s^2`` the residual variance per coordinate: OpenCV's
-  ``stdDeviationsIntrinsics`` for the pinhole models, the same formula from OpenCV's projection Jacobians for
-  ``equidistant`` (``cv2.fisheye.calibrate`` does not return them).
-- Outlier views: the worst view is dropped while its RMS error exceeds ``outlier_factor`` times the median of the
-  others (and ``outlier_floor_px``), then the calibration is re-run; at most a third of the views are dropped.
+- Models: ``plumb_bob`` (k1 k2 p1 p2 k3) and ``rational_polynomial`` (k1 k2 p1 p2 k3 k4 k5 k6) by
+  ``cv2.calibrateCameraExtended``, ``equidistant`` (fisheye, k1..k4) by ``cv2.fisheye.calibrate``; any coefficient
+  can be held at zero (``fix``: "k1".."k6", "tangent" for p1 = p2 = 0), and ``fix`` "aspect" holds fx / fy = 1,
+  "principal_point" holds cx, cy at the image centre (OpenCV's CALIB_FIX_* flags).
+- Views are checked before they are used (:func:`view_problem`): the labelled points must form a planar board's
+  image -- convex cells of one orientation, smooth spacing, no point off the board's smooth image -- so shuffled or
+  folded correspondences are rejected with the reason instead of being fitted. A consistently mirrored labelling
+  is a proper rotation of the board (the board turned over) and gives the same intrinsics.
+- Outlier views: the worst view is dropped while its RMS error exceeds both ``outlier_factor`` times the median of
+  the others AND an absolute floor set from the detection noise (``OUTLIER_FLOOR_NOISE_MULTIPLE`` times the median
+  corner noise of the views, measured as the residual of each view's smooth board fit, and at least
+  ``OUTLIER_FLOOR_MIN_PX``): on a clean set the views' errors spread by 2-3x around a small median, and none of them
+  is an outlier. At most a third of the views are dropped.
+- Standard deviations: the analytic ones, ``sqrt(diag(s^2 (J^T J)^-1))`` with ``s^2`` the residual variance per
+  coordinate (OpenCV's ``stdDeviationsIntrinsics``; from OpenCV's projection Jacobians for ``equidistant``), assume
+  independent pixel noise; board flatness, lens-model misfit and detection bias are shared by the points of a view,
+  and real sets spread more. A bootstrap over the views (``bootstrap`` resamples of the views with replacement, each
+  calibrated from the solution) measures that spread; where it exceeds the analytic sigma by more than its own
+  sampling noise (:func:`bootstrap_optimism_ratio`), the bootstrap is reported and the result says so. A split-half
+  check (even and odd views calibrated apart) gives the difference of the halves in units of their sigmas.
 - Frame selection (``max_views``): from a first estimate on a spread-out subset, every view's Fisher information on
   the intrinsics (its Jacobian ``J_i^T J_i`` with the view's own pose marginalised out, a 6-parameter Schur
   complement) is computed, and views are added greedily to maximise ``log det`` of the summed information
@@ -24,7 +38,8 @@ the standard deviations of the intrinsics, the views rejected and why, and, for 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field, replace
 from typing import Sequence
 
 import cv2
@@ -35,10 +50,100 @@ from ..geometry.camera import CameraModel
 from .boards import BoardSpec
 
 MODELS = ("plumb_bob", "rational_polynomial", "equidistant")
+MODEL_ALIASES = {"rational": "rational_polynomial", "fisheye": "equidistant", "radtan": "plumb_bob",
+                 "pinhole": "plumb_bob"}
 DIST_NAMES = {"plumb_bob": ("k1", "k2", "p1", "p2", "k3"),
               "rational_polynomial": ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6"),
               "equidistant": ("k1", "k2", "k3", "k4")}
+FIXABLE = ("k1", "k2", "k3", "k4", "k5", "k6", "tangent", "aspect", "principal_point")
+_PINHOLE_FIX_FLAGS = {"k1": cv2.CALIB_FIX_K1, "k2": cv2.CALIB_FIX_K2, "k3": cv2.CALIB_FIX_K3,
+                      "k4": cv2.CALIB_FIX_K4, "k5": cv2.CALIB_FIX_K5, "k6": cv2.CALIB_FIX_K6,
+                      "tangent": cv2.CALIB_ZERO_TANGENT_DIST, "aspect": cv2.CALIB_FIX_ASPECT_RATIO,
+                      "principal_point": cv2.CALIB_FIX_PRINCIPAL_POINT}
+_FISHEYE_FIX_FLAGS = {"k1": cv2.fisheye.CALIB_FIX_K1, "k2": cv2.fisheye.CALIB_FIX_K2, "k3": cv2.fisheye.CALIB_FIX_K3,
+                      "k4": cv2.fisheye.CALIB_FIX_K4, "principal_point": cv2.fisheye.CALIB_FIX_PRINCIPAL_POINT}
 MIN_POINTS = 6
+
+OUTLIER_FLOOR_NOISE_MULTIPLE = 5.0
+"""A view's RMS error below this multiple of the set's median corner noise is never an outlier: noise alone, board
+flatness and lens-model misfit spread clean views by 2-3x (23 clean rendered views: 0.06-0.20 px)."""
+
+OUTLIER_FLOOR_MIN_PX = 0.2
+"""... nor below this, px: the corner noise measured from a view's own smooth fit can be near zero on rendered,
+noise-free boards."""
+
+BOOTSTRAP_NOISE_MULTIPLE = 2.0
+"""The bootstrap sigma is reported instead of the analytic one when it is larger by more than this many of its own
+relative sampling errors, ``sqrt(1 / (2 n_views) + 1 / (2 n_resamples))`` (the views are the independent units; on
+exact projections with Gaussian noise the bootstrap / analytic ratio scattered 0.8-1.6 over 13 views): 1.4x for 13
+views, 1.2x for 47, at 100 resamples."""
+
+
+def bootstrap_optimism_ratio(n_views: int, n_resamples: int) -> float:
+    """Bootstrap / analytic ratio above which the analytic sigma is taken as optimistic (BOOTSTRAP_NOISE_MULTIPLE)."""
+    return 1.0 + BOOTSTRAP_NOISE_MULTIPLE * float(np.sqrt(1.0 / (2 * n_views) + 1.0 / (2 * max(n_resamples, 1))))
+
+MIN_BOOTSTRAP_SAMPLES = 20
+
+
+@dataclass(frozen=True)
+class IntrinsicsOptions:
+    """How :func:`calibrate` solves.
+
+    model : "plumb_bob" | "rational_polynomial" | "equidistant" (aliases "rational", "fisheye")
+    fix : names among FIXABLE held fixed: "k1".."k6" at 0, "tangent" (p1 = p2 = 0), "aspect" (fx = fy),
+        "principal_point" (at the image centre)
+    max_views : keep at most this many views, chosen by D-optimal design (None: use all)
+    selection : "greedy" (default) or "convex" (cvxpy relaxation)
+    outlier_factor : a view is an outlier when its RMS error exceeds this multiple of the others' median ...
+    outlier_floor_px : ... and this floor, px (None: from the detection noise, see the module docstring)
+    max_outlier_fraction : never reject more than this fraction of the views as outliers
+    min_views : fewer usable views is a :class:`DegenerateError`
+    correct_circle_bias : for circle grids with ``board.diameter_m`` > 0, remove the perspective bias of blob centres
+    bootstrap : resamples of the views for the bootstrap sigmas (0: analytic sigmas only)
+    seed : random seed of the bootstrap
+    jobs : threads for the bootstrap (0: one per CPU)
+    """
+
+    model: str = "plumb_bob"
+    fix: tuple[str, ...] = ()
+    max_views: int | None = None
+    selection: str = "greedy"
+    outlier_factor: float = 3.0
+    outlier_floor_px: float | None = None
+    max_outlier_fraction: float = 1 / 3
+    min_views: int = 4
+    correct_circle_bias: bool = True
+    bootstrap: int = 100
+    seed: int = 0
+    jobs: int = 0
+
+    def normalised(self) -> "IntrinsicsOptions":
+        """The same options with the model's alias resolved and ``fix`` checked against the model."""
+        model = MODEL_ALIASES.get(self.model, self.model)
+        if model not in MODELS:
+            raise InputError(f"unknown camera model {self.model!r}", key="--model",
+                             fix=f"use one of {', '.join(MODELS + tuple(MODEL_ALIASES))}")
+        fix = tuple(dict.fromkeys(self.fix))
+        allowed = _FISHEYE_FIX_FLAGS if model == "equidistant" else _PINHOLE_FIX_FLAGS
+        names = DIST_NAMES[model]
+        for f in fix:
+            if f not in FIXABLE:
+                raise InputError(f"unknown parameter to fix {f!r}", key="--fix",
+                                 fix=f"use some of {', '.join(FIXABLE)}")
+            if f not in allowed or (f.startswith("k") and f not in names):
+                raise InputError(f"{model} has no {f} to fix", key=f"--fix-{f}".replace("_", "-"),
+                                 fix=f"{model} has {', '.join(names)}; fixable: {', '.join(k for k in allowed if not k.startswith('k') or k in names)}")
+        if self.selection not in ("greedy", "convex"):
+            raise ValueError(f"selection={self.selection!r} but expected 'greedy' or 'convex'")
+        return replace(self, model=model, fix=fix)
+
+    def flags(self) -> int:
+        table = _FISHEYE_FIX_FLAGS if self.model == "equidistant" else _PINHOLE_FIX_FLAGS
+        out = 0
+        for f in self.fix:
+            out |= table[f]
+        return out
 
 
 @dataclass(frozen=True)
@@ -48,16 +153,28 @@ class BoardView:
     name : label used in messages (usually the file name)
     image_points : (N, 2) float64 pixels, or None when the board was not found
     object_points : (N, 3) float64 board-frame points, metres (z = 0), same order; None when not found
+    method : how the points were found (detector and refinement), for the per-view table
+    noise_px : the view's corner noise if the detector measured it (residual of its smooth board fit), px; NaN:
+        measured here
+    reason : when ``image_points`` is None, why (e.g. "board not found", or a detection rejected by its checks)
+    board_labels : True when ``object_points`` are the board's own positions (up to the board's symmetry: OpenCV's
+        finders may start at any corner); False when consistent within this view only (a partial board without
+        a marker). Intrinsics need neither; stereo pairs need board labels in both views.
     """
 
     name: str
     image_points: np.ndarray | None = None
     object_points: np.ndarray | None = None
+    method: str = ""
+    noise_px: float = float("nan")
+    reason: str = ""
+    board_labels: bool = True
 
 
 @dataclass(frozen=True)
 class Rejected:
-    """A view left out of the solution: ``reason`` is "board not found", "too few points" or "outlier"."""
+    """A view left out of the solution: ``reason`` is "board not found", "too few points", "corners out of
+    order" (failed :func:`view_problem`), "outlier", or the detector's own reason."""
 
     name: str
     reason: str
@@ -85,6 +202,28 @@ class FrameSelection:
 
 
 @dataclass(frozen=True)
+class SigmaCheck:
+    """How far the analytic standard deviations can be trusted.
+
+    std_analytic, std_bootstrap : {parameter: sigma}; bootstrap empty when not run
+    n_bootstrap : resamples that converged
+    ratio : {parameter: bootstrap / analytic}
+    split_half_z : {parameter: |half A - half B| / sqrt(sigma_A^2 + sigma_B^2)} for fx fy cx cy (empty when the
+        set is too small to split)
+    reported_from : {parameter: "analytic" | "bootstrap"}
+    note : one sentence for the user, "" when the analytic sigmas hold
+    """
+
+    std_analytic: dict
+    std_bootstrap: dict
+    n_bootstrap: int
+    ratio: dict
+    split_half_z: dict
+    reported_from: dict
+    note: str = ""
+
+
+@dataclass(frozen=True)
 class IntrinsicsResult:
     """Calibrated intrinsics with their diagnostics.
 
@@ -92,15 +231,24 @@ class IntrinsicsResult:
     rms_px : RMS reprojection error over every point of the views used, pixels (sqrt of the mean squared distance)
     per_view_rms_px : {view name: RMS error of that view, pixels} for the views used, in input order
     rejected : views left out, with the reason
-    std : {parameter: standard deviation} for fx, fy, cx, cy (pixels) and the distortion coefficients (unitless)
-    covariance : (n, n) covariance of the intrinsics in ``param_names`` order
+    std : {parameter: standard deviation} reported for fx, fy, cx, cy (pixels) and the distortion coefficients
+        (unitless): the larger of the analytic and the bootstrap one where the bootstrap shows the analytic one
+        optimistic (see ``sigma_check``); 0 for fixed parameters
+    covariance : (n, n) analytic covariance of the intrinsics in ``param_names`` order (fixed parameters: 0)
     param_names : ("fx", "fy", "cx", "cy", "k1", ...)
     T_cam_board : {view name: (4, 4) float64, maps board points into the camera's optical frame}
     residuals_px : {view name: (N, 2) float64 observed minus projected pixels}
     image_points : {view name: (N, 2) float64 the points used (after bias correction for circle grids)}
+    object_points : {view name: (N, 3) float64 the board points of ``image_points``}
     selection : :class:`FrameSelection` when ``max_views`` cut the set, else None
     seconds : wall time of :func:`calibrate`
     warnings : things the user should know (weak geometry, uncorrected circle bias)
+    n_points : points used
+    options : the :class:`IntrinsicsOptions` used
+    sigma_check : :class:`SigmaCheck`
+    view_noise_px : {view name: corner noise of the view, px (its smooth board fit residual)}
+    outlier_floor_px : the absolute floor the outlier test used, px
+    methods : {view name: how its points were found}
     """
 
     camera: CameraModel
@@ -117,6 +265,12 @@ class IntrinsicsResult:
     seconds: float = 0.0
     warnings: tuple = ()
     n_points: int = 0
+    object_points: dict = field(default_factory=dict)
+    options: IntrinsicsOptions = field(default_factory=IntrinsicsOptions)
+    sigma_check: SigmaCheck | None = None
+    view_noise_px: dict = field(default_factory=dict)
+    outlier_floor_px: float = float("nan")
+    methods: dict = field(default_factory=dict)
 
     @property
     def used(self) -> tuple[str, ...]:
@@ -137,40 +291,110 @@ class IntrinsicsResult:
 # --- public entry point ------------------------------------------------------------------------------------------
 
 
-def calibrate(views: Sequence[BoardView], board: BoardSpec | None, image_size, model: str = "plumb_bob", *,
-              max_views: int | None = None, selection: str = "greedy", outlier_factor: float = 3.0,
-              outlier_floor_px: float = 0.05, max_outlier_fraction: float = 1 / 3, min_views: int = 4,
-              correct_circle_bias: bool = True, name: str = "camera") -> IntrinsicsResult:
+def calibrate(views: Sequence[BoardView], board: BoardSpec | None, image_size,
+              options: IntrinsicsOptions | None = None, *, name: str = "camera") -> IntrinsicsResult:
     """Calibrate a camera from board views.
 
     Parameters
     ----------
     views : the board in each image (:class:`BoardView`; ``image_points`` None for images where it was not found)
-    board : the board (only used for circle-bias correction of circle grids; None is fine)
+    board : the board (circle-bias correction of circle grids; None is fine)
     image_size : (width, height) pixels
-    model : "plumb_bob" | "rational_polynomial" | "equidistant"
-    max_views : keep at most this many views, chosen by D-optimal design (None: use all)
-    selection : "greedy" (default) or "convex" (cvxpy relaxation)
-    outlier_factor, outlier_floor_px : a view is an outlier when its RMS error exceeds both ``outlier_factor``
-        times the median view RMS of the others and ``outlier_floor_px``
-    max_outlier_fraction : never reject more than this fraction of the views as outliers
-    min_views : fewer usable views is a :class:`DegenerateError`
-    correct_circle_bias : for circle grids with ``board.diameter_m`` > 0, remove the perspective bias of blob centres
+    options : :class:`IntrinsicsOptions` (default: plumb_bob, nothing fixed, bootstrap of 100)
     name : camera_name of the result
 
     Returns
     -------
     IntrinsicsResult
+
+    Raises
+    ------
+    DegenerateError when fewer than ``options.min_views`` views are usable (the message counts the reasons).
     """
     t0 = time.perf_counter()
-    if model not in MODELS:
-        raise InputError(f"unknown camera model {model!r}", key="--model", fix=f"use one of {', '.join(MODELS)}")
+    opt = (options or IntrinsicsOptions()).normalised()
     width, height = int(image_size[0]), int(image_size[1])
+    usable, rejected = _usable_views(views)
+    if len(usable) < opt.min_views:
+        raise DegenerateError(f"only {len(usable)} usable board views (need at least {opt.min_views}); "
+                              f"{_counts_text(rejected)}",
+                              fix="take more images with the board in view, tilted in different directions"
+                              + _fix_hint(rejected))
+    noise = {v.name: v.noise_px for v in usable}
+    floor = opt.outlier_floor_px
+    if floor is None:
+        floor = max(OUTLIER_FLOOR_MIN_PX, OUTLIER_FLOOR_NOISE_MULTIPLE * float(np.median(list(noise.values()))))
+
+    sel = None
+    if opt.max_views is not None and len(usable) > opt.max_views:
+        if opt.max_views < opt.min_views:
+            raise InputError(f"max_views={opt.max_views} is below the minimum of {opt.min_views} views",
+                             key="--max-views", fix=f"give at least {opt.min_views}")
+        usable, sel, pre_rejected = _select_views(usable, (width, height), opt, floor)
+        rejected.extend(pre_rejected)
+
+    sol = _solve_with_outliers(usable, (width, height), opt, floor, rejected)
+    warnings = []
+    if board is not None and board.is_circles:
+        if opt.correct_circle_bias and board.diameter_m > 0:
+            blob_points = [v.image_points for v in sol.views]
+            for _ in range(3):   # the bias depends on the estimate; it converges in 2-3 rounds
+                corrected = _circle_bias_corrected(sol, board, blob_points, opt.model)
+                sol = _solve(corrected, (width, height), opt, sol.K, sol.dist)
+        else:
+            warnings.append("circle centres are not corrected for perspective bias (give the circle diameter: "
+                            f"{board.kind}:{board.cols}x{board.rows}:{board.pitch_m:g}:DIAMETER_M)")
+    if len(sol.views) < 8:
+        warnings.append(f"only {len(sol.views)} views: the distortion may be poorly determined; 15-40 tilted views "
+                        "covering the whole image are better")
+    check = sigma_check(sol, (width, height), opt)
+    return _result(sol, (width, height), opt, rejected, sel, time.perf_counter() - t0, warnings, name, check,
+                   noise, floor, {v.name: v.method for v in views})
+
+
+def view_problem(image_points: np.ndarray, object_points: np.ndarray) -> str:
+    """Why a view's correspondences cannot be a planar board's image ("" when they can).
+
+    For points on a regular grid (chessboards, ChArUco, symmetric circle grids) the grid checks of
+    :func:`lasercal.image.chessboard.grid_problem`; for any board, no point may be off the board's smooth image
+    (:func:`lasercal.image.chessboard.misplaced_corners`).
+    """
+    from .chessboard import grid_problem, misplaced_corners
+
+    xy = np.asarray(object_points, float)[:, :2]
+    ij = _grid_indices(xy)
+    coords = ij if ij is not None else xy / max(float(np.ptp(xy)), 1e-12) * 10.0
+    if len(xy) >= 8:
+        bad = misplaced_corners(np.asarray(image_points, float), coords)
+        if bad.any():
+            return f"{int(bad.sum())} of {len(xy)} points are off the board's image (points out of order)"
+    if ij is not None:
+        return grid_problem(np.asarray(image_points, float), ij)
+    return ""
+
+
+def _grid_indices(xy: np.ndarray) -> np.ndarray | None:
+    """Integer grid positions of points on a square grid (pitch = the smallest spacing), or None."""
+    d = np.abs(xy[:, None, :] - xy[None, :, :]).reshape(-1, 2).ravel()
+    d = d[d > 1e-9]
+    if d.size == 0:
+        return None
+    pitch = float(d.min())
+    ij = (xy - xy.min(axis=0)) / pitch
+    if np.abs(ij - np.round(ij)).max() > 1e-6:
+        return None
+    return np.round(ij).astype(int)
+
+
+def _usable_views(views) -> tuple[list[BoardView], list[Rejected]]:
+    """Views with enough points whose correspondences pass :func:`view_problem`; the others with the reason."""
+    from .corner_refine import smooth_fit_rms
+
     rejected: list[Rejected] = []
     usable: list[BoardView] = []
     for v in views:
         if v.image_points is None or v.object_points is None:
-            rejected.append(Rejected(v.name, "board not found"))
+            rejected.append(Rejected(v.name, v.reason or "board not found"))
             continue
         uv = np.asarray(v.image_points, dtype=np.float64).reshape(-1, 2)
         xyz = np.asarray(v.object_points, dtype=np.float64).reshape(-1, 3)
@@ -181,40 +405,29 @@ def calibrate(views: Sequence[BoardView], board: BoardSpec | None, image_size, m
             continue
         if np.any(np.abs(xyz[:, 2]) > 1e-9):
             raise ValueError(f"view {v.name}: object points must lie on the board plane z = 0")
-        usable.append(BoardView(v.name, uv, xyz))
+        problem = view_problem(uv, xyz)
+        if problem:
+            rejected.append(Rejected(v.name, "corners out of order", problem))
+            continue
+        noise = v.noise_px
+        if not np.isfinite(noise):
+            ij = _grid_indices(xyz[:, :2])
+            noise = smooth_fit_rms(uv, ij if ij is not None else xyz[:, :2] / max(float(np.ptp(xyz[:, :2])), 1e-12))
+        usable.append(replace(v, image_points=uv, object_points=xyz, noise_px=float(noise)))
     names = [v.name for v in usable]
     if len(set(names)) != len(names):
         raise ValueError("view names must be unique")
-    if len(usable) < min_views:
-        raise DegenerateError(f"only {len(usable)} usable board views (need at least {min_views}); "
-                              f"{_counts_text(rejected)}",
-                              fix="take more images with the whole board in view, tilted in different directions")
+    return usable, rejected
 
-    sel = None
-    if max_views is not None and len(usable) > max_views:
-        if max_views < min_views:
-            raise InputError(f"max_views={max_views} is below the minimum of {min_views} views", key="--max-views",
-                             fix=f"give at least {min_views}")
-        usable, sel, pre_rejected = _select_views(usable, (width, height), model, max_views, selection,
-                                                  outlier_factor, outlier_floor_px)
-        rejected.extend(pre_rejected)
 
-    sol = _solve_with_outliers(usable, (width, height), model, outlier_factor, outlier_floor_px,
-                               max_outlier_fraction, min_views, rejected)
-    warnings = []
-    if board is not None and board.is_circles:
-        if correct_circle_bias and board.diameter_m > 0:
-            blob_points = [v.image_points for v in sol.views]
-            for _ in range(3):   # the bias depends on the estimate; it converges in 2-3 rounds
-                corrected = _circle_bias_corrected(sol, board, blob_points, model)
-                sol = _solve(corrected, (width, height), model, sol.K, sol.dist)
-        else:
-            warnings.append("circle centres are not corrected for perspective bias (give the circle diameter: "
-                            f"{board.kind}:{board.cols}x{board.rows}:{board.pitch_m:g}:DIAMETER_M)")
-    if len(sol.views) < 8:
-        warnings.append(f"only {len(sol.views)} views: the distortion may be poorly determined; 15-40 tilted views "
-                        "covering the whole image are better")
-    return _result(sol, (width, height), model, rejected, sel, time.perf_counter() - t0, warnings, name)
+def _fix_hint(rejected) -> str:
+    reasons = {r.reason for r in rejected}
+    hints = []
+    if "corners out of order" in reasons:
+        hints.append("some views' corners are out of order (a detector that scrambled the grid, or shuffled input)")
+    if any("more than the board" in r.reason or "spec counts fewer" in r.reason for r in rejected):
+        hints.append("the board has more inner corners than COLSxROWS says")
+    return ("; " + "; ".join(hints)) if hints else ""
 
 
 # --- solving -------------------------------------------------------------------------------------------------------
@@ -232,15 +445,23 @@ class _Solution:
     std: np.ndarray | None           # OpenCV's intrinsics std devs (pinhole), None for fisheye
 
 
-def _solve(views: list[BoardView], image_size, model: str, K0=None, dist0=None) -> _Solution:
+_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
+_BOOT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 60, 1e-10)
+
+
+def _solve(views: list[BoardView], image_size, opt: IntrinsicsOptions, K0=None, dist0=None,
+           criteria=_CRITERIA, with_std: bool = True) -> _Solution:
     obj = [v.object_points.astype(np.float32).reshape(-1, 1, 3) for v in views]
     img = [v.image_points.astype(np.float32).reshape(-1, 1, 2) for v in views]
-    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
+    model = opt.model
     if model == "equidistant":
-        flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
+        flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW | opt.flags()
         K = np.eye(3) if K0 is None else K0.copy()
         D = np.zeros((4, 1)) if dist0 is None else dist0.reshape(4, 1).copy()
         if K0 is not None:
+            flags |= cv2.fisheye.CALIB_USE_INTRINSIC_GUESS
+        elif "principal_point" in opt.fix:
+            K = _centred_guess(image_size)
             flags |= cv2.fisheye.CALIB_USE_INTRINSIC_GUESS
         try:
             _, K, D, rvecs, tvecs = cv2.fisheye.calibrate(obj, img, tuple(image_size), K, D, flags=flags,
@@ -251,20 +472,25 @@ def _solve(views: list[BoardView], image_size, model: str, K0=None, dist0=None) 
         std = None
         dist = D.ravel()
     else:
-        flags = cv2.CALIB_RATIONAL_MODEL if model == "rational_polynomial" else 0
+        flags = (cv2.CALIB_RATIONAL_MODEL if model == "rational_polynomial" else 0) | opt.flags()
         n_dist = len(DIST_NAMES[model])
         K = np.eye(3) if K0 is None else K0.copy()
         D = np.zeros(n_dist) if dist0 is None else dist0.copy()
         if K0 is not None:
             flags |= cv2.CALIB_USE_INTRINSIC_GUESS
         try:
-            _, K, D, rvecs, tvecs, std_intr, _, _ = cv2.calibrateCameraExtended(
-                obj, img, tuple(image_size), K, D, flags=flags, criteria=criteria)
+            if with_std:
+                _, K, D, rvecs, tvecs, std_intr, _, _ = cv2.calibrateCameraExtended(
+                    obj, img, tuple(image_size), K, D, flags=flags, criteria=criteria)
+                std = np.asarray(std_intr, dtype=np.float64).ravel()[:4 + n_dist]
+            else:
+                _, K, D, rvecs, tvecs = cv2.calibrateCamera(obj, img, tuple(image_size), K, D, flags=flags,
+                                                            criteria=criteria)
+                std = None
         except cv2.error as e:
             raise DegenerateError(f"cv2.calibrateCamera failed: {str(e).strip().splitlines()[-1]}",
                                   fix="give more views with the board tilted in different directions") from None
         dist = D.ravel()[:n_dist]
-        std = np.asarray(std_intr, dtype=np.float64).ravel()[:4 + n_dist]
     rvecs = [np.asarray(r, dtype=np.float64).reshape(3) for r in rvecs]
     tvecs = [np.asarray(t, dtype=np.float64).reshape(3) for t in tvecs]
     sq = []
@@ -277,21 +503,29 @@ def _solve(views: list[BoardView], image_size, model: str, K0=None, dist0=None) 
                      per_view, rms, std)
 
 
-def _solve_with_outliers(views, image_size, model, factor, floor_px, max_fraction, min_views, rejected) -> _Solution:
+def _centred_guess(image_size) -> np.ndarray:
+    w, h = image_size
+    f = float(max(w, h))
+    return np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]], float)
+
+
+def _solve_with_outliers(views, image_size, opt: IntrinsicsOptions, floor_px: float, rejected) -> _Solution:
     views = list(views)
-    max_drop = int(np.floor(max_fraction * len(views)))
+    max_drop = int(np.floor(opt.max_outlier_fraction * len(views)))
     dropped = 0
     while True:
-        sol = _solve(views, image_size, model)
-        if dropped >= max_drop or len(views) <= min_views:
+        sol = _solve(views, image_size, opt)
+        if dropped >= max_drop or len(views) <= opt.min_views:
             return sol
         worst = int(np.argmax(sol.per_view_rms))
         others = np.delete(sol.per_view_rms, worst)
-        limit = max(factor * float(np.median(others)), floor_px)
+        by_median = opt.outlier_factor * float(np.median(others))
+        limit = max(by_median, floor_px)
         if sol.per_view_rms[worst] <= limit:
             return sol
         rejected.append(Rejected(views[worst].name, "outlier",
-                                 f"{sol.per_view_rms[worst]:.3f} px RMS > {limit:.3f} px ({factor:g} x median)"))
+                                 f"{sol.per_view_rms[worst]:.3f} px RMS > {opt.outlier_factor:g} x the others' median "
+                                 f"({by_median:.3f} px) and > the noise floor ({floor_px:.3f} px)"))
         del views[worst]
         dropped += 1
 
@@ -318,6 +552,29 @@ def _jacobians(object_points, rvec, tvec, K, dist, model) -> tuple[np.ndarray, n
     return jac[:, 6:10 + n], jac[:, :6]
 
 
+def _free_map(K: np.ndarray, opt: IntrinsicsOptions) -> np.ndarray:
+    """(n_all, n_free) M with d/d(free) = d/d(all) @ M: fixed parameters dropped, fx tied to fy under "aspect"."""
+    names = ("fx", "fy", "cx", "cy") + DIST_NAMES[opt.model]
+    fixed = set()
+    for f in opt.fix:
+        if f == "principal_point":
+            fixed |= {"cx", "cy"}
+        elif f == "tangent":
+            fixed |= {"p1", "p2"}
+        elif f != "aspect":
+            fixed.add(f)
+    cols = []
+    for k, n in enumerate(names):
+        if n in fixed or (n == "fx" and "aspect" in opt.fix):
+            continue
+        col = np.zeros(len(names))
+        col[k] = 1.0
+        if n == "fy" and "aspect" in opt.fix:
+            col[0] = K[0, 0] / K[1, 1]
+        cols.append(col)
+    return np.column_stack(cols)
+
+
 def _view_information(J_intr: np.ndarray, J_pose: np.ndarray) -> np.ndarray:
     """Information of one view on the intrinsics with its pose marginalised (Schur complement), unit noise."""
     A = J_intr.T @ J_intr
@@ -326,23 +583,120 @@ def _view_information(J_intr: np.ndarray, J_pose: np.ndarray) -> np.ndarray:
     return A - B @ np.linalg.solve(C, B.T)
 
 
-def _covariance(sol: _Solution, model: str) -> tuple[np.ndarray, float]:
-    """Covariance of the intrinsics (fx, fy, cx, cy, dist...) from the views' Jacobians; also s^2 per coordinate."""
+def _covariance(sol: _Solution, opt: IntrinsicsOptions) -> tuple[np.ndarray, float]:
+    """Analytic covariance of all intrinsics (fx, fy, cx, cy, dist...; fixed ones 0) from the views' Jacobians, and
+    s^2, the residual variance per coordinate."""
+    M = _free_map(sol.K, opt)
     info = 0.0
     n_res = 0
     for v, r, t in zip(sol.views, sol.rvecs, sol.tvecs):
-        Ji, Je = _jacobians(v.object_points, r, t, sol.K, sol.dist, model)
-        info = info + _view_information(Ji, Je)
+        Ji, Je = _jacobians(v.object_points, r, t, sol.K, sol.dist, opt.model)
+        info = info + _view_information(Ji @ M, Je)
         n_res += 2 * len(v.object_points)
     n_par = info.shape[0] + 6 * len(sol.views)
-    ssr = sum(float((s ** 2).sum()) for s in _residuals(sol, model))
+    ssr = sum(float((s ** 2).sum()) for s in _residuals(sol, opt.model))
     s2 = ssr / max(1, n_res - n_par)
-    return s2 * np.linalg.pinv(info), s2
+    return M @ (s2 * np.linalg.pinv(info)) @ M.T, s2
 
 
 def _residuals(sol: _Solution, model: str) -> list[np.ndarray]:
     return [v.image_points - _project(v.object_points, r, t, sol.K, sol.dist, model)
             for v, r, t in zip(sol.views, sol.rvecs, sol.tvecs)]
+
+
+def _params(K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    return np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.ravel(dist)])
+
+
+# --- honest sigmas ---------------------------------------------------------------------------------------------
+
+
+def sigma_check(sol: _Solution, image_size, opt: IntrinsicsOptions) -> SigmaCheck:
+    """Analytic sigmas beside a bootstrap over the views and a split-half check (see the module docstring)."""
+    names = ("fx", "fy", "cx", "cy") + DIST_NAMES[opt.model]
+    cov, _ = _covariance(sol, opt)
+    own = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    analytic = sol.std if (sol.std is not None and "aspect" not in opt.fix) else own
+    std_a = {k: float(s) for k, s in zip(names, analytic)}
+    boot = _bootstrap(sol, image_size, opt)
+    std_b, ratio, reported_from = {}, {}, {}
+    if len(boot) >= MIN_BOOTSTRAP_SAMPLES:
+        sb = boot.std(axis=0, ddof=1)
+        limit = bootstrap_optimism_ratio(len(sol.views), len(boot))
+        for k, a, b in zip(names, analytic, sb):
+            std_b[k] = float(b)
+            ratio[k] = float(b / a) if a > 0 else float("nan")
+            reported_from[k] = "bootstrap" if a > 0 and b > limit * a else "analytic"
+    else:
+        reported_from = {k: "analytic" for k in names}
+    z = _split_half(sol, image_size, opt)
+    note = ""
+    worse = [k for k in ("fx", "fy", "cx", "cy") if reported_from.get(k) == "bootstrap"]
+    if worse:
+        note = (f"the analytic sigmas are optimistic: a bootstrap over the {len(sol.views)} views spreads "
+                + ", ".join(f"{k} {ratio[k]:.1f}x" for k in worse) + " more; the bootstrap sigmas are reported")
+    if z and max(z.values()) > 3.0:
+        k = max(z, key=z.get)
+        note = (note + "; " if note else "") + (f"the two halves of the set (even and odd views) differ in {k} by "
+                                                 f"{z[k]:.1f} sigma: the sigmas are optimistic, or the camera changed "
+                                                 "(focus, zoom, a knock) during the set")
+    return SigmaCheck(std_a, std_b, int(len(boot)), ratio, z, reported_from, note)
+
+
+def _bootstrap(sol: _Solution, image_size, opt: IntrinsicsOptions) -> np.ndarray:
+    """(B', n) intrinsics of the resamples that converged (views drawn with replacement, started at ``sol``)."""
+    n = len(sol.views)
+    if opt.bootstrap <= 0 or n < opt.min_views:
+        return np.zeros((0, 4 + len(DIST_NAMES[opt.model])))
+    rng = np.random.default_rng(opt.seed)
+    draws = []
+    for _ in range(opt.bootstrap):
+        idx = rng.integers(0, n, n)
+        if len(np.unique(idx)) >= max(3, opt.min_views - 1):
+            draws.append(idx)
+
+    def one(idx):
+        try:
+            s = _solve([sol.views[i] for i in idx], image_size, opt, sol.K, sol.dist, _BOOT_CRITERIA,
+                       with_std=False)
+        except DegenerateError:
+            return None
+        p = _params(s.K, s.dist)
+        return p if np.all(np.isfinite(p)) else None
+
+    jobs = opt.jobs or _cpu_count()
+    if jobs > 1:
+        with ThreadPoolExecutor(max_workers=jobs) as pool:      # OpenCV's solver releases the GIL
+            out = list(pool.map(one, draws))
+    else:
+        out = [one(d) for d in draws]
+    out = [p for p in out if p is not None]
+    return np.array(out) if out else np.zeros((0, 4 + len(DIST_NAMES[opt.model])))
+
+
+def _split_half(sol: _Solution, image_size, opt: IntrinsicsOptions) -> dict:
+    """{fx, fy, cx, cy: |A - B| / sqrt(sigma_A^2 + sigma_B^2)} of the even and odd views calibrated apart; {} when
+    a half has fewer than ``opt.min_views`` + 1 views or does not converge."""
+    n = len(sol.views)
+    if n < 2 * (opt.min_views + 1):
+        return {}
+    halves = []
+    for part in (sol.views[0::2], sol.views[1::2]):
+        try:
+            s = _solve(part, image_size, opt, sol.K, sol.dist)
+        except DegenerateError:
+            return {}
+        cov, _ = _covariance(s, opt)
+        halves.append((_params(s.K, s.dist)[:4], np.sqrt(np.maximum(np.diag(cov)[:4], 0.0))))
+    (pa, sa), (pb, sb) = halves
+    den = np.sqrt(sa ** 2 + sb ** 2)
+    return {k: float(abs(a - b) / d) for k, a, b, d in zip(("fx", "fy", "cx", "cy"), pa, pb, den) if d > 0}
+
+
+def _cpu_count() -> int:
+    import os
+
+    return max(1, min(8, os.cpu_count() or 1))
 
 
 # --- circle-grid bias ------------------------------------------------------------------------------------------
@@ -359,7 +713,7 @@ def _circle_bias_corrected(sol: _Solution, board: BoardSpec, blob_points, model:
         pts = (v.object_points[:, None, :] + ring[None, :, :]).reshape(-1, 3)
         poly = _project(pts, r, t, sol.K, sol.dist, model).reshape(len(v.object_points), -1, 2)
         centre = _project(v.object_points, r, t, sol.K, sol.dist, model)
-        out.append(BoardView(v.name, uv_blob - (_polygon_centroids(poly) - centre), v.object_points))
+        out.append(replace(v, image_points=uv_blob - (_polygon_centroids(poly) - centre)))
     return out
 
 
@@ -377,14 +731,18 @@ def _polygon_centroids(poly: np.ndarray) -> np.ndarray:
 # --- frame selection -------------------------------------------------------------------------------------------
 
 
-def _select_views(views, image_size, model, n_keep, method, factor, floor_px):
-    """D-optimal choice of ``n_keep`` views. Returns (kept views in input order, FrameSelection, pre-rejected)."""
+def _select_views(views, image_size, opt: IntrinsicsOptions, floor_px: float):
+    """D-optimal choice of ``opt.max_views`` views. Returns (kept views in input order, FrameSelection,
+    pre-rejected)."""
+    model, n_keep, method, factor = opt.model, opt.max_views, opt.selection, opt.outlier_factor
     t0 = time.perf_counter()
     # first estimate from up to 20 views spread over the sequence (a video's neighbours are near duplicates)
     n_seed = min(len(views), max(20, n_keep // 2))
     seed_idx = np.unique(np.linspace(0, len(views) - 1, n_seed).round().astype(int))
-    seed = _solve_with_outliers([views[i] for i in seed_idx], image_size, model, factor, floor_px, 1 / 3, 4, [])
+    seed = _solve_with_outliers([views[i] for i in seed_idx], image_size,
+                                replace(opt, max_outlier_fraction=1 / 3, min_views=4), floor_px, [])
     K, dist = seed.K, seed.dist
+    M = _free_map(K, opt)
     infos, ok, pnp_rms = [], [], []
     for v in views:
         r, t, rms = _pose_from_view(v, K, dist, model)
@@ -394,7 +752,7 @@ def _select_views(views, image_size, model, n_keep, method, factor, floor_px):
             pnp_rms.append(np.inf)
             continue
         Ji, Je = _jacobians(v.object_points, r, t, K, dist, model)
-        infos.append(_view_information(Ji, Je))
+        infos.append(_view_information(Ji @ M, Je))
         ok.append(True)
         pnp_rms.append(rms)
     pnp_rms = np.asarray(pnp_rms)
@@ -482,25 +840,30 @@ def _pose_from_view(v: BoardView, K, dist, model):
 # --- result --------------------------------------------------------------------------------------------------------
 
 
-def _result(sol: _Solution, image_size, model, rejected, sel, seconds, warnings, name) -> IntrinsicsResult:
-    cov, _ = _covariance(sol, model)
-    names = ("fx", "fy", "cx", "cy") + DIST_NAMES[model]
-    std_vec = sol.std if sol.std is not None else np.sqrt(np.maximum(np.diag(cov), 0.0))
-    camera = CameraModel(image_size[0], image_size[1], sol.K, sol.dist, model, name=name)
+def _result(sol: _Solution, image_size, opt, rejected, sel, seconds, warnings, name, check: SigmaCheck, noise,
+            floor, methods) -> IntrinsicsResult:
+    cov, _ = _covariance(sol, opt)
+    names = ("fx", "fy", "cx", "cy") + DIST_NAMES[opt.model]
+    std = {k: (check.std_bootstrap[k] if check.reported_from.get(k) == "bootstrap" else check.std_analytic[k])
+           for k in names}
+    camera = CameraModel(image_size[0], image_size[1], sol.K, sol.dist, opt.model, name=name)
     T = {}
     for v, r, t in zip(sol.views, sol.rvecs, sol.tvecs):
         M = np.eye(4)
         M[:3, :3] = cv2.Rodrigues(r)[0]
         M[:3, 3] = t
         T[v.name] = M
-    res = _residuals(sol, model)
+    res = _residuals(sol, opt.model)
     return IntrinsicsResult(
         camera=camera, rms_px=sol.rms,
         per_view_rms_px={v.name: float(e) for v, e in zip(sol.views, sol.per_view_rms)},
-        rejected=tuple(rejected), std={k: float(s) for k, s in zip(names, std_vec)}, covariance=cov,
+        rejected=tuple(rejected), std=std, covariance=cov,
         param_names=names, T_cam_board=T, residuals_px={v.name: r for v, r in zip(sol.views, res)},
         image_points={v.name: v.image_points for v in sol.views}, selection=sel, seconds=seconds,
-        warnings=tuple(warnings), n_points=int(sum(len(v.image_points) for v in sol.views)))
+        warnings=tuple(warnings), n_points=int(sum(len(v.image_points) for v in sol.views)),
+        object_points={v.name: v.object_points for v in sol.views}, options=opt, sigma_check=check,
+        view_noise_px={k: float(noise[k]) for k in (v.name for v in sol.views)}, outlier_floor_px=float(floor),
+        methods=dict(methods))
 
 
 def _counts_text(rejected) -> str:

@@ -66,6 +66,10 @@ GRID_RING_SQUARES = 0.3
 EDGE_PHASE_TOL_RAD = np.radians(20.0)
 """... its sign changes lie within this board angle of the four edge directions."""
 
+OPPOSITE_QUADRANT_TOL = 0.4
+"""... and its opposite quadrants differ by at most this fraction of the contrast between the two diagonals
+(unevenly heated squares of a real LWIR board differ by ~0.2)."""
+
 MIN_RING_RADIUS_PX = 1.5
 """A ring (ellipse) narrower than this in the image cannot be sampled outside the blurred core of the corner."""
 
@@ -389,7 +393,15 @@ def _x_at_grid_scale(img, p, q, H) -> bool:
         return False
     crossings = (t[k] + np.pi / RING_SAMPLES) % (2 * np.pi)
     phase = np.abs(_wrap(4 * crossings) / 4)           # distance to the nearest multiple of pi/2
-    return bool(np.all(phase <= EDGE_PHASE_TOL_RAD))
+    if not np.all(phase <= EDGE_PHASE_TOL_RAD):
+        return False
+    # opposite quadrants alike: a T-junction (a square's corner on the board's edge, a marker's quiet zone) has
+    # two quadrants of one other level and fails this where its crossings may pass
+    quadrant = (t // (np.pi / 2)).astype(int) % 4
+    inner = np.abs(_wrap(4 * t) / 4) > EDGE_PHASE_TOL_RAD        # samples away from the edges
+    m = np.array([ring[(quadrant == q) & inner].mean() for q in range(4)])
+    contrast = abs((m[0] + m[2]) - (m[1] + m[3])) / 2
+    return bool(contrast > 0 and max(abs(m[0] - m[2]), abs(m[1] - m[3])) <= OPPOSITE_QUADRANT_TOL * contrast)
 
 
 def _frontier(labels: dict, reach: int) -> list:
