@@ -229,3 +229,74 @@ def _as_completed(futures):
     from concurrent.futures import as_completed
 
     return as_completed(futures)
+
+
+# --- stereo pairs ------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class StereoRun:
+    """A stereo calibration from image pairs: each side's finds, the :class:`~lasercal.image.stereo.StereoResult`,
+    each camera's plausibility and the pair's (stereo RMS, baseline against the nominal), detection seconds."""
+
+    left_finds: tuple
+    right_finds: tuple
+    result: object
+    plausibility_left: Plausibility
+    plausibility_right: Plausibility
+    plausibility_pair: Plausibility
+    detect_seconds: float
+    jobs: int
+
+    @property
+    def passed(self) -> bool:
+        return all(p.passed for p in (self.plausibility_left, self.plausibility_right, self.plausibility_pair))
+
+
+MAX_BASELINE_DEVIATION = 0.1
+"""The calibrated baseline lies within this fraction of a nominal one given by the user (a rig's drawings)."""
+
+
+def calibrate_stereo_images(left_paths: Sequence, right_paths: Sequence, board: BoardSpec, *,
+                            aids: tuple[DetectionAids, DetectionAids] | None = None,
+                            options: IntrinsicsOptions | None = None, names: tuple[str, str] = ("left", "right"),
+                            modalities: tuple[str, str] = ("visible", "visible"), joint: bool = False,
+                            nominal_baseline_m: float | None = None, jobs: int = 0,
+                            progress: Progress | None = None) -> StereoRun:
+    """Detect the board in both cameras' images (paired by order), calibrate the pair, check plausibility."""
+    from .plausibility import MAX_RMS_PX, Check
+    from .stereo import calibrate_stereo
+
+    if len(left_paths) != len(right_paths):
+        raise InputError(f"{len(left_paths)} left images but {len(right_paths)} right images",
+                         key="--right", fix="give the images of both cameras in pairs (the same count, in the same "
+                                            "order, e.g. left01..left11 and right01..right11)")
+    aids = aids or (DetectionAids(), DetectionAids())
+    t0 = time.perf_counter()
+    total = 2 * len(left_paths)
+    left = find_views(left_paths, board, aids[0], jobs=jobs,
+                      progress=(lambda d, n, s: progress(d, total, s)) if progress else None)
+    right = find_views(right_paths, board, aids[1], jobs=jobs,
+                       progress=(lambda d, n, s: progress(n + d, total, s)) if progress else None)
+    t_detect = time.perf_counter() - t0
+    sizes = (common_size(left), common_size(right))
+    for side, finds in (("left", left), ("right", right)):
+        if not any(f.detection is not None for f in finds):
+            raise InputError(f"board {board} not found in any of the {len(finds)} {side} images ({_names(finds)})",
+                             fix=not_found_fix(board, aids[0 if side == "left" else 1]))
+    result = calibrate_stereo([f.view for f in left], [f.view for f in right], board, sizes[0], sizes[1], options,
+                              joint=joint, names=names)
+    p_left = check_plausibility(result.left, modalities[0])
+    p_right = check_plausibility(result.right, modalities[1])
+    limit = max(MAX_RMS_PX[m] for m in modalities)
+    checks = [Check("stereo_rms", f"{result.rms_px:.3f} px over {len(result.pairs)} pairs", f"{limit:g} px",
+                    result.rms_px <= limit, "the two cameras' corners do not belong to the same board poses: "
+                                            "pairs taken at different times, or labels that could not be matched")]
+    if nominal_baseline_m is not None:
+        dev = result.baseline_m / nominal_baseline_m - 1.0
+        checks.append(Check("baseline", f"{1000 * result.baseline_m:.2f} mm, nominal {1000 * nominal_baseline_m:.2f} "
+                                        f"mm ({100 * dev:+.1f} %)", f"+-{100 * MAX_BASELINE_DEVIATION:g} %",
+                            abs(dev) <= MAX_BASELINE_DEVIATION,
+                            "a wrong square size (the baseline scales with it), or a different rig"))
+    return StereoRun(tuple(left), tuple(right), result, p_left, p_right, Plausibility(tuple(checks)), t_detect,
+                     jobs or default_jobs())

@@ -81,7 +81,7 @@ class StereoResult:
 
 
 def calibrate_stereo(left_views: Sequence[BoardView], right_views: Sequence[BoardView], board: BoardSpec,
-                     left_size, right_size, options: IntrinsicsOptions | None = None, *, joint: bool = True,
+                     left_size, right_size, options: IntrinsicsOptions | None = None, *, joint: bool = False,
                      names: tuple[str, str] = ("left", "right"), bootstrap: int | None = None,
                      seed: int = 0) -> StereoResult:
     """Calibrate a stereo pair from views paired by index (``left_views[k]`` and ``right_views[k]`` taken at the same
@@ -137,7 +137,7 @@ def calibrate_stereo(left_views: Sequence[BoardView], right_views: Sequence[Boar
     n_boot = opt.bootstrap if bootstrap is None else bootstrap
     sigma, n_ok = _bootstrap_pose(used, sol, left_size, T, n_boot, seed)
     R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(sol["K1"], sol["D1"], sol["K2"], sol["D2"], tuple(left_size),
-                                                sol["R"], sol["T"])
+                                                sol["R"], sol["T"].reshape(3, 1))
     names_used = [(aligned[k][0].name, aligned[k][1].name) for k in keep]
     return StereoResult(left, right, T, float(sol["rms"]),
                         {n[0]: float(e) for n, e in zip(names_used, sol["per_view"])}, tuple(names_used),
