@@ -191,7 +191,7 @@ def calibrate_images(paths: Sequence, board: BoardSpec, *, aids: DetectionAids |
     if not any(f.detection is not None for f in finds):
         reasons = Counter(f.reason for f in finds)
         raise InputError(f"board {board} not found in any of the {len(finds)} images ({_names(finds)}); "
-                         + ", ".join(f"{r}: {n}" for r, n in reasons.most_common(3)),
+                         + "; ".join(f"{r} ({n} image{'s' if n > 1 else ''})" for r, n in reasons.most_common(3)),
                          fix=not_found_fix(board, aids or DetectionAids()))
     result = calibrate([f.view for f in finds], board, size, options, name=name)
     plaus = check_plausibility(result, modality, nominal=nominal, nominal_hfov_deg=nominal_hfov_deg)

@@ -101,6 +101,11 @@ def _as_float(image: np.ndarray, modality: str) -> tuple[np.ndarray, float]:
     if modality == "thermal" and img.dtype == np.uint16:
         f = f / 100.0   # centikelvin counts -> kelvin (any linear scale works; this keeps numbers readable)
         sat = sat / 100.0
+    elif modality == "thermal" and img.dtype == np.uint8:
+        # 8-bit thermal is AGC video: its top code is where the AGC clips the hottest objects in view -- the heated
+        # targets -- by design, not a sensor limit; their edges (what the fits use) are intact, so clipping is not
+        # a reason to reject them (FORMATS.md: 8- and 16-bit thermal are both accepted everywhere)
+        sat = np.inf
     return f, sat
 
 

@@ -1,0 +1,212 @@
+"""lasercal intrinsics and stereo on real images nobody here made, against references computed elsewhere.
+
+Real data is read in place from ../shared/realdata (or the folder $LASERCAL_REALDATA names), never copied into the
+repository; a test whose folder is absent is skipped, naming it. OpenCV's own sample views come from Debian's
+opencv-doc package, fetched at run time by tools/opencv_samples.py (skipped with the reason when that fails).
+
+- thermal_board_czha626: 47 real 8-bit LWIR views (6x5 inner corners, 0.1 m): all 47 used, and fx fy cx cy within
+  2 of our reported sigmas of an independent OpenCV run made in the test (findChessboardCornersSB +
+  calibrateCameraExtended, as the folder's README describes).
+- visible_mono_boofcv / visible_stereo_boofcv: BoofCV's reference calibrations (2 radial terms, no tangential: the
+  same model here with --zero-tangent --fix-k3): focal lengths within 0.5 %, principal points within 2 px, the stereo
+  baseline within 0.5 mm.
+- OpenCV's 13 sample views: all 13 used. The tutorial's published values (fx 535.9, cx 342.3, cy 235.6) come from
+  cornerSubPix with an 11 px half-window, which on these views reaches neighbouring corners (two views at 1.2 and
+  0.46 px RMS); the test reproduces them with that procedure, and compares lasercal with the same OpenCV pipeline
+  using a half-window that fits the squares (5 px), within 1 px.
+- A sub-board spec on a real set is exit 2 with the reason.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from lasercal.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tools"))
+import opencv_samples  # noqa: E402  (tools/opencv_samples.py)
+
+REALDATA_ENV = "LASERCAL_REALDATA"
+
+pytestmark = pytest.mark.slow
+
+
+def _realdata(name: str) -> Path:
+    """``<real data>/<name>``: $LASERCAL_REALDATA or ../shared/realdata beside the project; skips when absent."""
+    env = os.environ.get(REALDATA_ENV)
+    root = Path(env).expanduser() if env else ROOT.parent / "shared" / "realdata"
+    path = root / name
+    if not path.is_dir():
+        pytest.skip(f"real data folder '{name}' not found at {path} (set {REALDATA_ENV} or check out ../shared)")
+    return path
+
+
+def _cli_json(argv) -> tuple[int, dict | None, str]:
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = main(argv)
+    text = out.getvalue().strip()
+    return rc, (json.loads(text) if text.startswith("{") else None), err.getvalue()
+
+
+def _opencv_calibration(corners, pattern, square_m, size, flags=0):
+    obj = np.zeros((pattern[0] * pattern[1], 3), np.float32)
+    obj[:, :2] = np.mgrid[0:pattern[0], 0:pattern[1]].T.reshape(-1, 2) * square_m
+    rms, K, D, _, _, std, _, per_view = cv2.calibrateCameraExtended(
+        [obj] * len(corners), [c.astype(np.float32).reshape(-1, 1, 2) for c in corners], size, None, None,
+        flags=flags)
+    return rms, K, std.ravel(), per_view.ravel()
+
+
+def _camera_values(info: dict) -> dict:
+    K = np.array(info["camera_matrix"]["data"]).reshape(3, 3)
+    return {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]}
+
+
+# --- real LWIR board ---------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def thermal_json(tmp_path_factory):
+    images = _realdata("thermal_board_czha626") / "images"
+    out = tmp_path_factory.mktemp("thermal") / "thermal.yaml"
+    rc, res, err = _cli_json(["intrinsics", str(images), "--board", "chessboard:6x5:0.1", "--out", str(out),
+                              "--thermal", "--json", "--quiet"])
+    assert rc == 0, err
+    return res, images
+
+
+def test_thermal_all_views_within_two_sigma_of_opencv(thermal_json):
+    res, images = thermal_json
+    files = sorted(images.glob("*.jpg"))
+    assert len(files) == 47
+    corners = []
+    for f in files:
+        ok, c = cv2.findChessboardCornersSB(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE), (6, 5))
+        assert ok, f
+        corners.append(c.reshape(-1, 2))
+    rms, K, std, _ = _opencv_calibration(corners, (6, 5), 0.1, (640, 480))
+    ours = _camera_values(res["camera_info"])
+    ref = {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]}
+    print(f"thermal: {res['n_views']} views, RMS {res['rms_px']:.3f} px (OpenCV {rms:.3f}); "
+          + ", ".join(f"{k} {ours[k]:.2f} ± {res['std'][k]:.2f} (OpenCV {ref[k]:.2f} ± {s:.2f})"
+                      for k, s in zip(ref, std[:4])) + f"; {res['sigma_note']}")
+    assert res["n_views"] == 47 and not res["rejected"]
+    assert res["plausible"]
+    for k in ref:
+        assert abs(ours[k] - ref[k]) <= 2 * res["std"][k], k
+    assert res["rms_px"] < 1.2 * rms
+
+
+def test_sub_board_spec_on_real_thermal_is_exit_2(tmp_path):
+    images = sorted((_realdata("thermal_board_czha626") / "images").glob("*.jpg"))[:6]
+    out = tmp_path / "c.yaml"
+    rc, _, err = _cli_json(["intrinsics", *map(str, images), "--board", "chessboard:5x4:0.1", "--out", str(out),
+                            "--thermal", "--quiet"])
+    print(err)
+    assert rc == 2 and err.startswith("error: ") and len(err.strip().splitlines()) == 1
+    assert "fewer inner corners than the board has" in err
+    assert not out.exists()
+
+
+# --- BoofCV reference calibrations ---------------------------------------------------------------------------------
+
+def _boofcv_pinhole(doc) -> dict:
+    p = doc["pinhole"]
+    return {"fx": p["fx"], "fy": p["fy"], "cx": p["cx"], "cy": p["cy"]}
+
+
+def _within_reference(ours: dict, ref: dict, label: str):
+    for k in ("fx", "fy"):
+        rel = ours[k] / ref[k] - 1
+        print(f"{label} {k}: {ours[k]:.2f} vs BoofCV {ref[k]:.2f} ({100 * rel:+.2f} %)")
+        assert abs(rel) <= 0.005, (label, k)
+    for k in ("cx", "cy"):
+        print(f"{label} {k}: {ours[k]:.2f} vs BoofCV {ref[k]:.2f} ({ours[k] - ref[k]:+.2f} px)")
+        assert abs(ours[k] - ref[k]) <= 2.0, (label, k)
+
+
+def test_boofcv_mono_against_reference(tmp_path):
+    folder = _realdata("visible_mono_boofcv") / "chess"
+    ref = _boofcv_pinhole(yaml.safe_load((folder / "intrinsic.yaml").read_text()))
+    rc, res, err = _cli_json(["intrinsics", str(folder), "--board", "chessboard:4x6:0.03", "--out",
+                              str(tmp_path / "mono.yaml"), "--zero-tangent", "--fix-k3", "--json", "--quiet"])
+    assert rc == 0, err
+    assert res["n_views"] == 13
+    _within_reference(_camera_values(res["camera_info"]), ref, "mono")
+
+
+def test_boofcv_stereo_against_reference(tmp_path):
+    folder = _realdata("visible_stereo_boofcv")
+    doc = yaml.safe_load((folder / "stereo.yaml").read_text())
+    t = doc["rightToLeft"]
+    baseline_ref_m = float(np.linalg.norm([t["x"], t["y"], t["z"]])) / 1000.0
+    images = folder / "images"
+    rc, res, err = _cli_json(["stereo", "--left", *map(str, sorted(images.glob("left*.jpg"))),
+                              "--right", *map(str, sorted(images.glob("right*.jpg"))), "--board",
+                              "chessboard:4x6:0.03", "--out", str(tmp_path / "st"), "--zero-tangent", "--fix-k3",
+                              "--json", "--quiet"])
+    assert rc == 0, err
+    print(f"stereo: baseline {1000 * res['baseline_m']:.2f} ± {1000 * res['sigma']['baseline_m']:.2f} mm, "
+          f"BoofCV {1000 * baseline_ref_m:.2f} mm; {len(res['pairs'])} pairs, relabelled {res['relabelled']}")
+    assert len(res["pairs"]) == 11 and res["plausible"]
+    assert abs(res["baseline_m"] - baseline_ref_m) <= 0.0005
+    _within_reference(_camera_values(res["left"]["camera_info"]), _boofcv_pinhole(doc["left"]), "left")
+    _within_reference(_camera_values(res["right"]["camera_info"]), _boofcv_pinhole(doc["right"]), "right")
+    # the outputs: ROS stereo camera_info with the rectification, OpenCV's stereo FileStorage
+    left = yaml.safe_load((tmp_path / "st" / "left.yaml").read_text())
+    assert left["projection_matrix"]["data"][0] > 0 and len(left["rectification_matrix"]["data"]) == 9
+    fs = cv2.FileStorage(str(tmp_path / "st" / "stereo.yaml"), cv2.FILE_STORAGE_READ)
+    assert abs(np.linalg.norm(fs.getNode("T").mat()) - res["baseline_m"]) < 1e-9
+    assert fs.getNode("Q").mat().shape == (4, 4)
+    fs.release()
+
+
+# --- OpenCV's sample views -------------------------------------------------------------------------------------------
+
+def test_opencv_sample_views(tmp_path):
+    try:
+        folder = opencv_samples.ensure_opencv_samples()
+    except opencv_samples.SamplesUnavailable as exc:
+        pytest.skip(str(exc))
+    files = [folder / n for n in opencv_samples.NAMES]
+    rc, res, err = _cli_json(["intrinsics", *map(str, files), "--board", "chessboard:9x6:0.025", "--out",
+                              str(tmp_path / "left.yaml"), "--json", "--quiet"])
+    assert rc == 0, err
+    assert res["n_views"] == 13 and not res["rejected"]
+    ours = _camera_values(res["camera_info"])
+
+    def opencv(half_window):
+        corners = []
+        for f in files:
+            g = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
+            ok, c = cv2.findChessboardCorners(g, (9, 6))
+            assert ok, f
+            criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 0.001)
+            corners.append(cv2.cornerSubPix(g, c, (half_window, half_window), (-1, -1), criteria).reshape(-1, 2))
+        rms, K, _, per_view = _opencv_calibration(corners, (9, 6), 0.025, (640, 480))
+        return rms, {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]}, per_view
+
+    rms_t, tutorial, per_view_t = opencv(11)
+    rms_5, fitted, _ = opencv(5)
+    print(f"lasercal: RMS {res['rms_px']:.3f} px, " + ", ".join(f"{k} {v:.2f}" for k, v in ours.items()))
+    print(f"tutorial procedure (11 px window): RMS {rms_t:.3f} px, worst view {per_view_t.max():.2f} px, "
+          + ", ".join(f"{k} {v:.2f}" for k, v in tutorial.items()))
+    print(f"same with a 5 px window: RMS {rms_5:.3f} px, " + ", ".join(f"{k} {v:.2f}" for k, v in fitted.items()))
+    print("lasercal - published tutorial values: " + ", ".join(
+        f"{k} {ours[k] - v:+.2f}" for k, v in opencv_samples.TUTORIAL_CAMERA.items()))
+    for k, v in opencv_samples.TUTORIAL_CAMERA.items():     # the published reference, reproduced
+        assert abs(tutorial[k] - v) <= 0.5, k
+    assert per_view_t.max() > 1.0 > 0.3 > res["rms_px"]      # its corners: a view above 1 px; ours all below
+    for k in ours:
+        assert abs(ours[k] - fitted[k]) <= 1.0, k
