@@ -339,7 +339,7 @@ def _grow(labels: dict, corners, uv, tree, img) -> dict | None:
     if sign == 0:
         return None
     members = set(labels.values())
-    for reach in (1, 2, 1):
+    for reach in (1, 2, 3, 1):      # across gaps of up to two hidden corners (an occluder, a marker)
         grew = True
         while grew:
             grew = False
@@ -347,7 +347,7 @@ def _grow(labels: dict, corners, uv, tree, img) -> dict | None:
             for q in frontier:
                 if q in labels:
                     continue
-                pred = _predict(q, labels, uv)
+                pred = _predict(q, labels, uv, radius=max(2, reach + 1), min_points=6 if reach < 3 else 9)
                 if pred is None:
                     continue
                 p, square_px, dirs, H = pred
@@ -444,7 +444,10 @@ def _predict(q, labels: dict, uv, radius: int = 2, min_points: int = 6):
 def _square_alternation(q, labels: dict, uv, img, at_uv=None) -> float | None:
     """(a + c) / 2 - (b + d) / 2 of the image at the centres of the four squares around grid position q (a, c the
     (+, +) and (-, -) squares), predicted by the local homography; None when it cannot be predicted."""
-    near = [(ij, k) for ij, k in labels.items() if max(abs(ij[0] - q[0]), abs(ij[1] - q[1])) <= 2]
+    for radius in (2, 3, 4):
+        near = [(ij, k) for ij, k in labels.items() if max(abs(ij[0] - q[0]), abs(ij[1] - q[1])) <= radius]
+        if len(near) >= 6:
+            break
     if len(near) < 4:
         return None
     ij = np.array([n[0] for n in near], float)

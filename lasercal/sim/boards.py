@@ -259,8 +259,9 @@ class _Texture:
             self.quiet = marker.quiet_squares * self.p
 
     def __call__(self, xy: np.ndarray) -> np.ndarray:
-        x = xy[:, 0].astype(np.float32) / np.float32(self.p)       # in squares
-        y = xy[:, 1].astype(np.float32) / np.float32(self.p)
+        far = -1e6                                                  # rays parallel to the board: off it
+        x = np.nan_to_num(xy[:, 0] / self.p, nan=far, posinf=far, neginf=far).astype(np.float32)   # in squares
+        y = np.nan_to_num(xy[:, 1] / self.p, nan=far, posinf=far, neginf=far).astype(np.float32)
         i, j = np.floor(x).astype(np.int32), np.floor(y).astype(np.int32)
         # square (i, j) for i = -1..cols-1, j = -1..rows-1; the top-left square (-1, -1) is dark (OpenCV's boards)
         level = np.where(((i + j) & 1) == 0, np.float32(self.dark), np.float32(self.light))
