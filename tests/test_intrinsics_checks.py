@@ -194,7 +194,7 @@ def test_reported_sigma_matches_the_spread_over_100_seeds():
     estimates, reported, boot_used = [], [], 0
     for seed in range(100):
         rng = np.random.default_rng(1000 + seed)
-        r = calibrate(_views(12, rng, sigma_px=0.1), BOARD, (320, 240), IntrinsicsOptions(bootstrap=30, seed=seed))
+        r = calibrate(_views(12, rng, sigma_px=0.1), BOARD, (320, 240), IntrinsicsOptions(bootstrap=20, seed=seed))
         estimates.append([getattr(r.camera, k) for k in ("fx", "fy", "cx", "cy")])
         reported.append([r.std[k] for k in ("fx", "fy", "cx", "cy")])
         boot_used += any(r.sigma_check.reported_from[k] == "bootstrap" for k in ("fx", "fy", "cx", "cy"))

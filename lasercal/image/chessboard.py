@@ -200,43 +200,45 @@ def grid_problem(uv: np.ndarray, ij: np.ndarray) -> str:
     """
     uv = np.asarray(uv, float)
     ij = np.asarray(ij, int)
-    index = {tuple(q): k for k, q in enumerate(ij)}
-    if len(index) != len(ij):
+    ij0 = ij - ij.min(axis=0)
+    n_i, n_j = ij0.max(axis=0) + 1
+    grid = np.full((n_j, n_i, 2), np.nan)                 # grid[j, i] = pixel of corner (i, j), NaN where absent
+    grid[ij0[:, 1], ij0[:, 0]] = uv
+    if np.isfinite(grid[..., 0]).sum() != len(uv):
         return "two corners share one board position"
-    signs, concave = [], 0
-    for (i, j), k in index.items():
-        quad = [index.get(q) for q in ((i, j), (i + 1, j), (i + 1, j + 1), (i, j + 1))]
-        if None in quad:
-            continue
-        p = uv[quad]
-        e = np.roll(p, -1, axis=0) - p
-        cross = e[:, 0] * np.roll(e, -1, axis=0)[:, 1] - e[:, 1] * np.roll(e, -1, axis=0)[:, 0]
-        if not (np.all(cross > 0) or np.all(cross < 0)):
-            concave += 1
-            continue
-        signs.append(np.sign(cross[0]))
-    if concave:
-        return f"{concave} cells of the grid are not convex quadrilaterals (corners out of order)"
-    if signs and len(set(signs)) > 1:
-        n_minor = min(signs.count(1.0), signs.count(-1.0))
-        return f"{n_minor} of {len(signs)} cells are mirrored against the others (corners out of order)"
+    # cells: corners (i, j), (i+1, j), (i+1, j+1), (i, j+1) in order; cross products of consecutive edges
+    quad = np.stack([grid[:-1, :-1], grid[:-1, 1:], grid[1:, 1:], grid[1:, :-1]], axis=2)      # (J-1, I-1, 4, 2)
+    e = np.roll(quad, -1, axis=2) - quad
+    e_next = np.roll(e, -1, axis=2)
+    cross = e[..., 0] * e_next[..., 1] - e[..., 1] * e_next[..., 0]                          # (J-1, I-1, 4)
+    whole = np.all(np.isfinite(cross), axis=2)
+    if whole.any():
+        c = cross[whole]
+        convex = np.all(c > 0, axis=1) | np.all(c < 0, axis=1)
+        if not convex.all():
+            return f"{int((~convex).sum())} cells of the grid are not convex quadrilaterals (corners out of order)"
+        signs = np.sign(c[:, 0])
+        n_minor = int(min((signs > 0).sum(), (signs < 0).sum()))
+        if n_minor:
+            return f"{n_minor} of {len(signs)} cells are mirrored against the others (corners out of order)"
+    if len(uv) < 3:
+        return ""
     res, _ = smooth_fit_residuals(uv, ij)
     sigma = 1.4826 * float(np.median(np.linalg.norm(res, axis=1))) / 1.18    # corner noise per coordinate, px
     worst, worst_ratio = 0.0, 1.0
-    for axis in (0, 1):
-        step = np.zeros(2, int)
-        step[axis] = 1
-        for (i, j), k in index.items():
-            a, b = index.get((i + step[0], j + step[1])), index.get((i + 2 * step[0], j + 2 * step[1]))
-            if a is None or b is None:
-                continue
-            d1, d2 = np.linalg.norm(uv[a] - uv[k]), np.linalg.norm(uv[b] - uv[a])
-            if min(d1, d2) <= 0:
-                return "two corners coincide"
-            # the difference of two spacings has noise 2 sigma: allow 4 of those beside the smooth change
-            excess = abs(d2 - d1) - SPACING_STEP_LIMIT * min(d1, d2) - 8.0 * sigma
-            if excess > worst:
-                worst, worst_ratio = excess, max(d1, d2) / min(d1, d2)
+    for d in (np.linalg.norm(np.diff(grid, axis=1), axis=2), np.linalg.norm(np.diff(grid, axis=0), axis=2).T):
+        d1, d2 = d[:, :-1], d[:, 1:]                     # consecutive spacings along rows (then columns)
+        ok = np.isfinite(d1) & np.isfinite(d2)
+        if not ok.any():
+            continue
+        d1, d2 = d1[ok], d2[ok]
+        if np.any(np.minimum(d1, d2) <= 0):
+            return "two corners coincide"
+        # the difference of two spacings has noise 2 sigma: allow 4 of those beside the smooth change
+        excess = np.abs(d2 - d1) - SPACING_STEP_LIMIT * np.minimum(d1, d2) - 8.0 * sigma
+        k = int(np.argmax(excess))
+        if excess[k] > worst:
+            worst, worst_ratio = float(excess[k]), float(max(d1[k], d2[k]) / min(d1[k], d2[k]))
     if worst > 0:
         return (f"corner spacing jumps by {100 * (worst_ratio - 1):.0f} % between neighbouring squares "
                 "(a skipped or repeated row or column)")
@@ -245,30 +247,27 @@ def grid_problem(uv: np.ndarray, ij: np.ndarray) -> str:
 
 def _part_of_larger_board(img, uv, ij, board) -> str:
     """A reason when X-junctions continue the grid beyond one of its sides (the spec counts fewer corners than the
-    board has), else ""."""
-    blurred = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 1.0)
-    H, _ = cv2.findHomography(ij.astype(np.float64), uv, 0)
-    if H is None:
-        return ""
+    board has), else "". Each side's positions one step outside are predicted by a homography of the side's two
+    outer rows (or columns) and tested as X-junctions of the grid's squares."""
     cols, rows = board.cols, board.rows
-    sides = {"left": [(-1, j) for j in range(rows)], "right": [(cols, j) for j in range(rows)],
-             "top": [(i, -1) for i in range(cols)], "bottom": [(i, rows) for i in range(cols)]}
-    labels = {tuple(q): k for k, q in enumerate(ij)}
-    for name, positions in sides.items():
-        hits = tested = 0
-        for q in positions:
-            near = [(p, k) for p, k in labels.items() if max(abs(p[0] - q[0]), abs(p[1] - q[1])) <= 2]
-            if len(near) < 4:
-                continue
-            Hl, _ = cv2.findHomography(np.array([n[0] for n in near], float), uv[[n[1] for n in near]], 0)
-            if Hl is None:
-                continue
-            p = xcorners._apply_h(Hl, np.array([q], float))[0]
-            h, w = img.shape
-            if not (0 <= p[0] <= w - 1 and 0 <= p[1] <= h - 1):
-                continue
-            tested += 1
-            hits += bool(xcorners._x_at_grid_scale(blurred, p, q, Hl))
+    h, w = img.shape
+    sides = {"left": (0, 0, -1), "right": (0, cols - 1, cols), "top": (1, 0, -1), "bottom": (1, rows - 1, rows)}
+    for name, (axis, edge, outside) in sides.items():
+        inner = np.abs(ij[:, axis] - edge) <= 1               # the side's two outer rows / columns
+        if inner.sum() < 4:
+            continue
+        H, _ = cv2.findHomography(ij[inner].astype(np.float64), uv[inner], 0)
+        if H is None:
+            continue
+        along = np.arange(rows if axis == 0 else cols)
+        q = np.column_stack([np.full(len(along), outside), along]) if axis == 0 else \
+            np.column_stack([along, np.full(len(along), outside)])
+        p = xcorners._apply_h(H, q.astype(float))
+        inside = np.all(np.isfinite(p), axis=1) & (p[:, 0] >= 0) & (p[:, 0] <= w - 1) & (p[:, 1] >= 0) & \
+            (p[:, 1] <= h - 1)
+        tested = int(inside.sum())
+        hits = int(xcorners.x_at_grid_scale_batch(img, p[inside], q[inside].astype(float), H).sum()) \
+            if tested else 0
         if tested >= 2 and hits >= OUTSIDE_X_FRACTION * tested:
             return (f"the board continues beyond the {cols}x{rows} corners found ({hits} of {tested} positions past "
                     f"its {name} side are corners too): the spec counts fewer inner corners than the board has")

@@ -108,27 +108,34 @@ def saddle_quadratic(f: np.ndarray, uv: np.ndarray, radii, iterations: int = 3) 
     uv = np.asarray(uv, float).reshape(-1, 2)
     radii = np.broadcast_to(np.asarray(radii, float), (len(uv),))
     out = np.full((len(uv), 2), np.nan)
-    scales = np.round(np.maximum(radii / 3.0, 0.5), 1)
-    h, w = f.shape
+    # smoothing scales on a sqrt(2) ladder (a few blurs per view), each blur over the corners' bounding box only
+    scales = 0.5 * np.sqrt(2.0) ** np.round(2 * np.log2(np.maximum(radii / 3.0, 0.5) / 0.5))
+    H_img, W_img = f.shape
     for s in np.unique(scales):
         sel = np.nonzero(scales == s)[0]
-        g = cv2.GaussianBlur(f, (0, 0), float(s))
         r = radii[sel]
         R = int(np.ceil(r.max()))
+        pad = R + int(np.ceil(4 * s)) + 2
+        x0 = max(int(np.floor(uv[sel, 0].min())) - pad, 0)
+        y0 = max(int(np.floor(uv[sel, 1].min())) - pad, 0)
+        x1 = min(int(np.ceil(uv[sel, 0].max())) + pad + 1, W_img)
+        y1 = min(int(np.ceil(uv[sel, 1].max())) + pad + 1, H_img)
+        g = cv2.GaussianBlur(f[y0:y1, x0:x1], (0, 0), float(s))
+        h, w = g.shape
         dy, dx = np.mgrid[-R:R + 1, -R:R + 1].astype(np.float64)
         dx, dy = dx.ravel(), dy.ravel()
         d2 = dx * dx + dy * dy
         wgt = np.exp(-d2[None, :] / (2 * (r[:, None] / 1.5) ** 2)) * (d2[None, :] <= (r * r)[:, None])
         A = np.column_stack([dx * dx, dx * dy, dy * dy, dx, dy, np.ones_like(dx)])      # (P, 6)
-        AtWA = np.einsum("kp,pa,pb->kab", wgt, A, A)
-        q = uv[sel].copy()
+        AtWA = A.T[None, :, :] @ (wgt[:, :, None] * A[None, :, :])                   # (K, 6, 6)
+        q = uv[sel] - [x0, y0]
         alive = np.ones(len(sel), bool)
         for _ in range(iterations):
             mx = (q[:, 0:1] + dx[None, :]).astype(np.float32)
             my = (q[:, 1:2] + dy[None, :]).astype(np.float32)
             alive &= (q[:, 0] - R >= 0) & (q[:, 1] - R >= 0) & (q[:, 0] + R <= w - 1) & (q[:, 1] + R <= h - 1)
             vals = cv2.remap(g, mx, my, cv2.INTER_LINEAR).astype(np.float64)          # (K, P)
-            AtWb = np.einsum("kp,pa,kp->ka", wgt, A, vals)
+            AtWb = (wgt * vals) @ A                                                    # (K, 6)
             try:
                 coef = np.linalg.solve(AtWA, AtWb[..., None])[..., 0]
             except np.linalg.LinAlgError:
@@ -143,6 +150,7 @@ def saddle_quadratic(f: np.ndarray, uv: np.ndarray, radii, iterations: int = 3) 
             q = q + step
             if np.all(np.hypot(step[:, 0], step[:, 1]) < 1e-3):
                 break
+        q = q + [x0, y0]
         alive &= np.hypot(*(q - uv[sel]).T) <= r
         out[sel[alive]] = q[alive]
     return out
@@ -170,8 +178,25 @@ def smooth_fit_residuals(uv: np.ndarray, ij: np.ndarray) -> tuple[np.ndarray, in
             return np.zeros_like(uv), 0
         p = np.column_stack([ij, np.ones(len(ij))]) @ H.T
         return uv - p[:, :2] / p[:, 2:3], 2 * len(uv) - 8
-    span = np.maximum(np.ptp(ij, axis=0), 1.0)
-    x, y = (2 * (ij - ij.min(axis=0)) / span - 1).T
-    A = np.column_stack([x ** a * y ** b for a in range(degree + 1) for b in range(degree + 1) if a + b <= degree])
-    coef, *_ = np.linalg.lstsq(A, uv, rcond=None)
-    return uv - A @ coef, 2 * len(uv) - 2 * A.shape[1]
+    resid, n_coef = _residual_projector(ij, degree)
+    return resid @ uv, 2 * len(uv) - 2 * n_coef
+
+
+_PROJECTORS: dict = {}
+
+
+def _residual_projector(ij: np.ndarray, degree: int) -> tuple[np.ndarray, int]:
+    """(N, N) I - A A^+ of the polynomial design matrix A of grid positions ``ij`` (cached: every refinement and
+    check of a view fits the same positions), and the number of coefficients per coordinate."""
+    key = (ij.tobytes(), ij.shape, degree)
+    hit = _PROJECTORS.get(key)
+    if hit is None:
+        span = np.maximum(np.ptp(ij, axis=0), 1.0)
+        x, y = (2 * (ij - ij.min(axis=0)) / span - 1).T
+        A = np.column_stack([x ** a * y ** b for a in range(degree + 1) for b in range(degree + 1)
+                             if a + b <= degree])
+        hit = (np.eye(len(ij)) - A @ np.linalg.pinv(A), A.shape[1])
+        if len(_PROJECTORS) > 64:
+            _PROJECTORS.clear()
+        _PROJECTORS[key] = hit
+    return hit

@@ -1,8 +1,9 @@
 """Read 8- and 16-bit camera images and derive the 8-bit image that feature detectors work on.
 
-16-bit thermal images hold raw counts (often centikelvin, CONVENTIONS.md "Thermal images"); they are kept as read for
-radiometry, and detection runs on :func:`to_detection_u8`: a robust percentile stretch to 0..255, optional CLAHE and
-inversion. None of these steps moves a pixel: geometry (and hence corner positions) is untouched.
+Thermal images may be either (FORMATS.md, Additions): 16-bit raw counts (often centikelvin, CONVENTIONS.md "Thermal
+images") or 8-bit AGC video frames (most analog and many USB thermal cameras). Both are kept as read (for radiometry
+where there is any), and detection runs on :func:`to_detection_u8`: a robust percentile stretch to 0..255, optional
+CLAHE and inversion. None of these steps moves a pixel: geometry (and hence corner positions) is untouched.
 """
 
 from __future__ import annotations
@@ -47,7 +48,9 @@ def read_image(path, expect=None, gray: bool = True) -> np.ndarray:
         raw = np.fromfile(str(path), dtype=np.uint8)   # imdecode, unlike imread, copes with any file name
     except OSError as e:
         raise InputError(f"cannot read file: {e.strerror}", path=str(path), fix="check permissions") from None
-    img = cv2.imdecode(raw, cv2.IMREAD_UNCHANGED) if raw.size else None
+    # grey files, and colour files converted by the decoder (JPEG's luma directly), keeping 16-bit depth
+    flags = (cv2.IMREAD_GRAYSCALE | cv2.IMREAD_ANYDEPTH) if gray else cv2.IMREAD_UNCHANGED
+    img = cv2.imdecode(raw, flags) if raw.size else None
     if img is None:
         raise InputError("not a readable image (corrupt, truncated or an unsupported format)", path=str(path),
                          fix="re-export it as PNG or TIFF, or leave it out")

@@ -202,8 +202,9 @@ def ring_edge_angles_batch(img: np.ndarray, uv: np.ndarray, radius_px: float, no
     rings = cv2.remap(np.asarray(img, np.float32), mx, my, cv2.INTER_LINEAR,
                       borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
     # the level between the two colours (a median would sit on the wider colour of a skewed junction)
-    lo, hi = np.percentile(rings, [10, 90], axis=1)
-    rings -= (0.5 * (lo + hi))[:, None]
+    ordered = np.sort(rings, axis=1)
+    k10, k90 = int(0.1 * RING_SAMPLES), int(0.9 * RING_SAMPLES)
+    rings -= (0.5 * (ordered[:, k10] + ordered[:, k90]))[:, None]
     c1 = np.abs(rings @ np.exp(-1j * t))
     c2 = np.abs(rings @ np.exp(-2j * t))
     ok = (c2 > 1.5 * c1) & (c2 > 4.0 * noise * np.sqrt(RING_SAMPLES))
@@ -368,40 +369,52 @@ def _grow(labels: dict, corners, uv, tree, img) -> dict | None:
     return {"labels": labels, "members": members, "contrast": contrast}
 
 
-def _x_at_grid_scale(img, p, q, H) -> bool:
+def _x_at_grid_scale(img, p, q, H, offset=None) -> bool:
     """The point p is an X-junction of the grid's squares at grid position q: on a circle of GRID_RING_SQUARES
-    squares around q on the board (an ellipse in the image, through the local homography H, shifted onto p) the
-    image changes sign exactly at the four edge directions, within EDGE_PHASE_TOL_RAD (a corner beside a marker's
-    quiet zone or an occluder has one square cut, and its edges miss the point)."""
+    squares around q on the board (an ellipse in the image, through the local homography H, shifted onto p; ``img``
+    and ``p`` may be a crop, H maps grid to full-image pixels: only the ring's shape is taken from it) the image
+    changes sign exactly at the four edge directions, within EDGE_PHASE_TOL_RAD, and opposite quadrants are alike
+    (a corner beside a marker's quiet zone, an occluder or the board's edge has one or two squares cut, and fails)."""
+    return bool(x_at_grid_scale_batch(img, np.asarray(p, float).reshape(1, 2), np.asarray(q, float).reshape(1, 2),
+                                      H)[0])
+
+
+def x_at_grid_scale_batch(img, P: np.ndarray, Q: np.ndarray, H) -> np.ndarray:
+    """:func:`_x_at_grid_scale` for points P (n, 2) at grid positions Q (n, 2) under one homography H: (n,) bool."""
     t = np.arange(RING_SAMPLES) * (2 * np.pi / RING_SAMPLES) + np.pi / RING_SAMPLES
-    ring_ij = np.column_stack([q[0] + GRID_RING_SQUARES * np.cos(t), q[1] + GRID_RING_SQUARES * np.sin(t)])
-    pts = _apply_h(H, ring_ij) - _apply_h(H, np.array([q], float))[0] + np.asarray(p)
+    circle = GRID_RING_SQUARES * np.column_stack([np.cos(t), np.sin(t)])
+    n = len(P)
+    ring_ij = (Q[:, None, :] + circle[None, :, :]).reshape(-1, 2)
+    centre = _apply_h(H, Q)
+    pts = (_apply_h(H, ring_ij).reshape(n, RING_SAMPLES, 2) - centre[:, None, :] + P[:, None, :])
     h, w = img.shape
-    if not np.all(np.isfinite(pts)) or pts.min() < 0 or pts[:, 0].max() > w - 1 or pts[:, 1].max() > h - 1:
-        return False
-    radii = np.linalg.norm(pts - p, axis=1)
-    if radii.min() < MIN_RING_RADIUS_PX:
-        return False
-    ring = cv2.remap(img, pts[:, 0].astype(np.float32).reshape(-1, 1), pts[:, 1].astype(np.float32).reshape(-1, 1),
-                     cv2.INTER_LINEAR).ravel().astype(np.float64)
-    lo, hi = np.percentile(ring, [10, 90])
-    ring -= 0.5 * (lo + hi)
-    sign = np.sign(ring)
-    sign[sign == 0] = 1
-    k = np.nonzero(sign != np.roll(sign, -1))[0]
-    if len(k) != 4:
-        return False
-    crossings = (t[k] + np.pi / RING_SAMPLES) % (2 * np.pi)
-    phase = np.abs(_wrap(4 * crossings) / 4)           # distance to the nearest multiple of pi/2
-    if not np.all(phase <= EDGE_PHASE_TOL_RAD):
-        return False
+    ok = np.all(np.isfinite(pts), axis=(1, 2))
+    ok &= (pts[..., 0].min(axis=1) >= 0) & (pts[..., 0].max(axis=1) <= w - 1)
+    ok &= (pts[..., 1].min(axis=1) >= 0) & (pts[..., 1].max(axis=1) <= h - 1)
+    ok &= np.linalg.norm(pts - P[:, None, :], axis=2).min(axis=1) >= MIN_RING_RADIUS_PX
+    if not ok.any():
+        return ok
+    safe = np.where(ok[:, None, None], pts, 0.0).astype(np.float32)
+    rings = cv2.remap(np.asarray(img, np.float32), np.ascontiguousarray(safe[..., 0]),
+                      np.ascontiguousarray(safe[..., 1]), cv2.INTER_LINEAR).astype(np.float64)
+    ordered = np.sort(rings, axis=1)                            # the 10th and 90th percentiles of each ring
+    k10, k90 = int(0.1 * RING_SAMPLES), int(0.9 * RING_SAMPLES)
+    rings -= (0.5 * (ordered[:, k10] + ordered[:, k90]))[:, None]
+    sign = np.where(rings >= 0, 1, -1)
+    change = sign != np.roll(sign, -1, axis=1)
+    ok &= change.sum(axis=1) == 4
+    crossing_t = (t + np.pi / RING_SAMPLES) % (2 * np.pi)
+    phase = np.abs(_wrap(4 * crossing_t) / 4)                  # distance to the nearest multiple of pi/2
+    ok &= ~np.any(change & (phase > EDGE_PHASE_TOL_RAD)[None, :], axis=1)
     # opposite quadrants alike: a T-junction (a square's corner on the board's edge, a marker's quiet zone) has
     # two quadrants of one other level and fails this where its crossings may pass
     quadrant = (t // (np.pi / 2)).astype(int) % 4
-    inner = np.abs(_wrap(4 * t) / 4) > EDGE_PHASE_TOL_RAD        # samples away from the edges
-    m = np.array([ring[(quadrant == q) & inner].mean() for q in range(4)])
-    contrast = abs((m[0] + m[2]) - (m[1] + m[3])) / 2
-    return bool(contrast > 0 and max(abs(m[0] - m[2]), abs(m[1] - m[3])) <= OPPOSITE_QUADRANT_TOL * contrast)
+    inner = np.abs(_wrap(4 * t) / 4) > EDGE_PHASE_TOL_RAD
+    m = np.stack([rings[:, (quadrant == k) & inner].mean(axis=1) for k in range(4)], axis=1)
+    contrast = np.abs((m[:, 0] + m[:, 2]) - (m[:, 1] + m[:, 3])) / 2
+    ok &= (contrast > 0) & (np.maximum(np.abs(m[:, 0] - m[:, 2]), np.abs(m[:, 1] - m[:, 3]))
+                            <= OPPOSITE_QUADRANT_TOL * contrast)
+    return ok
 
 
 def _frontier(labels: dict, reach: int) -> list:
