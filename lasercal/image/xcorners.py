@@ -26,6 +26,7 @@ Pixels are OpenCV's (the centre of the top-left pixel is (0, 0)).
 
 from __future__ import annotations
 
+import heapq
 from dataclasses import dataclass
 
 import cv2
@@ -341,31 +342,40 @@ def _grow(labels: dict, corners, uv, tree, img) -> dict | None:
         return None
     members = set(labels.values())
     for reach in (1, 2, 3, 1):      # across gaps of up to two hidden corners (an occluder, a marker)
-        grew = True
-        while grew:
-            grew = False
-            frontier = _frontier(labels, reach)
-            for q in frontier:
-                if q in labels:
-                    continue
-                pred = _predict(q, labels, uv, radius=max(2, reach + 1), min_points=6 if reach < 3 else 9)
-                if pred is None:
-                    continue
-                p, square_px, dirs, H = pred
-                dist, j = tree.query(p)
-                j = int(j)
-                if dist > ACCEPT_RADIUS_SQUARES * square_px or j in members:
-                    continue
-                if not _directions_match(corners[j].edge_angles_rad, dirs):
-                    continue
-                if not _x_at_grid_scale(img, uv[j], q, H):
-                    continue
-                s = _square_alternation(q, labels, uv, img, uv[j])
-                if s is None or np.sign(s) != sign * (-1) ** (q[0] + q[1]) or abs(s) < PARITY_MIN_FRACTION * contrast:
-                    continue
-                labels[q] = j
-                members.add(j)
-                grew = True
+        # a position is (re)tried when it is new to the frontier or a corner was added near it since its last try
+        heap = [(-_support(q, labels, reach), k, q) for k, q in enumerate(_frontier(labels, reach))]
+        heapq.heapify(heap)
+        queued = {q for _, _, q in heap}
+        count = len(heap)
+        while heap:
+            _, _, q = heapq.heappop(heap)       # best supported first (support as counted when queued)
+            queued.discard(q)
+            if q in labels:
+                continue
+            pred = _predict(q, labels, uv, radius=max(2, reach + 1), min_points=6 if reach < 3 else 9)
+            if pred is None:
+                continue
+            p, square_px, dirs, H = pred
+            dist, j = tree.query(p)
+            j = int(j)
+            if dist > ACCEPT_RADIUS_SQUARES * square_px or j in members:
+                continue
+            if not _directions_match(corners[j].edge_angles_rad, dirs):
+                continue
+            if not _x_at_grid_scale(img, uv[j], q, H):
+                continue
+            s = _square_alternation(q, labels, uv, img, uv[j], H)
+            if s is None or np.sign(s) != sign * (-1) ** (q[0] + q[1]) or abs(s) < PARITY_MIN_FRACTION * contrast:
+                continue
+            labels[q] = j
+            members.add(j)
+            for di in range(-reach, reach + 1):
+                for dj in range(-reach, reach + 1):
+                    n = (q[0] + di, q[1] + dj)
+                    if n not in labels and n not in queued:
+                        count += 1
+                        heapq.heappush(heap, (-_support(n, labels, reach), count, n))
+                        queued.add(n)
     return {"labels": labels, "members": members, "contrast": contrast}
 
 
@@ -417,6 +427,11 @@ def x_at_grid_scale_batch(img, P: np.ndarray, Q: np.ndarray, H) -> np.ndarray:
     return ok
 
 
+def _support(q, labels: dict, reach: int) -> int:
+    """Labelled corners within ``reach`` of grid position q."""
+    return sum((q[0] + di, q[1] + dj) in labels for di in range(-reach, reach + 1) for dj in range(-reach, reach + 1))
+
+
 def _frontier(labels: dict, reach: int) -> list:
     """Unlabelled grid positions within ``reach`` of a labelled one, most labelled neighbours first."""
     counts: dict = {}
@@ -454,17 +469,18 @@ def _predict(q, labels: dict, uv, radius: int = 2, min_points: int = 6):
     return pts[0], square, dirs, H
 
 
-def _square_alternation(q, labels: dict, uv, img, at_uv=None) -> float | None:
+def _square_alternation(q, labels: dict, uv, img, at_uv=None, H=None) -> float | None:
     """(a + c) / 2 - (b + d) / 2 of the image at the centres of the four squares around grid position q (a, c the
     (+, +) and (-, -) squares), predicted by the local homography; None when it cannot be predicted."""
-    for radius in (2, 3, 4):
-        near = [(ij, k) for ij, k in labels.items() if max(abs(ij[0] - q[0]), abs(ij[1] - q[1])) <= radius]
-        if len(near) >= 6:
-            break
-    if len(near) < 4:
-        return None
-    ij = np.array([n[0] for n in near], float)
-    H = _fit_h(ij, uv[[n[1] for n in near]])
+    if H is None:
+        for radius in (2, 3, 4):
+            near = [(ij, k) for ij, k in labels.items() if max(abs(ij[0] - q[0]), abs(ij[1] - q[1])) <= radius]
+            if len(near) >= 6:
+                break
+        if len(near) < 4:
+            return None
+        ij = np.array([n[0] for n in near], float)
+        H = _fit_h(ij, uv[[n[1] for n in near]])
     if H is None:
         return None
     centres = _apply_h(H, np.array([(q[0] + 0.5, q[1] + 0.5), (q[0] - 0.5, q[1] - 0.5),
