@@ -13,8 +13,10 @@ carry the board's own labels:
    pose only; pairs whose RMS error is far above the others' (the same outlier rule as the views of one camera)
    are dropped and the solve repeated. ``joint=True`` then refines intrinsics and pose together
    (``CALIB_USE_INTRINSIC_GUESS``, with the same fixed parameters).
-3. A bootstrap over the pairs (pose only) gives the standard deviations of the baseline and of the six axes of
-   ``T_right_left``; ``cv2.stereoCalibrate`` returns none.
+3. A bootstrap over the pairs gives the standard deviations of the baseline and of the six axes of
+   ``T_right_left`` (``cv2.stereoCalibrate`` returns none): each resample recalibrates both cameras on its views
+   and then the pose, so the intrinsics' uncertainty is in it (with the intrinsics held, the rotation's spread was
+   a third of its error on rendered rigs).
 4. ``cv2.stereoRectify`` gives the rectification (R1, R2, P1, P2, Q) for ROS's stereo camera_info files.
 
 ``T_right_left`` maps points in the left camera's optical frame into the right camera's (OpenCV's R, T of
@@ -135,7 +137,7 @@ def calibrate_stereo(left_views: Sequence[BoardView], right_views: Sequence[Boar
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = sol["R"], sol["T"]
     n_boot = opt.bootstrap if bootstrap is None else bootstrap
-    sigma, n_ok = _bootstrap_pose(used, sol, left_size, T, n_boot, seed)
+    sigma, n_ok = _bootstrap_pose(used, sol, left_size, T, n_boot, seed, opt, right_size)
     R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(sol["K1"], sol["D1"], sol["K2"], sol["D2"], tuple(left_size),
                                                 sol["R"], sol["T"].reshape(3, 1))
     names_used = [(aligned[k][0].name, aligned[k][1].name) for k in keep]
@@ -248,18 +250,29 @@ def _stereo_solve(pairs, K1, D1, K2, D2, size, flags, R0=None, T0=None) -> dict:
             "T": np.asarray(T, float).ravel(), "E": E, "F": F, "per_view": np.sqrt((per_view ** 2).mean(axis=1))}
 
 
-def _bootstrap_pose(pairs, sol, size, T_right_left, n: int, seed: int) -> tuple[dict, int]:
+def _bootstrap_pose(pairs, sol, size, T_right_left, n: int, seed: int, opt: IntrinsicsOptions,
+                    right_size=None) -> tuple[dict, int]:
+    """Bootstrap over the pairs: each resample recalibrates both cameras' intrinsics on its views (from the
+    solution) and then the pose, so the pose's spread includes the intrinsics' uncertainty."""
+    from .intrinsics import _solve
+
     if n <= 0 or len(pairs) < MIN_PAIRS:
         return {}, 0
     rng = np.random.default_rng(seed)
     devs = []
     for _ in range(n):
         idx = rng.integers(0, len(pairs), len(pairs))
-        if len(np.unique(idx)) < MIN_PAIRS:
+        if len(np.unique(idx)) < max(MIN_PAIRS, opt.min_views):
             continue
+        sub = [pairs[i] for i in idx]
         try:
-            s = _stereo_solve([pairs[i] for i in idx], sol["K1"], sol["D1"], sol["K2"], sol["D2"], size,
-                              cv2.CALIB_FIX_INTRINSIC, R0=sol["R"], T0=sol["T"])
+            cams = []
+            for side, K, D in ((1, sol["K1"], sol["D1"]), (2, sol["K2"], sol["D2"])):
+                views = [BoardView(f"{k}", p[side], p[0]) for k, p in enumerate(sub)]
+                s_cam = _solve(views, size if side == 1 else (right_size or size), opt, K, np.asarray(D).ravel(),
+                               with_std=False)
+                cams += [s_cam.K, s_cam.dist]
+            s = _stereo_solve(sub, *cams, size, cv2.CALIB_FIX_INTRINSIC, R0=sol["R"], T0=sol["T"])
         except DegenerateError:
             continue
         rot = Rotation.from_matrix(s["R"] @ T_right_left[:3, :3].T).as_rotvec()
