@@ -260,8 +260,8 @@ class _Texture:
 
     def __call__(self, xy: np.ndarray) -> np.ndarray:
         far = -1e6                                                  # rays parallel to the board: off it
-        x = np.nan_to_num(xy[:, 0] / self.p, nan=far, posinf=far, neginf=far).astype(np.float32)   # in squares
-        y = np.nan_to_num(xy[:, 1] / self.p, nan=far, posinf=far, neginf=far).astype(np.float32)
+        x = np.clip(np.nan_to_num(xy[:, 0] / self.p, nan=far, posinf=far, neginf=far), far, -far).astype(np.float32)
+        y = np.clip(np.nan_to_num(xy[:, 1] / self.p, nan=far, posinf=far, neginf=far), far, -far).astype(np.float32)
         i, j = np.floor(x).astype(np.int32), np.floor(y).astype(np.int32)
         # square (i, j) for i = -1..cols-1, j = -1..rows-1; the top-left square (-1, -1) is dark (OpenCV's boards)
         level = np.where(((i + j) & 1) == 0, np.float32(self.dark), np.float32(self.light))
