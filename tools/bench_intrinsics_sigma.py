@@ -68,11 +68,17 @@ def main(argv=None) -> int:
     ap.add_argument("--bootstrap", type=int, default=50)
     ap.add_argument("--modality", choices=["thermal", "visible"], default="thermal")
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--json", metavar="FILE", help="also write the per-seed rows as JSON")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     tasks = [(s, args.views, args.bootstrap, args.modality) for s in range(args.seeds)]
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         rows = list(pool.map(one_seed, tasks))
+    if args.json:
+        import json
+
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(rows, default=float))
     bad = [r for r in rows if r is None or "error" in r]
     rows = [r for r in rows if r is not None and "error" not in r]
     est = np.array([r["est"] for r in rows])

@@ -61,7 +61,8 @@ def kalibr_distortion(model: CameraModel, camera: str, drop_k3: bool, notes: lis
         msg = f"camera {camera}: Kalibr's radtan has no k3; dropping k3 = {d[4]:g} moves pixels by up to {shift:.2f} px"
         if not drop_k3:
             raise InputError(msg, key="distortion_coefficients",
-                             fix="pass --drop-k3 to export without it, or recalibrate with k3 fixed at 0")
+                             fix="pass --drop-k3 to export without it, or recalibrate with k3 fixed at 0 "
+                                 "(lasercal intrinsics --fix-k3)")
         notes.append(msg)
     return "radtan", d[:4]
 

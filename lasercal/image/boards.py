@@ -184,10 +184,6 @@ class Detection:
     point_ids: np.ndarray | None = None
     fit_rms_px: float = float("nan")
 
-    @property
-    def complete(self) -> bool:
-        return self.point_ids is not None and len(self.point_ids) == len(np.unique(self.point_ids))
-
 
 @dataclass(frozen=True)
 class BoardSearch:

@@ -22,8 +22,9 @@ and, for large sets, which views were chosen. Options are one record, :class:`In
   coordinate (OpenCV's ``stdDeviationsIntrinsics``; from OpenCV's projection Jacobians for ``equidistant``), assume
   independent pixel noise; board flatness, lens-model misfit and detection bias are shared by the points of a view,
   and real sets spread more. A bootstrap over the views (``bootstrap`` resamples of the views with replacement, each
-  calibrated from the solution) measures that spread; where it exceeds the analytic sigma by more than its own
-  sampling noise (:func:`bootstrap_optimism_ratio`), the bootstrap is reported and the result says so. A split-half
+  calibrated from the solution) measures that spread; where it exceeds the analytic sigmas by more than its own
+  sampling noise (the ratios of fx, fy, cx, cy pooled, against :func:`bootstrap_optimism_ratio`), the larger sigma
+  of each parameter is reported and the result says so. A split-half
   check (even and odd views calibrated apart) gives the difference of the halves in units of their sigmas.
 - Frame selection (``max_views``): from a first estimate on a spread-out subset, every view's Fisher information on
   the intrinsics (its Jacobian ``J_i^T J_i`` with the view's own pose marginalised out, a 6-parameter Schur
@@ -77,6 +78,13 @@ BOOTSTRAP_NOISE_MULTIPLE = 2.0
 relative sampling errors, ``sqrt(1 / (2 n_views) + 1 / (2 n_resamples))`` (the views are the independent units; on
 exact projections with Gaussian noise the bootstrap / analytic ratio scattered 0.8-1.6 over 13 views): 1.4x for 13
 views, 1.2x for 47, at 100 resamples."""
+
+
+def pooled_ratio(ratio: dict) -> float:
+    """Geometric mean of the bootstrap / analytic ratios of fx, fy, cx, cy (NaN when missing)."""
+    r = np.array([ratio.get(k, np.nan) for k in ("fx", "fy", "cx", "cy")], float)
+    r = r[np.isfinite(r) & (r > 0)]
+    return float(np.exp(np.mean(np.log(r)))) if len(r) else float("nan")
 
 
 def bootstrap_optimism_ratio(n_views: int, n_resamples: int) -> float:
@@ -620,21 +628,26 @@ def sigma_check(sol: _Solution, image_size, opt: IntrinsicsOptions) -> SigmaChec
     std_a = {k: float(s) for k, s in zip(names, analytic)}
     boot = _bootstrap(sol, image_size, opt)
     std_b, ratio, reported_from = {}, {}, {}
+    reported_from = {k: "analytic" for k in names}
     if len(boot) >= MIN_BOOTSTRAP_SAMPLES:
         sb = boot.std(axis=0, ddof=1)
-        limit = bootstrap_optimism_ratio(len(sol.views), len(boot))
         for k, a, b in zip(names, analytic, sb):
             std_b[k] = float(b)
             ratio[k] = float(b / a) if a > 0 else float("nan")
-            reported_from[k] = "bootstrap" if a > 0 and b > limit * a else "analytic"
-    else:
-        reported_from = {k: "analytic" for k in names}
+        # shared per-view errors make every sigma optimistic together: the verdict pools fx, fy, cx, cy (geometric
+        # mean of their ratios, half the noise of one ratio), then each parameter reports the larger of the two
+        pooled = pooled_ratio(ratio)
+        if pooled > bootstrap_optimism_ratio(len(sol.views), len(boot)):
+            for k, a in zip(names, analytic):
+                if a > 0 and std_b[k] > a:
+                    reported_from[k] = "bootstrap"
     z = _split_half(sol, image_size, opt)
     note = ""
     worse = [k for k in ("fx", "fy", "cx", "cy") if reported_from.get(k) == "bootstrap"]
     if worse:
         note = (f"the analytic sigmas are optimistic: a bootstrap over the {len(sol.views)} views spreads "
-                + ", ".join(f"{k} {ratio[k]:.1f}x" for k in worse) + " more; the bootstrap sigmas are reported")
+                + ", ".join(f"{k} {ratio[k]:.1f}x" for k in worse) + " more; the larger (bootstrap) sigmas are "
+                "reported")
     if z and max(z.values()) > 3.0:
         k = max(z, key=z.get)
         note = (note + "; " if note else "") + (f"the two halves of the set (even and odd views) differ in {k} by "
