@@ -39,16 +39,16 @@ def sigma(rng):
     return dict(zip(("x_m", "y_m", "z_m", "roll_rad", "pitch_rad", "yaw_rad"), rng.uniform(1e-4, 5e-3, 6)))
 
 
-def make_calibration(rng, extra=None) -> Calibration:
+def make_calibration(rng, robot_file=None, cov_visible=None) -> Calibration:
     chain = PanTiltChain(random_T(rng), random_T(rng, 0.1), random_T(rng, 0.05))
     T_vis = random_T(rng)
     return Calibration(
         robot="roaz2", body_frame="base_link", generated={}, T_body_scan=random_T(rng, 1e5), T_body_scan_rms_m=0.002,
-        cameras={"visible": CameraResult("visible_optical", "body", T_vis, sigma(rng), 0.31),
+        cameras={"visible": CameraResult("visible_optical", "body", T_vis, sigma(rng), 0.31, cov_visible),
                  "thermal": CameraResult("thermal_optical", "ptu", None, sigma(rng), 0.42)},
         pan_tilts={"ptu": chain},
         captures={"c001": {"visible": CaptureResult(random_T(rng), sigma(rng), 0.3, 12)}},
-        extra=dict(extra or {}))
+        robot_file=robot_file)
 
 
 @pytest.fixture
@@ -71,7 +71,7 @@ def cal(tmp_path, robot_file, cov_visible):
     """A calibration naming its robot by a relative robot_file, with a full covariance for 'visible'."""
     rng = np.random.default_rng(11)
     out = tmp_path / "out"
-    c = make_calibration(rng, {"robot_file": "../robots/roaz2.yaml", "covariance": {"visible": cov_visible.tolist()}})
+    c = make_calibration(rng, robot_file="../robots/roaz2.yaml", cov_visible=cov_visible)
     path = out / "calibration.yaml"
     write_calibration(path, c, command="test")
     return path, c
@@ -368,7 +368,7 @@ def test_tf2_folder_params_and_launch(cal, tmp_path, capsys):
                                                     "static_transforms.yaml"]
     params = yaml.safe_load((d / "static_transforms.yaml").read_text())
     edges = {}
-    for node, entry in params.items():
+    for entry in params.values():
         p = entry["ros__parameters"]
         t, r = p["translation"], p["rotation"]
         assert all(isinstance(v, float) for v in [*t.values(), *r.values()])
@@ -496,7 +496,7 @@ def test_robot_flag_and_absolute_robot_file(bare_cal, robot_file, tmp_path, caps
     path, c = bare_cal
     out, _ = run_ok([path, "--format", "camera_info", "--camera", "visible", "--robot", robot_file], capsys)
     assert yaml.safe_load(out)["image_width"] == 1278
-    c2 = Calibration(**{**c.__dict__, "extra": {"robot_file": str(robot_file)}})
+    c2 = Calibration(**{**c.__dict__, "robot_file": str(robot_file)})
     p2 = tmp_path / "abs" / "calibration.yaml"
     write_calibration(p2, c2, command="test")
     out, _ = run_ok([p2, "--format", "camera_info", "--camera", "thermal"], capsys)
@@ -572,3 +572,50 @@ def test_merge_joint_override(cal, tmp_path, capsys):
     for pan, tilt in ANGLES[:3]:
         T = urdf_T(tmp_path / "m.urdf", "thermal_optical", {"ptu_pan": pan, "ptu_tilt": tilt})
         assert np.abs(T - c.T_body_cam("thermal", pan, tilt)).max() < TOL
+
+
+# --- the library call behind the command --------------------------------------------------------------------------
+
+def _without_time(data: bytes) -> bytes:
+    """The content with the export time blanked (the two renders may fall in different seconds)."""
+    return re.sub(rb"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ", b"TIME", data)
+
+
+@pytest.mark.parametrize("argv, names", [
+    (["--format", "tf2"], ["static_transforms.launch.py", "static_transforms.sh", "static_transforms.yaml"]),
+    (["--format", "camera_info"], ["thermal.yaml", "visible.yaml"]),
+    (["--format", "json"], None),
+])
+def test_render_export_is_what_the_command_writes(cal, tmp_path, capsys, argv, names):
+    """render_export gives the command's files as bytes, writes nothing, and stamps the command line it is given."""
+    from lasercal.export.render import ExportOptions, render_export
+
+    path, _ = cal
+    out = tmp_path / ("folder" if names else "export.json")
+    run_ok([path, *argv, "--out", out], capsys)
+    before = sorted(p.name for p in tmp_path.rglob("*"))
+    fmt = argv[1]
+    command = f"lasercal export {path} --format {fmt} --out {out}"
+    rendered = render_export(path, ExportOptions(format=fmt), out=out, command=command)
+    assert sorted(p.name for p in tmp_path.rglob("*")) == before           # nothing written
+    assert rendered.folder == bool(names)
+    if names:
+        assert sorted(rendered.files) == names
+        for name, content in rendered.files.items():
+            assert _without_time(content) == _without_time((out / name).read_bytes()), name
+    else:
+        assert list(rendered.files) == [""]
+        assert _without_time(rendered.files[""]) == _without_time(out.read_bytes())
+        assert json.loads(rendered.files[""])["exported"]["command"] == command
+    # the command's own files name the command that ran, with its arguments
+    written = (out / names[0]).read_text() if names else out.read_text()
+    assert f"export {path} --format {fmt} --out {out}" in written
+
+
+def test_render_export_refuses_options_of_another_format(cal):
+    from lasercal.errors import InputError
+    from lasercal.export.render import ExportOptions, render_export
+
+    path, _ = cal
+    with pytest.raises(InputError, match="--part does not apply to --format json"):
+        render_export(path, ExportOptions(format="json", part="cmd"))

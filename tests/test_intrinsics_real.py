@@ -1,7 +1,7 @@
 """lasercal intrinsics and stereo on real images nobody here made, against references computed elsewhere.
 
-Real data is read in place from ../shared/realdata (or the folder $LASERCAL_REALDATA names), never copied into the
-repository; a test whose folder is absent is skipped, naming it. OpenCV's own sample views come from Debian's
+Real data is read in place from ../shared/realdata (or the folder $LASERCAL_REALDATA names) through the ``realdata``
+fixture of tests/conftest.py, never copied into the repository; a test whose folder is absent is skipped, naming it. OpenCV's own sample views come from Debian's
 opencv-doc package, fetched at run time by tools/opencv_samples.py (skipped with the reason when that fails).
 
 - thermal_board_czha626: 47 real 8-bit LWIR views (6x5 inner corners, 0.1 m): all 47 used, and fx fy cx cy within
@@ -22,7 +22,6 @@ from __future__ import annotations
 import contextlib
 import io
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -37,19 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools"))
 import opencv_samples  # noqa: E402  (tools/opencv_samples.py)
 
-REALDATA_ENV = "LASERCAL_REALDATA"
-
 pytestmark = pytest.mark.slow
-
-
-def _realdata(name: str) -> Path:
-    """``<real data>/<name>``: $LASERCAL_REALDATA or ../shared/realdata beside the project; skips when absent."""
-    env = os.environ.get(REALDATA_ENV)
-    root = Path(env).expanduser() if env else ROOT.parent / "shared" / "realdata"
-    path = root / name
-    if not path.is_dir():
-        pytest.skip(f"real data folder '{name}' not found at {path} (set {REALDATA_ENV} or check out ../shared)")
-    return path
 
 
 def _cli_json(argv) -> tuple[int, dict | None, str]:
@@ -77,8 +64,8 @@ def _camera_values(info: dict) -> dict:
 # --- real LWIR board ---------------------------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
-def thermal_json(tmp_path_factory):
-    images = _realdata("thermal_board_czha626") / "images"
+def thermal_json(tmp_path_factory, realdata):
+    images = realdata("thermal_board_czha626") / "images"
     out = tmp_path_factory.mktemp("thermal") / "thermal.yaml"
     rc, res, err = _cli_json(["intrinsics", str(images), "--board", "chessboard:6x5:0.1", "--out", str(out),
                               "--thermal", "--json", "--quiet"])
@@ -108,8 +95,8 @@ def test_thermal_all_views_within_two_sigma_of_opencv(thermal_json):
     assert res["rms_px"] < 1.2 * rms
 
 
-def test_sub_board_spec_on_real_thermal_is_exit_2(tmp_path):
-    images = sorted((_realdata("thermal_board_czha626") / "images").glob("*.jpg"))[:6]
+def test_sub_board_spec_on_real_thermal_is_exit_2(tmp_path, realdata):
+    images = sorted((realdata("thermal_board_czha626") / "images").glob("*.jpg"))[:6]
     out = tmp_path / "c.yaml"
     rc, _, err = _cli_json(["intrinsics", *map(str, images), "--board", "chessboard:5x4:0.1", "--out", str(out),
                             "--thermal", "--quiet"])
@@ -136,8 +123,8 @@ def _within_reference(ours: dict, ref: dict, label: str):
         assert abs(ours[k] - ref[k]) <= 2.0, (label, k)
 
 
-def test_boofcv_mono_against_reference(tmp_path):
-    folder = _realdata("visible_mono_boofcv") / "chess"
+def test_boofcv_mono_against_reference(tmp_path, realdata):
+    folder = realdata("visible_mono_boofcv") / "chess"
     ref = _boofcv_pinhole(yaml.safe_load((folder / "intrinsic.yaml").read_text()))
     rc, res, err = _cli_json(["intrinsics", str(folder), "--board", "chessboard:4x6:0.03", "--out",
                               str(tmp_path / "mono.yaml"), "--zero-tangent", "--fix-k3", "--json", "--quiet"])
@@ -146,8 +133,8 @@ def test_boofcv_mono_against_reference(tmp_path):
     _within_reference(_camera_values(res["camera_info"]), ref, "mono")
 
 
-def test_boofcv_stereo_against_reference(tmp_path):
-    folder = _realdata("visible_stereo_boofcv")
+def test_boofcv_stereo_against_reference(tmp_path, realdata):
+    folder = realdata("visible_stereo_boofcv")
     doc = yaml.safe_load((folder / "stereo.yaml").read_text())
     t = doc["rightToLeft"]
     baseline_ref_m = float(np.linalg.norm([t["x"], t["y"], t["z"]])) / 1000.0

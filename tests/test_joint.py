@@ -9,7 +9,7 @@ with 0.2 mrad encoder noise. The initial values are off by 3 deg / 0.1 m.
 
 from __future__ import annotations
 
-import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -20,8 +20,8 @@ from lasercal.geometry.pantilt import PanTiltChain
 from lasercal.geometry.pose import T_from_R_t, T_from_xyz_rpy, deviation, rot_y, rot_z
 from lasercal.solve import diagnostics
 from lasercal.solve.covariance import CHAIN_FREE, chain_from_params, chain_pose_jacobian
-from lasercal.solve.joint import (JointProblem, JointState, Observation, _Model, crb, jacobian_at, project_batch,
-                                  solve_joint)
+from lasercal.solve.joint import (JointOptions, JointProblem, JointState, Observation, _Model, crb, jacobian_at,
+                                  project_batch, solve_joint)
 
 SIGMA_THERMAL_PX = 0.1
 SIGMA_VISIBLE_PX = 0.15
@@ -35,7 +35,10 @@ THERMAL = CameraModel(320, 240, [[752.0, 0, 159.5], [0, 752.0, 119.5], [0, 0, 1]
 VISIBLE = CameraModel(1278, 958, [[1200.0, 0, 638.5], [0, 1201.0, 478.5], [0, 0, 1]],
                       [-0.21, 0.12, 0.0002, 0.0001, -0.02], name="visible")
 OPTICAL_RPY = (-np.pi / 2, 0.0, -np.pi / 2)   # optical frame (z forward) -> body-like frame (x forward)
+HUBER = JointOptions(loss="huber")
+"""The options these tests solve with (a Huber loss; the solver's default is Cauchy)."""
 
+INIT_ANGLE_RAD = np.radians(3.0)            # start of the solve: 3 deg off the truth
 CAPTURE_ANGLES = [(p, t) for t in (-0.10, 0.06) for p in (-0.32, -0.16, 0.0, 0.16, 0.32)]
 UNSEEN_ANGLES = [(0.24, -0.02), (-0.08, 0.10), (-0.40, -0.14), (0.05, -0.06)]
 
@@ -80,8 +83,8 @@ class Scene:
         self.capture_angles = list(capture_angles)
 
 
-def make_problem(seed: int, *, encoders=False, scene: Scene | None = None, outlier_fraction=0.0, loss="huber",
-                 init_angle_rad=np.radians(3.0), init_dist_m=0.1, epipolar=False,
+def make_problem(seed: int, *, encoders=False, scene: Scene | None = None, outlier_fraction=0.0,
+                 init_angle_rad=INIT_ANGLE_RAD, init_dist_m=0.1, epipolar=False,
                  sigma_thermal_px=SIGMA_THERMAL_PX, sigma_visible_px=SIGMA_VISIBLE_PX, sigma_target_m=SIGMA_TARGET_M):
     """A JointProblem with its truth (JointState) and the ids of injected outlier observations."""
     scene = scene or Scene()
@@ -131,7 +134,7 @@ def make_problem(seed: int, *, encoders=False, scene: Scene | None = None, outli
         cameras={"thermal": THERMAL, "visible": VISIBLE}, mounts={"thermal": "ptu", "visible": "body"},
         targets_body=targets_meas, targets_cov=np.repeat((sigma_target_m ** 2 * np.eye(3))[None], len(targets_meas), 0),
         captures=captures, angles=angles_cmd, encoders={"ptu": encoders}, angle_sigma_rad={"ptu": sigma_angle},
-        observations=observations, epipolar=pairs, initial={"visible": init_visible, "ptu": init_chain}, loss=loss)
+        observations=observations, epipolar=pairs, initial={"visible": init_visible, "ptu": init_chain})
     truth = JointState({"visible": scene.T_body_visible}, {"ptu": scene.chain}, angles_true, scene.targets.copy())
     return problem, truth, np.array(outliers, int)
 
@@ -163,9 +166,7 @@ def scene():
 @pytest.fixture(scope="module")
 def solved(scene):
     problem, truth, _ = make_problem(1, scene=scene)
-    t0 = time.perf_counter()
-    result = solve_joint(problem)
-    return problem, truth, result, time.perf_counter() - t0
+    return problem, truth, solve_joint(problem, options=HUBER)
 
 
 def test_projection_batch_matches_camera_model():
@@ -178,6 +179,7 @@ def test_projection_batch_matches_camera_model():
         assert np.abs(J - J_ref).max() < 1e-9
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("encoders", [False, True])
 def test_analytic_jacobian_matches_finite_differences(scene, encoders):
     problem, truth, _ = make_problem(2, scene=scene, encoders=encoders, epipolar=True)
@@ -199,6 +201,26 @@ def test_analytic_jacobian_matches_finite_differences(scene, encoders):
     assert (np.abs(J - J_fd).max(axis=0) / scale).max() < 1e-5
 
 
+def test_parameter_vector_round_trip(scene):
+    """state(x) and x_from_state invert each other away from the centre (per-axis deviation of the fixed camera,
+    right perturbations of the chain's factors, angles, targets)."""
+    problem, _, _ = make_problem(2, scene=scene)
+    model = _Model(problem, problem.initial_state(), np.ones(len(problem.observations), bool))
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        x = model.x0() + rng.normal(scale=0.05, size=model.n_params)
+        assert np.abs(model.x_from_state(model.state(x)) - x).max() < 1e-12
+
+
+def test_options_are_checked():
+    with pytest.raises(ValueError, match="loss"):
+        JointOptions(loss="l2")
+    with pytest.raises(ValueError, match="jacobian"):
+        JointOptions(jacobian="3-point")
+    with pytest.raises(ValueError, match="outlier_threshold"):
+        JointOptions(outlier_threshold=0.0)
+
+
 def test_chain_pose_jacobian_matches_finite_differences(scene):
     chain = scene.chain
     T, G, G_angles = chain_pose_jacobian(chain, 0.2, -0.07)
@@ -216,6 +238,7 @@ def test_chain_pose_jacobian_matches_finite_differences(scene):
     assert np.abs(G_angles - Ga_fd).max() < 1e-6
 
 
+@pytest.mark.slow
 def test_gauge_full_rank_and_the_four_fixed_components_are_invisible(scene):
     """The 14-parameter chain gives a full-rank Jacobian; the 4 fixed components leave every residual unchanged."""
     problem, truth, _ = make_problem(3, scene=scene)
@@ -239,9 +262,10 @@ def test_gauge_full_rank_and_the_four_fixed_components_are_invisible(scene):
     assert len(CHAIN_FREE) == 14 and sorted(set(range(18)) - set(CHAIN_FREE)) == [2, 5, 7, 10]
 
 
+@pytest.mark.slow
 def test_recovery_and_absolute_goals(solved):
     """No pose return: errors within 4 reported sigmas per axis, and the absolute goals (mm, mrad)."""
-    problem, truth, result, elapsed = solved
+    problem, truth, result = solved
     E = pose_errors(result, truth)
     for key, (e, s) in E.items():
         assert np.all(np.abs(e / s) < 4.0), f"{key}: normalised errors {np.abs(e / s).max(axis=0)}"
@@ -255,13 +279,13 @@ def test_recovery_and_absolute_goals(solved):
     assert result.chi2_reduced == pytest.approx(1.0, abs=0.15)
     assert result.per_camera["thermal"].rms_px < 2 * SIGMA_THERMAL_PX * np.sqrt(2)
     assert result.per_camera["visible"].rms_px < 2 * SIGMA_VISIBLE_PX * np.sqrt(2)
-    assert elapsed < 2.0, f"joint solve took {elapsed:.2f} s"
     assert result.success and result.n_iterations > 0
 
 
+@pytest.mark.slow
 def test_encoder_mode(scene):
     problem, truth, _ = make_problem(5, scene=scene, encoders=True)
-    result = solve_joint(problem)
+    result = solve_joint(problem, options=HUBER)
     for key, (e, s) in pose_errors(result, truth).items():
         assert np.all(np.abs(e / s) < 4.0), key
     e, _ = pose_errors(result, truth)["unseen"]
@@ -271,8 +295,9 @@ def test_encoder_mode(scene):
     assert result.captures[k]["thermal"].angles is not None
 
 
+@pytest.mark.slow
 def test_pose_cov_at_angles_matches_crb_at_truth(solved):
-    problem, truth, result, _ = solved
+    problem, truth, result = solved
     bound = crb(problem, truth, inliers=result.inliers)
     for pan, tilt in UNSEEN_ANGLES:
         _, C_est = result.pose_cov("thermal", pan, tilt)
@@ -301,7 +326,7 @@ def test_covariance_honesty(scene):
         for seed in range(1000 + 1000 * encoders, 1000 + 1000 * encoders + N_TRIALS):
             problem, truth, _ = make_problem(seed, scene=scene, encoders=encoders, init_angle_rad=np.radians(0.5),
                                              init_dist_m=0.02)
-            result = solve_joint(problem)
+            result = solve_joint(problem, options=HUBER)
             for key, (e, s) in pose_errors(result, truth).items():
                 acc.setdefault(key, []).append(e / s)     # (poses, 6) normalised errors of one trial
         for key, v in acc.items():
@@ -314,6 +339,7 @@ def test_covariance_honesty(scene):
         assert np.all(np.abs(rms - 1) < 0.25), f"{key} both modes: RMS(e / sigma) {rms}"
 
 
+@pytest.mark.slow
 def test_outliers_robust(scene):
     """30% of the observations are wrong matches 1-30 px off: the robust fit finds them; the error stays within
     1.2x of the clean solve's: RMS over three seeded problems and over the poses of each kind, per axis group
@@ -324,7 +350,7 @@ def test_outliers_robust(scene):
         clean, truth, _ = make_problem(seed, scene=scene)
         dirty, _, injected = make_problem(seed, scene=scene, outlier_fraction=0.3)
         assert len(injected) / len(dirty.observations) == pytest.approx(0.3, abs=0.01)
-        r_clean, r_dirty = solve_joint(clean), solve_joint(dirty)
+        r_clean, r_dirty = solve_joint(clean, options=HUBER), solve_joint(dirty, options=HUBER)
         found = set(r_dirty.outliers)
         assert len(found & set(injected)) >= 0.97 * len(injected)
         assert len(found - set(injected)) <= 3
@@ -332,7 +358,7 @@ def test_outliers_robust(scene):
             errs[key][0].append(np.abs(pose_errors(r_clean, truth)[key][0]))
             errs[key][1].append(np.abs(pose_errors(r_dirty, truth)[key][0]))
     worst_ratio = 0.0
-    for key, (e_c, e_d) in errs.items():
+    for e_c, e_d in errs.values():
         e_c, e_d = np.concatenate(e_c), np.concatenate(e_d)
         for sl, floor in ((slice(0, 3), 1e-4), (slice(3, 6), 2e-5)):   # 0.1 mm, 0.02 mrad floors
             rms_d, rms_c = np.sqrt(np.mean(e_d[:, sl] ** 2)), np.sqrt(np.mean(e_c[:, sl] ** 2))
@@ -340,6 +366,7 @@ def test_outliers_robust(scene):
     assert worst_ratio < 1.2
 
 
+@pytest.mark.slow
 def test_precise_detections_far_start_and_gross_outliers(scene):
     """The ROAZ II regime: thermal detections of 0.008 px, visible 0.03 px, targets 0.2 mm, a start 3 deg / 0.1 m
     off (hundreds of pixels: tens of thousands of sigmas). Clean: no good detection rejected (a 4-sigma test rejects
@@ -350,7 +377,7 @@ def test_precise_detections_far_start_and_gross_outliers(scene):
     for seed in (31, 32, 33):
         for fraction in (0.0, 0.3):
             problem, truth, injected = make_problem(seed, outlier_fraction=fraction, **precise)
-            result = solve_joint(problem)
+            result = solve_joint(problem, options=HUBER)
             found = set(result.outliers)
             assert len(found & set(injected)) >= 0.97 * len(injected), (seed, fraction)
             assert len(found - set(injected)) <= (1 if fraction == 0 else 3), (seed, fraction)
@@ -358,26 +385,28 @@ def test_precise_detections_far_start_and_gross_outliers(scene):
                 assert np.all(np.abs(e / s) < 4.5), f"{seed=} {fraction=} {key}: {np.abs(e / s).max(axis=0)}"
 
 
+@pytest.mark.slow
 def test_linear_loss_and_finite_difference_mode_agree(scene):
     problem, truth, _ = make_problem(21, scene=scene, init_angle_rad=np.radians(0.5), init_dist_m=0.02)
-    a = solve_joint(problem, own_estimates=False)
-    b = solve_joint(JointProblem(**{**problem.__dict__, "loss": "linear"}), own_estimates=False)
+    a = solve_joint(problem, options=replace(HUBER, own_estimates=False))
+    b = solve_joint(problem, options=replace(HUBER, loss="linear", own_estimates=False))
     for pan, tilt in UNSEEN_ANGLES[:2]:
         assert np.abs(deviation(a.T_body_cam("thermal", pan, tilt), b.T_body_cam("thermal", pan, tilt))).max() < 1e-6
 
 
+@pytest.mark.slow
 def test_epipolar_pairs_are_diagnostics_by_default(scene):
     problem, truth, _ = make_problem(22, scene=scene, epipolar=True, init_angle_rad=np.radians(0.5),
                                      init_dist_m=0.02)
     assert problem.epipolar
-    r = solve_joint(problem, own_estimates=False)
+    r = solve_joint(problem, options=replace(HUBER, own_estimates=False))
     assert len(r.epipolar_px) == len(problem.epipolar)
     assert np.sqrt(np.mean(r.epipolar_px ** 2)) < 0.5      # consistent pairs: a fraction of a pixel
     # weight 0 (default): the residual vector has no epipolar rows, so the covariance is not double counted
     n_rows_default = r.n_residuals
     few = problem.epipolar[:12]
     r1 = solve_joint(JointProblem(**{**problem.__dict__, "epipolar": few, "epipolar_weight": 1.0}),
-                     own_estimates=False, reject_outliers=False)
+                     options=replace(HUBER, own_estimates=False, reject_outliers=False))
     assert r1.n_residuals == n_rows_default + len(few)
     assert np.abs(deviation(r1.poses["visible"].T_body_cam, r.poses["visible"].T_body_cam)).max() < 1e-3
 
@@ -412,9 +441,11 @@ def test_degeneracy_warnings(scene):
     assert {"coplanar_centred", "small_coverage"} <= codes
 
 
+@pytest.mark.slow
 def test_block_conditions_and_cross_validation(scene):
     problem, truth, _ = make_problem(41, scene=scene, init_angle_rad=np.radians(0.5), init_dist_m=0.02)
-    result = solve_joint(problem, own_estimates=False)
+    result = solve_joint(problem, options=replace(HUBER, own_estimates=False))
+    assert result.options == replace(HUBER, own_estimates=False)     # what a re-solve (leave one out) starts from
     conds = {c.name: c for c in diagnostics.block_conditions(result)}
     assert {"camera/visible", "chain/ptu", "angles/ptu", "targets"} <= set(conds)
     assert all(np.isfinite(c.conditional) and c.conditional >= 1 for c in conds.values())

@@ -343,7 +343,7 @@ def synthesise(problem, truth, rng, *, outlier_fraction: float = 0.0, registrati
     """
     import numpy as np
 
-    from lasercal.solve.covariance import exp_so3
+    from lasercal.geometry.lie import exp_so3
     from lasercal.solve.joint import Observation
 
     obs = problem.observations
@@ -418,7 +418,6 @@ def perturbed_start(problem, truth, rng, angle_rad: float, dist_m: float) -> dic
 def _stat_poses(result, truth, problem, unseen, registration=None):
     """{kind: [(error (6,), sigma (6,), key)]} for the fixed cameras, the chain at unseen angles and the per-capture
     joint poses of the pan-tilt camera; sigma with the registration term when ``registration`` is given."""
-    import numpy as np
 
     from lasercal.geometry.pose import deviation
     from lasercal.solve.covariance import sigma6
@@ -472,7 +471,7 @@ def _stat_seed(task):
     import numpy as np
 
     from lasercal.errors import LasercalError
-    from lasercal.solve.joint import crb, solve_joint
+    from lasercal.solve.joint import JointOptions, crb, solve_joint
 
     variant, s, ctx = task
     problem, truth, registration, unseen, first_seed, start = ctx
@@ -481,7 +480,7 @@ def _stat_seed(task):
     pb, good, _ = synthesise(problem, truth, rng, outlier_fraction=OUTLIER_FRACTION if variant == "outliers" else 0.0,
                              registration=reg_used, start_rad_m=start)
     try:
-        res = solve_joint(pb, own_estimates=False)
+        res = solve_joint(pb, options=JointOptions(own_estimates=False))
     except (LasercalError, np.linalg.LinAlgError) as exc:
         return variant, s, None, None, str(exc)
     found = None
@@ -657,7 +656,6 @@ def _write_json_atomic(path: Path, data: dict) -> None:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    import numpy as np
 
     import lasercal
 

@@ -149,7 +149,7 @@ def run(args) -> int:
         raise InputError(f"calibration of {len(result.used)} views is implausible: {plaus.summary()}",
                          path=args.out, fix="nothing was written; check the board spec and the views (per-view "
                                             "table above), or pass --force to write it anyway")
-    header = output_header(run_, board, "intrinsics")
+    header = output_header(run_, board, "intrinsics", args.command_line)
     write_outputs(args, run_, board, header)
     if not args.json:
         written = [args.out] + [p for p in (args.opencv, args.coverage) if p]
@@ -235,17 +235,14 @@ def progress_bar(label: str):
     return progress
 
 
-def output_header(run_, board, command_name: str) -> list[str]:
-    """Header lines of the output files: what, RMS, views, sigma note, every plausibility check, provenance."""
-    import datetime as dt
-    import shlex
-    import sys
-
+def output_header(run_, board, command_name: str, command: str) -> list[str]:
+    """Header lines of the output files: what, RMS, views, sigma note, every plausibility check, provenance
+    (``command``: the command line, ``args.command_line``)."""
     from .. import __version__
+    from ..provenance import utc_timestamp
 
     result, plaus = run_.result, run_.plausibility
-    now = dt.datetime.now(dt.timezone.utc).replace(tzinfo=None).isoformat(timespec="seconds") + "Z"
-    argv = sys.argv[1:] if sys.argv[1:2] == [command_name] else [command_name, "..."]
+    now = utc_timestamp()
     lines = [f"lasercal {command_name} of camera '{result.camera.name}' ({result.camera.distortion_model}) from "
              f"{len(run_.finds)} images of {board}",
              f"RMS reprojection error {result.rms_px:.4f} px over {len(result.used)} views, "
@@ -254,7 +251,7 @@ def output_header(run_, board, command_name: str) -> list[str]:
     lines += [f"  {line}" for line in plaus.lines()]
     if result.sigma_check is not None and result.sigma_check.note:
         lines.append(f"sigmas: {result.sigma_check.note}")
-    lines += [f"generated {now} by lasercal {__version__}", f"command: {shlex.join(['lasercal', *argv])}"]
+    lines += [f"generated {now} by lasercal {__version__}", f"command: {command}"]
     return lines
 
 

@@ -87,7 +87,7 @@ def run(args) -> int:
         raise InputError("stereo calibration is implausible: " + "; ".join(failed), path=args.out,
                          fix="nothing was written; check the board spec, the pairing and the views, or pass --force")
     out = Path(args.out)
-    write_outputs(out, run_, board)
+    write_outputs(out, run_, board, args.command_line)
     if not args.json:
         print(f"wrote {out / 'left.yaml'}, {out / 'right.yaml'}, {out / 'stereo.yaml'}")
     if not run_.passed:
@@ -137,26 +137,22 @@ def result_json(run_) -> dict:
                              for c in p.checks]}
 
 
-def write_outputs(out, run_, board) -> None:
-    import datetime as dt
-    import shlex
-    import sys
-
+def write_outputs(out, run_, board, command: str) -> None:
     import numpy as np
 
     from .. import __version__
     from ..export.opencv import _matrix, _real, _string
     from ..model.yamlio import write_bytes_atomic, write_yaml_atomic
+    from ..provenance import utc_timestamp
 
     r = run_.result
-    now = dt.datetime.now(dt.timezone.utc).replace(tzinfo=None).isoformat(timespec="seconds") + "Z"
-    argv = sys.argv[1:] if sys.argv[1:2] == ["stereo"] else ["stereo", "..."]
+    now = utc_timestamp()
     header = [f"lasercal stereo calibration from {len(r.pairs)} pairs of {board}: baseline "
               f"{1000 * r.baseline_m:.3f} mm, stereo RMS {r.rms_px:.4f} px",
               "plausibility: " + ("passed" if run_.passed else "FAILED (written with --force)")]
     header += [f"  {line}" for p in (run_.plausibility_left, run_.plausibility_right, run_.plausibility_pair)
                for line in p.lines()]
-    header += [f"generated {now} by lasercal {__version__}", f"command: {shlex.join(['lasercal', *argv])}"]
+    header += [f"generated {now} by lasercal {__version__}", f"command: {command}"]
     rect = r.rectification
     for side, res, Rr, P in (("left", r.left, rect["R1"], rect["P1"]), ("right", r.right, rect["R2"], rect["P2"])):
         info = res.camera.to_camera_info()
