@@ -18,8 +18,8 @@ import sys
 from . import __version__
 
 # Subcommand modules under lasercal/commands, in the order --help lists them.
-COMMANDS = ["simulate", "validate", "scan_info", "scan_targets", "register", "sync", "intrinsics", "stereo", "calibrate",
-            "pose", "export", "report", "repeatability", "check", "history", "pick"]
+COMMANDS = ["simulate", "validate", "scan_info", "scan_targets", "register", "sync", "intrinsics", "stereo",
+            "calibrate", "pose", "export", "report", "repeatability", "check", "history", "pick"]
 
 
 def build_parser() -> argparse.ArgumentParser:

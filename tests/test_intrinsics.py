@@ -285,5 +285,6 @@ def test_std_matches_own_jacobian_and_equidistant_runs():
     opencv = np.array([r.std[k] for k in r.param_names])
     assert np.allclose(own, opencv, rtol=0.05), (own, opencv)
     fish = CameraModel(320, 240, THERMAL.K, [0.02, -0.01, 0.003, 0.0], "equidistant")
-    rf = calibrate(_synthetic_views(20, rng, camera=fish), BOARD, (320, 240), IntrinsicsOptions(model="equidistant", bootstrap=0))
+    rf = calibrate(_synthetic_views(20, rng, camera=fish), BOARD, (320, 240),
+                   IntrinsicsOptions(model="equidistant", bootstrap=0))
     _check_within_sigma(rf, fish, "equidistant")

@@ -1,7 +1,8 @@
 """lasercal intrinsics and stereo on real images nobody here made, against references computed elsewhere.
 
-Real data is read in place from ../shared/realdata (or the folder $LASERCAL_REALDATA names) through the ``realdata``
-fixture of tests/conftest.py, never copied into the repository; a test whose folder is absent is skipped, naming it. OpenCV's own sample views come from Debian's
+Real data is read in place from ../shared/realdata (or the folder $LASERCAL_REALDATA names) through the
+``realdata`` fixture of tests/conftest.py, never copied into the repository; a test whose folder is absent is
+skipped, naming it. OpenCV's own sample views come from Debian's
 opencv-doc package, fetched at run time by tools/opencv_samples.py (skipped with the reason when that fails).
 
 - thermal_board_czha626: 47 real 8-bit LWIR views (6x5 inner corners, 0.1 m): all 47 used, and fx fy cx cy within

@@ -37,7 +37,8 @@ def register(subparsers) -> None:
     parser.add_argument("--left", nargs="+", required=True, metavar="LEFT", help="left camera images (or folders)")
     parser.add_argument("--right", nargs="+", required=True, metavar="RIGHT", help="right camera images (or folders)")
     parser.add_argument("--board", required=True, help="board spec, e.g. chessboard:9x6:0.05")
-    parser.add_argument("--out", required=True, metavar="DIR", help="output folder (left.yaml, right.yaml, stereo.yaml)")
+    parser.add_argument("--out", required=True, metavar="DIR",
+                        help="output folder (left.yaml, right.yaml, stereo.yaml)")
     parser.add_argument("--names", nargs=2, default=("left", "right"), metavar=("LEFT", "RIGHT"),
                         help="camera names in the outputs (default: left right)")
     parser.add_argument("--left-thermal", action="store_true", help="the left camera is thermal")

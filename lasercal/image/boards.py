@@ -27,8 +27,9 @@ import numpy as np
 from ..errors import InputError
 
 KINDS = ("chessboard", "circles", "acircles", "charuco")
-_SPEC_HELP = ("use chessboard:COLSxROWS:SQUARE_M (inner corners, e.g. chessboard:9x6:0.05), circles:COLSxROWS:SPACING_M, "
-              "acircles:COLSxROWS:SPACING_M (circles may add :DIAMETER_M) or charuco:COLSxROWS:SQUARE_M:MARKER_M[:DICT]")
+_SPEC_HELP = ("use chessboard:COLSxROWS:SQUARE_M[:DICT] (inner corners, e.g. chessboard:9x6:0.05), "
+              "circles:COLSxROWS:SPACING_M, acircles:COLSxROWS:SPACING_M (circles may add :DIAMETER_M) or "
+              "charuco:COLSxROWS:SQUARE_M:MARKER_M[:DICT]")
 
 
 @dataclass(frozen=True)
@@ -347,7 +348,8 @@ def search_board(image: np.ndarray, board: BoardSpec, *, percentiles=(1.0, 99.0)
     """Find ``board`` in a raw image (8- or 16-bit, (H, W)): preprocess with
     :func:`lasercal.image.load.to_detection_u8` and :func:`detect_board`.
 
-    With ``try_variants`` (the thermal detection aids; default off), a board that OpenCV's finders miss with the given ``invert`` / ``clahe`` is searched again with CLAHE
+    With ``try_variants`` (the thermal detection aids; default off), a board that OpenCV's finders miss with the
+    given ``invert`` / ``clahe`` is searched again with CLAHE
     and with the opposite polarity: a heated board with cold (low-emissivity) squares on a cold border needs the
     inversion that gives OpenCV's detectors their light border, and a low-contrast board under vignetting needs
     CLAHE. Partial views (X-junctions, which see either polarity) are searched last, once, on the plain stretch.

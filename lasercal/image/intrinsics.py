@@ -140,8 +140,9 @@ class IntrinsicsOptions:
                 raise InputError(f"unknown parameter to fix {f!r}", key="--fix",
                                  fix=f"use some of {', '.join(FIXABLE)}")
             if f not in allowed or (f.startswith("k") and f not in names):
+                fixable = ", ".join(k for k in allowed if not k.startswith("k") or k in names)
                 raise InputError(f"{model} has no {f} to fix", key=f"--fix-{f}".replace("_", "-"),
-                                 fix=f"{model} has {', '.join(names)}; fixable: {', '.join(k for k in allowed if not k.startswith('k') or k in names)}")
+                                 fix=f"{model} has {', '.join(names)}; fixable: {fixable}")
         if self.selection not in ("greedy", "convex"):
             raise ValueError(f"selection={self.selection!r} but expected 'greedy' or 'convex'")
         return replace(self, model=model, fix=fix)

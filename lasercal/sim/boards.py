@@ -314,8 +314,8 @@ every sample (4.9 M for a VGA frame at S = 4) would take tens of seconds."""
 
 @lru_cache(maxsize=8)
 def _sample_rays(width: int, height: int, K_bytes: bytes, dist_bytes: bytes, model: str, S: int) -> np.ndarray:
-    """(H * S * W * S, 2) rays (x, y at z = 1) through the S x S sub-pixel sample centres, in (row, sub-row, col, sub-col)
-    order."""
+    """(H * S * W * S, 2) rays (x, y at z = 1) through the S x S sub-pixel sample centres, in (row, sub-row, col,
+    sub-col) order."""
     K = np.frombuffer(K_bytes).reshape(3, 3)
     dist = np.frombuffer(dist_bytes)
     camera = CameraModel(width, height, K, dist, model)
