@@ -53,7 +53,7 @@ def _detections(depth: int):
                                                                        targets, rng))
         for tid, uv in ct["targets_px"].items():
             need += 1
-            hit = [d for d in dets if d.extra.get("target_id") == tid and np.hypot(*(d.uv - uv)) < 1.0]
+            hit = [d for d in dets if d.target_id == tid and np.hypot(*(d.uv - uv)) < 1.0]
             if hit:
                 found += 1
                 errors.append(np.hypot(*(hit[0].uv - np.asarray(uv))))
