@@ -42,9 +42,52 @@ Progress = Callable[[int, int], None]
 """``progress(records_done, records_total)``, called while a scan is read."""
 
 _E57_CHUNK = 1 << 20  # records read per libE57 call: bounds the scratch memory to ~60 MB whatever the scan size
+_IMAGE_CELLS_PER_RECORD = 4
+"""Grid images are built for grids of at most this many cells per record read (plus a million): bogus index bounds
+(a grid of 10^9 cells for a thousand points) must not allocate gigabytes."""
 
 
 # --- data --------------------------------------------------------------------------------------------------------
+
+@dataclass
+class GridImages:
+    """The scanner's organised grid as images, built while the file is read (E57 with ``indexBounds``, organised
+    PCD) or from the grid indices afterwards.
+
+    Attributes
+    ----------
+    index : (rows, cols) int32
+        Index of the point (into the part's ``points``) in each cell, -1 where the cell has no valid return.
+    range_m : (rows, cols) float32
+        Range of that point from the scanner (the origin of ``T_file_scan``), metres; NaN where no return.
+        float32 holds 0.1 mm at 1 km: far below any scanner's noise, at half the memory.
+    intensity : (rows, cols) float32 or None
+        Normalised intensity of that point; NaN where no return.
+    """
+
+    index: np.ndarray
+    range_m: np.ndarray
+    intensity: np.ndarray | None
+
+    @classmethod
+    def empty(cls, shape, has_intensity: bool) -> "GridImages":
+        return cls(index=np.full(shape, -1, dtype=np.int32), range_m=np.full(shape, np.nan, dtype=np.float32),
+                   intensity=np.full(shape, np.nan, dtype=np.float32) if has_intensity else None)
+
+    @classmethod
+    def from_points(cls, shape, row, col, range_m, intensity=None) -> "GridImages":
+        """Images of points at grid cells ``(row, col)`` (N,) with ranges ``range_m`` (N,) (and intensities)."""
+        images = cls.empty(tuple(int(v) for v in shape), intensity is not None)
+        images.index[row, col] = np.arange(len(row), dtype=np.int32)
+        images.range_m[row, col] = range_m
+        if intensity is not None:
+            images.intensity[row, col] = intensity
+        return images
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return tuple(self.index.shape)
+
 
 @dataclass
 class ScanPart:
@@ -68,6 +111,9 @@ class ScanPart:
         Maps points in the scanner's own frame into the file frame (E57 ``pose``; identity when absent).
     fields : list of str
         The per-point fields the file stores for this scan, under the file's own names.
+    images : GridImages or None
+        Index, range and intensity images of an organised part, built by the reader (None when unorganised, or
+        for a part made by hand: the detector then builds them).
     """
 
     name: str
@@ -79,6 +125,7 @@ class ScanPart:
     grid: tuple[int, int] | None
     T_file_scan: np.ndarray
     fields: list[str] = field(default_factory=list)
+    images: GridImages | None = None
 
     @property
     def n_points(self) -> int:
@@ -207,6 +254,9 @@ def _check_points(scan: Scan, units: str) -> None:
             part.T_file_scan = part.T_file_scan.copy()
             part.T_file_scan[:3, 3] *= 1e-3
         scan.points *= 1e-3  # in place: the parts are views
+        for part in scan.parts:
+            if part.images is not None:
+                part.images.range_m *= np.float32(1e-3)
     elif units == "auto":
         is_mm, extent, spacing = looks_like_millimetres(scan.points)
         if is_mm:
@@ -220,6 +270,8 @@ MM_EXTENT_MIN = 2000.0
 """Extent (file units) above which a terrestrial scan cannot be in metres unless its points are dense."""
 MM_SPACING_MIN = 0.5
 """Median nearest-neighbour spacing (file units) above which such a wide scan is taken to be in millimetres."""
+_MM_EXTENT_SAMPLE = 200_000
+"""Points sampled for the robust extent of :func:`looks_like_millimetres`."""
 
 
 def looks_like_millimetres(points, *, seed: int = 0) -> tuple[bool, float, float]:
@@ -245,7 +297,8 @@ def looks_like_millimetres(points, *, seed: int = 0) -> tuple[bool, float, float
     if n < 2:
         return False, 0.0, 0.0
     rng = np.random.default_rng(seed)
-    sample = points[rng.integers(0, n, 1_000_000)] if n > 1_000_000 else points
+    # 200 000 points put 200 in each 0.1 % tail: the extent to a fraction of a percent, in ~10 ms at any size
+    sample = points[rng.integers(0, n, _MM_EXTENT_SAMPLE)] if n > _MM_EXTENT_SAMPLE else points
     lo, hi = np.percentile(sample, [0.1, 99.9], axis=0)
     extent = float(np.linalg.norm(hi - lo))
     if extent <= MM_EXTENT_MIN:
@@ -272,17 +325,35 @@ def normalise_intensity(values) -> np.ndarray:
     v = np.asarray(values)
     if v.size == 0:
         return v.astype(np.float32)
+    scale, offset = _intensity_affine(v, np.issubdtype(v.dtype, np.integer))
+    out = v.astype(np.float32, copy=True)
+    _apply_affine(out, scale, offset)
+    return out
+
+
+def _intensity_affine(v: np.ndarray, is_integer: bool) -> tuple[float, float]:
+    """``(scale, offset)`` of :func:`normalise_intensity` for values ``v``: normalised = v * scale + offset.
+    ``is_integer``: the values are known to be integer counts (else they are tested)."""
+    if v.size == 0:
+        return 1.0, 0.0
     lo, hi = float(v.min()), float(v.max())
     if lo >= 0.0 and hi <= 1.0:
-        return v.astype(np.float32, copy=False)
-    is_integer = np.issubdtype(v.dtype, np.integer) or bool(np.all(np.mod(v, 1) == 0))
-    if is_integer and lo >= 0:
+        return 1.0, 0.0
+    if lo >= 0 and (is_integer or bool(np.all(np.mod(v, 1) == 0))):
         for full in (255.0, 4095.0, 65535.0):
             if hi <= full:
-                return (v / full).astype(np.float32)
+                return 1.0 / full, 0.0
     if hi == lo:
-        return np.zeros(v.shape, np.float32)
-    return ((v - lo) / (hi - lo)).astype(np.float32)
+        return 0.0, 0.0
+    return 1.0 / (hi - lo), -lo / (hi - lo)
+
+
+def _apply_affine(values: np.ndarray, scale: float, offset: float) -> None:
+    """``values = values * scale + offset`` in place (float32 arrays; NaN stays NaN)."""
+    if scale != 1.0:
+        values *= np.float32(scale)
+    if offset != 0.0:
+        values += np.float32(offset)
 
 
 def _color_uint8(rgb, full_scale: float | None = None) -> np.ndarray:
@@ -450,7 +521,16 @@ def _combine_parts(path: Path, points: np.ndarray, parts: list[ScanPart]) -> Sca
 
 
 def _read_e57_scan(node, index: int, path: Path, out: np.ndarray, libe57, progress, done: int, total: int):
-    """Read ``data3D[index]`` into ``out`` (its first ``n_valid`` rows); return the part's other data and n_valid."""
+    """Read ``data3D[index]`` into ``out`` (its first ``n_valid`` rows); return the part's other data and n_valid.
+
+    One pass over the file in chunks of ``_E57_CHUNK`` records, at the speed of libE57's own decoding: each chunk is
+    decoded into reused field buffers of the narrowest type the binding accepts (coordinates as three contiguous
+    float64 rows, intensity float32, indices uint16 when the grid allows it, states int8), the valid records are
+    compressed out, turned into the file frame with one (3, 3) @ (3, m) product (BLAS on contiguous rows, ~4x an
+    (m, 3) @ (3, 3) one) written straight into ``out``, and, for an organised scan whose ``indexBounds`` are known,
+    scattered into the grid images (:class:`GridImages`: point index, range from the scanner, intensity) in the same
+    pass. Nothing scan-sized is allocated beyond the outputs.
+    """
     from pye57.utils import get_fields
 
     name = node["name"].value() if node.isDefined("name") else f"scan{index}"
@@ -483,15 +563,16 @@ def _read_e57_scan(node, index: int, path: Path, out: np.ndarray, libe57, progre
         # Linux is 'l', which the binding takes for int32 - hence np.longlong, never np.int64.
         buffers.append(libe57.SourceDestBuffer(imf, field_name, array, chunk, True, True, stride))
 
-    coords = np.empty((chunk, 3), dtype=np.float64)  # libE57 writes each coordinate straight into its column
+    coords = np.empty((3, chunk), dtype=np.float64)  # one contiguous row per coordinate
     for k, f in enumerate(coord_fields):
-        add(f, coords[:, k], coords.strides[0])
+        add(f, coords[k])
     state = None
     if state_field is not None:
-        state = np.empty(chunk, dtype=np.longlong)
+        state = np.empty(chunk, dtype=np.int8)
         add(state_field, state)
+    inten_limits = None
     if has_intensity:
-        inten_raw = np.empty(chunk, dtype=np.float64)
+        inten_raw = np.empty(chunk, dtype=np.float32)
         add("intensity", inten_raw)
         intensity = np.empty(n, dtype=np.float32)
         inten_limits = _e57_limits(node, proto, "intensityLimits", "intensityMinimum", "intensityMaximum",
@@ -503,29 +584,33 @@ def _read_e57_scan(node, index: int, path: Path, out: np.ndarray, libe57, progre
         color = np.empty((n, 3), dtype=np.uint8)
         color_limits = _e57_limits(node, proto, "colorLimits", "colorRedMinimum", "colorRedMaximum", "colorRed")
         color_full = color_limits[1] if color_limits is not None else 255.0  # 16-bit colour (las2e57): 65535
+    images = None
     if has_grid:
-        rc_raw = np.empty((chunk, 2), dtype=np.longlong)
-        add("rowIndex", rc_raw[:, 0], rc_raw.strides[0])
-        add("columnIndex", rc_raw[:, 1], rc_raw.strides[0])
+        bounds = _e57_index_bounds(node)
+        narrow = bounds is not None and max(bounds[1], bounds[3]) < 65536 and min(bounds[0], bounds[2]) >= 0
+        rc_type = np.uint16 if narrow else np.longlong
+        rc_raw = np.empty((2, chunk), dtype=rc_type)
+        add("rowIndex", rc_raw[0])
+        add("columnIndex", rc_raw[1])
         row = np.empty(n, dtype=np.int32)
         col = np.empty(n, dtype=np.int32)
+        if bounds is not None:
+            shape = (bounds[1] - bounds[0] + 1, bounds[3] - bounds[2] + 1)
+            if 0 < shape[0] * shape[1] <= _IMAGE_CELLS_PER_RECORD * n + 1_000_000:
+                images = GridImages.empty(shape, has_intensity)
+                row0, col0 = bounds[0], bounds[2]
 
-    # Scratch buffers reused for every chunk. Fresh memory costs a page fault per 4 kB on first touch (10x the
-    # arithmetic on some hosts), so results are computed in these and copied once into the output arrays.
+    # Scratch buffers reused for every chunk (fresh memory costs a page fault per 4 kB on first touch).
     mask = np.empty(chunk, dtype=bool)
-    valid_xyz = np.empty((chunk, 3), dtype=np.float64)
-    xyz_file = np.empty((chunk, 3), dtype=np.float64)
-    scratch_1 = np.empty(chunk, dtype=np.float64) if has_intensity else None
+    valid_xyz = np.empty((3, chunk), dtype=np.float64)
+    xyz_file = np.empty((3, chunk), dtype=np.float64)
     scratch_rgb = np.empty((chunk, 3), dtype=np.longlong) if has_color else None
-    scratch_rc = np.empty((chunk, 2), dtype=np.longlong) if has_grid else None
+    scratch_rc = np.empty((2, chunk), dtype=rc_type) if has_grid else None
+    if images is not None:
+        flat = np.empty(chunk, dtype=np.int64)
+        rng32 = np.empty(chunk, dtype=np.float32)
 
-    def valid_of(src, scratch, got, m):
-        """The valid rows of ``src[:got]`` (a view when every row is valid)."""
-        if state is None or m == got:
-            return src[:got]
-        return np.compress(mask[:got], src[:got], axis=0, out=scratch[:m])
-
-    R_T = np.ascontiguousarray(T_file_scan[:3, :3].T)
+    R = np.ascontiguousarray(T_file_scan[:3, :3])
     t = T_file_scan[:3, 3].copy()
     identity = np.array_equal(T_file_scan, np.eye(4))
     reader = points_node.reader(buffers)
@@ -540,25 +625,47 @@ def _read_e57_scan(node, index: int, path: Path, out: np.ndarray, libe57, progre
                 m = int(np.count_nonzero(mask[:got]))
             else:
                 m = got
-            local = valid_of(coords, valid_xyz, got, m)
-            if spherical:
-                local = _cartesian_from_spherical(local)
-            dst = out[n_valid:n_valid + m]
-            if identity:
-                dst[...] = local
+            every = m == got
+            sel = mask[:got]
+            a, b = n_valid, n_valid + m
+            if every:
+                local = coords[:, :got]
             else:
-                # float64 throughout: a UTM-sized t keeps sub-micrometre precision.
-                np.matmul(local, R_T, out=xyz_file[:m])
-                xyz_file[:m] += t
-                dst[...] = xyz_file[:m]
+                local = valid_xyz[:, :m]
+                for k in range(3):
+                    np.compress(sel, coords[k, :got], out=local[k])
+            if spherical:
+                local = _cartesian_rows_from_spherical(local)
+            if identity:
+                out[a:b] = local.T
+            else:
+                # float64 throughout: a UTM-sized t keeps sub-micrometre precision. The product goes into a
+                # contiguous (3, m) scratch (BLAS into the strided view out[a:b].T is ~20x slower), then one copy.
+                xyz = xyz_file[:, :m]
+                np.matmul(R, local, out=xyz)
+                for k in range(3):
+                    xyz[k] += t[k]
+                out[a:b] = xyz.T
             if has_intensity:
-                intensity[n_valid:n_valid + m] = valid_of(inten_raw, scratch_1, got, m)
+                if every:
+                    intensity[a:b] = inten_raw[:got]
+                else:
+                    np.compress(sel, inten_raw[:got], out=intensity[a:b])
             if has_color:
-                color[n_valid:n_valid + m] = _color_uint8(valid_of(rgb_raw, scratch_rgb, got, m), color_full)
+                rgb = rgb_raw[:got] if every else np.compress(sel, rgb_raw[:got], axis=0, out=scratch_rgb[:m])
+                color[a:b] = _color_uint8(rgb, color_full)
             if has_grid:
-                rc = valid_of(rc_raw, scratch_rc, got, m)
-                row[n_valid:n_valid + m] = rc[:, 0]
-                col[n_valid:n_valid + m] = rc[:, 1]
+                if every:
+                    rc = rc_raw[:, :got]
+                else:
+                    rc = scratch_rc[:, :m]
+                    np.compress(sel, rc_raw[0, :got], out=rc[0])
+                    np.compress(sel, rc_raw[1, :got], out=rc[1])
+                row[a:b] = rc[0]
+                col[a:b] = rc[1]
+                if images is not None:
+                    images = _scatter_chunk(images, rc, row0, col0, local, intensity[a:b] if has_intensity else None,
+                                            a, flat[:m], rng32[:m], spherical)
             n_valid += m
             n_read += got
             if progress is not None:
@@ -575,11 +682,13 @@ def _read_e57_scan(node, index: int, path: Path, out: np.ndarray, libe57, progre
         intensity.resize(n_valid, refcheck=False)
         if inten_limits is not None:  # the scanner's own scale (intensityLimits), as E57 intends
             lo, hi = inten_limits
-            intensity -= lo
-            intensity /= hi - lo
-            piece["intensity"] = intensity
+            scale, offset = 1.0 / (hi - lo), -lo / (hi - lo)
         else:
-            piece["intensity"] = normalise_intensity(intensity)
+            scale, offset = _intensity_affine(intensity, isinstance(proto["intensity"], libe57.IntegerNode))
+        _apply_affine(intensity, scale, offset)
+        if images is not None and images.intensity is not None:
+            _apply_affine(images.intensity, scale, offset)
+        piece["intensity"] = intensity
     if has_color:
         color.resize((n_valid, 3), refcheck=False)
         piece["color"] = color
@@ -594,7 +703,66 @@ def _read_e57_scan(node, index: int, path: Path, out: np.ndarray, libe57, progre
         if col0:
             col -= col0
         piece.update(row=row, col=col, grid=grid)
+        if images is None or images.index.shape != tuple(grid):
+            images = GridImages.from_points(grid, row, col, _local_range(out[:n_valid], T_file_scan),
+                                            piece["intensity"])
+        piece["images"] = images
     return piece, n_valid
+
+
+def _e57_index_bounds(scan_node):
+    """``(row_min, row_max, col_min, col_max)`` from ``indexBounds``, or None when it is absent or incomplete."""
+    if not scan_node.isDefined("indexBounds"):
+        return None
+    ib = scan_node["indexBounds"]
+    vals = [_e57_child_number(ib, k) for k in ("rowMinimum", "rowMaximum", "columnMinimum", "columnMaximum")]
+    if any(v is None for v in vals):
+        return None
+    r0, r1, c0, c1 = (int(v) for v in vals)
+    if r1 < r0 or c1 < c0:
+        return None
+    return r0, r1, c0, c1
+
+
+def _scatter_chunk(images, rc, row0: int, col0: int, local, inten, start: int, flat, rng32, spherical: bool):
+    """Put one chunk's valid records into the grid images; returns the images, or None when an index lies outside
+    the declared ``indexBounds`` (the caller then builds the images from the grid indices read)."""
+    rows, cols = images.index.shape
+    m = rc.shape[1]
+    if m == 0:
+        return images
+    r, c = rc[0], rc[1]
+    if int(r.min()) < row0 or int(r.max()) >= row0 + rows or int(c.min()) < col0 or int(c.max()) >= col0 + cols:
+        return None
+    np.subtract(r, row0, out=flat, casting="unsafe")
+    flat *= cols
+    flat += c
+    flat -= col0
+    images.index.reshape(-1)[flat] = np.arange(start, start + m, dtype=np.int32)
+    sq = np.einsum("ij,ij->j", local, local)
+    np.sqrt(sq, out=sq)
+    rng32[...] = sq
+    images.range_m.reshape(-1)[flat] = rng32
+    if inten is not None and images.intensity is not None:
+        images.intensity.reshape(-1)[flat] = inten
+    return images
+
+
+def _cartesian_rows_from_spherical(rae: np.ndarray) -> np.ndarray:
+    """(3, N) E57 ``range, azimuth, elevation`` rows -> (3, N) ``x, y, z`` rows."""
+    r, az, el = rae
+    r_xy = r * np.cos(el)
+    return np.stack([r_xy * np.cos(az), r_xy * np.sin(az), r * np.sin(el)])
+
+
+def _local_range(points_file: np.ndarray, T_file_scan: np.ndarray) -> np.ndarray:
+    """(N,) float32 range of file-frame points from the scanner at ``T_file_scan`` (a rotation keeps lengths)."""
+    out = np.empty(len(points_file), dtype=np.float32)
+    t = T_file_scan[:3, 3]
+    for a in range(0, len(points_file), _E57_CHUNK):
+        d = points_file[a:a + _E57_CHUNK] - t
+        out[a:a + _E57_CHUNK] = np.sqrt(np.einsum("ij,ij->i", d, d))
+    return out
 
 
 def _cartesian_from_spherical(rae: np.ndarray) -> np.ndarray:
@@ -687,8 +855,11 @@ def _read_open3d(path: Path, progress: Progress | None) -> Scan:
         color = _color_uint8(color)
     if progress is not None:
         progress(n_all, n_all)
+    images = None
+    if grid is not None:
+        images = GridImages.from_points(grid, row, col, _local_range(points, np.eye(4)), intensity)
     part = ScanPart(name=path.stem, points=points, intensity=intensity, color=color, row=row, col=col, grid=grid,
-                    T_file_scan=np.eye(4), fields=fields)
+                    T_file_scan=np.eye(4), fields=fields, images=images)
     return _single_part_scan(path, part)
 
 
