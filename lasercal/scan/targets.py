@@ -210,7 +210,7 @@ class _PartContext:
         self._rc = None
         self._regions = None
         if part.is_organised and self.n >= 16:
-            self._build_grid(part.row, part.col, tuple(int(v) for v in part.grid))
+            self._build_grid(part.row, part.col, tuple(int(v) for v in part.grid), part.images)
         elif self.origin is not None and self.n >= 16:
             # unorganised but from one known station: re-grid it by beam angles and take the fast path
             virtual = self._virtual_grid()
@@ -258,7 +258,7 @@ class _PartContext:
 
         s = self.scanner_xyz(self.local)
         rng = np.linalg.norm(s, axis=1)
-        if np.median(rng) > 5000:
+        if np.median(rng) > _MAX_STATION_RANGE_M:
             return None
         az = np.arctan2(s[:, 1], s[:, 0])
         el = np.arcsin(np.clip(s[:, 2] / np.maximum(rng, 1e-9), -1, 1))
@@ -275,32 +275,36 @@ class _PartContext:
             return None
         return row.astype(np.int32), col.astype(np.int32), shape
 
-    def _build_grid(self, row, col, shape):
-        # the checks need a sample only (every n / 200000-th point)
-        sub = np.arange(0, self.n, max(1, self.n // 200000))
+    def _build_grid(self, row, col, shape, images=None):
+        """Take (or build) the grid images of the part and the grid's angular steps.
+
+        ``images``: the reader's :class:`lasercal.scan.read.GridImages` (no copy is made), or None to build them
+        here from ``row``, ``col``. A grid whose rows do not follow elevation is turned round (a copy)."""
+        from .read import GridImages
+
+        sub = np.arange(0, self.n, max(1, self.n // _GRID_CHECK_POINTS))
         rng_sub, el_sub, _ = self._range_el_az(sub)
-        if np.median(rng_sub) > 5000:  # the grid's scanner is not at the pose: treat as unorganised
+        if np.median(rng_sub) > _MAX_STATION_RANGE_M:  # the grid's scanner is not at the pose: unorganised
             return
+        if images is None or images.shape != tuple(shape):
+            ranges = np.empty(self.n, dtype=np.float32)
+            for a in range(0, self.n, _CHUNK):
+                d = self.points[a:a + _CHUNK] - self.local_origin
+                ranges[a:a + _CHUNK] = np.sqrt(np.einsum("ij,ij->i", d, d))
+            images = GridImages.from_points(shape, row, col, ranges, self.intensity)
         # rows must follow elevation (FARO); a transposed grid is turned round
         if _axis_change(row[sub], col[sub], el_sub) == 1:
-            row, col, shape = col, row, shape[::-1]
-        idx = np.full(shape, -1, dtype=np.int32)
-        idx[row, col] = np.arange(self.n, dtype=np.int32)
-        range_img = np.full(shape, np.nan, dtype=np.float32)
-        for a in range(0, self.n, _CHUNK):
-            b = min(a + _CHUNK, self.n)
-            s = self.scanner_xyz(self.points[a:b] - self.local_origin)
-            range_img[row[a:b], col[a:b]] = np.linalg.norm(s, axis=1)
+            row, col = col, row
+            images = GridImages(index=np.ascontiguousarray(images.index.T),
+                                range_m=np.ascontiguousarray(images.range_m.T),
+                                intensity=None if images.intensity is None else np.ascontiguousarray(images.intensity.T))
+        idx = images.index
         step_row = _median_step(idx, lambda k: self._range_el_az(k)[1], axis=0)
         step_col = _median_step(idx, lambda k: self._range_el_az(k)[2], axis=1, wrap=True)
         if not (step_row > 0 and step_col > 0):
             return
-        intensity_img = None
-        if self.intensity is not None:
-            intensity_img = np.full(shape, np.nan, dtype=np.float32)
-            intensity_img[row, col] = self.intensity
         self._row, self._col = row, col
-        self.grid = {"idx": idx, "range": range_img, "intensity": intensity_img, "step_row": step_row,
+        self.grid = {"idx": idx, "range": images.range_m, "intensity": images.intensity, "step_row": step_row,
                      "step_col": step_col}
 
     def tree(self):
@@ -327,6 +331,13 @@ class _PartContext:
 
 _CHUNK = 1 << 20
 """Points or image cells per step of a whole-scan pass: bounds the temporaries (~10 MB each) at any scan size."""
+_GRID_CHECK_POINTS = 20_000
+"""Points sampled to check that an organised part's scanner sits at its pose and which grid axis is elevation."""
+_STEP_SAMPLE_CELLS = 50_000
+"""Cells drawn to estimate a grid's angular steps (a median over about as many neighbour pairs)."""
+_MAX_STATION_RANGE_M = 5000.0
+"""A part whose median range from its pose exceeds this is not seen from that pose (a merged or georeferenced
+cloud without its station): it is treated as unorganised."""
 
 
 def _row_blocks(rows: int, cols: int):
@@ -345,36 +356,25 @@ def _axis_change(row, col, el) -> int:
 def _median_step(idx, angle_of, axis: int, wrap: bool = False) -> float:
     """Median |angle difference| between neighbouring points along ``axis`` of the index image.
 
-    ``angle_of(k)`` gives the angle of points ``k``. Over a million pairs, every stride-th pair (row-major) is used,
-    the stride chosen from the number of pairs; the image is walked in row blocks (no image-sized temporary).
+    ``angle_of(k)`` gives the angle of points ``k``. Estimated from random neighbour pairs (``_STEP_SAMPLE_CELLS``
+    cells drawn, the pairs with two returns kept): the median of a regular grid's step needs no more, and the cost
+    no longer grows with the scan.
     """
     rows, cols = idx.shape
-    n_rows = rows - 1 if axis == 0 else rows
-
-    def pairs(r0, r1):
-        if axis == 0:
-            a, b = idx[r0:r1], idx[r0 + 1:r1 + 1]
-        else:
-            a, b = idx[r0:r1, :-1], idx[r0:r1, 1:]
-        ok = (a >= 0) & (b >= 0)
-        return a, b, ok
-
-    blocks = _row_blocks(n_rows, cols)
-    counts = [int(np.count_nonzero(pairs(r0, r1)[2])) for r0, r1 in blocks]
-    total = sum(counts)
-    if total == 0:
+    n_rows, n_cols = (rows - 1, cols) if axis == 0 else (rows, cols - 1)
+    if n_rows <= 0 or n_cols <= 0:
         return float("nan")
-    stride = total // 1_000_000 if total > 2_000_000 else 1
-    aa, bb, offset = [], [], 0
-    for (r0, r1), n in zip(blocks, counts):
-        if n:
-            a, b, ok = pairs(r0, r1)
-            first = (-offset) % stride
-            aa.append(a[ok][first::stride])
-            bb.append(b[ok][first::stride])
-        offset += n
-    aa, bb = np.concatenate(aa), np.concatenate(bb)
-    d = angle_of(bb) - angle_of(aa)
+    if n_rows * n_cols <= _STEP_SAMPLE_CELLS:
+        r, c = np.divmod(np.arange(n_rows * n_cols), n_cols)
+    else:
+        draw = np.random.default_rng(0).integers(0, n_rows * n_cols, _STEP_SAMPLE_CELLS)
+        r, c = np.divmod(draw, n_cols)
+    a = idx[r, c]
+    b = idx[r + 1, c] if axis == 0 else idx[r, c + 1]
+    ok = (a >= 0) & (b >= 0)
+    if not np.any(ok):
+        return float("nan")
+    d = angle_of(b[ok]) - angle_of(a[ok])
     if wrap:
         d = np.angle(np.exp(1j * d))
     return float(np.median(np.abs(d)))
