@@ -4,11 +4,12 @@ Frames: every array here is in a LOCAL frame, the file frame shifted by a local 
 coordinates lose precision in the squares of a fit). ``origin`` is the scanner position in that local frame, or
 None when it is unknown (a registered or merged cloud).
 
-Measurement model (TLS, FARO Focus3D class): the noise is along the beam, ``sigma_i = sigma0 / cos(inc_i) **
-grazing_exponent`` (a grazing beam spreads its footprint over a range interval). With a known scanner origin the
-fit minimises range residuals along each ray, ``r_i = rho_i - t_i(c)``, where ``t_i(c)`` is the range at which ray
-i meets the sphere of centre ``c``: the residual model matches the noise, so ``sigma0^2 (J^T W J)^-1`` is an honest
-covariance. Without an origin, the residual is the distance to the sphere surface, ``|p_i - c| - R``.
+Measurement model (:mod:`lasercal.scan.noise`): the noise is along the beam, ``sigma_i`` from the range, the
+incidence and the intensity of each point. With a known scanner origin the fit minimises range residuals along each
+ray, ``r_i = rho_i - t_i(c)``, where ``t_i(c)`` is the range at which ray i meets the sphere of centre ``c``: the
+residual model matches the noise, so ``(J^T W J)^-1`` is the covariance of the model, scaled up by the fit's
+variance factor when its residuals are larger and raised by the per-target floor. Without an origin, the residual
+is the distance to the sphere surface, ``|p_i - c| - R``.
 
 Candidate search:
 
@@ -26,6 +27,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+from .noise import TlsNoise, floor_cov, point_range_sigma, scale_up
+
 MIN_COS_INCIDENCE = 0.2
 """Points whose beam meets the fitted sphere more grazing than this (78 deg) are left out: mixed pixels live there."""
 
@@ -35,11 +38,12 @@ class SphereFit:
     """Result of :func:`fit_sphere` (local frame).
 
     center : (3,) float64 fitted centre
-    cov : (3, 3) float64 covariance of the centre, m^2 (``sigma0^2 (J^T W J)^-1``)
+    cov : (3, 3) float64 covariance of the centre, m^2: ``max(vf, 1) (J^T W J)^-1`` plus the per-target floor
     inliers : (N,) bool, the points used in the final fit
     rms_m : RMS of the inliers' residuals (range residuals along the rays when the origin is known), metres
-    sigma0_m : noise level used for the covariance: max(estimated from the residuals, the floor given)
+    sigma0_m : noise level the covariance stands for: ``range_sigma_m * sqrt(max(vf, 1))``
     converged : the Gauss-Newton step fell below 1 um
+    variance_factor : chi-square per degree of freedom of the inliers under the noise model (vf)
     """
 
     center: np.ndarray
@@ -48,6 +52,7 @@ class SphereFit:
     rms_m: float
     sigma0_m: float
     converged: bool
+    variance_factor: float = 1.0
 
     @property
     def n_points(self) -> int:
@@ -90,7 +95,8 @@ def _surface_model(points, center, radius):
 
 def fit_sphere(points, radius: float, center0, origin=None, *, range_sigma_m: float = 0.002,
                grazing_exponent: float = 0.5, trim_sigmas: float = 3.5, gate_m: float | None = None,
-               max_outer: int = 6, max_iter: int = 15) -> SphereFit | None:
+               max_outer: int = 6, max_iter: int = 15, noise: TlsNoise | None = None,
+               intensity=None) -> SphereFit | None:
     """Least-squares centre of a sphere of KNOWN radius, trimming outliers (stand, board, mixed edge pixels).
 
     Parameters
@@ -99,8 +105,8 @@ def fit_sphere(points, radius: float, center0, origin=None, *, range_sigma_m: fl
     radius : sphere radius, metres (fixed)
     center0 : (3,) starting centre, within about R/2 of the truth
     origin : (3,) scanner position in the local frame, or None (unknown: surface-distance residuals)
-    range_sigma_m : noise floor at normal incidence; the covariance uses max(this, the residual estimate)
-    grazing_exponent : noise model sigma_i = sigma0 / cos(inc) ** exponent (0: constant)
+    noise : the scanner's noise model (default: ``TlsNoise(range_sigma_m, grazing_exponent)``)
+    intensity : (N,) normalised intensities of the points (the noise model may use them), or None
     trim_sigmas : residuals beyond this many (robust) sigmas are outliers
     gate_m : first-pass outlier gate, metres (default R / 3)
 
@@ -113,6 +119,10 @@ def fit_sphere(points, radius: float, center0, origin=None, *, range_sigma_m: fl
     n = len(points)
     if n < 6:
         return None
+    if noise is None:
+        noise = TlsNoise(range_sigma_m=range_sigma_m, grazing_exponent=grazing_exponent)
+    if intensity is not None:
+        intensity = np.asarray(intensity, dtype=np.float64)
     gate = radius / 3 if gate_m is None else gate_m
     rays = _rays(points, origin) if origin is not None else None  # fixed for the whole fit
     sel = np.ones(n, dtype=bool)
@@ -122,12 +132,13 @@ def fit_sphere(points, radius: float, center0, origin=None, *, range_sigma_m: fl
         # inner Gauss-Newton on a fixed selection: only the selected points are evaluated (the same sums as
         # over all points with the others masked out, at the cost of the selection)
         if outer == 0:
-            p_sel, rays_sel = points, rays
+            p_sel, rays_sel, i_sel = points, rays, intensity
         else:
             p_sel = points[sel]
             rays_sel = (rays[0][sel], rays[1][sel]) if rays is not None else None
+            i_sel = intensity[sel] if intensity is not None else None
         for _ in range(max_iter):
-            r, J, g, ok = _residuals(p_sel, c, radius, origin, grazing_exponent, rays_sel)
+            r, J, g, ok = _residuals(p_sel, c, radius, origin, noise, rays_sel, i_sel)
             use = ok if outer > 0 else sel & ok
             if np.count_nonzero(use) < 6:
                 return None
@@ -144,42 +155,45 @@ def fit_sphere(points, radius: float, center0, origin=None, *, range_sigma_m: fl
             converged = step_norm < 1e-6
             if converged:
                 break
-        r, J, g, ok = _residuals(points, c, radius, origin, grazing_exponent, rays)
-        z = r * g  # residuals in units of sigma0 (sigma0 not yet known)
-        inl = ok & (np.abs(z) < (gate if scale is None else trim_sigmas * scale))
+        r, J, g, ok = _residuals(points, c, radius, origin, noise, rays, intensity)
+        z = r * g  # residuals in sigmas of the noise model
+        inl = ok & ((np.abs(r) < gate) if scale is None else (np.abs(z) < trim_sigmas * scale))
         if np.count_nonzero(inl) < 6:
             return None
-        scale = max(1.4826 * np.median(np.abs(z[inl])), range_sigma_m * 0.25)
+        # the robust spread of z, at least a quarter of the model's (a fit cannot be 4x better than the scanner)
+        scale = max(1.4826 * np.median(np.abs(z[inl])), 0.25)
         new_sel = ok & (np.abs(z) < trim_sigmas * scale)
         if outer > 0 and np.array_equal(new_sel, sel):
             break
         sel = new_sel
-    r, J, g, ok = _residuals(points, c, radius, origin, grazing_exponent, rays)
+    r, J, g, ok = _residuals(points, c, radius, origin, noise, rays, intensity)
     use = sel & ok
     m = int(np.count_nonzero(use))
     if m < 6:
         return None
     Jw, zw = J[use] * g[use, None], r[use] * g[use]
     H = Jw.T @ Jw
-    sigma0_est = float(np.sqrt(zw @ zw / max(m - 3, 1)))
-    sigma0 = max(sigma0_est, range_sigma_m)
+    vf = float(zw @ zw / max(m - 3, 1))
     try:
-        cov = sigma0 ** 2 * np.linalg.inv(H)
+        cov = scale_up(np.linalg.inv(H), vf) + floor_cov(noise, c, origin)
     except np.linalg.LinAlgError:
         return None
     rms = float(np.sqrt(np.mean(r[use] ** 2)))
-    return SphereFit(center=c, cov=cov, inliers=use, rms_m=rms, sigma0_m=sigma0, converged=converged)
+    return SphereFit(center=c, cov=cov, inliers=use, rms_m=rms, sigma0_m=noise.range_sigma_m * np.sqrt(max(vf, 1.0)),
+                     converged=converged, variance_factor=vf)
 
 
-def _residuals(points, c, radius, origin, grazing_exponent, rays=None):
-    """(r, J, g, ok): residuals, Jacobian, weights 1/sigma_i (sigma0 = 1) and usable flags."""
+def _residuals(points, c, radius, origin, noise: TlsNoise, rays=None, intensity=None):
+    """(r, J, g, ok): residuals (metres), Jacobian, weights 1 / sigma_i of the noise model, and usable flags."""
     if origin is None:
         r, J = _surface_model(points, c, radius)
-        return r, J, np.ones(len(r)), np.ones(len(r), dtype=bool)
+        # the scanner's direction is unknown: the noise taken at normal incidence, at the cloud's distance
+        sigma = point_range_sigma(noise, np.zeros(len(r)), np.ones(len(r)), intensity)
+        return r, J, 1.0 / sigma, np.ones(len(r), dtype=bool)
     r, J, cos_inc, hit = _ray_model(points, c, radius, origin, rays)
     ok = hit & (cos_inc >= MIN_COS_INCIDENCE)
-    g = np.maximum(cos_inc, 0.1) ** grazing_exponent
-    return r, J, g, ok
+    rho = rays[0] if rays is not None else np.linalg.norm(points - origin, axis=1)
+    return r, J, 1.0 / point_range_sigma(noise, rho, cos_inc, intensity), ok
 
 
 def sphere_support(points, center, radius, origin, sigma_m: float) -> dict:

@@ -31,6 +31,7 @@ from scipy import ndimage
 
 from ..errors import InputError
 from . import planar, sphere
+from .noise import TlsNoise
 
 Progress = Callable[[int, int], None]
 KIND_ORDER = ("sphere", "checkerboard", "circle")
@@ -69,11 +70,21 @@ class ScanTarget:
 class DetectOptions:
     """Tuning of :func:`detect_targets` (defaults: FARO Focus3D class, 2 mm range noise).
 
-    range_sigma_m : range noise floor at normal incidence; covariances use max(this, the fit's own estimate)
+    Noise model (:mod:`lasercal.scan.noise`, :class:`~lasercal.scan.noise.TlsNoise`):
+    range_sigma_m : range noise at normal incidence (on a return of ``reference_intensity``); covariances are the
+        model's, scaled up by each fit's variance factor when its residuals are larger
     grazing_exponent : noise grows as 1 / cos(incidence) ** exponent
+    intensity_exponent, reference_intensity : noise grows as (reference_intensity / intensity) ** exponent
+    encoder_sigma_rad : angular noise of each point, radians
+    beam_diameter_m, beam_divergence_rad : the beam's spot (edge blur, mixed pixels)
+    angular_floor_rad, range_floor_m : per-target floor of the covariance (across / along the ray)
+
+    Tests:
     min_points : fewer supporting points than this and a candidate is dropped
     min_coverage : a sphere must show at least this fraction of the points the grid should put on it
-    max_incidence_deg : flat targets seen more obliquely are dropped (CONVENTIONS.md: 45 deg for quadrants)
+    max_incidence_deg : flat targets seen more obliquely are dropped. CONVENTIONS.md asks for <= 45 deg when
+        targets are set up; a target found at a steeper angle is still measured (its covariance grows with the
+        spacing along its tilted axis), up to this limit where the quadrants' points get too sparse and mixed
     min_quadrant_points : points per quadrant of a checkerboard (and a quarter of the points inside a disk)
     min_quadrant_spacings : a quadrant must be at least this many point spacings wide (along its tilted axis) to
         be searched for: candidates are the quadrants' edge-free cores, one pixel in from every edge, and a
@@ -81,16 +92,35 @@ class DetectOptions:
         >= 16 points a quadrant; 0.1 deg finds 200 mm targets out to ~14 m.
     min_disk_spacings : the same for a disk's diameter; 4.5 spacings is >= 16 points on the disk (4 a quadrant),
         which the disk's free-radius check needs to tell a disk of the right size from another dark blob.
+    size_ratio : checkerboards whose fitted side lies within [size / ratio, size * ratio] of the given one are
+        found (their fitted size is reported): prints are scaled, the spec is misremembered
     """
 
     range_sigma_m: float = 0.002
     grazing_exponent: float = 0.5
+    intensity_exponent: float = 0.0
+    reference_intensity: float = 0.8
+    encoder_sigma_rad: float = 0.0
+    beam_diameter_m: float = 0.0038
+    beam_divergence_rad: float = 0.00019
+    angular_floor_rad: float = 5e-6
+    range_floor_m: float = 1e-4
     min_points: int = 12
     min_coverage: float = 0.5
-    max_incidence_deg: float = 45.0
+    max_incidence_deg: float = 70.0
     min_quadrant_points: int = 4
     min_quadrant_spacings: float = 4.0
     min_disk_spacings: float = 4.5
+    size_ratio: float = 1.6
+
+    @property
+    def noise(self) -> TlsNoise:
+        """The noise model these options describe."""
+        return TlsNoise(range_sigma_m=self.range_sigma_m, grazing_exponent=self.grazing_exponent,
+                        intensity_exponent=self.intensity_exponent, reference_intensity=self.reference_intensity,
+                        encoder_sigma_rad=self.encoder_sigma_rad, beam_diameter_m=self.beam_diameter_m,
+                        beam_divergence_rad=self.beam_divergence_rad, angular_floor_rad=self.angular_floor_rad,
+                        range_floor_m=self.range_floor_m)
 
 
 @dataclass
@@ -400,7 +430,7 @@ def _spheres(ctx: _PartContext, radius: float, opt: DetectOptions) -> list[_Foun
             alpha = np.arcsin(min(radius / (d + radius), 1.0))
             cos_el = max(ctx.cos_el(k)[0], 0.05)
             w = ctx.window(ri, ci, 1.7 * alpha / g["step_row"], 1.7 * alpha / (g["step_col"] * cos_el))
-            f = _fit_and_check_sphere(ctx, ctx.pts(w), radius, c0, opt, grid=True)
+            f = _fit_and_check_sphere(ctx, w, radius, c0, opt, grid=True)
             if f is not None:
                 fits.append(f)
     else:
@@ -410,7 +440,7 @@ def _spheres(ctx: _PartContext, radius: float, opt: DetectOptions) -> list[_Foun
             w = np.asarray(tree.query_ball_point(c0, 2.0 * radius), dtype=np.int64)
             if len(w) < opt.min_points:
                 continue
-            f = _fit_and_check_sphere(ctx, ctx.local[w], radius, c0, opt, grid=False)
+            f = _fit_and_check_sphere(ctx, w, radius, c0, opt, grid=False)
             if f is not None:
                 fits.append(f)
     return _dedupe(fits, radius)
@@ -439,9 +469,15 @@ def _planar_patch(pts: np.ndarray, opt: DetectOptions) -> bool:
     return rms < 3 * opt.range_sigma_m and np.count_nonzero(inl) >= 0.85 * len(pts)
 
 
-def _fit_and_check_sphere(ctx, nbhd, radius, c0, opt: DetectOptions, grid: bool) -> _Found | None:
+def _fit_and_check_sphere(ctx, w, radius, c0, opt: DetectOptions, grid: bool) -> _Found | None:
+    """Fit a sphere of ``radius`` near ``c0`` to the points ``w`` (indices) and run the tests that keep false
+    spheres out; the _Found, or None."""
+    nbhd = ctx.pts(w)
+    inten = ctx.intensity[w] if ctx.intensity is not None else None
+    noise = opt.noise
     near = np.linalg.norm(nbhd - c0, axis=1) < radius + 0.03
     pts = nbhd[near]
+    pts_i = inten[near] if inten is not None else None
     if len(pts) < opt.min_points:
         return None
     # cheap rejections on a subsample before any fit on all points: most seeds are noise minima of the floor
@@ -449,23 +485,26 @@ def _fit_and_check_sphere(ctx, nbhd, radius, c0, opt: DetectOptions, grid: bool)
         sub = _strided(pts, _PRECHECK_POINTS)
         if _planar_patch(sub, opt):
             return None
-        quick = sphere.fit_sphere(sub, radius, c0, ctx.origin, range_sigma_m=opt.range_sigma_m,
-                                  grazing_exponent=opt.grazing_exponent, gate_m=radius / 3, max_outer=3)
+        quick = sphere.fit_sphere(sub, radius, c0, ctx.origin, noise=noise,
+                                  intensity=_strided(pts_i, _PRECHECK_POINTS) if pts_i is not None else None,
+                                  gate_m=radius / 3, max_outer=3)
         if quick is None or quick.sigma0_m > 4 * opt.range_sigma_m or np.linalg.norm(quick.center - c0) > radius:
             return None
         c0_fit = quick.center
     else:
         c0_fit = c0
-    fit = sphere.fit_sphere(_strided(pts, _FIRST_PASS_POINTS), radius, c0_fit, ctx.origin,
-                            range_sigma_m=opt.range_sigma_m, grazing_exponent=opt.grazing_exponent, gate_m=radius / 3)
+    fit = sphere.fit_sphere(_strided(pts, _FIRST_PASS_POINTS), radius, c0_fit, ctx.origin, noise=noise,
+                            intensity=_strided(pts_i, _FIRST_PASS_POINTS) if pts_i is not None else None,
+                            gate_m=radius / 3)
     if fit is None or not fit.converged and np.linalg.norm(fit.center - c0) > radius:
         return None
     # second pass around the fitted centre (the first window was centred on a guess)
-    pts = _strided(nbhd[np.abs(np.linalg.norm(nbhd - fit.center, axis=1) - radius) < 0.02], _FINAL_POINTS)
+    shell = np.abs(np.linalg.norm(nbhd - fit.center, axis=1) - radius) < 0.02
+    pts = _strided(nbhd[shell], _FINAL_POINTS)
+    pts_i = _strided(inten[shell], _FINAL_POINTS) if inten is not None else None
     if len(pts) < opt.min_points:
         return None
-    fit = sphere.fit_sphere(pts, radius, fit.center, ctx.origin, range_sigma_m=opt.range_sigma_m,
-                            grazing_exponent=opt.grazing_exponent, gate_m=0.01)
+    fit = sphere.fit_sphere(pts, radius, fit.center, ctx.origin, noise=noise, intensity=pts_i, gate_m=0.01)
     if fit is None or fit.n_points < opt.min_points or np.linalg.norm(fit.center - c0) > radius:
         return None
     if fit.sigma0_m > 3 * opt.range_sigma_m:
