@@ -5,20 +5,31 @@ scanner position there, or None when unknown.
 
 Both fits run in two steps:
 
-1. the target plane, fitted to the points of the target face (orthogonal least squares, trimmed at 3.5 sigma);
+1. the target plane, fitted to the points of the target face (orthogonal least squares, trimmed at 3.5 sigma). A
+   quadrant target's plane is that of its BRIGHT quadrants: weak returns read long (the dark quadrants lie a
+   millimetre or so behind, :mod:`lasercal.scan.noise`), and the offset is measured and reported;
 2. the centre on that plane from the INTENSITY of the returns: every point is put on the plane along its own ray
-   (so its range noise drops out and only the beam direction counts) and a blurred intensity model is fitted by
-   least squares: a saddle ``m + A tanh(x'/w) tanh(y'/w)`` for the quadrant target (``x', y'`` the two edge lines
-   through the centre, at an angle ``theta``), a disk edge ``b + (a - b) S((R - |q - c|) / w)`` of known radius R for
-   the disk.
+   (so its range noise, and the dark quadrants' range bias, drop out and only the beam direction counts) and a
+   blurred intensity model is fitted by least squares (analytic Jacobians): a saddle ``m + A tanh(x'/w) tanh(y'/w)``
+   for the quadrant target (``x', y'`` the two edge lines through the centre, at an angle ``theta``), a disk edge
+   ``b + (a - b) S((R - |q - c|) / w)`` of known (or fitted) radius R for the disk.
 
-The covariance of the centre is the in-plane part ``sigma_I^2 (J^T J)^-1`` of the intensity fit (``sigma_I`` the
-RMS intensity residual) plus the plane-offset uncertainty, which moves the centre along the viewing ray
-(``sigma_d / cos(inc)``).
+The covariance of the centre (:func:`fit_checkerboard`, :func:`fit_disk`) adds:
+
+- the in-plane part of the intensity fit, as a heteroscedasticity-consistent (sandwich) covariance
+  (:func:`lasercal.scan.noise.sandwich_cov`): the residuals are large at the edges (mixed pixels, encoder jitter,
+  the blur's shape) and small inside, and the edge points are the ones that place the centre;
+- the sampling limit: an edge lies somewhere in the gap W between the last sample seen on one side and the first
+  on the other. Where the edges run along the scan lines every line has the same phase, so the lines do not
+  average it (uniform, W^2 / 12). A blurred edge (the beam spot, mixed pixels) is interpolated by the fit between
+  samples: the phase error of a sampled edge of Gaussian blur sigma_b falls as exp(-2 pi^2 sigma_b^2 / W^2) (the
+  sampling's first alias), sigma_b = 0.8 w for the fitted tanh width w;
+- the plane-offset uncertainty, which moves the centre along the viewing ray (``sigma_d / cos(inc)``);
+- the per-target floor of the noise model.
 
 Candidates come from intensity regions: pixels (organised) or points (unorganised) are split at strong intensity
-edges and range jumps, and the regions of the right size and flatness are kept: two diagonal squares of side
-size/2 for a quadrant target, a disk of the known diameter for a circle (:func:`region_stats`, :func:`blob_kind`).
+edges and range jumps, and the regions of the right size and flatness are kept: dark squares of side size/2 for a
+quadrant target, a disk of the known diameter for a circle (:func:`region_stats`, :func:`blob_kind`).
 """
 
 from __future__ import annotations
@@ -27,6 +38,32 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import least_squares
+
+from .noise import TlsNoise, floor_cov, point_range_sigma, sandwich_cov
+
+FACE_RADIUS_FRACTION = 0.42
+"""A quadrant target's plane is fitted to the points within this fraction of its side from the centre: inside the
+printed square (its corners are at 0.71), clear of the board's and the post's edges."""
+FIT_RADIUS_FRACTION = 0.4
+"""The saddle is fitted to the points within this fraction of the side from the centre (the inscribed disk of the
+pattern, less a margin for the blur at its outer edge)."""
+BRIGHT_PLANE_MIN_POINTS = 12
+"""Fewer bright face points than this and the plane is fitted to all face points (the dark range bias then averages
+in; the offset is not measured)."""
+PLANE_GATE_M = 0.004
+"""Points farther than this (or 5 plane RMS) from the target plane are not on the target (an occluder, the post)."""
+SADDLE_START_TURNS_RAD = (0.0, np.pi / 8, -np.pi / 8)
+"""Edge angles tried from the candidate's diagonal: a start within pi/16 of the truth converges."""
+BLUR_MAX_M = 0.05
+"""Upper bound of the fitted edge blur w (a target this blurred is no longer measured by its edges)."""
+BLUR_MIN_SPACINGS = 0.3
+"""Lower bound of the fitted edge blur w, in point spacings: a sharper tanh leaves the centre's Jacobian zero between
+samples (the fit has nothing to hold on to); a sharp edge is then placed by the sampling-limit term."""
+RESOLVED_BLUR_FACTOR = 1.2
+"""A fitted blur above this many times its lower bound is resolved by the data (mixed pixels, the beam spot)."""
+SIDE_SPLIT_MIN_GAIN = 0.5
+"""The outer edge of a quadrant target is only measured when splitting the dark quadrants' points at it explains at
+least this fraction of the bright points among them (the board or whatever surrounds the print)."""
 
 
 @dataclass(frozen=True)
@@ -37,8 +74,13 @@ class FlatFit:
     n_points : points in the intensity fit; rms_m : RMS of the plane fit, metres
     rms_intensity : RMS of the intensity model; contrast : |A| or |a - b|, intensity units
     incidence_deg : angle between the beam to the centre and the normal
-    quadrant_counts : (4,) points per quadrant (checkerboard), or (n_inside, n_outside) (disk)
+    quadrant_counts : checkerboard: (4,) points per quadrant; disk: (n_inside, n_outside)
     background_spread : disk only: robust spread (1.4826 MAD) of the intensity of the board around the disk
+    size_m : fitted size: a checkerboard's side from its outer edge (NaN when the print's edge is not seen), a
+        disk's diameter when its radius was fitted (``fit_radius``), else the given one
+    dark_offset_m : checkerboard: how far behind the bright quadrants' plane the dark ones read, along the
+        normal, metres (the scanner's range bias on dark surfaces; NaN when not measured)
+    blur_m : fitted edge blur w, metres
     """
 
     center: np.ndarray
@@ -51,6 +93,17 @@ class FlatFit:
     incidence_deg: float
     quadrant_counts: tuple
     background_spread: float = float("nan")
+    size_m: float = float("nan")
+    dark_offset_m: float = float("nan")
+    blur_m: float = float("nan")
+
+
+@dataclass(frozen=True)
+class FitFailure:
+    """Why a flat fit gave no result: ``test`` (short name) and ``detail`` (with the numbers)."""
+
+    test: str
+    detail: str
 
 
 # --- plane ---------------------------------------------------------------------------------------------------------
@@ -124,70 +177,110 @@ def _facing(n, center, origin):
     return n
 
 
+def _offset_sigma(points, intensity, pc, n, origin, rms, n_used, noise: TlsNoise) -> float:
+    """Std of a plane's offset from ``n_used`` points of RMS ``rms``: the larger of the residuals' and the noise
+    model's (never below the scanner), over sqrt(n)."""
+    if origin is not None:
+        rng = np.linalg.norm(points - origin, axis=1)
+        cos_inc = np.abs((points - origin) @ n) / np.maximum(rng, 1e-9)
+    else:
+        rng, cos_inc = np.zeros(len(points)), np.ones(len(points))
+    model = float(np.sqrt(np.mean(point_range_sigma(noise, rng, cos_inc, intensity) ** 2))) * np.sqrt(
+        max(cos_inc.mean(), 0.1))  # orthogonal distance = range noise * cos(inc)
+    return max(rms, model) / np.sqrt(max(n_used, 1))
+
+
+def _alias_factor(W: float, blur_m: float, blur_lo_m: float) -> float:
+    """Amplitude left of the sampling error of an edge sampled every ``W`` with a fitted blur ``blur_m`` (module
+    docstring): 1 for a sharp edge (the blur at its lower bound ``blur_lo_m``: the data do not resolve it),
+    exp(-2 pi^2 sigma_b^2 / W^2) with sigma_b = 0.8 w for a resolved one."""
+    if not W > 0 or blur_m <= RESOLVED_BLUR_FACTOR * blur_lo_m:
+        return 1.0
+    return float(np.exp(-2 * np.pi ** 2 * (0.8 * blur_m / W) ** 2))
+
+
+def _sampling_var(W: float, blur_m: float, blur_lo_m: float) -> float:
+    """Variance of an edge's position from the sampling gap ``W`` (uniform: W^2 / 12) times the square of
+    :func:`_alias_factor`."""
+    if not W > 0:
+        return 0.0
+    return W * W / 12 * _alias_factor(W, blur_m, blur_lo_m) ** 2
+
+
 # --- checkerboard (2 x 2 quadrant target) --------------------------------------------------------------------------
 
 def fit_checkerboard(points, intensity, size_m: float, center0, origin=None, diagonal0=None,
-                     spacing_m: float = 0.005, range_sigma_m: float = 0.002) -> FlatFit | None:
+                     spacing_m: float = 0.005, noise: TlsNoise | None = None) -> FlatFit | FitFailure:
     """Centre of a two-by-two quadrant target of side ``size_m`` from its points and intensities.
 
-    points : (N, 3) local frame, the neighbourhood of one candidate (within about size_m of ``center0``)
+    points : (N, 3) local frame, the neighbourhood of one candidate (within about size_m of ``center0``, more when
+        the outer edge is to be measured: ``size_m`` need only be within about 20 % of the true side)
     intensity : (N,) return intensity
     center0 : (3,) starting centre (within about size/8); diagonal0 : (3,) direction from one dark quadrant to the
         other (optional: fixes the starting edge angle); spacing_m : point spacing on the target (starting blur)
+    noise : the scanner's noise model
+
+    Returns FlatFit, or FitFailure saying which step failed.
     """
+    noise = noise or TlsNoise()
     points = np.asarray(points, dtype=np.float64)
     intensity = np.asarray(intensity, dtype=np.float64)
     center0 = np.asarray(center0, dtype=np.float64)
-    face = np.linalg.norm(points - center0, axis=1) < 0.42 * size_m
-    plane = fit_plane(points[face])
+    face = np.linalg.norm(points - center0, axis=1) < FACE_RADIUS_FRACTION * size_m
+    if np.count_nonzero(face) < 16:
+        return FitFailure("points", f"{np.count_nonzero(face)} points on the target face (need >= 16)")
+    plane = _reference_plane(points[face], intensity[face], origin)
     if plane is None:
-        return None
-    pc, n, rms_plane, plane_in = plane
-    n = _facing(n, pc, origin)
+        return FitFailure("plane", "no plane through the target face")
+    pc, n, rms_plane, plane_pts, plane_int, dark_offset = plane
     e1, e2 = _plane_axes(n, diagonal0)
     center0 = _on_plane(center0[None], pc, n, origin)[0]
     # all points onto the plane, along their rays; the fit uses a disk inside the two-by-two square
     on = _on_plane(points, pc, n, origin)
     rel = on - center0
     dist_plane = np.abs((points - pc) @ n)
-    x, y = rel @ e1, rel @ e2
-    use = (np.hypot(x, y) < 0.4 * size_m) & np.isfinite(x) & (dist_plane < max(5 * rms_plane, 0.004))
+    gate = max(5 * rms_plane, PLANE_GATE_M) + (abs(dark_offset) if np.isfinite(dark_offset) else 0.0)
+    x_all, y_all = rel @ e1, rel @ e2
+    on_target = np.isfinite(x_all) & (dist_plane < gate)
+    use = (np.hypot(x_all, y_all) < FIT_RADIUS_FRACTION * size_m) & on_target
     if np.count_nonzero(use) < 16:
-        return None
-    x, y, I = x[use], y[use], intensity[use]
+        return FitFailure("points", f"{np.count_nonzero(use)} points on the target plane within "
+                                    f"{FIT_RADIUS_FRACTION:.2f} x size of the centre (need >= 16)")
+    x, y, I = x_all[use], y_all[use], intensity[use]
     theta0 = np.pi / 4 if diagonal0 is not None else 0.0  # e1 runs along a diagonal: the edges are at 45 deg
     # coarse to fine: a wide blur first (a smooth cost that pulls in from size/8 away), then the blur free
     w_coarse = np.log(max(2 * spacing_m, 0.04 * size_m))
-    w_lo = np.log(max(0.3 * spacing_m, 2e-4))
+    w_lo = np.log(max(BLUR_MIN_SPACINGS * spacing_m, 1e-4))
     lim = 0.2 * size_m
     best = None
-    for th in (theta0, theta0 + np.pi / 8, theta0 - np.pi / 8):
-        p0 = np.array([0.0, 0.0, th, np.mean(I), -(np.ptp(I) / 2)])
+    for turn in SADDLE_START_TURNS_RAD:
+        p0 = np.array([0.0, 0.0, theta0 + turn, np.mean(I), -(np.ptp(I) / 2)])
         try:
-            res = least_squares(lambda p: _saddle_residuals(np.append(p, w_coarse), x, y, I), p0, method="trf",
-                                bounds=([-lim, -lim, -np.inf, -np.inf, -np.inf], [lim, lim, np.inf, np.inf, np.inf]),
+            res = least_squares(_saddle_residuals_fixed_w, p0, jac=_saddle_jac_fixed_w, args=(x, y, I, w_coarse),
+                                method="trf", bounds=([-lim, -lim, -np.inf, -np.inf, -np.inf],
+                                                      [lim, lim, np.inf, np.inf, np.inf]),
                                 x_scale=[0.01, 0.01, 0.1, 0.1, 0.1])
         except ValueError:
             continue
         if best is None or res.cost < best.cost:
             best = res
     if best is None:
-        return None
+        return FitFailure("saddle fit", "the intensity saddle model did not fit")
     p1 = np.append(best.x, max(w_coarse - 1.0, w_lo + 1e-6))
     try:
-        best = least_squares(_saddle_residuals, p1, args=(x, y, I), method="trf",
+        best = least_squares(_saddle_residuals, p1, jac=_saddle_jac, args=(x, y, I), method="trf",
                              bounds=([-lim, -lim, -np.inf, -np.inf, -np.inf, w_lo],
-                                     [lim, lim, np.inf, np.inf, np.inf, np.log(0.05)]),
+                                     [lim, lim, np.inf, np.inf, np.inf, np.log(BLUR_MAX_M)]),
                              x_scale=[0.01, 0.01, 0.1, 0.1, 0.1, 1.0])
     except ValueError:
-        return None
+        return FitFailure("saddle fit", "the intensity saddle model did not fit")
     x0, y0, th, m, A, logw = best.x
+    blur = float(np.exp(logw))
     resid = best.fun
-    dof = max(len(resid) - 6, 1)
-    sigma_I = float(np.sqrt(resid @ resid / dof))
-    cov_p = _param_cov(best.jac, sigma_I)
-    if cov_p is None:
-        return None
+    sigma_I = float(np.sqrt(resid @ resid / max(len(resid) - 6, 1)))
+    cov_p = sandwich_cov(best.jac, resid, 6)
+    if cov_p is None or not np.all(np.isfinite(cov_p)):
+        return FitFailure("saddle fit", "the saddle's centre is not determined (degenerate points)")
     # points per quadrant, in the fitted edge frame
     d1 = np.array([np.cos(th), np.sin(th)])
     d2 = np.array([-np.sin(th), np.cos(th)])
@@ -195,23 +288,72 @@ def fit_checkerboard(points, intensity, size_m: float, center0, origin=None, dia
     yr = d2[0] * (x - x0) + d2[1] * (y - y0)
     counts = tuple(int(np.count_nonzero((np.sign(xr) == sx) & (np.sign(yr) == sy)))
                    for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1)))
-    # Sampling limit: a sharp edge lies somewhere between the last point seen on one side and the first on the
-    # other. Where the edges run along the scan lines every line has the same phase, and the data cannot place
-    # the edge better than that interval (uniform: std W / sqrt(12)); the fit's J^T J alone does not know it.
+    # Sampling limit (module docstring): the gap between the samples on the two sides of each edge line
     side = np.sign(A) * np.sign(I - m)
     mid1, W1 = _edge_interval(xr, yr, side, size_m)
     mid2, W2 = _edge_interval(yr, xr, side, size_m)
-    shift = mid1 * d1 + mid2 * d2
+    blur_lo = float(np.exp(w_lo))
+    # a sharp edge is best placed mid-gap; a resolved (blurred) one by the fit
+    shift = (_alias_factor(W1, blur, blur_lo) * mid1 * d1 + _alias_factor(W2, blur, blur_lo) * mid2 * d2)
     x0, y0 = x0 + shift[0], y0 + shift[1]
     center = center0 + x0 * e1 + y0 * e2
     D1, D2 = d1[0] * e1 + d1[1] * e2, d2[0] * e1 + d2[1] * e2
-    quant = (W1 ** 2 / 12) * np.outer(D1, D1) + (W2 ** 2 / 12) * np.outer(D2, D2)
+    quant = (_sampling_var(W1, blur, blur_lo) * np.outer(D1, D1) + _sampling_var(W2, blur, blur_lo)
+             * np.outer(D2, D2))
     E = np.column_stack([e1, e2])
     cov = E @ cov_p[:2, :2] @ E.T + quant
-    sigma_offset = max(rms_plane, range_sigma_m * 0.5) / np.sqrt(np.count_nonzero(plane_in))
-    cov = cov + _offset_cov(center, n, origin, sigma_offset)
+    sigma_offset = _offset_sigma(plane_pts, plane_int, pc, n, origin, rms_plane, len(plane_pts), noise)
+    cov = cov + _offset_cov(center, n, origin, sigma_offset) + floor_cov(noise, center, origin)
+    # the outer edge of the print, from the dark quadrants (all points on the plane, not only the fitted disk)
+    rel_c = (on - center)[on_target]
+    size_fit = _fitted_side(rel_c @ D1, rel_c @ D2, intensity[on_target], m, A)
     return FlatFit(center=center, cov=cov, normal=n, n_points=int(len(x)), rms_m=rms_plane, rms_intensity=sigma_I,
-                   contrast=float(abs(A)), incidence_deg=_incidence_deg(center, n, origin), quadrant_counts=counts)
+                   contrast=float(abs(A)), incidence_deg=_incidence_deg(center, n, origin), quadrant_counts=counts,
+                   size_m=size_fit, dark_offset_m=dark_offset, blur_m=blur)
+
+
+def _reference_plane(points, intensity, origin):
+    """The plane of a quadrant target's face: of its bright points when there are enough (dark returns read long),
+    else of all; its normal faces the scanner. Returns ``(centroid, normal, rms, points used, their intensities,
+    dark_offset_m)`` or None; ``dark_offset_m`` is the median distance of the dark points BEHIND that plane (away
+    from the scanner; NaN when not measured)."""
+    lo, hi = np.percentile(intensity, [10, 90])
+    bright = intensity > (lo + hi) / 2
+    dark = ~bright
+    if np.count_nonzero(bright) >= BRIGHT_PLANE_MIN_POINTS and np.count_nonzero(dark) >= BRIGHT_PLANE_MIN_POINTS:
+        plane = fit_plane(points[bright])
+        if plane is not None:
+            pc, n, rms, inl = plane
+            n = _facing(n, pc, origin)
+            behind = -float(np.median((points[dark] - pc) @ n))
+            return pc, n, rms, points[bright][inl], intensity[bright][inl], behind
+    plane = fit_plane(points)
+    if plane is None:
+        return None
+    pc, n, rms, inl = plane
+    return pc, _facing(n, pc, origin), rms, points[inl], intensity[inl], float("nan")
+
+
+def _fitted_side(along1, along2, intensity, m, A) -> float:
+    """Side of a quadrant target from its outer edge: in the dark quadrants (the edge frame's sectors where the
+    saddle model is dark), points inside the print are dark and those beyond its edge are not; the side is twice
+    the split of ``max(|along1|, |along2|)`` that best separates them. NaN when no such edge is seen."""
+    model_dark = np.sign(A) * np.sign(along1) * np.sign(along2) < 0
+    rho = np.maximum(np.abs(along1), np.abs(along2))[model_dark]
+    is_dark = (np.sign(A) * (intensity - m) < 0)[model_dark]
+    if len(rho) < 16 or np.count_nonzero(~is_dark) < 4 or np.count_nonzero(is_dark) < 8:
+        return float("nan")
+    order = np.argsort(rho)
+    rho, is_dark = rho[order], is_dark[order]
+    # errors of a split after k points: bright points inside + dark points outside
+    bright_inside = np.concatenate([[0], np.cumsum(~is_dark)])
+    dark_outside = np.concatenate([[0], np.cumsum(is_dark[::-1])])[::-1]
+    errors = bright_inside + dark_outside
+    k = int(np.argmin(errors))
+    n_bright = int(np.count_nonzero(~is_dark))
+    if k == 0 or k == len(rho) or n_bright - errors[k] + dark_outside[k] < SIDE_SPLIT_MIN_GAIN * n_bright:
+        return float("nan")
+    return float(rho[k - 1] + rho[k])  # twice the midpoint
 
 
 def _edge_interval(across, along, side, size_m):
@@ -224,54 +366,78 @@ def _edge_interval(across, along, side, size_m):
     if len(pos) == 0 or len(neg) == 0:
         return 0.0, 0.0
     lo, hi = np.max(neg), np.min(pos)
-    if hi <= lo:  # mixed or misread points on the edge: the fit alone places it
+    if hi <= lo:  # misread points on the edge: the fit alone places it
         return 0.0, 0.0
     return float((lo + hi) / 2), float(hi - lo)
+
+
+def _saddle_parts(p, x, y):
+    x0, y0, th = p[0], p[1], p[2]
+    c, s = np.cos(th), np.sin(th)
+    dx, dy = x - x0, y - y0
+    return c, s, c * dx + s * dy, -s * dx + c * dy
+
+
 def _saddle_residuals(p, x, y, I):
     x0, y0, th, m, A, logw = p
     w = np.exp(logw)
-    c, s = np.cos(th), np.sin(th)
-    xr = c * (x - x0) + s * (y - y0)
-    yr = -s * (x - x0) + c * (y - y0)
+    _, _, xr, yr = _saddle_parts(p, x, y)
     return m + A * np.tanh(xr / w) * np.tanh(yr / w) - I
 
 
-def _param_cov(jac, sigma):
-    J = np.asarray(jac)
-    try:
-        return sigma ** 2 * np.linalg.inv(J.T @ J)
-    except np.linalg.LinAlgError:
-        return None
+def _saddle_jac(p, x, y, I):
+    x0, y0, th, m, A, logw = p
+    w = np.exp(logw)
+    c, s, xr, yr = _saddle_parts(p, x, y)
+    tx, ty = np.tanh(xr / w), np.tanh(yr / w)
+    sx, sy = 1 - tx * tx, 1 - ty * ty
+    df_dxr = A * sx * ty / w
+    df_dyr = A * tx * sy / w
+    return np.column_stack([-c * df_dxr + s * df_dyr,           # x0
+                            -s * df_dxr - c * df_dyr,           # y0
+                            df_dxr * yr - df_dyr * xr,          # theta
+                            np.ones_like(x),                    # m
+                            tx * ty,                            # A
+                            -(df_dxr * xr + df_dyr * yr)])      # log w
+
+
+def _saddle_residuals_fixed_w(p, x, y, I, logw):
+    return _saddle_residuals(np.append(p, logw), x, y, I)
+
+
+def _saddle_jac_fixed_w(p, x, y, I, logw):
+    return _saddle_jac(np.append(p, logw), x, y, I)[:, :5]
 
 
 # --- disk ----------------------------------------------------------------------------------------------------------
 
 def fit_disk(points, intensity, diameter_m: float, center0, origin=None, spacing_m: float = 0.005,
-             range_sigma_m: float = 0.002, fit_radius: bool = False) -> FlatFit | None:
+             noise: TlsNoise | None = None, fit_radius: bool = False) -> FlatFit | FitFailure:
     """Centre of a flat disk of known diameter whose intensity differs from its backing board.
 
     points, intensity : the neighbourhood of one candidate (within about diameter_m of ``center0``), local frame
     The plane is fitted to the disk's own face (it may stand proud of the board); the edge from intensity.
-    With ``fit_radius`` the radius is a free parameter too (a check on the size); FlatFit.quadrant_counts then
-    holds (n_inside, n_outside, radius_mm).
+    With ``fit_radius`` the radius is a free parameter too (a check on the size): FlatFit.size_m is then the
+    fitted diameter.
     """
+    noise = noise or TlsNoise()
     points = np.asarray(points, dtype=np.float64)
     intensity = np.asarray(intensity, dtype=np.float64)
     center0 = np.asarray(center0, dtype=np.float64)
     R = diameter_m / 2
     dist0 = np.linalg.norm(points - center0, axis=1)
-    core = dist0 < 0.7 * R
+    core = dist0 < DISK_CORE_FRACTION * R
     if np.count_nonzero(core) < 5:
-        return None
+        return FitFailure("points", f"{np.count_nonzero(core)} points inside the disk (need >= 5)")
     I_disk = np.median(intensity[core])
-    ring = (dist0 > 1.3 * R) & (dist0 < 2.0 * R)
+    ring = (dist0 > DISK_RING_FRACTIONS[0] * R) & (dist0 < DISK_RING_FRACTIONS[1] * R)
     if np.count_nonzero(ring) < 5:
-        return None
+        return FitFailure("points", f"{np.count_nonzero(ring)} points on the board around the disk (need >= 5)")
     I_board = np.median(intensity[ring])
     spread = float(1.4826 * np.median(np.abs(intensity[ring] - I_board)))
     plane = fit_plane(points[core])
     if plane is None:
-        return None
+        return FitFailure("plane", "no plane through the disk's face")
     pc, n, rms_plane, plane_in = plane
     n = _facing(n, pc, origin)
     e1, e2 = _plane_axes(n)
@@ -281,47 +447,56 @@ def fit_disk(points, intensity, diameter_m: float, center0, origin=None, spacing
     x, y = rel @ e1, rel @ e2
     # the board lies a few mm behind the disk's plane: both belong to the target
     dist_plane = np.abs((points - pc) @ n)
-    use = (np.hypot(x, y) < 1.8 * R) & np.isfinite(x) & (dist_plane < max(5 * rms_plane, 0.012))
+    use = (np.hypot(x, y) < 1.8 * R) & np.isfinite(x) & (dist_plane < max(5 * rms_plane, DISK_BOARD_GATE_M))
     if np.count_nonzero(use) < 16:
-        return None
+        return FitFailure("points", f"{np.count_nonzero(use)} points on the disk and its board (need >= 16)")
     x, y, I = x[use], y[use], intensity[use]
-    w_lo = np.log(max(0.25 * spacing_m, 2e-4))
+    w_lo = np.log(max(BLUR_MIN_SPACINGS * spacing_m, 1e-4))
     p0 = [0.0, 0.0, I_disk, I_board, np.log(max(spacing_m, 1e-3))]
     lo = [-0.5 * R, -0.5 * R, -np.inf, -np.inf, w_lo]
-    hi = [0.5 * R, 0.5 * R, np.inf, np.inf, np.log(0.05)]
+    hi = [0.5 * R, 0.5 * R, np.inf, np.inf, np.log(BLUR_MAX_M)]
     scale = [0.01, 0.01, 0.1, 0.1, 1.0]
     if fit_radius:
         p0, lo, hi, scale = p0 + [R], lo + [0.5 * R], hi + [1.5 * R], scale + [0.01]
     try:
-        res = least_squares(_disk_residuals, np.array(p0), args=(x, y, I, R), method="trf", bounds=(lo, hi),
-                            x_scale=scale)
+        res = least_squares(_disk_residuals, np.array(p0), jac=_disk_jac, args=(x, y, I, R), method="trf",
+                            bounds=(lo, hi), x_scale=scale)
     except ValueError:
-        return None
-    x0, y0, a, b = res.x[:4]
-    radius = res.x[5] if fit_radius else R
+        return FitFailure("edge fit", "the disk's intensity edge model did not fit")
+    x0, y0, a, b, logw = res.x[:5]
+    blur = float(np.exp(logw))
+    radius = float(res.x[5]) if fit_radius else R
     resid = res.fun
     sigma_I = float(np.sqrt(resid @ resid / max(len(resid) - len(p0), 1)))
-    cov_p = _param_cov(res.jac, sigma_I)
-    if cov_p is None:
-        return None
+    cov_p = sandwich_cov(res.jac, resid, len(p0))
+    if cov_p is None or not np.all(np.isfinite(cov_p)):
+        return FitFailure("edge fit", "the disk's centre is not determined (degenerate points)")
     center = center0 + x0 * e1 + y0 * e2
     r = np.hypot(x - x0, y - y0)
     counts = (int(np.count_nonzero(r < radius)), int(np.count_nonzero(r >= radius)))
-    if fit_radius:
-        counts = counts + (float(radius * 1000),)
     E = np.column_stack([e1, e2])
-    # Sampling limit: each scan line places the sharp edge only to within one point spacing h (uniform, h/sqrt(12));
-    # along a circle the phases of the ~2R/h crossings of each axis vary, so they average, but not as independent
-    # noise (the fit's J^T J assumes that): counted as 2R/h crossings per axis. h grows on a tilted plane.
+    # Sampling limit: each scan line places the edge only to within one point spacing h (module docstring); along
+    # a circle the phases of the ~2R/h crossings of each axis vary, so they average, but not as independent noise
+    # (the fit's J^T J assumes that): counted as 2R/h crossings per axis. h grows on a tilted plane.
     inc = _incidence_deg(center, n, origin)
     h = spacing_m / np.sqrt(max(np.cos(np.radians(inc)), 0.3)) if np.isfinite(inc) else spacing_m
-    quant_var = h ** 2 / 12 / max(2 * radius / h, 1.0)
+    quant_var = _sampling_var(h, blur, float(np.exp(w_lo))) / max(2 * radius / h, 1.0)
     cov = E @ (cov_p[:2, :2] + quant_var * np.eye(2)) @ E.T
-    sigma_offset = max(rms_plane, range_sigma_m * 0.5) / np.sqrt(np.count_nonzero(plane_in))
-    cov = cov + _offset_cov(center, n, origin, sigma_offset)
+    sigma_offset = _offset_sigma(points[core][plane_in], intensity[core][plane_in], pc, n, origin, rms_plane,
+                                 int(np.count_nonzero(plane_in)), noise)
+    cov = cov + _offset_cov(center, n, origin, sigma_offset) + floor_cov(noise, center, origin)
     return FlatFit(center=center, cov=cov, normal=n, n_points=int(len(x)), rms_m=rms_plane, rms_intensity=sigma_I,
-                   contrast=float(abs(a - b)), incidence_deg=_incidence_deg(center, n, origin), quadrant_counts=counts,
-                   background_spread=spread)
+                   contrast=float(abs(a - b)), incidence_deg=inc, quadrant_counts=counts, background_spread=spread,
+                   size_m=2 * radius, blur_m=blur)
+
+
+DISK_CORE_FRACTION = 0.7
+"""The disk's plane and intensity are taken from the points within this fraction of its radius (clear of the rim
+and its mixed pixels)."""
+DISK_RING_FRACTIONS = (1.3, 2.0)
+"""The board's intensity is taken from the points between these multiples of the disk's radius."""
+DISK_BOARD_GATE_M = 0.012
+"""The board may lie this far behind the disk's face (a disk proud of its board) and still belong to the target."""
 
 
 def _disk_residuals(p, x, y, I, R):
@@ -330,6 +505,24 @@ def _disk_residuals(p, x, y, I, R):
     w = np.exp(logw)
     r = np.hypot(x - x0, y - y0)
     return b + (a - b) * 0.5 * (1 + np.tanh((radius - r) / w)) - I
+
+
+def _disk_jac(p, x, y, I, R):
+    x0, y0, a, b, logw = p[:5]
+    radius = p[5] if len(p) > 5 else R
+    w = np.exp(logw)
+    dx, dy = x - x0, y - y0
+    r = np.maximum(np.hypot(dx, dy), 1e-12)
+    t = np.tanh((radius - r) / w)
+    S = 0.5 * (1 + t)
+    dS = 0.5 * (1 - t * t) / w  # dS / d(radius - r)
+    cols = [(a - b) * dS * dx / r,                 # x0: d(radius - r)/dx0 = dx / r
+            (a - b) * dS * dy / r,                 # y0
+            S, 1 - S,                              # a, b
+            -(a - b) * dS * (radius - r)]          # log w
+    if len(p) > 5:
+        cols.append((a - b) * dS)                  # radius
+    return np.column_stack(cols)
 
 
 # --- candidate regions ---------------------------------------------------------------------------------------------

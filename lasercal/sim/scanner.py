@@ -289,8 +289,8 @@ def simulate_scan(scene: Scene, T_body_scanner, options: ScannerOptions | None =
         raise ValueError(f"{chunk_rays=} must be >= 1")
     rng = np.random.default_rng(rng)
     rng_range, rng_intensity, rng_az, rng_el = rng.spawn(4)
-    extra = options.wobble_sigma_deg > 0 or options.range_offset_sigma_m > 0
-    rng_wobble, rng_offset = rng.spawn(2) if extra else (None, None)
+    extra = options.wobble_sigma_deg > 0 or options.range_offset_sigma_m > 0 or options.has_footprint
+    rng_wobble, rng_offset, rng_spot = rng.spawn(3) if extra else (None, None, None)
 
     az_cols, el_rows = grid_angles(options)
     rows, cols = len(el_rows), len(az_cols)
@@ -341,7 +341,8 @@ def simulate_scan(scene: Scene, T_body_scanner, options: ScannerOptions | None =
         invalid[sl] = ~ok
         prim[sl] = hits.prim
         if keep is not None:
-            keep.store(sl, t, strength, hits.material, cos_inc, range_noise, intensity_noise, az_true, el_true)
+            keep.store(sl, t, strength, hits.material, cos_inc, range_noise, intensity_noise, az_true, el_true,
+                       rng_spot.uniform(0, 2 * np.pi, len(idx)))
         if progress is not None:
             progress(stop, n)
 
@@ -398,8 +399,10 @@ class _FootprintInputs:
         self.intensity_noise = np.zeros(n, dtype=np.float32)
         self.az_true = np.zeros(n)
         self.el_true = np.zeros(n)
+        self.spot_turn = np.zeros(n, dtype=np.float32)
 
-    def store(self, sl, t, strength, material, cos_inc, range_noise, intensity_noise, az_true, el_true):
+    def store(self, sl, t, strength, material, cos_inc, range_noise, intensity_noise, az_true, el_true, spot_turn):
+        self.spot_turn[sl] = spot_turn
         self.t[sl] = t
         self.strength[sl] = strength
         self.material[sl] = material
@@ -411,12 +414,13 @@ class _FootprintInputs:
 
 
 def _spot_pattern() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Sub-ray offsets of a Gaussian spot: rings at 0, 0.45, 0.9, 1.35 spot radii (1/e^2 radius w) of 1, 6, 12, 18
-    rays (equal areas a ray), weighted exp(-2 rho^2). Returns (rho (K,), phi (K,), weight (K,), summing to 1)."""
+    """Sub-ray offsets of a Gaussian spot: rings every 0.3 spot radii (1/e^2 radius w) out to 1.5 w, of 1, 6, 12,
+    ... rays (about equal areas a ray), weighted exp(-2 rho^2). Returns (rho (K,), phi (K,), weight (K,), summing
+    to 1). Each spot turns the pattern by its own random angle, so that no ring structure aliases with the grid."""
     rho, phi = [0.0], [0.0]
-    for j in (1, 2, 3):
+    for j in range(1, 6):
         k = 6 * j
-        rho += [0.45 * j] * k
+        rho += [0.3 * j] * k
         phi += list(2 * np.pi * (np.arange(k) + 0.5 * (j % 2)) / k)
     rho, phi = np.array(rho), np.array(phi)
     weight = np.exp(-2 * rho ** 2)
@@ -460,8 +464,9 @@ def _mix_footprints(scene, options, keep, rows, cols, az_cols, el_rows, R_body_s
         e1 = np.column_stack([-np.sin(keep.az_true[c]), np.cos(keep.az_true[c]), np.zeros(len(c))])
         e2 = np.cross(u, e1)
         off = _SPOT_RHO[None, :] * w_rad[:, None]
-        dirs = (u[:, None, :] + off[..., None] * (np.cos(_SPOT_PHI)[None, :, None] * e1[:, None, :]
-                                                 + np.sin(_SPOT_PHI)[None, :, None] * e2[:, None, :]))
+        phi = _SPOT_PHI[None, :] + keep.spot_turn[c][:, None]
+        dirs = (u[:, None, :] + off[..., None] * (np.cos(phi)[..., None] * e1[:, None, :]
+                                                 + np.sin(phi)[..., None] * e2[:, None, :]))
         k = len(_SPOT_RHO)
         dirs_body = dirs.reshape(-1, 3) @ R_body_scanner.T
         tiles = np.repeat((c // cols // 16) * (cols // 16 + 1) + (c % cols) // 16, k)

@@ -1,0 +1,386 @@
+"""Flat targets in a part: two-by-two checkerboard quadrant targets and disks.
+
+Candidates come from intensity regions (:mod:`lasercal.scan.context`: edge-free connected pixels of the grid, or
+components of a k-nearest-neighbour graph), the fits from :mod:`lasercal.scan.planar`.
+
+Quadrant targets. A printed two-by-two target shows two dark squares of side a = size / 2 touching at a corner
+(its bright squares usually merge with the white board around). Candidate centres:
+
+- PAIRS of dark squares a diagonal apart (sqrt(2) a, from their own measured sizes, so that a target whose size
+  differs from the given one within ``DetectOptions.size_ratio`` is found as well), coplanar and alike;
+- CORNERS of a dark square without a partner (the other one hidden by an occluder, cut up by dropouts, or merged
+  with a dark background): the corners of its minimum-area rectangle on its plane. A square seen obliquely is
+  still a square on its own plane.
+
+Each candidate must pass a cheap sector test (dark along its diagonal, bright across) before the saddle fit, and
+the fit must pass the tests below; every candidate that fails says which test and with which numbers
+(:class:`lasercal.scan.detection.DetectReport`).
+
+Disks: regions of the disk's size and shape; a fit with the radius free must find the given radius, then a fit with
+it fixed gives the centre; the board around must be uniform.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import planar
+from .context import PartContext, _grid_region_points, _intensity_regions, _neighbourhood, _pairs_within
+from .detection import DetectOptions, DetectReport, Found, dedupe
+
+# --- thresholds ----------------------------------------------------------------------------------------------------
+
+SQUARE_STD_TOL = 0.4
+"""Relative tolerance on a square region's in-plane std (edge pixels are left out of regions, so cores come out a
+little small; planar.blob_kind)."""
+FLAT_STD_MAX_M = 0.008
+"""A region whose points depart from their plane by more than this (std) is not a printed target."""
+SQUARE_MIN_ASPECT = 0.45
+"""Smallest ratio of a dark square region's two in-plane stds: a square half hidden by an occluder is a 2:1
+rectangle (0.5), less a margin for the sampling."""
+PAIR_SIZE_RATIO_MAX = 1.5
+"""Two dark squares of one target have the same size: the larger may be at most this times the other (one may be
+partly hidden)."""
+PAIR_DIAGONAL_RANGE = (0.7, 1.3)
+"""The distance of two dark squares' centroids, over the diagonal sqrt(2) a expected from their sizes."""
+PAIR_MIN_NORMAL_COS = 0.95
+"""The two dark squares of a target lie on one plane: their normals within 18 deg ..."""
+PAIR_MAX_OUT_OF_PLANE = 0.2
+"""... and the line between them in that plane (its component along the normal below this fraction of it)."""
+PAIR_INTENSITY_RATIO = (0.6, 1.6)
+"""The two dark squares of a target are printed alike: their mean intensities within this ratio."""
+RECT_GROW_SPACINGS = 1.0
+"""A region is the edge-free core of a square, one pixel in from each edge: its rectangle is grown by this many
+spacings on each side to put the corners back."""
+QUADRANT_REACH = 0.75
+"""A quadrant target's neighbourhood: points within this many sides of the centre (the print and the board around
+it, whose edge measures the size)."""
+DISK_REACH = 1.0
+"""A disk's neighbourhood: points within this many diameters of its centre (the disk and its board)."""
+QUADRANT_AGREEMENT_MIN = 0.75
+"""Cheap sector test: in every sector around a candidate that holds points, at least this fraction must be dark
+along its diagonal and bright across it. Two dark blobs that happen to sit a diagonal apart fail it, and so does
+the corner of a lone dark blob with bright board beyond; a true target agrees on ~all."""
+SECTOR_RADII = (0.1, 0.4)
+"""The sector test uses points between these fractions of the size from the candidate centre ..."""
+SECTOR_MARGIN = 0.05
+"""... and off the 45-deg lines between sectors by more than this fraction of the size (blurred edges)."""
+SECTOR_MIN_POINTS = 3
+"""A sector with fewer points than this is taken as hidden (by an occluder, by dropouts) rather than tested."""
+MIN_QUADRANTS = 3
+"""A quadrant target needs this many quadrants with points: one may be hidden by an occluder (the centre is then
+still fixed by two edges; its covariance says how well)."""
+MAX_CENTRE_SHIFT = 0.25
+"""A fit may move the centre by at most this fraction of the size from its candidate."""
+MAX_SIGMA_FRACTION = 0.1
+"""A centre whose sqrt(trace(cov)) exceeds this fraction of the size is not measured (degenerate, far too few or
+too mixed points)."""
+PLANE_RMS_MAX_SIGMAS = 4.0
+"""The target plane's RMS may be at most this many range sigmas (a printed target is flat)."""
+CONTRAST_MIN_NOISE = 4.0
+"""The fitted intensity contrast must exceed this many RMS intensity residuals (else texture, not a print)."""
+DISK_RADIUS_TOL = 0.06
+"""A disk's radius fitted free must be within this fraction of the given one."""
+DISK_BOARD_UNIFORMITY = 0.15
+"""The board around a disk is uniform: its intensity spread, and the fit's RMS, below this fraction of the
+contrast (a quadrant of a checkerboard, the other pattern of the same size, is not)."""
+UNKNOWN_INCIDENCE_DEG = 45.0
+"""Where the scanner position is unknown, targets are taken as seen at this incidence (CONVENTIONS.md's limit for
+setting them up) when their point spacing along the tilted axis is estimated."""
+MIN_NEIGHBOURHOOD_POINTS = 16
+"""Fewer points than this around a candidate and it is not fitted."""
+
+
+# --- entry point ---------------------------------------------------------------------------------------------------
+
+def find_flat(ctx: PartContext, kind: str, size: float, opt: DetectOptions, report: DetectReport) -> list[Found]:
+    """Checkerboard quadrant targets of side ``size`` or disks of diameter ``size`` in one part (local frame)."""
+    if ctx.intensity is None:
+        report.notes.append(f"part {ctx.index}: no intensity, so no {kind} target can be found (they are found by "
+                            f"their printed pattern); export the scan with intensity")
+        return []
+    ratio = opt.size_ratio if kind == "checkerboard" else 1.0
+    if kind == "checkerboard":
+        std_hi = (size / 2 * ratio) / np.sqrt(12)
+    else:
+        std_hi = (size / 2) / 2
+    # a quadrant may be cut by an occluder (a post in front): its fragments are kept so that a lone dark quadrant's
+    # corners can still be tried
+    keep_count = 1 if kind == "checkerboard" else opt.min_quadrant_points
+    if ctx.grid is not None:
+        labels, sel, pix_rc, n_labels, spacing_of = _grid_region_points(ctx, std_hi, keep_count)
+    else:
+        all_labels, n_labels, spacing_of = _intensity_regions(ctx, size)
+        sel = np.flatnonzero(all_labels > 0)
+        labels, pix_rc = all_labels[sel], None
+    if n_labels == 0:
+        return []
+    regions = _Regions(ctx, labels, sel, pix_rc, n_labels, spacing_of, opt)
+    if kind == "checkerboard":
+        candidates = _quadrant_candidates(regions, size, ratio, opt)
+    else:
+        candidates = _disk_candidates(regions, size, opt)
+    found = []
+    for cand in candidates:
+        f = _fit_candidate(ctx, kind, size, cand, spacing_of(cand.center), opt, report)
+        if f is not None:
+            found.append(f)
+    return dedupe(found, size / 4)
+
+
+class _Candidate:
+    """A candidate centre (local frame), its dark diagonal (checkerboards), grid pixel and estimated size."""
+
+    __slots__ = ("center", "diagonal", "pix", "size", "source")
+
+    def __init__(self, center, diagonal, pix, size, source):
+        self.center, self.diagonal, self.pix, self.size, self.source = center, diagonal, pix, size, source
+
+
+class _Regions:
+    """Moments of a part's intensity regions (index = label; 0 is no region)."""
+
+    def __init__(self, ctx, labels, sel, pix_rc, n_labels, spacing_of, opt: DetectOptions):
+        self.ctx, self.labels, self.sel = ctx, labels, sel
+        self.count, self.mean, self.eigval, self.eigvec = planar.region_stats(labels, ctx.pts(sel), n_labels)
+        safe = np.maximum(self.count, 1)
+        self.intensity = np.bincount(labels, weights=ctx.intensity[sel], minlength=n_labels + 1) / safe
+        if pix_rc is not None:
+            self.pix = np.column_stack([np.bincount(labels, weights=pix_rc[:, a], minlength=n_labels + 1)
+                                        for a in range(2)]) / safe[:, None]
+        else:
+            self.pix = np.zeros((n_labels + 1, 2))
+        self.normal = self.eigvec[:, :, 0]
+        self.std = np.sqrt(self.eigval)  # ascending: out of plane, narrow, wide
+        # the point spacing at each region along its tilted axis: the coarser it is, the more of a small target
+        # the edge pixels take (planar.sampled_min_std)
+        self.h_tilt = _region_spacing(ctx, self.mean, self.normal, spacing_of, opt.max_incidence_deg)
+
+    def points_of(self, label_ids) -> dict[int, np.ndarray]:
+        """Point indices of the regions ``label_ids``."""
+        want = np.isin(self.labels, label_ids)
+        lab, idx = self.labels[want], self.sel[want]
+        order = np.argsort(lab, kind="stable")
+        lab, idx = lab[order], idx[order]
+        cuts = np.flatnonzero(np.diff(lab)) + 1
+        return {int(g[0]): i for g, i in zip(np.split(lab, cuts), np.split(idx, cuts)) if len(g)}
+
+
+# --- candidates ----------------------------------------------------------------------------------------------------
+
+def _quadrant_candidates(reg: _Regions, size: float, ratio: float, opt: DetectOptions) -> list[_Candidate]:
+    """Candidate centres of quadrant targets: pairs of dark squares a diagonal apart, and corners of lone ones."""
+    s = reg.std
+    # a square's side from its wide std (also for a half-hidden square): a region is the edge-free core, one
+    # spacing in from each edge, and a core of m samples h apart has std ~ m h / sqrt(12)
+    a_est = np.sqrt(12) * s[:, 2] + 2 * RECT_GROW_SPACINGS * reg.h_tilt
+    a_lo, a_hi = size / 2 / ratio, size / 2 * ratio
+    lo = np.minimum(a_lo / np.sqrt(12) * (1 - SQUARE_STD_TOL), planar.sampled_min_std("square", a_lo, reg.h_tilt))
+    hi = a_hi / np.sqrt(12) * (1 + SQUARE_STD_TOL / 2)
+    slack = 0.25 * reg.h_tilt
+    square = ((s[:, 0] < FLAT_STD_MAX_M) & (s[:, 2] > lo) & (s[:, 2] < hi)
+              & (s[:, 1] > SQUARE_MIN_ASPECT * s[:, 2] - slack)
+              & (reg.count >= opt.min_quadrant_points)
+              & (np.maximum(a_est, size / 2) / reg.h_tilt >= opt.min_quadrant_spacings))
+    square[0] = False
+    ids = np.flatnonzero(square)
+    out, paired = [], set()
+    diag_max = PAIR_DIAGONAL_RANGE[1] * np.sqrt(2) * a_hi
+    for a, b in _pairs_within(reg.mean[ids], diag_max, ids):
+        big, small = max(a_est[a], a_est[b]), min(a_est[a], a_est[b])
+        if big > PAIR_SIZE_RATIO_MAX * small:
+            continue
+        side = big  # the larger of the two: the other may be partly hidden
+        dvec = reg.mean[b] - reg.mean[a]
+        dist = np.linalg.norm(dvec)
+        if not PAIR_DIAGONAL_RANGE[0] * np.sqrt(2) * side < dist < PAIR_DIAGONAL_RANGE[1] * np.sqrt(2) * side:
+            continue
+        if abs(reg.normal[a] @ reg.normal[b]) < PAIR_MIN_NORMAL_COS:
+            continue
+        if abs(dvec @ reg.normal[a]) > PAIR_MAX_OUT_OF_PLANE * dist:
+            continue
+        if not PAIR_INTENSITY_RATIO[0] < (reg.intensity[a] + 1e-6) / (reg.intensity[b] + 1e-6) < PAIR_INTENSITY_RATIO[1]:
+            continue
+        out.append(_Candidate((reg.mean[a] + reg.mean[b]) / 2, dvec / dist, (reg.pix[a] + reg.pix[b]) / 2,
+                              float(np.clip(dist * np.sqrt(2), 2 * a_lo, 2 * a_hi)), "pair"))
+        paired.update((a, b))
+    lone = [i for i in ids.tolist() if i not in paired]
+    if lone:
+        pts_of = reg.points_of(lone)
+        for i in lone:
+            for corner, diagonal in _square_corners(reg.ctx.pts(pts_of[i]), reg.mean[i], reg.eigvec[i],
+                                                    RECT_GROW_SPACINGS * reg.h_tilt[i]):
+                out.append(_Candidate(corner, diagonal, reg.pix[i], float(np.clip(2 * a_est[i], 2 * a_lo, 2 * a_hi)),
+                                      "corner"))
+    return out
+
+
+def _square_corners(points, mean, eigvec, grow_m: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The corners of the minimum-area rectangle of a region's points on its plane (grown by ``grow_m`` a side),
+    each with the unit direction from it into the region: ``[(corner (3,), diagonal (3,))]``."""
+    import cv2
+
+    e_wide, e_narrow = eigvec[:, 2], eigvec[:, 1]
+    rel = points - mean
+    uv = np.column_stack([rel @ e_wide, rel @ e_narrow]).astype(np.float32)
+    if len(uv) < 3:
+        return []
+    (cu, cv), (w, h), angle = cv2.minAreaRect(uv)
+    box = cv2.boxPoints(((cu, cv), (w + 2 * grow_m, h + 2 * grow_m), angle))
+    out = []
+    for u, v in box:
+        corner = mean + u * e_wide + v * e_narrow
+        inward = mean + cu * e_wide + cv * e_narrow - corner
+        norm = np.linalg.norm(inward)
+        if norm > 0:
+            out.append((corner, inward / norm))
+    return out
+
+
+def _disk_candidates(reg: _Regions, size: float, opt: DetectOptions) -> list[_Candidate]:
+    expected_std = (size / 2) / 2
+    resolved = size / reg.h_tilt >= opt.min_disk_spacings
+    blob = planar.blob_kind(reg.eigval, expected_std,
+                            sampled_min_std_m=planar.sampled_min_std("disk", size, reg.h_tilt),
+                            spacing_m=reg.h_tilt) & (reg.count >= opt.min_quadrant_points) & resolved
+    blob[0] = False
+    return [_Candidate(reg.mean[i], None, reg.pix[i], size, "region") for i in np.flatnonzero(blob)]
+
+
+# --- fit and tests -------------------------------------------------------------------------------------------------
+
+def _fit_candidate(ctx: PartContext, kind: str, size: float, cand: _Candidate, spacing: float, opt: DetectOptions,
+                   report: DetectReport) -> Found | None:
+    """Fit one candidate and test it; a Found, or None with the failed test in ``report``."""
+    noise = opt.noise
+
+    def reject(test, detail, center=cand.center):
+        report.reject(kind, ctx.index, ctx.to_file(center), test, detail)
+        return None
+
+    guess = cand.size
+    reach = (QUADRANT_REACH if kind == "checkerboard" else DISK_REACH) * guess
+    w = _neighbourhood(ctx, cand.center, reach, cand.pix)
+    if len(w) < MIN_NEIGHBOURHOOD_POINTS:
+        return reject("points", f"{len(w)} points within {reach * 1000:.0f} mm (need >= {MIN_NEIGHBOURHOOD_POINTS})")
+    pts, inten = ctx.pts(w), ctx.intensity[w].astype(np.float64)
+    if kind == "checkerboard":
+        agree, sectors = _sector_agreement(pts, inten, cand.center, cand.diagonal, guess)
+        if sectors < MIN_QUADRANTS or agree < QUADRANT_AGREEMENT_MIN:
+            return reject("quadrant pattern", f"{sectors} of 4 sectors around it hold points, the worst matches the "
+                                              f"pattern at {agree:.0%} (need >= {MIN_QUADRANTS} sectors, each >= "
+                                              f"{QUADRANT_AGREEMENT_MIN:.0%} dark along the diagonal, bright across)")
+        f = planar.fit_checkerboard(pts, inten, guess, cand.center, ctx.origin, cand.diagonal, spacing, noise)
+        if isinstance(f, planar.FlatFit) and np.isfinite(f.size_m) and abs(f.size_m / guess - 1) > 0.15:
+            # the first fit's disk was sized on a guess: fit again on the measured side
+            refit = planar.fit_checkerboard(pts, inten, f.size_m, f.center, ctx.origin, cand.diagonal, spacing, noise)
+            if isinstance(refit, planar.FlatFit):
+                f = refit
+    else:
+        free = planar.fit_disk(pts, inten, size, cand.center, ctx.origin, spacing, noise, fit_radius=True)
+        if isinstance(free, planar.FitFailure):
+            return reject(free.test, free.detail)
+        if abs(free.size_m / size - 1) > DISK_RADIUS_TOL:
+            return reject("size", f"fitted diameter {free.size_m * 1000:.1f} mm, given {size * 1000:.1f} mm "
+                                  f"(within {DISK_RADIUS_TOL:.0%})", free.center)
+        f = planar.fit_disk(pts, inten, size, free.center, ctx.origin, spacing, noise)
+        if isinstance(f, planar.FlatFit):
+            f = planar.FlatFit(**{**f.__dict__, "size_m": free.size_m})
+    if isinstance(f, planar.FitFailure):
+        return reject(f.test, f.detail)
+    failed = _failed_test(f, kind, cand.center, size, opt)
+    if failed is not None:
+        return reject(*failed, f.center)
+    return Found(kind, f.center, f.cov, f.n_points, f.rms_m, f.normal, size_m=f.size_m, incidence_deg=f.incidence_deg)
+
+
+def _failed_test(f: planar.FlatFit, kind: str, c0, size: float, opt: DetectOptions) -> tuple[str, str] | None:
+    """``(test, detail)`` of the first test a fitted flat target fails, or None."""
+    sig = float(np.sqrt(np.trace(f.cov))) if np.all(np.isfinite(f.cov)) else float("inf")
+    if not sig <= MAX_SIGMA_FRACTION * size:
+        return "sigma", f"sqrt(trace(cov)) {sig * 1000:.1f} mm > {MAX_SIGMA_FRACTION:.0%} of the size"
+    shift = float(np.linalg.norm(f.center - c0))
+    if shift > MAX_CENTRE_SHIFT * size:
+        return "centre shift", f"the fit moved {shift * 1000:.0f} mm from its candidate (> {MAX_CENTRE_SHIFT} size)"
+    if f.rms_m > PLANE_RMS_MAX_SIGMAS * opt.range_sigma_m:
+        return "plane rms", (f"plane RMS {f.rms_m * 1000:.2f} mm > {PLANE_RMS_MAX_SIGMAS:g} x the range sigma "
+                             f"{opt.range_sigma_m * 1000:.2f} mm")
+    if np.isfinite(f.incidence_deg) and f.incidence_deg > opt.max_incidence_deg:
+        return "incidence", f"{f.incidence_deg:.1f} deg > {opt.max_incidence_deg:g} deg (max_incidence_deg)"
+    if not f.contrast > CONTRAST_MIN_NOISE * f.rms_intensity:
+        return "contrast", (f"intensity contrast {f.contrast:.3f} <= {CONTRAST_MIN_NOISE:g} x the fit's RMS "
+                            f"{f.rms_intensity:.3f}")
+    if kind == "checkerboard":
+        with_points = sum(c >= opt.min_quadrant_points for c in f.quadrant_counts)
+        if with_points < MIN_QUADRANTS:
+            return "quadrant points", (f"points per quadrant {list(f.quadrant_counts)}: {with_points} quadrants "
+                                       f"with >= {opt.min_quadrant_points} (need {MIN_QUADRANTS})")
+        if np.isfinite(f.size_m) and not 1 / opt.size_ratio <= f.size_m / size <= opt.size_ratio:
+            return "size", (f"fitted side {f.size_m * 1000:.0f} mm is {f.size_m / size:.2f} x the given "
+                            f"{size * 1000:.0f} mm (accepted {1 / opt.size_ratio:.2f}-{opt.size_ratio:.2f}, "
+                            f"DetectOptions.size_ratio)")
+        return None
+    if f.quadrant_counts[0] < 4 * opt.min_quadrant_points:
+        return "disk points", f"{f.quadrant_counts[0]} points inside the disk (need >= {4 * opt.min_quadrant_points})"
+    if not f.background_spread < DISK_BOARD_UNIFORMITY * f.contrast:
+        return "board", (f"intensity spread of the board around it {f.background_spread:.3f} >= "
+                         f"{DISK_BOARD_UNIFORMITY:.0%} of the contrast {f.contrast:.3f}")
+    if not f.rms_intensity < DISK_BOARD_UNIFORMITY * f.contrast:
+        return "edge fit", (f"the edge model's RMS {f.rms_intensity:.3f} >= {DISK_BOARD_UNIFORMITY:.0%} of the "
+                            f"contrast {f.contrast:.3f}")
+    return None
+
+
+def _sector_agreement(pts, intensity, c0, diag0, size: float) -> tuple[float, int]:
+    """How well the points around ``c0`` match a quadrant pattern whose dark diagonal is ``diag0``.
+
+    The points on the plane around ``c0`` (an occluder in front is left out), between SECTOR_RADII of the size and
+    off the sector boundaries, are split at their median intensity; in each of the four sectors (two along the
+    diagonal, dark; two across, bright) the fraction that matches its sector is counted. Returns the smallest
+    fraction over the sectors that hold points, and how many sectors hold points (a sector hidden by an occluder
+    holds none). (0, 0) when fewer than 8 points qualify."""
+    near = np.linalg.norm(pts - c0, axis=1) < planar.FACE_RADIUS_FRACTION * size
+    plane = planar.fit_plane(pts[near]) if np.count_nonzero(near) >= 8 else None
+    if plane is None:
+        return 0.0, 0
+    pc, n, rms, _ = plane
+    on = np.abs((pts - pc) @ n) < max(5 * rms, planar.PLANE_GATE_M)  # not an occluder in front
+    rel = pts[on] - c0
+    d = diag0 - (diag0 @ n) * n
+    d /= np.linalg.norm(d)
+    e = np.cross(n, d)
+    x, y = rel @ d, rel @ e
+    r = np.hypot(x, y)
+    use = ((r > SECTOR_RADII[0] * size) & (r < SECTOR_RADII[1] * size)
+           & (np.abs(np.abs(x) - np.abs(y)) > SECTOR_MARGIN * size))
+    if np.count_nonzero(use) < 8:
+        return 0.0, 0
+    x, y, I = x[use], y[use], intensity[on][use]
+    dark = I < np.median(I)
+    along = np.abs(x) > np.abs(y)
+    sector = np.where(along, np.where(x > 0, 0, 1), np.where(y > 0, 2, 3))
+    fractions = []
+    for k in range(4):
+        in_k = sector == k
+        if np.count_nonzero(in_k) >= SECTOR_MIN_POINTS:
+            fractions.append(float(np.mean(dark[in_k] == (k < 2))))
+    if not fractions:
+        return 0.0, 0
+    return min(fractions), len(fractions)
+
+
+def _region_spacing(ctx: PartContext, mean, normal, spacing_of, max_incidence_deg: float) -> np.ndarray:
+    """(L,) point spacing (m) at regions of centre ``mean`` (L, 3) and unit ``normal`` (L, 3), along their tilted
+    axis: h / cos(incidence), the incidence capped at ``max_incidence_deg`` (a region seen more obliquely is
+    dropped later anyway). Without a scanner position the incidence is taken as UNKNOWN_INCIDENCE_DEG."""
+    cap = np.cos(np.radians(max_incidence_deg))
+    if ctx.origin is None:
+        return np.full(len(mean), spacing_of(np.zeros(3)) / np.cos(np.radians(UNKNOWN_INCIDENCE_DEG)))
+    ray = mean - ctx.origin
+    dist = np.linalg.norm(ray, axis=1)
+    cos_inc = np.abs(np.einsum("ij,ij->i", ray, normal)) / np.maximum(dist, 1e-9)
+    if ctx.grid is not None:
+        h = dist * np.sqrt(ctx.grid["step_row"] * ctx.grid["step_col"])
+    else:
+        h = np.full(len(mean), spacing_of(np.zeros(3)))
+    return np.maximum(h, 1e-9) / np.maximum(cos_inc, cap)
