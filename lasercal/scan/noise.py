@@ -103,9 +103,13 @@ def floor_cov(noise: TlsNoise, center, origin) -> np.ndarray:
     return noise.range_floor_m ** 2 * along + (noise.angular_floor_rad * dist) ** 2 * (np.eye(3) - along)
 
 
-def sandwich_cov(jac: np.ndarray, resid: np.ndarray, n_params: int) -> np.ndarray | None:
-    """(P, P) heteroscedasticity-consistent covariance of a least-squares fit (HC1: the sandwich
-    ``(J^T J)^-1 J^T diag(r^2) J (J^T J)^-1`` times n / (n - P)), or None when J^T J is singular.
+def sandwich_cov(jac: np.ndarray, resid: np.ndarray, n_params: int, huber_c: float | None = None) -> np.ndarray | None:
+    """(P, P) heteroscedasticity-consistent covariance of a least-squares fit, or None when it is singular.
+
+    Without ``huber_c``: HC1, ``(J^T J)^-1 J^T diag(r^2) J (J^T J)^-1 n / (n - P)``. With it, the same for a Huber
+    M-estimate of threshold ``huber_c`` (``least_squares(loss="huber", f_scale=huber_c)``): the bread counts only
+    the points inside the threshold, the meat their clipped residuals ``psi(r) = clip(r, -c, c)``, so that a few
+    mixed pixels far off the model neither pull the centre nor blow its covariance up.
 
     For intensity-edge fits, whose residuals are large at the edges (mixed pixels, encoder jitter, blur shape) and
     small inside the quadrants, where ``sigma^2 (J^T J)^-1`` with one sigma for all would be optimistic exactly for
@@ -113,11 +117,15 @@ def sandwich_cov(jac: np.ndarray, resid: np.ndarray, n_params: int) -> np.ndarra
     J = np.asarray(jac, dtype=np.float64)
     r = np.asarray(resid, dtype=np.float64)
     n = len(r)
+    if huber_c is None:
+        inside, psi = np.ones(n, dtype=bool), r
+    else:
+        inside, psi = np.abs(r) <= huber_c, np.clip(r, -huber_c, huber_c)
     try:
-        H_inv = np.linalg.inv(J.T @ J)
+        H_inv = np.linalg.inv(J[inside].T @ J[inside])
     except np.linalg.LinAlgError:
         return None
-    meat = (J * (r * r)[:, None]).T @ J
+    meat = (J * (psi * psi)[:, None]).T @ J
     return H_inv @ meat @ H_inv * (n / max(n - n_params, 1))
 
 

@@ -56,11 +56,10 @@ SADDLE_START_TURNS_RAD = (0.0, np.pi / 8, -np.pi / 8)
 """Edge angles tried from the candidate's diagonal: a start within pi/16 of the truth converges."""
 BLUR_MAX_M = 0.05
 """Upper bound of the fitted edge blur w (a target this blurred is no longer measured by its edges)."""
-BLUR_MIN_SPACINGS = 0.3
+BLUR_MIN_SPACINGS = 0.2
 """Lower bound of the fitted edge blur w, in point spacings: a sharper tanh leaves the centre's Jacobian zero between
 samples (the fit has nothing to hold on to); a sharp edge is then placed by the sampling-limit term."""
-RESOLVED_BLUR_FACTOR = 1.2
-"""A fitted blur above this many times its lower bound is resolved by the data (mixed pixels, the beam spot)."""
+
 SIDE_SPLIT_MIN_GAIN = 0.5
 """The outer edge of a quadrant target is only measured when splitting the dark quadrants' points at it explains at
 least this fraction of the bright points among them (the board or whatever surrounds the print)."""
@@ -190,21 +189,27 @@ def _offset_sigma(points, intensity, pc, n, origin, rms, n_used, noise: TlsNoise
     return max(rms, model) / np.sqrt(max(n_used, 1))
 
 
-def _alias_factor(W: float, blur_m: float, blur_lo_m: float) -> float:
-    """Amplitude left of the sampling error of an edge sampled every ``W`` with a fitted blur ``blur_m`` (module
-    docstring): 1 for a sharp edge (the blur at its lower bound ``blur_lo_m``: the data do not resolve it),
-    exp(-2 pi^2 sigma_b^2 / W^2) with sigma_b = 0.8 w for a resolved one."""
-    if not W > 0 or blur_m <= RESOLVED_BLUR_FACTOR * blur_lo_m:
-        return 1.0
-    return float(np.exp(-2 * np.pi ** 2 * (0.8 * blur_m / W) ** 2))
+EDGE_PHASE_Q = np.arange(33) * 0.025
+"""Blur-to-spacing ratios sigma_b / W of :data:`EDGE_PHASE_SIGMA`."""
+EDGE_PHASE_SIGMA = np.array([
+    0.2887, 0.2448, 0.2083, 0.1698, 0.1308, 0.0917, 0.0531, 0.0377, 0.0377, 0.0377, 0.0348, 0.0306, 0.0271,
+    0.0241, 0.0216, 0.0195, 0.0177, 0.0162, 0.0149, 0.0137, 0.0126, 0.0116, 0.0106, 0.0097, 0.0088, 0.0079,
+    0.0071, 0.0063, 0.0056, 0.0049, 0.0042, 0.0036, 0.0031])
+"""Std (in units of the spacing W) of the position of one straight edge fitted with the tanh model of blur
+``w >= BLUR_MIN_SPACINGS * W``, over uniformly distributed sampling phases, when the true edge is that of a
+Gaussian beam spot of std sigma_b (an erf profile): from 1/sqrt(12) (a sharp edge: the edge anywhere in the gap)
+down to the tanh-erf shape mismatch of a well sampled blur. Computed with scipy's least_squares at 16 phases for
+each ratio (tests/test_scan_sigma.py recomputes it), made non-increasing (the envelope of a small dip where the
+two shapes happen to agree)."""
 
 
-def _sampling_var(W: float, blur_m: float, blur_lo_m: float) -> float:
-    """Variance of an edge's position from the sampling gap ``W`` (uniform: W^2 / 12) times the square of
-    :func:`_alias_factor`."""
+def _sampling_sigma(W: float, blur_m: float) -> float:
+    """Std of an edge's position from sampling it every ``W`` when its fitted blur is ``blur_m`` (module docstring;
+    sigma_b = 0.8 w for the tanh width w)."""
     if not W > 0:
         return 0.0
-    return W * W / 12 * _alias_factor(W, blur_m, blur_lo_m) ** 2
+    q = 0.8 * blur_m / W
+    return W * float(np.interp(q, EDGE_PHASE_Q, EDGE_PHASE_SIGMA))
 
 
 # --- checkerboard (2 x 2 quadrant target) --------------------------------------------------------------------------
@@ -266,19 +271,26 @@ def fit_checkerboard(points, intensity, size_m: float, center0, origin=None, dia
             best = res
     if best is None:
         return FitFailure("saddle fit", "the intensity saddle model did not fit")
-    p1 = np.append(best.x, max(w_coarse - 1.0, w_lo + 1e-6))
+    # fine: a blur of its own for each edge (the spot is stretched along a tilted axis), Huber cost
+    w_start = max(w_coarse - 1.0, w_lo + 1e-6)
+    p1 = np.concatenate([best.x, [w_start, w_start]])
+    bounds = ([-lim, -lim, -np.inf, -np.inf, -np.inf, w_lo, w_lo],
+              [lim, lim, np.inf, np.inf, np.inf, np.log(BLUR_MAX_M), np.log(BLUR_MAX_M)])
+    scale = [0.01, 0.01, 0.1, 0.1, 0.1, 1.0, 1.0]
     try:
-        best = least_squares(_saddle_residuals, p1, jac=_saddle_jac, args=(x, y, I), method="trf",
-                             bounds=([-lim, -lim, -np.inf, -np.inf, -np.inf, w_lo],
-                                     [lim, lim, np.inf, np.inf, np.inf, np.log(BLUR_MAX_M)]),
-                             x_scale=[0.01, 0.01, 0.1, 0.1, 0.1, 1.0])
+        plain = least_squares(_saddle_residuals, p1, jac=_saddle_jac, args=(x, y, I), method="trf", bounds=bounds,
+                              x_scale=scale)
+        huber_c = _huber_threshold(plain.fun)
+        best = least_squares(_saddle_residuals, plain.x, jac=_saddle_jac, args=(x, y, I), method="trf",
+                             bounds=bounds, x_scale=scale, loss="huber", f_scale=huber_c)
     except ValueError:
         return FitFailure("saddle fit", "the intensity saddle model did not fit")
-    x0, y0, th, m, A, logw = best.x
-    blur = float(np.exp(logw))
+    x0, y0, th, m, A, logw1, logw2 = best.x
+    blur1, blur2 = float(np.exp(logw1)), float(np.exp(logw2))
+    blur = float(np.sqrt(blur1 * blur2))
     resid = best.fun
-    sigma_I = float(np.sqrt(resid @ resid / max(len(resid) - 6, 1)))
-    cov_p = sandwich_cov(best.jac, resid, 6)
+    sigma_I = float(np.sqrt(resid @ resid / max(len(resid) - 7, 1)))
+    cov_p = sandwich_cov(best.jac, resid, 7, huber_c)
     if cov_p is None or not np.all(np.isfinite(cov_p)):
         return FitFailure("saddle fit", "the saddle's centre is not determined (degenerate points)")
     # points per quadrant, in the fitted edge frame
@@ -289,19 +301,15 @@ def fit_checkerboard(points, intensity, size_m: float, center0, origin=None, dia
     counts = tuple(int(np.count_nonzero((np.sign(xr) == sx) & (np.sign(yr) == sy)))
                    for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1)))
     # Sampling limit (module docstring): the gap between the samples on the two sides of each edge line
-    side = np.sign(A) * np.sign(I - m)
-    mid1, W1 = _edge_interval(xr, yr, side, size_m)
-    mid2, W2 = _edge_interval(yr, xr, side, size_m)
-    blur_lo = float(np.exp(w_lo))
-    # a sharp edge is best placed mid-gap; a resolved (blurred) one by the fit
-    shift = (_alias_factor(W1, blur, blur_lo) * mid1 * d1 + _alias_factor(W2, blur, blur_lo) * mid2 * d2)
-    x0, y0 = x0 + shift[0], y0 + shift[1]
     center = center0 + x0 * e1 + y0 * e2
     D1, D2 = d1[0] * e1 + d1[1] * e2, d2[0] * e1 + d2[1] * e2
-    quant = (_sampling_var(W1, blur, blur_lo) * np.outer(D1, D1) + _sampling_var(W2, blur, blur_lo)
-             * np.outer(D2, D2))
-    E = np.column_stack([e1, e2])
-    cov = E @ cov_p[:2, :2] @ E.T + quant
+    W1, W2 = _spacing_across(spacing_m, D1, center, origin), _spacing_across(spacing_m, D2, center, origin)
+    quant = _sampling_sigma(W1, blur1) ** 2 * np.outer(D1, D1) + _sampling_sigma(W2, blur2) ** 2 * np.outer(D2, D2)
+    # the noise part, per edge, from the information a blurred edge gives on average over the sampling phase
+    # (module docstring): phase-stable, where J^T J of one fit swings with where the samples happen to fall
+    v1 = _edge_noise_var(xr, resid, blur1, W1, A)
+    v2 = _edge_noise_var(yr, resid, blur2, W2, A)
+    cov = v1 * np.outer(D1, D1) + v2 * np.outer(D2, D2) + quant
     sigma_offset = _offset_sigma(plane_pts, plane_int, pc, n, origin, rms_plane, len(plane_pts), noise)
     cov = cov + _offset_cov(center, n, origin, sigma_offset) + floor_cov(noise, center, origin)
     # the outer edge of the print, from the dark quadrants (all points on the plane, not only the fitted disk)
@@ -356,19 +364,38 @@ def _fitted_side(along1, along2, intensity, m, A) -> float:
     return float(rho[k - 1] + rho[k])  # twice the midpoint
 
 
-def _edge_interval(across, along, side, size_m):
-    """(midpoint, width) of the interval, across the edge line ``across = 0``, that separates the points seen on
-    its two sides. ``side`` (N,) is +1/-1 from the intensity; the side of ``across`` it implies flips with ``along``."""
-    near = (np.abs(along) > 0.05 * size_m) & (np.abs(across) < 0.1 * size_m)
-    implied = side[near] * np.sign(along[near])
-    a = across[near]
-    pos, neg = a[implied > 0], a[implied < 0]
-    if len(pos) == 0 or len(neg) == 0:
-        return 0.0, 0.0
-    lo, hi = np.max(neg), np.min(pos)
-    if hi <= lo:  # misread points on the edge: the fit alone places it
-        return 0.0, 0.0
-    return float((lo + hi) / 2), float(hi - lo)
+def _spacing_across(spacing_m: float, direction, center, origin) -> float:
+    """Point spacing on a plane along the in-plane unit ``direction`` at ``center``: the spacing at normal
+    incidence ``spacing_m`` stretched by 1 / sin(angle between the direction and the ray) (unknown ray: as is)."""
+    if origin is None:
+        return float(spacing_m)
+    u = center - origin
+    u = u / np.linalg.norm(u)
+    return float(spacing_m / np.sqrt(max(1.0 - float(direction @ u) ** 2, 0.1)))
+
+
+def _edge_noise_var(across, resid, blur: float, W: float, A: float) -> float:
+    """Variance of one edge line's position from the noise: Fisher information of a tanh edge of blur w, amplitude
+    A, sampled every W across it on each of n crossing lines, averaged over the sampling phase:
+    ``n 4 A^2 / (3 w W sigma^2)``. sigma is the RMS residual of the points within 2 w of the edge (the edge's own
+    noise: mixed pixels, encoder jitter), n the points within W / 2 of it (one a crossing line)."""
+    band = np.abs(across) < 2 * blur
+    if not np.any(band) or not A:
+        return 0.0
+    sigma2 = float(np.mean(resid[band] ** 2))
+    n = max(int(np.count_nonzero(np.abs(across) < W / 2)), 1)
+    return 3 * blur * W * sigma2 / (4 * A * A * n)
+
+
+HUBER_SIGMAS = 3.0
+"""Intensity residuals beyond this many robust sigmas (1.4826 MAD) get a linear, not quadratic, cost in the edge
+fits: mixed pixels far off the model (a spot on two surfaces at once) must not pull the centre."""
+
+
+def _huber_threshold(resid) -> float:
+    """Huber threshold of an intensity fit from its residuals (HUBER_SIGMAS robust sigmas; at least 1e-3)."""
+    r = np.asarray(resid)
+    return max(HUBER_SIGMAS * 1.4826 * float(np.median(np.abs(r - np.median(r)))), 1e-3)
 
 
 def _saddle_parts(p, x, y):
@@ -379,34 +406,36 @@ def _saddle_parts(p, x, y):
 
 
 def _saddle_residuals(p, x, y, I):
-    x0, y0, th, m, A, logw = p
-    w = np.exp(logw)
+    """Residuals of ``m + A tanh(x'/w1) tanh(y'/w2) - I``, p = (x0, y0, theta, m, A, log w1, log w2)."""
+    m, A = p[3], p[4]
+    w1, w2 = np.exp(p[5]), np.exp(p[6])
     _, _, xr, yr = _saddle_parts(p, x, y)
-    return m + A * np.tanh(xr / w) * np.tanh(yr / w) - I
+    return m + A * np.tanh(xr / w1) * np.tanh(yr / w2) - I
 
 
 def _saddle_jac(p, x, y, I):
-    x0, y0, th, m, A, logw = p
-    w = np.exp(logw)
+    A = p[4]
+    w1, w2 = np.exp(p[5]), np.exp(p[6])
     c, s, xr, yr = _saddle_parts(p, x, y)
-    tx, ty = np.tanh(xr / w), np.tanh(yr / w)
+    tx, ty = np.tanh(xr / w1), np.tanh(yr / w2)
     sx, sy = 1 - tx * tx, 1 - ty * ty
-    df_dxr = A * sx * ty / w
-    df_dyr = A * tx * sy / w
+    df_dxr = A * sx * ty / w1
+    df_dyr = A * tx * sy / w2
     return np.column_stack([-c * df_dxr + s * df_dyr,           # x0
                             -s * df_dxr - c * df_dyr,           # y0
                             df_dxr * yr - df_dyr * xr,          # theta
                             np.ones_like(x),                    # m
                             tx * ty,                            # A
-                            -(df_dxr * xr + df_dyr * yr)])      # log w
+                            -df_dxr * xr,                       # log w1
+                            -df_dyr * yr])                      # log w2
 
 
 def _saddle_residuals_fixed_w(p, x, y, I, logw):
-    return _saddle_residuals(np.append(p, logw), x, y, I)
+    return _saddle_residuals(np.append(p, [logw, logw]), x, y, I)
 
 
 def _saddle_jac_fixed_w(p, x, y, I, logw):
-    return _saddle_jac(np.append(p, logw), x, y, I)[:, :5]
+    return _saddle_jac(np.append(p, [logw, logw]), x, y, I)[:, :5]
 
 
 # --- disk ----------------------------------------------------------------------------------------------------------
@@ -461,6 +490,9 @@ def fit_disk(points, intensity, diameter_m: float, center0, origin=None, spacing
     try:
         res = least_squares(_disk_residuals, np.array(p0), jac=_disk_jac, args=(x, y, I, R), method="trf",
                             bounds=(lo, hi), x_scale=scale)
+        huber_c = _huber_threshold(res.fun)
+        res = least_squares(_disk_residuals, res.x, jac=_disk_jac, args=(x, y, I, R), method="trf",
+                            bounds=(lo, hi), x_scale=scale, loss="huber", f_scale=huber_c)
     except ValueError:
         return FitFailure("edge fit", "the disk's intensity edge model did not fit")
     x0, y0, a, b, logw = res.x[:5]
@@ -468,7 +500,7 @@ def fit_disk(points, intensity, diameter_m: float, center0, origin=None, spacing
     radius = float(res.x[5]) if fit_radius else R
     resid = res.fun
     sigma_I = float(np.sqrt(resid @ resid / max(len(resid) - len(p0), 1)))
-    cov_p = sandwich_cov(res.jac, resid, len(p0))
+    cov_p = sandwich_cov(res.jac, resid, len(p0), huber_c)
     if cov_p is None or not np.all(np.isfinite(cov_p)):
         return FitFailure("edge fit", "the disk's centre is not determined (degenerate points)")
     center = center0 + x0 * e1 + y0 * e2
@@ -480,7 +512,7 @@ def fit_disk(points, intensity, diameter_m: float, center0, origin=None, spacing
     # (the fit's J^T J assumes that): counted as 2R/h crossings per axis. h grows on a tilted plane.
     inc = _incidence_deg(center, n, origin)
     h = spacing_m / np.sqrt(max(np.cos(np.radians(inc)), 0.3)) if np.isfinite(inc) else spacing_m
-    quant_var = _sampling_var(h, blur, float(np.exp(w_lo))) / max(2 * radius / h, 1.0)
+    quant_var = _sampling_sigma(h, blur) ** 2 / max(2 * radius / h, 1.0)
     cov = E @ (cov_p[:2, :2] + quant_var * np.eye(2)) @ E.T
     sigma_offset = _offset_sigma(points[core][plane_in], intensity[core][plane_in], pc, n, origin, rms_plane,
                                  int(np.count_nonzero(plane_in)), noise)
