@@ -59,6 +59,8 @@ BLUR_MAX_M = 0.05
 BLUR_MIN_SPACINGS = 0.2
 """Lower bound of the fitted edge blur w, in point spacings: a sharper tanh leaves the centre's Jacobian zero between
 samples (the fit has nothing to hold on to); a sharp edge is then placed by the sampling-limit term."""
+UNRESOLVED_BLUR_FACTOR = 1.05
+"""A fitted blur within this factor of its lower bound is not resolved: the edge is taken as sharp."""
 
 SIDE_SPLIT_MIN_GAIN = 0.5
 """The outer edge of a quadrant target is only measured when splitting the dark quadrants' points at it explains at
@@ -203,12 +205,13 @@ each ratio (tests/test_scan_sigma.py recomputes it), made non-increasing (the en
 two shapes happen to agree)."""
 
 
-def _sampling_sigma(W: float, blur_m: float) -> float:
+def _sampling_sigma(W: float, blur_m: float, blur_lo_m: float) -> float:
     """Std of an edge's position from sampling it every ``W`` when its fitted blur is ``blur_m`` (module docstring;
-    sigma_b = 0.8 w for the tanh width w)."""
+    sigma_b = 0.8 w for the tanh width w). A blur at its lower bound ``blur_lo_m`` is not resolved by the data: the
+    edge may be sharp, and is taken as such."""
     if not W > 0:
         return 0.0
-    q = 0.8 * blur_m / W
+    q = 0.0 if blur_m <= UNRESOLVED_BLUR_FACTOR * blur_lo_m else 0.8 * blur_m / W
     return W * float(np.interp(q, EDGE_PHASE_Q, EDGE_PHASE_SIGMA))
 
 
@@ -304,7 +307,9 @@ def fit_checkerboard(points, intensity, size_m: float, center0, origin=None, dia
     center = center0 + x0 * e1 + y0 * e2
     D1, D2 = d1[0] * e1 + d1[1] * e2, d2[0] * e1 + d2[1] * e2
     W1, W2 = _spacing_across(spacing_m, D1, center, origin), _spacing_across(spacing_m, D2, center, origin)
-    quant = _sampling_sigma(W1, blur1) ** 2 * np.outer(D1, D1) + _sampling_sigma(W2, blur2) ** 2 * np.outer(D2, D2)
+    blur_lo = float(np.exp(w_lo))
+    quant = (_sampling_sigma(W1, blur1, blur_lo) ** 2 * np.outer(D1, D1)
+             + _sampling_sigma(W2, blur2, blur_lo) ** 2 * np.outer(D2, D2))
     # the noise part, per edge, from the information a blurred edge gives on average over the sampling phase
     # (module docstring): phase-stable, where J^T J of one fit swings with where the samples happen to fall
     v1 = _edge_noise_var(xr, resid, blur1, W1, A)
@@ -512,7 +517,7 @@ def fit_disk(points, intensity, diameter_m: float, center0, origin=None, spacing
     # (the fit's J^T J assumes that): counted as 2R/h crossings per axis. h grows on a tilted plane.
     inc = _incidence_deg(center, n, origin)
     h = spacing_m / np.sqrt(max(np.cos(np.radians(inc)), 0.3)) if np.isfinite(inc) else spacing_m
-    quant_var = _sampling_sigma(h, blur) ** 2 / max(2 * radius / h, 1.0)
+    quant_var = _sampling_sigma(h, blur, float(np.exp(w_lo))) ** 2 / max(2 * radius / h, 1.0)
     cov = E @ (cov_p[:2, :2] + quant_var * np.eye(2)) @ E.T
     sigma_offset = _offset_sigma(points[core][plane_in], intensity[core][plane_in], pc, n, origin, rms_plane,
                                  int(np.count_nonzero(plane_in)), noise)
