@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
-from .noise import TlsNoise, floor_cov, point_range_sigma, sandwich_cov
+from .noise import TlsNoise, floor_cov, footprint_m, point_range_sigma, sandwich_cov
 
 FACE_RADIUS_FRACTION = 0.42
 """A quadrant target's plane is fitted to the points within this fraction of its side from the centre: inside the
@@ -186,8 +186,8 @@ def _offset_sigma(points, intensity, pc, n, origin, rms, n_used, noise: TlsNoise
         cos_inc = np.abs((points - origin) @ n) / np.maximum(rng, 1e-9)
     else:
         rng, cos_inc = np.zeros(len(points)), np.ones(len(points))
-    model = float(np.sqrt(np.mean(point_range_sigma(noise, rng, cos_inc, intensity) ** 2))) * np.sqrt(
-        max(cos_inc.mean(), 0.1))  # orthogonal distance = range noise * cos(inc)
+    # a range error moves a point along its ray: its distance to the plane by the range error times cos(inc)
+    model = float(np.sqrt(np.mean((point_range_sigma(noise, rng, cos_inc, intensity) * cos_inc) ** 2)))
     return max(rms, model) / np.sqrt(max(n_used, 1))
 
 
@@ -308,6 +308,14 @@ def fit_checkerboard(points, intensity, size_m: float, center0, origin=None, dia
     D1, D2 = d1[0] * e1 + d1[1] * e2, d2[0] * e1 + d2[1] * e2
     W1, W2 = _spacing_across(spacing_m, D1, center, origin), _spacing_across(spacing_m, D2, center, origin)
     blur_lo = float(np.exp(w_lo))
+    resolved = (blur1 > UNRESOLVED_BLUR_FACTOR * blur_lo, blur2 > UNRESOLVED_BLUR_FACTOR * blur_lo)
+    if any(resolved) and not all(resolved):
+        # the scanner's spot blurs this target, though one edge's blur is not resolved by its samples: that edge
+        # is blurred by the spot at least (the noise model's beam), not sharp
+        rng_c = float(np.linalg.norm(center - origin)) if origin is not None else 0.0
+        spot = float(footprint_m(noise, rng_c)) / 4 / 0.8
+        blur1, blur2 = (blur1 if resolved[0] else max(spot, 1.1 * UNRESOLVED_BLUR_FACTOR * blur_lo),
+                        blur2 if resolved[1] else max(spot, 1.1 * UNRESOLVED_BLUR_FACTOR * blur_lo))
     quant = (_sampling_sigma(W1, blur1, blur_lo) ** 2 * np.outer(D1, D1)
              + _sampling_sigma(W2, blur2, blur_lo) ** 2 * np.outer(D2, D2))
     # the noise part, per edge, from the information a blurred edge gives on average over the sampling phase
