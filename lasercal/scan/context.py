@@ -251,13 +251,19 @@ def _pairs_within(points, max_dist: float, ids) -> list[tuple[int, int]]:
 
 
 
+RANGE_JUMP_STEPS = 3.0
+"""A range jump between neighbouring pixels is an edge when it exceeds this many times range * step (and 2 cm): a
+surface inclined up to 72 deg (tan = 3) stays one region."""
+
+
 def _grid_regions(ctx: PartContext) -> dict:
     """Intensity regions of the grid, once per part: ``labels`` (rows, cols) int32 (0: edge / none), ``n``,
     and per label ``count`` (pixels) and ``area_m2`` (sum of the pixels' footprints at normal incidence,
     range^2 * step_row * step_col * cos(elevation): at most the region's true area)."""
     g = ctx.grid
     if "regions" not in g:
-        free, _ = planar.edge_free_mask_grid(g["intensity"], g["range"])
+        free, _ = planar.edge_free_mask_grid(g["intensity"], g["range"],
+                                             range_jump_per_m=RANGE_JUMP_STEPS * max(g["step_row"], g["step_col"]))
         lab_img, n = ndimage.label(free)
         del free
         rows, cols = lab_img.shape

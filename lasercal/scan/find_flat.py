@@ -61,15 +61,19 @@ QUADRANT_AGREEMENT_MIN = 0.75
 """Cheap sector test: in every sector around a candidate that holds points, at least this fraction must be dark
 along its diagonal and bright across it. Two dark blobs that happen to sit a diagonal apart fail it, and so does
 the corner of a lone dark blob with bright board beyond; a true target agrees on ~all."""
-SECTOR_RADII = (0.1, 0.4)
+SECTOR_RADII = (0.05, 0.4)
 """The sector test uses points between these fractions of the size from the candidate centre ..."""
 SECTOR_MARGIN = 0.05
 """... and off the 45-deg lines between sectors by more than this fraction of the size (blurred edges)."""
-SECTOR_MIN_POINTS = 3
-"""A sector with fewer points than this is taken as hidden (by an occluder, by dropouts) rather than tested."""
+SECTOR_MIN_POINTS = 8
+"""A sector with fewer points than this is taken as hidden (by an occluder, by dropouts) rather than tested on its
+own (its points still count in the pooled agreement)."""
 MIN_QUADRANTS = 3
-"""A quadrant target needs this many quadrants with points: one may be hidden by an occluder (the centre is then
-still fixed by two edges; its covariance says how well)."""
+"""A quadrant target's fit needs this many quadrants with points: one may be hidden by an occluder (the centre is
+then still fixed by two edges; its covariance says how well)."""
+MIN_SECTORS = 2
+"""The sector test needs this many sectors with enough points, a dark and a bright one among them (two may be hidden
+but for a strip next to the centre)."""
 MAX_CENTRE_SHIFT = 0.25
 """A fit may move the centre by at most this fraction of the size from its candidate."""
 MAX_SIGMA_FRACTION = 0.1
@@ -266,9 +270,10 @@ def _fit_candidate(ctx: PartContext, kind: str, size: float, cand: _Candidate, s
     pts, inten = ctx.pts(w), ctx.intensity[w].astype(np.float64)
     if kind == "checkerboard":
         agree, sectors = _sector_agreement(pts, inten, cand.center, cand.diagonal, guess)
-        if sectors < MIN_QUADRANTS or agree < QUADRANT_AGREEMENT_MIN:
-            return reject("quadrant pattern", f"{sectors} of 4 sectors around it hold points, the worst matches the "
-                                              f"pattern at {agree:.0%} (need >= {MIN_QUADRANTS} sectors, each >= "
+        if sectors < MIN_SECTORS or agree < QUADRANT_AGREEMENT_MIN:
+            return reject("quadrant pattern", f"{sectors} of 4 sectors around it hold >= {SECTOR_MIN_POINTS} points, "
+                                              f"the worst matches the pattern at {agree:.0%} (need >= {MIN_SECTORS} "
+                                              f"sectors, a dark and a bright one, each and all together >= "
                                               f"{QUADRANT_AGREEMENT_MIN:.0%} dark along the diagonal, bright across)")
         f = planar.fit_checkerboard(pts, inten, guess, cand.center, ctx.origin, cand.diagonal, spacing, noise)
         if isinstance(f, planar.FlatFit) and np.isfinite(f.size_m) and abs(f.size_m / guess - 1) > 0.15:
@@ -338,8 +343,10 @@ def _sector_agreement(pts, intensity, c0, diag0, size: float) -> tuple[float, in
     off the sector boundaries, are split at their median intensity; in each of the four sectors (two along the
     diagonal, dark; two across, bright) the fraction that matches its sector is counted. Returns the smallest
     fraction over the sectors that hold points, and how many sectors hold points (a sector hidden by an occluder
-    holds none). (0, 0) when fewer than 8 points qualify."""
-    near = np.linalg.norm(pts - c0, axis=1) < planar.FACE_RADIUS_FRACTION * size
+    holds none, a strip of one near the centre too few to be tested on its own: it counts in the pooled fraction).
+    (0, 0) when fewer than 8 points qualify."""
+    dist = np.linalg.norm(pts - c0, axis=1)
+    near = dist < planar.CORE_RADIUS_FRACTION * size  # the centre's surroundings: mostly the target itself
     plane = planar.fit_plane(pts[near]) if np.count_nonzero(near) >= 8 else None
     if plane is None:
         return 0.0, 0
@@ -358,15 +365,18 @@ def _sector_agreement(pts, intensity, c0, diag0, size: float) -> tuple[float, in
     x, y, I = x[use], y[use], intensity[on][use]
     dark = I < np.median(I)
     along = np.abs(x) > np.abs(y)
+    matches = dark == along
     sector = np.where(along, np.where(x > 0, 0, 1), np.where(y > 0, 2, 3))
-    fractions = []
+    fractions, kinds = [float(np.mean(matches))], set()
     for k in range(4):
         in_k = sector == k
         if np.count_nonzero(in_k) >= SECTOR_MIN_POINTS:
-            fractions.append(float(np.mean(dark[in_k] == (k < 2))))
-    if not fractions:
-        return 0.0, 0
-    return min(fractions), len(fractions)
+            fractions.append(float(np.mean(matches[in_k])))
+            kinds.add(k < 2)
+    n_tested = len(fractions) - 1
+    if len(kinds) < 2:  # no dark and bright sector both tested: fewer than MIN_SECTORS count
+        n_tested = min(n_tested, MIN_SECTORS - 1)
+    return min(fractions), n_tested
 
 
 def _region_spacing(ctx: PartContext, mean, normal, spacing_of, max_incidence_deg: float) -> np.ndarray:

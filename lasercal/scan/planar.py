@@ -44,6 +44,9 @@ from .noise import TlsNoise, floor_cov, footprint_m, point_range_sigma, sandwich
 FACE_RADIUS_FRACTION = 0.42
 """A quadrant target's plane is fitted to the points within this fraction of its side from the centre: inside the
 printed square (its corners are at 0.71), clear of the board's and the post's edges."""
+CORE_RADIUS_FRACTION = 0.2
+"""The points within this fraction of the side from a candidate centre give the first plane, which the face points
+must lie on (an occluder in front covering part of the face is left out)."""
 FIT_RADIUS_FRACTION = 0.4
 """The saddle is fitted to the points within this fraction of the side from the centre (the inscribed disk of the
 pattern, less a margin for the blur at its outer edge)."""
@@ -234,7 +237,13 @@ def fit_checkerboard(points, intensity, size_m: float, center0, origin=None, dia
     points = np.asarray(points, dtype=np.float64)
     intensity = np.asarray(intensity, dtype=np.float64)
     center0 = np.asarray(center0, dtype=np.float64)
-    face = np.linalg.norm(points - center0, axis=1) < FACE_RADIUS_FRACTION * size_m
+    dist0 = np.linalg.norm(points - center0, axis=1)
+    face = dist0 < FACE_RADIUS_FRACTION * size_m
+    # an occluder in front may cover part of the face: keep the points on the plane of the centre's surroundings
+    core = fit_plane(points[dist0 < CORE_RADIUS_FRACTION * size_m]) if np.count_nonzero(
+        dist0 < CORE_RADIUS_FRACTION * size_m) >= 8 else None
+    if core is not None:
+        face &= np.abs((points - core[0]) @ core[1]) < max(5 * core[2], PLANE_GATE_M)
     if np.count_nonzero(face) < 16:
         return FitFailure("points", f"{np.count_nonzero(face)} points on the target face (need >= 16)")
     plane = _reference_plane(points[face], intensity[face], origin)
@@ -644,11 +653,14 @@ def blob_max_area(expected_std_m: float, tol: float = 0.4) -> float:
 
 
 def edge_free_mask_grid(intensity_img, range_img, rel_contrast: float = 0.2, noise_sigmas: float = 5.0,
-                        range_jump_m: float = 0.02):
-    """(rows, cols) bool: valid pixels with no strong intensity edge or range jump to any 4-neighbour.
+                        range_jump_m: float = 0.02, range_jump_per_m: float = 0.0):
+    """(rows, cols) bool: valid pixels with no strong intensity edge or range jump to any valid 4-neighbour.
 
     An intensity edge between a and b: ``|Ia - Ib| > rel_contrast * max(Ia, Ib)`` and ``> noise_sigmas * sigma_I``,
-    sigma_I estimated from the whole image (robust). A range jump: ``|ra - rb| > range_jump_m``.
+    sigma_I estimated from the whole image (robust). A range jump: ``|ra - rb| > max(range_jump_m, range_jump_per_m
+    * min(ra, rb))`` (the second term lets a steeply inclined surface through: its neighbours' ranges differ by
+    range * step * tan(incidence)). A neighbour without a return is no edge: holes in the returns (dropouts on
+    black, a speck of dust) leave their surroundings whole, so a dark quadrant with holes is still one region.
     The image is walked in blocks of rows (temporaries of a few MB whatever the scan size).
     """
     I = intensity_img
@@ -668,13 +680,17 @@ def edge_free_mask_grid(intensity_img, range_img, rel_contrast: float = 0.2, noi
     sigma_I = 1.4826 * np.median(sample) / np.sqrt(2) if sample.size else 0.01
     sigma_I = max(float(sigma_I), 1e-3)
     free = np.isfinite(I) & np.isfinite(range_img)
+    noise_floor = np.float32(noise_sigmas * sigma_I)
 
     def edges(Ia, Ib, ra, rb):
+        # comparisons with NaN (no return) are False: no edge
         dI = np.abs(Ia - Ib)
-        edge = (dI > rel_contrast * np.fmax(Ia, Ib)) & (dI > noise_sigmas * sigma_I)
+        edge = (dI > rel_contrast * np.fmax(Ia, Ib)) & (dI > noise_floor)
         dr = np.abs(ra - rb)
-        edge |= dr > range_jump_m
-        edge |= ~(np.isfinite(dI) & np.isfinite(dr))
+        if range_jump_per_m:
+            edge |= dr > np.maximum(range_jump_m, range_jump_per_m * np.fmin(ra, rb))
+        else:
+            edge |= dr > range_jump_m
         return ~edge
 
     for r0, r1 in blocks:
