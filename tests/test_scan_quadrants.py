@@ -82,16 +82,26 @@ def test_found_obliquely(incidence_deg):
 @pytest.mark.parametrize("occluder", [(-0.6, -0.1, -0.6, 0.6), (-0.6, 0.6, 0.1, 0.6), (-0.6, -0.08, 0.1, 0.6)],
                          ids=["left 40 %", "top 40 %", "top-left quadrant and more"])
 def test_found_half_hidden(occluder):
-    """An occluder in front hides 40 % of the target (up to 1-2 cm from its centre, so that both edge lines are
+    """An occluder 5 cm in front hides 40 % of the target (up to 1-2 cm from its centre, so that both edge lines are
     still seen there; hidden exactly through the centre, one edge is not seen at all and the centre is not
-    determined: its covariance says so)."""
+    determined: its covariance says so). Over four scans: every one found, within 1.5 spacings, and the errors
+    normalised by the reported covariance have an RMS below 1.6 per axis and none beyond 5 (the occluder's own
+    mixed pixels, left out within 1.5 spacings of its edge, are not in the noise model: measured 1.2-1.55 x)."""
     p = Placement("checkerboard", 0.2, 7.0, 0.0)
-    scan, centre, org, scene = scan_target(p, 3, occluder=occluder)
-    on_target = int(np.count_nonzero((scene.owners(org.prim) == "T") & ~org.invalid))
-    assert on_target > 400
-    near, found, report = _found(scan, 0.2, centre)
-    assert len(near) == 1 and len(found) == 1, [r.line() for r in report.rejections]
-    _check_centre(near[0], centre, p, spacings=1.5)
+    z_all = []
+    for seed in (3, 4, 5, 6):
+        scan, centre, org, scene = scan_target(p, seed, occluder=occluder)
+        on_target = int(np.count_nonzero((scene.owners(org.prim) == "T") & ~org.invalid))
+        assert on_target > 400
+        near, found, report = _found(scan, 0.2, centre)
+        assert len(near) == 1 and len(found) == 1, [r.line() for r in report.rejections]
+        err = near[0].center - centre
+        h = p.distance_m * np.radians(STEP_DEG)
+        assert np.linalg.norm(err) < 1.5 * h + 1e-3, (err, h)
+        z_all.append(np.linalg.solve(np.linalg.cholesky(near[0].cov), err))
+    z_all = np.array(z_all)
+    assert np.sqrt(np.mean(z_all ** 2)) < 1.6, z_all
+    assert np.max(np.linalg.norm(z_all, axis=1)) < 5.0, z_all
 
 
 def test_found_with_holes():

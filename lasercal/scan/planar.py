@@ -47,6 +47,8 @@ printed square (its corners are at 0.71), clear of the board's and the post's ed
 CORE_RADIUS_FRACTION = 0.2
 """The points within this fraction of the side from a candidate centre give the first plane, which the face points
 must lie on (an occluder in front covering part of the face is left out)."""
+MIXED_PIXEL_SPACINGS = 1.5
+"""Points within this many spacings of an occluder's edge are left out of a flat fit (mixed pixels)."""
 FIT_RADIUS_FRACTION = 0.4
 """The saddle is fitted to the points within this fraction of the side from the centre (the inscribed disk of the
 pattern, less a margin for the blur at its outer edge)."""
@@ -181,9 +183,11 @@ def _facing(n, center, origin):
     return n
 
 
-def _offset_sigma(points, intensity, pc, n, origin, rms, n_used, noise: TlsNoise) -> float:
-    """Std of a plane's offset from ``n_used`` points of RMS ``rms``: the larger of the residuals' and the noise
-    model's (never below the scanner), over sqrt(n)."""
+def _offset_sigma(points, intensity, pc, n, origin, rms, n_used, noise: TlsNoise, at=None) -> float:
+    """Std of a fitted plane's offset at the point ``at`` (default: the points' centroid ``pc``), from ``n_used``
+    points of RMS ``rms``: the larger of the residuals' and the noise model's sigma (never below the scanner), times
+    sqrt(1/n + the tilt's lever: sum_k (d . e_k)^2 / S_kk), d = at - pc, e_k, S_kk the points' in-plane principal
+    axes and scatter sums (a plane seen on one side of a half-hidden target is extrapolated to its centre)."""
     if origin is not None:
         rng = np.linalg.norm(points - origin, axis=1)
         cos_inc = np.abs((points - origin) @ n) / np.maximum(rng, 1e-9)
@@ -191,7 +195,16 @@ def _offset_sigma(points, intensity, pc, n, origin, rms, n_used, noise: TlsNoise
         rng, cos_inc = np.zeros(len(points)), np.ones(len(points))
     # a range error moves a point along its ray: its distance to the plane by the range error times cos(inc)
     model = float(np.sqrt(np.mean((point_range_sigma(noise, rng, cos_inc, intensity) * cos_inc) ** 2)))
-    return max(rms, model) / np.sqrt(max(n_used, 1))
+    factor = 1.0 / max(n_used, 1)
+    if at is not None and len(points) >= 3:
+        rel = points - pc
+        rel_in = rel - np.outer(rel @ n, n)
+        w, V = np.linalg.eigh(rel_in.T @ rel_in)
+        d = np.asarray(at) - pc
+        for k in (1, 2):  # the two in-plane axes (the smallest eigenvalue is the normal's, ~0)
+            if w[k] > 0:
+                factor += float(d @ V[:, k]) ** 2 / w[k]
+    return max(rms, model) * np.sqrt(factor)
 
 
 EDGE_PHASE_Q = np.arange(33) * 0.025
@@ -240,10 +253,15 @@ def fit_checkerboard(points, intensity, size_m: float, center0, origin=None, dia
     dist0 = np.linalg.norm(points - center0, axis=1)
     face = dist0 < FACE_RADIUS_FRACTION * size_m
     # an occluder in front may cover part of the face: keep the points on the plane of the centre's surroundings
-    core = fit_plane(points[dist0 < CORE_RADIUS_FRACTION * size_m]) if np.count_nonzero(
-        dist0 < CORE_RADIUS_FRACTION * size_m) >= 8 else None
+    core = _majority_plane(points[dist0 < CORE_RADIUS_FRACTION * size_m], center0, origin,
+                           gate_m=max(PLANE_GATE_M, 2 * float(point_range_sigma(noise, 0.0, 1.0))))
+    clear = np.ones(len(points), dtype=bool)
     if core is not None:
-        face &= np.abs((points - core[0]) @ core[1]) < max(5 * core[2], PLANE_GATE_M)
+        off_plane = (points - core[0]) @ core[1]
+        gate0 = max(5 * core[2], PLANE_GATE_M)
+        face &= np.abs(off_plane) < gate0
+        clear = _clear_of_occluders(points, np.abs(off_plane) > 3 * gate0, spacing_m, origin)
+        face &= clear
     if np.count_nonzero(face) < 16:
         return FitFailure("points", f"{np.count_nonzero(face)} points on the target face (need >= 16)")
     plane = _reference_plane(points[face], intensity[face], origin)
@@ -259,6 +277,7 @@ def fit_checkerboard(points, intensity, size_m: float, center0, origin=None, dia
     gate = max(5 * rms_plane, PLANE_GATE_M) + (abs(dark_offset) if np.isfinite(dark_offset) else 0.0)
     x_all, y_all = rel @ e1, rel @ e2
     on_target = np.isfinite(x_all) & (dist_plane < gate)
+    on_target &= clear
     use = (np.hypot(x_all, y_all) < FIT_RADIUS_FRACTION * size_m) & on_target
     if np.count_nonzero(use) < 16:
         return FitFailure("points", f"{np.count_nonzero(use)} points on the target plane within "
@@ -332,7 +351,7 @@ def fit_checkerboard(points, intensity, size_m: float, center0, origin=None, dia
     v1 = _edge_noise_var(xr, resid, blur1, W1, A)
     v2 = _edge_noise_var(yr, resid, blur2, W2, A)
     cov = v1 * np.outer(D1, D1) + v2 * np.outer(D2, D2) + quant
-    sigma_offset = _offset_sigma(plane_pts, plane_int, pc, n, origin, rms_plane, len(plane_pts), noise)
+    sigma_offset = _offset_sigma(plane_pts, plane_int, pc, n, origin, rms_plane, len(plane_pts), noise, at=center)
     cov = cov + _offset_cov(center, n, origin, sigma_offset) + floor_cov(noise, center, origin)
     # the outer edge of the print, from the dark quadrants (all points on the plane, not only the fitted disk)
     rel_c = (on - center)[on_target]
@@ -340,6 +359,54 @@ def fit_checkerboard(points, intensity, size_m: float, center0, origin=None, dia
     return FlatFit(center=center, cov=cov, normal=n, n_points=int(len(x)), rms_m=rms_plane, rms_intensity=sigma_I,
                    contrast=float(abs(A)), incidence_deg=_incidence_deg(center, n, origin), quadrant_counts=counts,
                    size_m=size_fit, dark_offset_m=dark_offset, blur_m=blur)
+
+
+def _majority_plane(points, center, origin, gate_m: float = 0.004, tries: int = 64):
+    """The plane most of ``points`` lie on (an occluder in front, a surface behind are a minority around a target's
+    centre), or None: the best of ``tries`` planes through random point triples by the count of points within
+    ``gate_m`` (a fixed seed: the same points give the same plane), refitted by :func:`fit_plane` on them."""
+    n = len(points)
+    if n < 8:
+        return None
+    rng = np.random.default_rng(0)
+    tri = rng.integers(0, n, (tries, 3))
+    a, b, c = points[tri[:, 0]], points[tri[:, 1]], points[tri[:, 2]]
+    normals = np.cross(b - a, c - a)
+    norm = np.linalg.norm(normals, axis=1)
+    ok = norm > 1e-12
+    if not np.any(ok):
+        return fit_plane(points)
+    normals, a = normals[ok] / norm[ok, None], a[ok]
+    dist = np.abs(np.einsum("ij,kj->ki", points, normals) - np.einsum("ij,ij->i", a, normals)[:, None])
+    counts = np.count_nonzero(dist < gate_m, axis=1)
+    best = int(np.argmax(counts))
+    inl = dist[best] < 3 * gate_m
+    return fit_plane(points[inl]) if np.count_nonzero(inl) >= 8 else fit_plane(points)
+
+
+def _clear_of_occluders(points, off_plane, spacing_m: float, origin) -> np.ndarray:
+    """(N,) bool: points farther than MIXED_PIXEL_SPACINGS point spacings, across the beam, from every point off the
+    target's plane (an occluder in front, a post): a spot that straddles the occluder's edge returns a mixed range
+    and intensity, which would pull the plane and the edges. Across the beam is measured between the points' rays
+    (angle times range) when the scanner position is known, else in 3D."""
+    clear = np.ones(len(points), dtype=bool)
+    if not np.any(off_plane) or not np.any(~off_plane):
+        return clear
+    from scipy.spatial import cKDTree
+
+    reach = MIXED_PIXEL_SPACINGS * spacing_m
+    on = np.flatnonzero(~off_plane)
+    if origin is not None:
+        rel = points - origin
+        rng = np.linalg.norm(rel, axis=1)
+        dirs = rel / rng[:, None]
+        d, _ = cKDTree(dirs[off_plane]).query(dirs[on], distance_upper_bound=2 * reach / rng[on].min())
+        clear[on] = d * rng[on] > reach
+    else:
+        d, _ = cKDTree(points[off_plane]).query(points[on], distance_upper_bound=2 * reach)
+        clear[on] = d > reach
+    clear[off_plane] = False
+    return clear
 
 
 def _reference_plane(points, intensity, origin):
@@ -537,7 +604,7 @@ def fit_disk(points, intensity, diameter_m: float, center0, origin=None, spacing
     quant_var = _sampling_sigma(h, blur, float(np.exp(w_lo))) ** 2 / max(2 * radius / h, 1.0)
     cov = E @ (cov_p[:2, :2] + quant_var * np.eye(2)) @ E.T
     sigma_offset = _offset_sigma(points[core][plane_in], intensity[core][plane_in], pc, n, origin, rms_plane,
-                                 int(np.count_nonzero(plane_in)), noise)
+                                 int(np.count_nonzero(plane_in)), noise, at=center)
     cov = cov + _offset_cov(center, n, origin, sigma_offset) + floor_cov(noise, center, origin)
     return FlatFit(center=center, cov=cov, normal=n, n_points=int(len(x)), rms_m=rms_plane, rms_intensity=sigma_I,
                    contrast=float(abs(a - b)), incidence_deg=inc, quadrant_counts=counts, background_spread=spread,
