@@ -14,9 +14,8 @@ import pytest
 
 from lasercal.scan.read import read_scan
 from lasercal.scan.targets import DetectOptions, DetectReport, detect_targets
+from lasercal.sim.repeat import Placement, scan_part, target_scene
 from lasercal.sim.scanner import ScannerOptions, simulate_scan
-
-from repeat_scans import Placement, scan_part, target_scene
 
 STEP_DEG = 0.036
 

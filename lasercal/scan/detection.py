@@ -26,6 +26,9 @@ class DetectOptions:
     encoder_sigma_rad : angular noise of each point, radians
     beam_diameter_m, beam_divergence_rad : the beam's spot (edge blur, mixed pixels)
     angular_floor_rad, range_floor_m : per-target floor of the covariance (across / along the ray)
+    dark_range_bias_m : the scanner's range bias on a return of zero intensity (weak returns read long), when known
+        from its calibration; the fits then correct each point by it (0: unknown, not corrected; quadrant targets
+        measure it themselves, their plane is that of the bright quadrants)
 
     Tests:
     min_points : fewer supporting points than this and a candidate is dropped
@@ -53,6 +56,7 @@ class DetectOptions:
     beam_divergence_rad: float = 0.00019
     angular_floor_rad: float = 5e-6
     range_floor_m: float = 1e-4
+    dark_range_bias_m: float = 0.0
     min_points: int = 12
     min_coverage: float = 0.5
     max_incidence_deg: float = 70.0
@@ -68,7 +72,7 @@ class DetectOptions:
                         intensity_exponent=self.intensity_exponent, reference_intensity=self.reference_intensity,
                         encoder_sigma_rad=self.encoder_sigma_rad, beam_diameter_m=self.beam_diameter_m,
                         beam_divergence_rad=self.beam_divergence_rad, angular_floor_rad=self.angular_floor_rad,
-                        range_floor_m=self.range_floor_m)
+                        range_floor_m=self.range_floor_m, dark_range_bias_m=self.dark_range_bias_m)
 
 
 @dataclass

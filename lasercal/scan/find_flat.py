@@ -27,6 +27,7 @@ import numpy as np
 from . import planar
 from .context import PartContext, _grid_region_points, _intensity_regions, _neighbourhood, _pairs_within
 from .detection import DetectOptions, DetectReport, Found, dedupe
+from .noise import correct_range_bias
 
 # --- thresholds ----------------------------------------------------------------------------------------------------
 
@@ -267,7 +268,8 @@ def _fit_candidate(ctx: PartContext, kind: str, size: float, cand: _Candidate, s
     w = _neighbourhood(ctx, cand.center, reach, cand.pix)
     if len(w) < MIN_NEIGHBOURHOOD_POINTS:
         return reject("points", f"{len(w)} points within {reach * 1000:.0f} mm (need >= {MIN_NEIGHBOURHOOD_POINTS})")
-    pts, inten = ctx.pts(w), ctx.intensity[w].astype(np.float64)
+    inten = ctx.intensity[w].astype(np.float64)
+    pts = correct_range_bias(noise, ctx.pts(w), ctx.origin, inten)
     if kind == "checkerboard":
         agree, sectors = _sector_agreement(pts, inten, cand.center, cand.diagonal, guess)
         if sectors < MIN_SECTORS or agree < QUADRANT_AGREEMENT_MIN:

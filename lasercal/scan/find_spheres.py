@@ -8,6 +8,7 @@ import numpy as np
 from . import planar, sphere
 from .context import PartContext
 from .detection import DetectOptions, DetectReport, Found, dedupe
+from .noise import correct_range_bias
 
 
 def find_spheres(ctx: PartContext, radius: float, opt: DetectOptions, report: DetectReport) -> list[Found]:
@@ -70,9 +71,9 @@ def _planar_patch(pts: np.ndarray, opt: DetectOptions) -> bool:
 def _fit_and_check_sphere(ctx, w, radius, c0, opt: DetectOptions, grid: bool) -> Found | None:
     """Fit a sphere of ``radius`` near ``c0`` to the points ``w`` (indices) and run the tests that keep false
     spheres out; the _Found, or None."""
-    nbhd = ctx.pts(w)
-    inten = ctx.intensity[w] if ctx.intensity is not None else None
     noise = opt.noise
+    inten = ctx.intensity[w] if ctx.intensity is not None else None
+    nbhd = correct_range_bias(noise, ctx.pts(w), ctx.origin, inten)
     near = np.linalg.norm(nbhd - c0, axis=1) < radius + 0.03
     pts = nbhd[near]
     pts_i = inten[near] if inten is not None else None

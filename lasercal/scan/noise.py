@@ -50,6 +50,8 @@ class TlsNoise:
     beam_diameter_m, beam_divergence_rad : 1/e^2 beam diameter at the exit, full-angle divergence
     angular_floor_rad : angular error common to the points of one target (wobble), radians
     range_floor_m : range error common to the points of one target (range-zero drift), metres
+    dark_range_bias_m : range bias of a return of zero intensity, none at or above ``reference_intensity``
+        (weak returns read long); when known (> 0) the fits correct each point's range by it
     """
 
     range_sigma_m: float = 0.002
@@ -61,6 +63,20 @@ class TlsNoise:
     beam_divergence_rad: float = 0.00019
     angular_floor_rad: float = 5e-6
     range_floor_m: float = 1e-4
+    dark_range_bias_m: float = 0.0
+
+
+def correct_range_bias(noise: TlsNoise, points, origin, intensity):
+    """(N, 3) points moved along their rays from ``origin`` by minus the dark range bias of their intensity
+    (``dark_range_bias_m * (1 - min(I / reference_intensity, 1))``); the points themselves when the bias is not
+    known, the origin is unknown or there is no intensity."""
+    if not noise.dark_range_bias_m or origin is None or intensity is None:
+        return points
+    rel = np.asarray(points, dtype=np.float64) - origin
+    rng = np.linalg.norm(rel, axis=1)
+    bias = noise.dark_range_bias_m * (1.0 - np.minimum(np.asarray(intensity, dtype=np.float64)
+                                                        / noise.reference_intensity, 1.0))
+    return origin + rel * ((rng - bias) / np.maximum(rng, 1e-9))[:, None]
 
 
 def point_range_sigma(noise: TlsNoise, range_m, cos_inc, intensity=None) -> np.ndarray:
@@ -129,4 +145,4 @@ def sandwich_cov(jac: np.ndarray, resid: np.ndarray, n_params: int, huber_c: flo
     return H_inv @ meat @ H_inv * (n / max(n - n_params, 1))
 
 
-__all__ = ["TlsNoise", "floor_cov", "footprint_m", "point_range_sigma", "sandwich_cov", "scale_up"]
+__all__ = ["TlsNoise", "correct_range_bias", "floor_cov", "footprint_m", "point_range_sigma", "sandwich_cov", "scale_up"]

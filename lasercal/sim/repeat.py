@@ -1,5 +1,5 @@
 """Repeated simulated scans of single targets (same scene, independent noise and grid phase), for the sigma-honesty
-tests of the scan targets and tools/bench_scan_sigma.py.
+tests of the scan targets (tests/test_scan_sigma.py) and tools/bench_scan_sigma.py.
 
 A target stands on its post (board, stand, ground behind) at a given distance and incidence from a realistic
 scanner (lasercal.sim.scanner.ScannerOptions.realistic: strength-dependent noise, dark range bias, beam footprint
@@ -108,3 +108,59 @@ def honesty(centres: np.ndarray, covs: np.ndarray) -> dict:
     white = np.linalg.solve(L, d.T).T
     return {"whitened": float(np.sqrt(np.mean(white ** 2) * corr)), "axes": spread / np.sqrt(w),
             "sigma_m": np.sqrt(w), "spread_m": spread}
+
+
+def matching_detect_options(options: ScannerOptions | None = None, **overrides):
+    """The detector's noise model (lasercal.scan.targets.DetectOptions) that describes the simulated scanner
+    ``options`` (default: ScannerOptions.realistic()), as a user would set it from the scanner's data sheet."""
+    from lasercal.scan.targets import DetectOptions
+
+    o = options or ScannerOptions.realistic()
+    values = dict(range_sigma_m=o.range_sigma_m, grazing_exponent=o.grazing_exponent,
+                  intensity_exponent=o.strength_exponent, reference_intensity=o.reference_strength,
+                  encoder_sigma_rad=float(np.radians(o.encoder_sigma_deg)), beam_diameter_m=o.beam_diameter_m,
+                  beam_divergence_rad=o.beam_divergence_rad,
+                  angular_floor_rad=float(np.radians(o.wobble_sigma_deg)), range_floor_m=o.range_offset_sigma_m,
+                  dark_range_bias_m=o.dark_range_bias_m)
+    values.update(overrides)
+    return DetectOptions(**values)
+
+
+SIZES_M = {"sphere": 0.145, "checkerboard": 0.2, "circle": 0.1}
+"""Target sizes of the honesty placements (the site's)."""
+PLACEMENTS = {
+    "sphere": [Placement("sphere", 0.145, 5.0), Placement("sphere", 0.145, 10.0, azimuth_deg=20.0),
+               Placement("sphere", 0.145, 15.0, azimuth_deg=-10.0)],
+    "checkerboard": [Placement("checkerboard", 0.2, 6.0, 10.0), Placement("checkerboard", 0.2, 10.0, 40.0),
+                     Placement("checkerboard", 0.2, 8.0, 60.0)],
+    "circle": [Placement("circle", 0.1, 5.0, 0.0), Placement("circle", 0.1, 8.0, 30.0),
+               Placement("circle", 0.1, 6.0, 50.0)],
+}
+"""Per kind, targets near and far, square to the beam and oblique (flat targets up to 60 deg)."""
+
+
+def sigma_honesty(kind: str, n: int = 16, seed: int = 7, placements=None, options=None) -> dict:
+    """Repeated scans of each placement of ``kind``; returns per placement the :func:`honesty` figures, the mean
+    error against the truth (``bias_m``), the count found, and ``pooled``: sqrt(mean of the placements' whitened^2)
+    (spread over sigma, all placements together)."""
+    from lasercal.scan.targets import detect_targets
+
+    options = options or matching_detect_options()
+    key = "size_m" if kind == "checkerboard" else "diameter_m"
+    rows = []
+    for p in placements or PLACEMENTS[kind]:
+        C, S, E = [], [], []
+        for scan, truth in repeated_scans(p, n, seed=seed):
+            found = [t for t in detect_targets(scan, {"kind": kind, key: p.size_m}, options=options)
+                     if np.linalg.norm(t.center - truth) < 0.05]
+            if found:
+                C.append(found[0].center)
+                S.append(found[0].cov)
+                E.append(found[0].center - truth)
+        row = {"placement": p, "found": len(C), "n": n}
+        if len(C) >= 3:
+            row.update(honesty(np.array(C), np.array(S)))
+            row["bias_m"] = float(np.linalg.norm(np.mean(E, axis=0)))
+        rows.append(row)
+    white = [r["whitened"] for r in rows if "whitened" in r]
+    return {"kind": kind, "rows": rows, "pooled": float(np.sqrt(np.mean(np.square(white)))) if white else None}
