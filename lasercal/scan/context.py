@@ -33,12 +33,22 @@ class PartContext:
         T = np.asarray(part.T_file_scan, dtype=np.float64)
         has_pose = not np.allclose(T, np.eye(4))
         self.R_file_scan = T[:3, :3]
+        self.station_estimated = False
         if part.is_organised or has_pose:
             self.local_origin = T[:3, 3].copy()
             self.origin = np.zeros(3)  # the scanner, in the local frame
         else:
-            self.local_origin = np.round(np.median(points, axis=0), 0) if self.n else np.zeros(3)
-            self.origin = None
+            from .station import estimate_station
+
+            station = estimate_station(points) if self.n >= 100 else None
+            if station is not None:  # a sensor-frame export: the station is where the rings are sharp
+                self.local_origin = station
+                self.origin = np.zeros(3)
+                self.station_estimated = True
+            else:
+                self.local_origin = np.round(np.median(points, axis=0), 0) if self.n else np.zeros(3)
+                self.origin = None
+        self._sampling = None
         self._local = None
         self.intensity = part.intensity
         self.grid = None
@@ -52,6 +62,19 @@ class PartContext:
             virtual = self._virtual_grid()
             if virtual is not None:
                 self._build_grid(*virtual)
+
+    def sampling(self):
+        """The part's angular sampling seen from its station (:func:`lasercal.scan.station.angular_sampling`, on
+        every point up to SAMPLING_POINTS, else a stride), or None when the station is unknown; computed once."""
+        if self._sampling is None and self.origin is not None:
+            from .station import angular_sampling
+
+            idx = np.arange(0, self.n, max(1, self.n // SAMPLING_POINTS))
+            self._sampling = angular_sampling(self.scanner_xyz(self.pts(idx)), np.zeros(3)) or False
+            if self._sampling and len(idx) < self.n:
+                s = self._sampling  # the stride thins each line: scale its azimuth step back
+                self._sampling = type(s)(s.azimuth_step_rad * len(idx) / self.n, s.line_spacing_rad, s.n_lines)
+        return self._sampling or None
 
     @property
     def local(self) -> np.ndarray:
@@ -111,6 +134,8 @@ class PartContext:
         row = np.rint((el.max() - el) / step).astype(np.int64)
         col = np.rint((az - az.min()) / step).astype(np.int64)
         shape = (int(row.max()) + 1, int(col.max()) + 1)
+        if len(np.unique(row)) < VIRTUAL_GRID_MIN_ROW_FILL * shape[0]:  # rings far apart: a multi-beam LiDAR
+            return None
         if shape[0] * shape[1] > 4 * self.n + 10_000_000:  # sparse or merged cloud: not one station's grid
             return None
         return row.astype(np.int32), col.astype(np.int32), shape
@@ -146,6 +171,15 @@ class PartContext:
         self._row, self._col = row, col
         self.grid = {"idx": idx, "range": images.range_m, "intensity": images.intensity, "step_row": step_row,
                      "step_col": step_col}
+
+    def direction_tree(self):
+        """KD-tree of the unit directions of every point from the station (scanner frame); built once."""
+        if getattr(self, "_dir_tree", None) is None:
+            from scipy.spatial import cKDTree
+
+            s = self.scanner_xyz(self.local)
+            self._dir_tree = cKDTree(s / np.maximum(np.linalg.norm(s, axis=1), 1e-9)[:, None])
+        return self._dir_tree
 
     def tree(self):
         if self._tree is None:
@@ -251,6 +285,12 @@ def _pairs_within(points, max_dist: float, ids) -> list[tuple[int, int]]:
 
 
 
+SAMPLING_POINTS = 200_000
+"""Points used to measure an unorganised part's angular sampling."""
+VIRTUAL_GRID_MIN_ROW_FILL = 0.5
+"""An unorganised single-station cloud is re-gridded by beam angles only when at least this fraction of the rows of
+the grid holds points: a multi-beam LiDAR's rings, degrees apart at a fraction of a degree of azimuth step, are no
+grid (its rows would be mostly empty)."""
 RANGE_JUMP_STEPS = 3.0
 """A range jump between neighbouring pixels is an edge when it exceeds this many times range * step (and 2 cm): a
 surface inclined up to 72 deg (tan = 3) stays one region."""
