@@ -64,6 +64,10 @@ MAX_NOISE_SIGMAS = 3.0
 """A sphere's residuals may be at most this many range sigmas (a sphere fits at the noise level)."""
 MAX_SIGMA_FRACTION = 0.2
 """A centre whose sqrt(trace(cov)) exceeds this fraction of the radius is not measured."""
+MIN_EDGE_EVIDENCE = 9.0
+"""... and better than two planes (an edge or a corner) by this chi-square (3 sigma: a second line of defence behind
+the isolation test, which keeps edges out where the station is known; two planes bent over a few scan lines
+approximate a small cap)."""
 EVIDENCE_CLIP_SIGMAS = 2.5
 """In the model comparisons a point costs at most this many sigmas squared (a few points of another surface must
 not let a sphere win by bending towards them)."""
@@ -81,6 +85,9 @@ MAX_VIOLATION_FRACTION = 0.05
 """At most this fraction (of the supporting points, and at least 2) of beams may pass through the sphere."""
 MIN_SUPPORT_FRACTION = 0.5
 """At least this fraction of the beams through the silhouette must end on the sphere."""
+SHELL_OUTER = 1.5
+"""Station unknown: the shell just outside a fitted sphere where a free sphere has no points reaches this many radii
+from its centre."""
 MIN_SCAN_LINES = 3
 """Unorganised clouds: a sphere's points must lie on at least this many scan lines (rings)."""
 EXPECT_RING = (1.3, 2.5)
@@ -123,6 +130,10 @@ SEED_RING = (1.2, 1.6)
 """... whose surroundings between these multiples of the sphere's angular radius are background (farther by more
 than R / 2) for at least SEED_BACKGROUND_FRACTION of the points there (or hold none: sky, no return)."""
 SEED_BACKGROUND_FRACTION = 0.6
+SEED_SEARCH_RING = (1.5, 2.0)
+SEED_SEARCH_BACKGROUND = 0.5
+"""The seeds' own test is looser (a wider ring, half background): the front point of a noisy sphere may lie half its
+angular radius off its centre, and the fitted sphere is tested again with SEED_RING."""
 MAX_ATTACHED_FRACTION = 0.25
 """Unorganised clouds: at most this fraction of the returns just outside a fitted sphere's silhouette (SEED_RING) may
 lie at its front's range, within R / 2 (the post it stands on, a bracket): more is a surface that goes on past it."""
@@ -137,17 +148,20 @@ def _station_seeds(ctx, radius: float) -> np.ndarray:
     tree = ctx.direction_tree()
     k = min(SEED_NEIGHBOURS + 1, ctx.n)
     _, nb = tree.query(u, k=k)
-    cand = np.flatnonzero(rng <= rng[nb[:, 1:]].min(axis=1))
+    nb_rng = rng[nb[:, 1:]]
+    # nearer than its neighbours; a neighbour nearer by more than R / 2 is an occluder in front, not the sphere
+    nb_rng = np.where(nb_rng < (rng - radius / 2)[:, None], np.inf, nb_rng)
+    cand = np.flatnonzero(rng <= nb_rng.min(axis=1))
     if len(cand) == 0:
         return np.zeros((0, 3))
     alpha = np.arcsin(np.clip(radius / (rng[cand] + radius), 0, 1))
-    lists = tree.query_ball_point(u[cand], 2 * np.sin(SEED_RING[1] * alpha / 2))
+    lists = tree.query_ball_point(u[cand], 2 * np.sin(SEED_SEARCH_RING[1] * alpha / 2))
     keep = np.zeros(len(cand), dtype=bool)
     for j, (c, a, near) in enumerate(zip(cand, alpha, lists)):
         near = np.asarray(near, dtype=np.int64)
         ang = np.arccos(np.clip(u[near] @ u[c], -1, 1))
-        ring = near[ang > SEED_RING[0] * a]
-        keep[j] = len(ring) == 0 or np.mean(rng[ring] > rng[c] + radius / 2) >= SEED_BACKGROUND_FRACTION
+        ring = near[ang > SEED_SEARCH_RING[0] * a]
+        keep[j] = len(ring) == 0 or np.mean(rng[ring] > rng[c] + radius / 2) >= SEED_SEARCH_BACKGROUND
     cand, alpha = cand[keep], alpha[keep]
     order = np.argsort(rng[cand])
     centres_s = u[cand] * (rng[cand] + radius)[:, None]
@@ -244,9 +258,9 @@ def _failed_test(ctx, fit, pts, nbhd, radius, opt: DetectOptions, grid: bool) ->
                                f"{evidence:.1f} < {MIN_EVIDENCE:g}; at {max(fit.sigma0_m, opt.range_sigma_m) * 1000:.0f} mm "
                                f"noise a {2000 * radius:.0f} mm sphere needs ~{n_need:.0f} points on its cap)")
     edge = _evidence_over_edge(inl, fit.center, radius, max(fit.sigma0_m, opt.range_sigma_m))
-    if edge < MIN_EVIDENCE:
+    if edge < MIN_EDGE_EVIDENCE:
         return "not an edge", (f"two planes (an edge, a corner) fit its {len(inl)} points nearly as well as the "
-                               f"sphere (chi-square gain {edge:.1f} < {MIN_EVIDENCE:g})")
+                               f"sphere (chi-square gain {edge:.1f} < {MIN_EDGE_EVIDENCE:g})")
     normals = (inl - fit.center) / radius
     mean_normal = normals.mean(axis=0)
     if np.linalg.norm(mean_normal) > MAX_MEAN_NORMAL:
@@ -258,6 +272,10 @@ def _failed_test(ctx, fit, pts, nbhd, radius, opt: DetectOptions, grid: bool) ->
                        f"{np.degrees(spread[1]):.1f} deg; need >= {np.degrees(CAP_MIN_SPREAD_RAD):.0f} deg and "
                        f">= {CAP_MIN_ASPECT:g} of the wider): a scan line's arc is not a sphere")
     if ctx.origin is None:
+        shell = _shell_fraction(nbhd, fit.center, radius, max(fit.sigma0_m, opt.range_sigma_m), len(inl))
+        if shell > MAX_ATTACHED_FRACTION:
+            return "isolation", (f"{shell:.0%} as many points as the sphere holds lie just outside it (allowed "
+                                 f"{MAX_ATTACHED_FRACTION:.0%}): a sphere stands free, this surface goes on")
         return None
     sup = sphere.sphere_support(nbhd, fit.center, radius, ctx.origin, fit.sigma0_m)
     if sup["violations"] > max(2, MAX_VIOLATION_FRACTION * sup["support"]):
@@ -404,6 +422,14 @@ def _attached_fraction(ctx, center, radius: float, alpha: float) -> float:
     if not np.any(ring):
         return 0.0
     return float(np.mean(np.abs(rng[ring] - (dist - radius)) < radius / 2))
+
+
+def _shell_fraction(points, center, radius: float, sigma: float, n_on: int) -> float:
+    """Points between R + 3 sigma and 1.5 R from the centre (3D: the station unknown), over the points on the
+    sphere: a free sphere has none there but its stand's; a surface that goes on past it (an edge of a box) has."""
+    d = np.linalg.norm(points - center, axis=1)
+    n_shell = int(np.count_nonzero((d > radius + 3 * sigma) & (d < SHELL_OUTER * radius)))
+    return n_shell / max(n_on, 1)
 
 
 def _expected_points(ctx, center, alpha: float) -> float:
