@@ -108,3 +108,22 @@ def test_lidar_cloud_in_a_map_frame_has_no_false_spheres(tmp_path):
     centres = truth + np.array([350.0, -120.0, 12.0])
     for f in found:
         assert np.min(np.linalg.norm(centres - f.center, axis=1)) < 0.05, (f.center, f.n_points)
+
+
+def test_lidar_cloud_in_a_map_frame_with_its_viewpoint(tmp_path):
+    """The cloud in a map frame with the sensor's pose as the PCD VIEWPOINT: read as the part's pose, so the
+    station is known and the spheres are found as in the sensor frame."""
+    scene, T_body_sensor, cloud = _scene(1, 64, 0.01, 0.3)
+    truth, must = _truth(scene, T_body_sensor, cloud, 0.3, 0.01)
+    T_map_sensor = np.eye(4)
+    T_map_sensor[:3, :3] = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    T_map_sensor[:3, 3] = [12.5, -3.25, 0.75]
+    path = tmp_path / "map_viewpoint.pcd"
+    write_pcd(path, transform_points(T_map_sensor, cloud.points), cloud.intensity, T_file_sensor=T_map_sensor)
+    scan = read_scan(path)
+    np.testing.assert_allclose(scan.parts[0].T_file_scan, T_map_sensor, atol=1e-9)
+    found = detect_targets(scan, {"kind": "sphere", "diameter_m": 0.3}, options=DetectOptions(range_sigma_m=0.01))
+    centres = transform_points(T_map_sensor, truth)
+    d = np.linalg.norm(np.array([f.center for f in found]).reshape(-1, 1, 3) - centres[None], axis=2)
+    assert all(row.min() < 0.05 for row in d)
+    assert all(d[:, k].min() < 0.05 for k in np.flatnonzero(must))

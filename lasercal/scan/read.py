@@ -802,6 +802,7 @@ def _read_open3d(path: Path, progress: Progress | None) -> Scan:
                              fix="re-export the scan as PLY")
         fields = [ln.split()[-1] for ln in header if ln.startswith("property")]
         grid_shape = None
+        T_viewpoint = np.eye(4)
     else:
         keys = {ln.split()[0].upper(): ln.split()[1:] for ln in header if ln and not ln.startswith("#")}
         if "FIELDS" not in keys or "DATA" not in keys:
@@ -813,6 +814,7 @@ def _read_open3d(path: Path, progress: Progress | None) -> Scan:
         except ValueError:
             width, height = 0, 1
         grid_shape = (height, width) if height > 1 and width > 0 else None
+        T_viewpoint = _pcd_viewpoint(keys.get("VIEWPOINT"))
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         try:
             pcd = o3d.t.io.read_point_cloud(str(path))
@@ -857,10 +859,30 @@ def _read_open3d(path: Path, progress: Progress | None) -> Scan:
         progress(n_all, n_all)
     images = None
     if grid is not None:
-        images = GridImages.from_points(grid, row, col, _local_range(points, np.eye(4)), intensity)
+        images = GridImages.from_points(grid, row, col, _local_range(points, T_viewpoint), intensity)
     part = ScanPart(name=path.stem, points=points, intensity=intensity, color=color, row=row, col=col, grid=grid,
-                    T_file_scan=np.eye(4), fields=fields, images=images)
+                    T_file_scan=T_viewpoint, fields=fields, images=images)
     return _single_part_scan(path, part)
+
+
+def _pcd_viewpoint(values) -> np.ndarray:
+    """(4, 4) sensor pose of a PCD's ``VIEWPOINT tx ty tz qw qx qy qz`` (PCL's sensor origin and orientation: the
+    points stay in the file frame, the sensor stands there); identity when absent or malformed."""
+    T = np.eye(4)
+    try:
+        v = [float(x) for x in (values or [])]
+    except ValueError:
+        return T
+    if len(v) != 7 or not np.all(np.isfinite(v)):
+        return T
+    from scipy.spatial.transform import Rotation
+
+    q = np.array(v[3:])  # w, x, y, z
+    if np.linalg.norm(q) < 1e-9:
+        return T
+    T[:3, :3] = Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix()
+    T[:3, 3] = v[:3]
+    return T
 
 
 # --- LAS / LAZ (laspy) -------------------------------------------------------------------------------------------

@@ -99,9 +99,17 @@ def simulate_lidar(scene: Scene, T_body_sensor, options: LidarOptions | None = N
     return LidarScan(points=r[:, None] * dirs[ok], intensity=np.rint(inten), ring=ring[ok], prim=hits.prim[ok])
 
 
-def write_pcd(path, points, intensity=None) -> None:
-    """Write an unorganised binary PCD (``HEIGHT 1``) of float32 x y z [intensity], atomically."""
+def write_pcd(path, points, intensity=None, T_file_sensor=None) -> None:
+    """Write an unorganised binary PCD (``HEIGHT 1``) of float32 x y z [intensity], atomically. ``T_file_sensor``
+    (4, 4): the points are given in the file frame and the sensor's pose is written as the ``VIEWPOINT`` (PCL's
+    sensor origin and orientation); default identity (points in the sensor frame)."""
+    from scipy.spatial.transform import Rotation
+
     from lasercal.sim.scanfiles import _atomic_target
+
+    T = np.eye(4) if T_file_sensor is None else check_T(T_file_sensor)
+    x, y, z, w = Rotation.from_matrix(T[:3, :3]).as_quat()
+    viewpoint = " ".join(f"{v:.10g}" for v in [*T[:3, 3], w, x, y, z])
 
     points = np.asarray(points, dtype=np.float32)
     fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")] + ([("intensity", "<f4")] if intensity is not None else [])
@@ -112,7 +120,7 @@ def write_pcd(path, points, intensity=None) -> None:
     names = " ".join(f for f, _ in fields)
     header = (f"# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS {names}\n"
               f"SIZE {' '.join('4' for _ in fields)}\nTYPE {' '.join('F' for _ in fields)}\n"
-              f"COUNT {' '.join('1' for _ in fields)}\nWIDTH {len(points)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\n"
+              f"COUNT {' '.join('1' for _ in fields)}\nWIDTH {len(points)}\nHEIGHT 1\nVIEWPOINT {viewpoint}\n"
               f"POINTS {len(points)}\nDATA binary\n")
     with _atomic_target(os.fspath(path)) as tmp:
         with open(tmp, "wb") as fh:
