@@ -48,10 +48,12 @@ def find_spheres(ctx: PartContext, radius: float, opt: DetectOptions, report: De
         if ctx.origin is not None:  # a known (or estimated) station: seeds from the ranges in direction space
             seeds = _station_seeds(ctx, radius)
         else:
-            seeds = sphere.sphere_seeds_cloud(ctx.local, radius, ctx.origin)
+            seeds, votes = sphere.sphere_seeds_cloud(ctx.local, radius, ctx.origin, return_votes=True)
+            seeds = _concentrated(ctx, seeds, votes, radius)
         tree = ctx.tree()
-        for c0 in seeds:
-            w = np.asarray(tree.query_ball_point(c0, 2.0 * radius), dtype=np.int64)
+        neighbourhoods = tree.query_ball_point(seeds, 2.0 * radius) if len(seeds) else []
+        for c0, w in zip(seeds, neighbourhoods):
+            w = np.asarray(w, dtype=np.int64)
             if len(w) < opt.min_points:
                 continue
             f = _fit_and_check_sphere(ctx, w, radius, c0, opt, grid=False, report=report)
@@ -188,14 +190,39 @@ def _strided(pts: np.ndarray, cap: int) -> np.ndarray:
     return pts if len(pts) <= cap else pts[::-(-len(pts) // cap)]
 
 
+VOTE_CONCENTRATION = 2.0
+"""Voting seeds are kept when their votes are at least this many times what a plane through the same density of
+points would put in one vote voxel (a plane's normals vote into a sheet, a sphere's into one point)."""
+
+
+def _concentrated(ctx, seeds, votes, radius: float) -> np.ndarray:
+    """The voting seeds whose votes stand out from what a plane of the local point density gives a voxel
+    (VOTE_CONCENTRATION): most seeds of a large cloud are sheets of votes behind walls and floors."""
+    if len(seeds) == 0:
+        return seeds
+    n_near = ctx.tree().query_ball_point(seeds, 2 * radius, return_length=True)
+    # points per vote voxel (side R / 3) of a plane: density over the disk of radius 2R times the voxel's face;
+    # without a scanner both normal directions vote, so votes count double
+    plane_votes = n_near / (np.pi * 4.0) / 9.0 * (1 if ctx.origin is not None else 2)
+    return seeds[votes >= VOTE_CONCENTRATION * plane_votes]
+
+
 def _planar_patch(pts: np.ndarray, opt: DetectOptions) -> bool:
     """True when nearly all of ``pts`` lie on one plane at the noise level: a floor or wall patch, not a sphere
-    (a sphere's front within R + 3 cm of its centre departs from any plane by a good fraction of R)."""
-    plane = planar.fit_plane(pts)
-    if plane is None:
+    (a sphere's front within R + 3 cm of its centre departs from any plane by a good fraction of R). One SVD of the
+    points (no trimming: a sphere-sized patch of floor is one plane, and the test must be cheap: it sees most
+    seeds)."""
+    if len(pts) < 5:
         return False
-    _, _, rms, inl = plane
-    return rms < 3 * opt.range_sigma_m and np.count_nonzero(inl) >= 0.85 * len(pts)
+    rel = pts - pts.mean(axis=0)
+    n = np.linalg.svd(rel, full_matrices=False)[2][2]
+    return np.count_nonzero(np.abs(rel @ n) < PLANAR_PATCH_SIGMAS * opt.range_sigma_m) >= PLANAR_PATCH_FRACTION * len(pts)
+
+
+PLANAR_PATCH_SIGMAS = 3.0
+PLANAR_PATCH_FRACTION = 0.85
+"""A seed's neighbourhood with this fraction of its points within this many range sigmas of one plane is a patch of
+floor or wall."""
 
 
 def _fit_and_check_sphere(ctx, w, radius, c0, opt: DetectOptions, grid: bool, report: DetectReport) -> Found | None:

@@ -186,10 +186,15 @@ def fit_sphere(points, radius: float, center0, origin=None, *, range_sigma_m: fl
 def _residuals(points, c, radius, origin, noise: TlsNoise, rays=None, intensity=None):
     """(r, J, g, ok): residuals (metres), Jacobian, weights 1 / sigma_i of the noise model, and usable flags."""
     if origin is None:
-        r, J = _surface_model(points, c, radius)
-        # the scanner's direction is unknown: the noise taken at normal incidence, at the cloud's distance
-        sigma = point_range_sigma(noise, np.zeros(len(r)), np.ones(len(r)), intensity)
-        return r, J, 1.0 / sigma, np.ones(len(r), dtype=bool)
+        d = points - c
+        dist = np.sqrt(np.einsum("ij,ij->i", d, d))
+        J = -d / np.maximum(dist, 1e-12)[:, None]
+        # the scanner's direction is unknown: the noise taken at normal incidence
+        if intensity is None or not noise.intensity_exponent:
+            g = np.full(len(dist), 1.0 / point_range_sigma(noise, 0.0, 1.0))
+        else:
+            g = 1.0 / point_range_sigma(noise, np.zeros(len(dist)), np.ones(len(dist)), intensity)
+        return dist - radius, J, g, np.ones(len(dist), dtype=bool)
     r, J, cos_inc, hit = _ray_model(points, c, radius, origin, rays)
     ok = hit & (cos_inc >= MIN_COS_INCIDENCE)
     rho = rays[0] if rays is not None else np.linalg.norm(points - origin, axis=1)
@@ -305,8 +310,13 @@ def sphere_seeds_grid(range_img, cos_el_img_fn, step_row_rad: float, step_col_ra
 
 # --- candidates in an unorganised cloud ----------------------------------------------------------------------------
 
+NORMAL_NEIGHBOURS = 12
+"""Neighbours (within R / 2) of each point's normal in the voting: 12 give a normal to a few degrees on a sphere of
+TLS noise, at half the cost of 24."""
+
+
 def sphere_seeds_cloud(points, radius: float, origin=None, voxel_m: float | None = None,
-                       min_votes: int = 8) -> np.ndarray:
+                       min_votes: int = 8, return_votes: bool = False):
     """Candidate sphere centres of an unorganised cloud by normal voting.
 
     Each point's normal (open3d, from neighbours within R/2) is turned towards the scanner (``origin``; towards
@@ -314,17 +324,19 @@ def sphere_seeds_cloud(points, radius: float, origin=None, voxel_m: float | None
     Votes are counted in a voxel hash of side ``voxel_m`` (default R/3); voxels with at least ``min_votes`` votes
     that are the best of their 3x3x3 neighbourhood are the candidates.
 
-    points : (N, 3) float64 local frame. Returns (K, 3) float64 candidate centres, most votes first.
+    points : (N, 3) float64 local frame. Returns (K, 3) float64 candidate centres, most votes first (and their
+    (K,) vote counts with ``return_votes``).
     """
     import open3d as o3d
 
     points = np.asarray(points, dtype=np.float64)
+    empty = (np.zeros((0, 3)), np.zeros(0)) if return_votes else np.zeros((0, 3))
     if len(points) < min_votes:
-        return np.zeros((0, 3))
+        return empty
     voxel = radius / 3 if voxel_m is None else voxel_m
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius / 2, max_nn=24))
+        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius / 2, max_nn=NORMAL_NEIGHBOURS))
     normals = np.asarray(pcd.normals)
     if origin is not None:
         towards = np.einsum("ij,ij->i", normals, np.asarray(origin) - points) < 0
@@ -338,20 +350,22 @@ def sphere_seeds_cloud(points, radius: float, origin=None, voxel_m: float | None
     span = key_xyz.max(axis=0) + 3
     keys = (key_xyz[:, 0] * span[1] + key_xyz[:, 1]) * span[2] + key_xyz[:, 2]
     uniq, inv, counts = np.unique(keys, return_inverse=True, return_counts=True)
-    strong = counts >= min_votes
-    if not np.any(strong):
-        return np.zeros((0, 3))
-    # local maximum among the 26 neighbours, by hash look-up
-    count_of = dict(zip(uniq[strong].tolist(), counts[strong].tolist()))
-    offsets = [(dx * span[1] + dy) * span[2] + dz for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)
-               if (dx, dy, dz) != (0, 0, 0)]
-    cands = []
-    for k, cnt in count_of.items():
-        if all(count_of.get(k + o, 0) <= cnt for o in offsets):
-            cands.append((cnt, k))
-    cands.sort(reverse=True)
-    if not cands:
-        return np.zeros((0, 3))
-    idx = np.searchsorted(uniq, np.array([k for _, k in cands]))
+    strong = np.flatnonzero(counts >= min_votes)
+    if len(strong) == 0:
+        return empty
+    # local maximum among the 26 neighbours, by sorted-key look-up (vectorised over the strong voxels)
+    is_max = np.ones(len(strong), dtype=bool)
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            for dz in (-1, 0, 1):
+                if (dx, dy, dz) == (0, 0, 0):
+                    continue
+                nb = uniq[strong] + (dx * span[1] + dy) * span[2] + dz
+                j = np.minimum(np.searchsorted(uniq, nb), len(uniq) - 1)
+                there = uniq[j] == nb
+                is_max &= ~there | (counts[j] <= counts[strong])
+    cand = strong[is_max]
+    cand = cand[np.argsort(-counts[cand], kind="stable")]
     mean = np.column_stack([np.bincount(inv.ravel(), weights=votes[:, a], minlength=len(uniq)) for a in range(3)])
-    return mean[idx] / counts[idx, None]
+    centres = mean[cand] / counts[cand, None]
+    return (centres, counts[cand]) if return_votes else centres
