@@ -66,10 +66,17 @@ def parse_args(argv=None):
                    help="angular step of the scanner, degrees (default 0.036, FARO 1/5 resolution)")
     p.add_argument("--voxel-m", type=float, default=0.02, help="baseline voxel size, metres (default 0.02)")
     p.add_argument("--no-baseline", action="store_true", help="skip the open3d baseline")
+    p.add_argument("--repeats", type=int, default=None,
+                   help="raw read and load timed this many times, best kept (default 3 with --small, else 1)")
+    p.add_argument("--voting-points", type=int, default=334_000,
+                   help="points of the unorganised, pose-less cloud timed on the voting path (default 334000)")
     p.add_argument("--out", metavar="JSON", default=None,
                    help="result file (default out/bench/bench_scan.json, bench_scan_small.json with --small)")
     p.add_argument("--generate-only", action="store_true", help=argparse.SUPPRESS)  # the child process
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.repeats is None:
+        args.repeats = 3 if args.small else 1
+    return args
 
 
 def say(msg: str) -> None:
@@ -204,6 +211,7 @@ class PeakRSS:
             self._thread = threading.Thread(target=self._sample, daemon=True)
             self._thread.start()
         self.t0 = time.perf_counter()
+        self.c0 = time.process_time()
         return self
 
     def _sample(self):
@@ -212,6 +220,7 @@ class PeakRSS:
 
     def __exit__(self, *exc):
         self.seconds = time.perf_counter() - self.t0
+        self.cpu_seconds = time.process_time() - self.c0
         if self.method.startswith("VmHWM"):
             with open("/proc/self/status") as f:
                 hwm = next(int(line.split()[1]) * 1024 for line in f if line.startswith("VmHWM:"))
@@ -363,6 +372,43 @@ def _ransac_sphere(cloud, radius, thresh, rng, iterations: int = 1000, min_inlie
 
 # --- the bench ---------------------------------------------------------------------------------------------------
 
+def raw_read(scan_path: Path, repeats: int = 1) -> dict:
+    """pye57's own read of the file's raw buffers (``E57.read_scan_raw``: every field, no filtering, no pose), best
+    of ``repeats``: the speed of the file, against which read_scan is measured."""
+    import pye57
+
+    best = None
+    for _ in range(repeats):
+        t, c = time.perf_counter(), time.process_time()
+        e57 = pye57.E57(str(scan_path))
+        data = [e57.read_scan_raw(i) for i in range(e57.scan_count)]
+        e57.close()
+        got = (time.perf_counter() - t, time.process_time() - c)
+        del data
+        best = got if best is None or got[0] < best[0] else best
+    return {"seconds": best[0], "cpu_seconds": best[1], "repeats": repeats}
+
+
+def voting_path(scan, diameter_m: float, n_points: int) -> dict:
+    """Spheres of an unorganised cloud without a scanner pose (the general path: normal voting): ``n_points`` of
+    the scan taken evenly, their pose and grid dropped (a PLY export of a registered cloud)."""
+    import numpy as np
+
+    from lasercal.scan.read import Scan, ScanPart
+    from lasercal.scan.targets import detect_targets
+
+    idx = np.arange(0, scan.n_points, max(1, scan.n_points // n_points))[:n_points]
+    pts = np.ascontiguousarray(scan.points[idx])
+    inten = scan.intensity[idx] if scan.intensity is not None else None
+    part = ScanPart(name="unorganised", points=pts, intensity=inten, color=None, row=None, col=None, grid=None,
+                    T_file_scan=np.eye(4))
+    cloud = Scan(path="unorganised", points=pts, intensity=inten, color=None, parts=[part])
+    t, c = time.perf_counter(), time.process_time()
+    found = detect_targets(cloud, {"kind": "sphere", "diameter_m": diameter_m})
+    return {"points": len(pts), "spheres": len(found), "seconds": time.perf_counter() - t,
+            "cpu_seconds": time.process_time() - c}
+
+
 def bench(args, scan_path: Path, truth: dict) -> dict:
     import numpy as np
     import open3d  # noqa: F401  (imported before the stages so that no stage pays for it)
@@ -386,9 +432,19 @@ def bench(args, scan_path: Path, truth: dict) -> dict:
     mem = PeakRSS()
     rss0 = mem.rss()
 
+    say(f"raw read (pye57 read_scan_raw) {scan_path} ...")
+    raw = raw_read(scan_path, repeats=args.repeats)
+    say(f"  {raw['seconds']:.1f} s (cpu {raw['cpu_seconds']:.1f} s), best of {args.repeats}")
     say(f"load {scan_path} ...")
-    with PeakRSS() as load:
-        scan = read_scan(scan_path)
+    load_times = []
+    for k in range(args.repeats):
+        scan = None
+        with PeakRSS() as load:
+            scan = read_scan(scan_path)
+        load_times.append((load.seconds, load.cpu_seconds))
+        if k + 1 < args.repeats:
+            del scan
+    load_best = min(load_times)
     n = scan.n_points
     raw_bytes = n * 3 * 8 + n * 4
     say(f"  {n:,} points in {load.seconds:.1f} s")
@@ -402,6 +458,11 @@ def bench(args, scan_path: Path, truth: dict) -> dict:
     detect_split = {name: edges[i + 1] - edges[i] for i, name in enumerate(stage_names) if i + 1 < len(edges)}
     say(f"  {len(targets)} targets in {det.seconds:.1f} s ("
         + ", ".join(f"{k} {v:.1f} s" for k, v in detect_split.items()) + ")")
+
+    say("voting path (no scanner pose) ...")
+    voting = voting_path(scan, site.sphere_diameter_m, args.voting_points)
+    say(f"  {voting['points']:,} points: {voting['spheres']} spheres in {voting['seconds']:.2f} s "
+        f"(cpu {voting['cpu_seconds']:.2f} s)")
 
     say("register ...")
     reg_err = None
@@ -436,7 +497,8 @@ def bench(args, scan_path: Path, truth: dict) -> dict:
             res = baseline_spheres(points, site.sphere_diameter_m / 2, args.voxel_m, seed=args.seed)
         say(f"  {len(res['centres'])} spheres in {base.seconds:.1f} s ("
             + ", ".join(f"{k} {v:.1f} s" for k, v in res["times"].items()) + ")")
-        baseline = {"seconds": base.seconds, "stages_s": res["times"], "voxel_m": args.voxel_m,
+        baseline = {"seconds": base.seconds, "cpu_seconds": base.cpu_seconds, "stages_s": res["times"],
+                    "voxel_m": args.voxel_m,
                     "points_after_voxel": res["n_down"], "planes_removed": res["n_planes"],
                     "points_after_planes": res["n_after_planes"], "clusters": res["n_clusters"],
                     "peak_rss_above_scan_bytes": base.peak - base.start,
@@ -450,16 +512,22 @@ def bench(args, scan_path: Path, truth: dict) -> dict:
         "memory_method": mem.method,
         "raw_arrays_bytes": raw_bytes,
         "rss_before_load_bytes": rss0,
-        "load": {"seconds": load.seconds, "peak_rss_above_start_bytes": load.peak - rss0,
-                 "rss_after_bytes": load.end - rss0},
-        "detect": {"seconds": det.seconds, "split_s": detect_split, "peak_rss_above_start_bytes": det.peak - rss0,
-                   "accuracy": found_acc},
+        "raw_read": raw,
+        "load": {"seconds": load_best[0], "cpu_seconds": load_best[1], "peak_rss_above_start_bytes": load.peak - rss0,
+                 "rss_after_bytes": load.end - rss0, "repeats": args.repeats},
+        "detect": {"seconds": det.seconds, "cpu_seconds": det.cpu_seconds, "split_s": detect_split,
+                   "peak_rss_above_start_bytes": det.peak - rss0, "accuracy": found_acc},
+        "voting_path": voting,
         "register": registration_out,
         "baseline": baseline,
-        "ratios": {"detect_over_load": det.seconds / load.seconds,
+        "ratios": {"load_over_raw_read": load_best[0] / raw["seconds"],
+                   "load_over_raw_read_cpu": load_best[1] / raw["cpu_seconds"],
+                   "detect_over_load": det.seconds / load_best[0],
                    "baseline_over_detect": baseline["seconds"] / det.seconds if baseline else None,
+                   "baseline_over_detect_cpu": baseline["cpu_seconds"] / det.cpu_seconds if baseline else None,
                    "peak_over_raw_arrays": ours_peak / raw_bytes},
-        "goals": {"detect_over_load_max": 1.0, "baseline_over_detect_min": 10.0, "peak_over_raw_arrays_max": 3.0},
+        "goals": {"load_over_raw_read_max": 1.5, "detect_over_load_max": 1.0, "baseline_over_detect_min": 10.0,
+                  "peak_over_raw_arrays_max": 3.0, "voting_path_seconds_max": 2.0},
     }
 
 
@@ -477,9 +545,16 @@ def table(r: dict) -> str:
     def row(name, sec, peak, note=""):
         lines.append(f"{name:<22}{sec:9.2f}{peak / gb:13.2f}{peak / raw:7.2f}  {note}")
 
-    row("load (read_scan)", r["load"]["seconds"], r["load"]["peak_rss_above_start_bytes"])
+    lines.append(f"{'raw read (pye57)':<22}{r['raw_read']['seconds']:9.2f}{'':>13}{'':>7}  cpu "
+                 f"{r['raw_read']['cpu_seconds']:.2f} s, best of {r['raw_read']['repeats']}")
+    row("load (read_scan)", r["load"]["seconds"], r["load"]["peak_rss_above_start_bytes"],
+        f"cpu {r['load']['cpu_seconds']:.2f} s, best of {r['load']['repeats']}; grid images built while reading")
     split = ", ".join(f"{k} {v:.2f}" for k, v in r["detect"]["split_s"].items())
-    row("detect (3 kinds)", r["detect"]["seconds"], r["detect"]["peak_rss_above_start_bytes"], split)
+    row("detect (3 kinds)", r["detect"]["seconds"], r["detect"]["peak_rss_above_start_bytes"],
+        f"cpu {r['detect']['cpu_seconds']:.2f} s; {split}")
+    v = r["voting_path"]
+    lines.append(f"{'voting (no pose)':<22}{v['seconds']:9.2f}{'':>13}{'':>7}  cpu {v['cpu_seconds']:.2f} s, "
+                 f"{v['points']:,} points, {v['spheres']} spheres")
     g = r["register"]
     note = (f"rms {g['rms_mm']:.2f} mm, error at fiducials {g['position_error_at_fiducials_mm']:.2f} mm / "
             f"{g['rotation_error_mrad']:.3f} mrad, matched {','.join(g['matched'])}" if g.get("rms_mm") is not None
@@ -489,12 +564,16 @@ def table(r: dict) -> str:
     if b:
         split = ", ".join(f"{k} {v:.2f}" for k, v in b["stages_s"].items())
         lines.append(f"{'baseline (open3d)':<22}{b['seconds']:9.2f}{b['peak_rss_above_scan_bytes'] / gb:13.2f}"
-                     f"{'':>7}  above the loaded scan; {split}")
+                     f"{'':>7}  above the loaded scan; cpu {b['cpu_seconds']:.2f} s; {split}")
     q = r["ratios"]
     lines += ["",
+              f"load / raw read    {q['load_over_raw_read']:6.2f}   (goal <= 1.5; cpu {q['load_over_raw_read_cpu']:.2f})",
               f"detect / load      {q['detect_over_load']:6.2f}   (goal <= 1)",
-              f"baseline / detect  {q['baseline_over_detect']:6.1f}   (goal >= 10)" if q["baseline_over_detect"]
+              f"baseline / detect  {q['baseline_over_detect']:6.1f}   (goal >= 10; cpu "
+              f"{q['baseline_over_detect_cpu']:.1f})" if q["baseline_over_detect"]
               else "baseline / detect     -   (baseline skipped)",
+              f"voting path        {r['voting_path']['seconds']:6.2f} s (goal < 2 s; cpu "
+              f"{r['voting_path']['cpu_seconds']:.2f} s)",
               f"peak / raw arrays  {q['peak_over_raw_arrays']:6.2f}   (goal < 3; load, detect and register)",
               "",
               f"{'accuracy':<22}{'found':>6}{'match':>6}{'miss':>5}{'false':>6}{'median mm':>10}{'max mm':>8}"]

@@ -4,6 +4,7 @@ With --json, print one JSON object:
 {"points": N, "scans": [{"name": ..., "points": N, "grid": [rows, cols] or null, "fields": [...],
 "T_file_scan": {"xyz_m": [...], "quat_xyzw": [...]}}]}
 where points count valid points only and T_file_scan maps the scan's own frame into the file frame.
+Reading a big file shows a progress bar on stderr (on a terminal, or every 10 s elsewhere); none with --json.
 """
 
 from __future__ import annotations
@@ -41,8 +42,11 @@ def run(args) -> int:
     import json
 
     from ..scan.read import read_scan
+    from .progress import Progress
 
-    scan = read_scan(args.scan, units=args.units)
+    bar = Progress(f"reading {args.scan}", enabled=not args.json)
+    scan = read_scan(args.scan, bar, units=args.units)
+    bar.close()
     summary = scan_summary(scan)
     if args.json:
         print(json.dumps(summary))

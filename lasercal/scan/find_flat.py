@@ -66,6 +66,9 @@ SECTOR_RADII = (0.05, 0.4)
 """The sector test uses points between these fractions of the size from the candidate centre ..."""
 SECTOR_MARGIN = 0.05
 """... and off the 45-deg lines between sectors by more than this fraction of the size (blurred edges)."""
+SECTOR_PLANE_GATE_M = 0.01
+"""The sector test keeps the points within this distance (or 4 out-of-plane stds of the candidate's region) of the
+region's plane (an occluder in front, the post, the background are off it)."""
 SECTOR_MIN_POINTS = 8
 """A sector with fewer points than this is taken as hidden (by an occluder, by dropouts) rather than tested on its
 own (its points still count in the pooled agreement)."""
@@ -134,12 +137,14 @@ def find_flat(ctx: PartContext, kind: str, size: float, opt: DetectOptions, repo
 
 
 class _Candidate:
-    """A candidate centre (local frame), its dark diagonal (checkerboards), grid pixel and estimated size."""
+    """A candidate centre (local frame), its dark diagonal (checkerboards), grid pixel, estimated size, and the
+    normal of the region(s) it came from."""
 
-    __slots__ = ("center", "diagonal", "pix", "size", "source")
+    __slots__ = ("center", "diagonal", "pix", "size", "source", "normal")
 
-    def __init__(self, center, diagonal, pix, size, source):
+    def __init__(self, center, diagonal, pix, size, source, normal=None):
         self.center, self.diagonal, self.pix, self.size, self.source = center, diagonal, pix, size, source
+        self.normal = normal
 
 
 class _Regions:
@@ -207,7 +212,7 @@ def _quadrant_candidates(reg: _Regions, size: float, ratio: float, opt: DetectOp
         if not PAIR_INTENSITY_RATIO[0] < (reg.intensity[a] + 1e-6) / (reg.intensity[b] + 1e-6) < PAIR_INTENSITY_RATIO[1]:
             continue
         out.append(_Candidate((reg.mean[a] + reg.mean[b]) / 2, dvec / dist, (reg.pix[a] + reg.pix[b]) / 2,
-                              float(np.clip(dist * np.sqrt(2), 2 * a_lo, 2 * a_hi)), "pair"))
+                              float(np.clip(dist * np.sqrt(2), 2 * a_lo, 2 * a_hi)), "pair", (reg.normal[a], max(reg.std[a, 0], reg.std[b, 0]))))
         paired.update((a, b))
     lone = [i for i in ids.tolist() if i not in paired]
     if lone:
@@ -216,7 +221,7 @@ def _quadrant_candidates(reg: _Regions, size: float, ratio: float, opt: DetectOp
             for corner, diagonal in _square_corners(reg.ctx.pts(pts_of[i]), reg.mean[i], reg.eigvec[i],
                                                     RECT_GROW_SPACINGS * reg.h_tilt[i]):
                 out.append(_Candidate(corner, diagonal, reg.pix[i], float(np.clip(2 * a_est[i], 2 * a_lo, 2 * a_hi)),
-                                      "corner"))
+                                      "corner", (reg.normal[i], reg.std[i, 0])))
     return out
 
 
@@ -271,7 +276,7 @@ def _fit_candidate(ctx: PartContext, kind: str, size: float, cand: _Candidate, s
     inten = ctx.intensity[w].astype(np.float64)
     pts = correct_range_bias(noise, ctx.pts(w), ctx.origin, inten)
     if kind == "checkerboard":
-        agree, sectors = _sector_agreement(pts, inten, cand.center, cand.diagonal, guess)
+        agree, sectors = _sector_agreement(pts, inten, cand.center, cand.diagonal, guess, cand.normal)
         if sectors < MIN_SECTORS or agree < QUADRANT_AGREEMENT_MIN:
             return reject("quadrant pattern", f"{sectors} of 4 sectors around it hold >= {SECTOR_MIN_POINTS} points, "
                                               f"the worst matches the pattern at {agree:.0%} (need >= {MIN_SECTORS} "
@@ -318,6 +323,10 @@ def _failed_test(f: planar.FlatFit, kind: str, c0, size: float, opt: DetectOptio
         return "contrast", (f"intensity contrast {f.contrast:.3f} <= {CONTRAST_MIN_NOISE:g} x the fit's RMS "
                             f"{f.rms_intensity:.3f}")
     if kind == "checkerboard":
+        if not f.quadrant_agreement >= QUADRANT_AGREEMENT_MIN:
+            return "quadrant pattern", (f"after the fit, only {f.quadrant_agreement:.0%} of one quadrant's points "
+                                        f"are on the side the saddle gives them (need >= "
+                                        f"{QUADRANT_AGREEMENT_MIN:.0%}): not four alternating quadrants")
         with_points = sum(c >= opt.min_quadrant_points for c in f.quadrant_counts)
         if with_points < MIN_QUADRANTS:
             return "quadrant points", (f"points per quadrant {list(f.quadrant_counts)}: {with_points} quadrants "
@@ -338,7 +347,8 @@ def _failed_test(f: planar.FlatFit, kind: str, c0, size: float, opt: DetectOptio
     return None
 
 
-def _sector_agreement(pts, intensity, c0, diag0, size: float) -> tuple[float, int]:
+def _sector_agreement(pts, intensity, c0, diag0, size: float, normal=None) -> tuple[float, int]:
+    # normal: (unit normal, out-of-plane std) of the candidate's region, or None (fit a plane here)
     """How well the points around ``c0`` match a quadrant pattern whose dark diagonal is ``diag0``.
 
     The points on the plane around ``c0`` (an occluder in front is left out), between SECTOR_RADII of the size and
@@ -347,14 +357,20 @@ def _sector_agreement(pts, intensity, c0, diag0, size: float) -> tuple[float, in
     fraction over the sectors that hold points, and how many sectors hold points (a sector hidden by an occluder
     holds none, a strip of one near the centre too few to be tested on its own: it counts in the pooled fraction).
     (0, 0) when fewer than 8 points qualify."""
-    dist = np.linalg.norm(pts - c0, axis=1)
-    near = dist < planar.CORE_RADIUS_FRACTION * size  # the centre's surroundings: mostly the target itself
-    plane = planar.fit_plane(pts[near]) if np.count_nonzero(near) >= 8 else None
-    if plane is None:
-        return 0.0, 0
-    pc, n, rms, _ = plane
-    on = np.abs((pts - pc) @ n) < max(5 * rms, planar.PLANE_GATE_M)  # not an occluder in front
-    rel = pts[on] - c0
+    rel_all = pts - c0
+    if normal is not None:  # the candidate's own region gives the plane (cheap: most candidates fail here)
+        n = np.asarray(normal[0], dtype=np.float64)
+        n = n / np.linalg.norm(n)
+        on = np.abs(rel_all @ n) < max(SECTOR_PLANE_GATE_M, 4 * float(normal[1]))
+    else:
+        dist = np.sqrt(np.einsum("ij,ij->i", rel_all, rel_all))
+        near = dist < planar.CORE_RADIUS_FRACTION * size  # the centre's surroundings: mostly the target itself
+        plane = planar.fit_plane(pts[near]) if np.count_nonzero(near) >= 8 else None
+        if plane is None:
+            return 0.0, 0
+        pc, n, rms, _ = plane
+        on = np.abs((pts - pc) @ n) < max(5 * rms, planar.PLANE_GATE_M)  # not an occluder in front
+    rel = rel_all[on]
     d = diag0 - (diag0 @ n) * n
     d /= np.linalg.norm(d)
     e = np.cross(n, d)

@@ -47,6 +47,8 @@ printed square (its corners are at 0.71), clear of the board's and the post's ed
 CORE_RADIUS_FRACTION = 0.2
 """The points within this fraction of the side from a candidate centre give the first plane, which the face points
 must lie on (an occluder in front covering part of the face is left out)."""
+QUADRANT_CHECK_POINTS = 5
+"""A quadrant with fewer points than this clear of the edges is not checked against the fitted saddle (hidden)."""
 MIXED_PIXEL_SPACINGS = 1.5
 """Points within this many spacings of an occluder's edge are left out of a flat fit (mixed pixels)."""
 FIT_RADIUS_FRACTION = 0.4
@@ -87,6 +89,8 @@ class FlatFit:
     dark_offset_m : checkerboard: how far behind the bright quadrants' plane the dark ones read, along the
         normal, metres (the scanner's range bias on dark surfaces; NaN when not measured)
     blur_m : fitted edge blur w, metres
+    quadrant_agreement : checkerboard: the smallest fraction, over its quadrants with points, of points (clear of
+        the edges) on the side of the mean intensity the fitted saddle gives them
     """
 
     center: np.ndarray
@@ -102,6 +106,7 @@ class FlatFit:
     size_m: float = float("nan")
     dark_offset_m: float = float("nan")
     blur_m: float = float("nan")
+    quadrant_agreement: float = float("nan")
 
 
 @dataclass(frozen=True)
@@ -329,8 +334,15 @@ def fit_checkerboard(points, intensity, size_m: float, center0, origin=None, dia
     d2 = np.array([-np.sin(th), np.cos(th)])
     xr = d1[0] * (x - x0) + d1[1] * (y - y0)
     yr = d2[0] * (x - x0) + d2[1] * (y - y0)
-    counts = tuple(int(np.count_nonzero((np.sign(xr) == sx) & (np.sign(yr) == sy)))
-                   for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1)))
+    quads = [(np.sign(xr) == sx) & (np.sign(yr) == sy) for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1))]
+    counts = tuple(int(np.count_nonzero(q)) for q in quads)
+    # each quadrant's points away from the edges must be on the side the fitted saddle says (an L-shaped corner of
+    # a dark square on a bright board fits a saddle too, with its fourth quadrant wrong)
+    clear_of_edges = (np.abs(xr) > 2 * blur1) & (np.abs(yr) > 2 * blur2)
+    matches = np.sign(I - m) == np.sign(A) * np.sign(xr) * np.sign(yr)
+    agreement = [float(np.mean(matches[q & clear_of_edges])) for q in quads
+                 if np.count_nonzero(q & clear_of_edges) >= QUADRANT_CHECK_POINTS]
+    quadrant_agreement = min(agreement) if agreement else float("nan")
     # Sampling limit (module docstring): the gap between the samples on the two sides of each edge line
     center = center0 + x0 * e1 + y0 * e2
     D1, D2 = d1[0] * e1 + d1[1] * e2, d2[0] * e1 + d2[1] * e2
@@ -358,7 +370,7 @@ def fit_checkerboard(points, intensity, size_m: float, center0, origin=None, dia
     size_fit = _fitted_side(rel_c @ D1, rel_c @ D2, intensity[on_target], m, A)
     return FlatFit(center=center, cov=cov, normal=n, n_points=int(len(x)), rms_m=rms_plane, rms_intensity=sigma_I,
                    contrast=float(abs(A)), incidence_deg=_incidence_deg(center, n, origin), quadrant_counts=counts,
-                   size_m=size_fit, dark_offset_m=dark_offset, blur_m=blur)
+                   size_m=size_fit, dark_offset_m=dark_offset, blur_m=blur, quadrant_agreement=quadrant_agreement)
 
 
 def _majority_plane(points, center, origin, gate_m: float = 0.004, tries: int = 64):
