@@ -145,7 +145,7 @@ def test_unfound_target_says_which_test_failed():
     scan, centre, _, _ = scan_target(p, 7)
     near, found, report = _found(scan, 0.2, centre, max_incidence_deg=45.0)
     assert not near
-    lines = [r.line() for r in report.rejections if np.linalg.norm(r.center - centre) < 0.05]
+    lines = [r.line() for r in report.rejections if np.linalg.norm(r.center - centre) < 0.1]
     assert any("incidence" in line and "> 45 deg" in line for line in lines), lines
 
 

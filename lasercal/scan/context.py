@@ -291,9 +291,11 @@ VIRTUAL_GRID_MIN_ROW_FILL = 0.5
 """An unorganised single-station cloud is re-gridded by beam angles only when at least this fraction of the rows of
 the grid holds points: a multi-beam LiDAR's rings, degrees apart at a fraction of a degree of azimuth step, are no
 grid (its rows would be mostly empty)."""
-RANGE_JUMP_STEPS = 3.0
+RANGE_JUMP_STEPS = 5.0
 """A range jump between neighbouring pixels is an edge when it exceeds this many times range * step (and 2 cm): a
-surface inclined up to 72 deg (tan = 3) stays one region."""
+surface inclined up to 79 deg (tan = 5) stays one region, beyond the flat targets' incidence limit and its margin
+(find_flat: regions seen more obliquely are no candidates, so a floor seen at grazing incidence, whose rows would
+otherwise split into square fragments, costs nothing)."""
 
 
 def _grid_regions(ctx: PartContext) -> dict:

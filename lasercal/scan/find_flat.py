@@ -125,26 +125,41 @@ def find_flat(ctx: PartContext, kind: str, size: float, opt: DetectOptions, repo
         return []
     regions = _Regions(ctx, labels, sel, pix_rc, n_labels, spacing_of, opt)
     if kind == "checkerboard":
-        candidates = _quadrant_candidates(regions, size, ratio, opt)
+        candidates = _quadrant_candidates(regions, size, ratio, opt, report)
     else:
-        candidates = _disk_candidates(regions, size, opt)
+        candidates = _disk_candidates(regions, size, opt, report)
     found = []
+    areas: dict[int, tuple] = {}  # the corners of one region share one neighbourhood gather
     for cand in candidates:
-        f = _fit_candidate(ctx, kind, size, cand, spacing_of(cand.center), opt, report)
+        area = None
+        if cand.group is not None:
+            if cand.group not in areas:
+                areas[cand.group] = _gather(ctx, cand.group_center, cand.group_reach, cand.pix, opt)
+            area = areas[cand.group]
+        f = _fit_candidate(ctx, kind, size, cand, spacing_of(cand.center), opt, report, area)
         if f is not None:
             found.append(f)
     return dedupe(found, size / 4)
+
+
+def _gather(ctx: PartContext, center, reach: float, pix, opt: DetectOptions):
+    """(indices, points corrected for the dark range bias, intensities) within ``reach`` of ``center``."""
+    w = _neighbourhood(ctx, center, reach, pix)
+    inten = ctx.intensity[w].astype(np.float64)
+    return w, correct_range_bias(opt.noise, ctx.pts(w), ctx.origin, inten), inten
 
 
 class _Candidate:
     """A candidate centre (local frame), its dark diagonal (checkerboards), grid pixel, estimated size, and the
     normal of the region(s) it came from."""
 
-    __slots__ = ("center", "diagonal", "pix", "size", "source", "normal")
+    __slots__ = ("center", "diagonal", "pix", "size", "source", "normal", "group", "group_center", "group_reach")
 
-    def __init__(self, center, diagonal, pix, size, source, normal=None):
+    def __init__(self, center, diagonal, pix, size, source, normal=None, group=None, group_center=None,
+                 group_reach=0.0):
         self.center, self.diagonal, self.pix, self.size, self.source = center, diagonal, pix, size, source
         self.normal = normal
+        self.group, self.group_center, self.group_reach = group, group_center, group_reach
 
 
 class _Regions:
@@ -178,7 +193,8 @@ class _Regions:
 
 # --- candidates ----------------------------------------------------------------------------------------------------
 
-def _quadrant_candidates(reg: _Regions, size: float, ratio: float, opt: DetectOptions) -> list[_Candidate]:
+def _quadrant_candidates(reg: _Regions, size: float, ratio: float, opt: DetectOptions,
+                         report: DetectReport) -> list[_Candidate]:
     """Candidate centres of quadrant targets: pairs of dark squares a diagonal apart, and corners of lone ones."""
     s = reg.std
     # a square's side from its wide std (also for a half-hidden square): a region is the edge-free core, one
@@ -193,6 +209,7 @@ def _quadrant_candidates(reg: _Regions, size: float, ratio: float, opt: DetectOp
               & (reg.count >= opt.min_quadrant_points)
               & (np.maximum(a_est, size / 2) / reg.h_tilt >= opt.min_quadrant_spacings))
     square[0] = False
+    square &= _incidence_ok(reg, square, "checkerboard", opt, report)
     ids = np.flatnonzero(square)
     out, paired = [], set()
     diag_max = PAIR_DIAGONAL_RANGE[1] * np.sqrt(2) * a_hi
@@ -214,15 +231,46 @@ def _quadrant_candidates(reg: _Regions, size: float, ratio: float, opt: DetectOp
         out.append(_Candidate((reg.mean[a] + reg.mean[b]) / 2, dvec / dist, (reg.pix[a] + reg.pix[b]) / 2,
                               float(np.clip(dist * np.sqrt(2), 2 * a_lo, 2 * a_hi)), "pair", (reg.normal[a], max(reg.std[a, 0], reg.std[b, 0]))))
         paired.update((a, b))
-    lone = [i for i in ids.tolist() if i not in paired]
+    # a lone square gives corners only when it is a whole quadrant's worth of points (4 spacings a side): the tiny
+    # cores a coarse or grazing sampling leaves are paired or nothing
+    lone = [i for i in ids.tolist() if i not in paired and reg.count[i] >= opt.min_quadrant_spacings ** 2]
     if lone:
         pts_of = reg.points_of(lone)
         for i in lone:
-            for corner, diagonal in _square_corners(reg.ctx.pts(pts_of[i]), reg.mean[i], reg.eigvec[i],
-                                                    RECT_GROW_SPACINGS * reg.h_tilt[i]):
-                out.append(_Candidate(corner, diagonal, reg.pix[i], float(np.clip(2 * a_est[i], 2 * a_lo, 2 * a_hi)),
-                                      "corner", (reg.normal[i], reg.std[i, 0])))
+            guess = float(np.clip(2 * a_est[i], 2 * a_lo, 2 * a_hi))
+            corners = _square_corners(reg.ctx.pts(pts_of[i]), reg.mean[i], reg.eigvec[i],
+                                      RECT_GROW_SPACINGS * reg.h_tilt[i])
+            reach = max((np.linalg.norm(c - reg.mean[i]) for c, _ in corners), default=0.0) + QUADRANT_REACH * guess
+            for corner, diagonal in corners:
+                out.append(_Candidate(corner, diagonal, reg.pix[i], guess, "corner", (reg.normal[i], reg.std[i, 0]),
+                                      group=i, group_center=reg.mean[i], group_reach=reach))
     return out
+
+
+INCIDENCE_MARGIN_DEG = 5.0
+"""Regions seen more obliquely than max_incidence_deg plus this margin are no candidates (the floor, far off: its
+rows split into square fragments at grazing incidence); the fit's own incidence test decides near the limit."""
+
+
+def _incidence_ok(reg: "_Regions", keep, kind: str, opt: DetectOptions, report: DetectReport) -> np.ndarray:
+    """(L,) bool: regions seen within the incidence limit (and margin); the others among ``keep`` are reported."""
+    inc = _region_incidence_deg(reg)
+    ok = inc <= opt.max_incidence_deg + INCIDENCE_MARGIN_DEG
+    # reported for regions of a quadrant's worth of points (the fragments of a floor at grazing incidence are many)
+    for i in np.flatnonzero(keep & ~ok & (reg.count >= opt.min_quadrant_spacings ** 2)):
+        report.reject(kind, reg.ctx.index, reg.ctx.to_file(reg.mean[i]), "incidence",
+                      f"a region of the target's size seen at {inc[i]:.1f} deg > {opt.max_incidence_deg:g} deg "
+                      f"(max_incidence_deg) + {INCIDENCE_MARGIN_DEG:g}")
+    return ok
+
+
+def _region_incidence_deg(reg: "_Regions") -> np.ndarray:
+    """(L,) incidence of each region's plane (0 when the station is unknown)."""
+    if reg.ctx.origin is None:
+        return np.zeros(len(reg.mean))
+    ray = reg.mean - reg.ctx.origin
+    cos = np.abs(np.einsum("ij,ij->i", ray, reg.normal)) / np.maximum(np.linalg.norm(ray, axis=1), 1e-9)
+    return np.degrees(np.arccos(np.clip(cos, 0.0, 1.0)))
 
 
 def _square_corners(points, mean, eigvec, grow_m: float) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -247,21 +295,23 @@ def _square_corners(points, mean, eigvec, grow_m: float) -> list[tuple[np.ndarra
     return out
 
 
-def _disk_candidates(reg: _Regions, size: float, opt: DetectOptions) -> list[_Candidate]:
+def _disk_candidates(reg: _Regions, size: float, opt: DetectOptions, report: DetectReport) -> list[_Candidate]:
     expected_std = (size / 2) / 2
     resolved = size / reg.h_tilt >= opt.min_disk_spacings
     blob = planar.blob_kind(reg.eigval, expected_std,
                             sampled_min_std_m=planar.sampled_min_std("disk", size, reg.h_tilt),
                             spacing_m=reg.h_tilt) & (reg.count >= opt.min_quadrant_points) & resolved
     blob[0] = False
+    blob &= _incidence_ok(reg, blob, "circle", opt, report)
     return [_Candidate(reg.mean[i], None, reg.pix[i], size, "region") for i in np.flatnonzero(blob)]
 
 
 # --- fit and tests -------------------------------------------------------------------------------------------------
 
 def _fit_candidate(ctx: PartContext, kind: str, size: float, cand: _Candidate, spacing: float, opt: DetectOptions,
-                   report: DetectReport) -> Found | None:
-    """Fit one candidate and test it; a Found, or None with the failed test in ``report``."""
+                   report: DetectReport, area=None) -> Found | None:
+    """Fit one candidate and test it; a Found, or None with the failed test in ``report``. ``area``: a gathered
+    neighbourhood (:func:`_gather`) that holds the candidate's."""
     noise = opt.noise
 
     def reject(test, detail, center=cand.center):
@@ -270,11 +320,13 @@ def _fit_candidate(ctx: PartContext, kind: str, size: float, cand: _Candidate, s
 
     guess = cand.size
     reach = (QUADRANT_REACH if kind == "checkerboard" else DISK_REACH) * guess
-    w = _neighbourhood(ctx, cand.center, reach, cand.pix)
+    if area is None:
+        w, pts, inten = _gather(ctx, cand.center, reach, cand.pix, opt)
+    else:
+        near = np.einsum("ij,ij->i", area[1] - cand.center, area[1] - cand.center) < reach * reach
+        w, pts, inten = area[0][near], area[1][near], area[2][near]
     if len(w) < MIN_NEIGHBOURHOOD_POINTS:
         return reject("points", f"{len(w)} points within {reach * 1000:.0f} mm (need >= {MIN_NEIGHBOURHOOD_POINTS})")
-    inten = ctx.intensity[w].astype(np.float64)
-    pts = correct_range_bias(noise, ctx.pts(w), ctx.origin, inten)
     if kind == "checkerboard":
         agree, sectors = _sector_agreement(pts, inten, cand.center, cand.diagonal, guess, cand.normal)
         if sectors < MIN_SECTORS or agree < QUADRANT_AGREEMENT_MIN:
