@@ -70,6 +70,8 @@ MIN_EDGE_EVIDENCE = 9.0
 """... and better than two planes (an edge or a corner) by this chi-square (3 sigma: a second line of defence behind
 the isolation test, which keeps edges out where the station is known; two planes bent over a few scan lines
 approximate a small cap)."""
+EVIDENCE_POINTS = 512
+"""At most this many inliers (strided) enter the sphere-against-plane(s) comparisons."""
 EVIDENCE_CLIP_SIGMAS = 2.5
 """In the model comparisons a point costs at most this many sigmas squared (a few points of another surface must
 not let a sphere win by bending towards them)."""
@@ -279,14 +281,17 @@ def _failed_test(ctx, fit, pts, nbhd, radius, opt: DetectOptions, grid: bool) ->
     if sig > MAX_SIGMA_FRACTION * radius:
         return "sigma", f"sqrt(trace(cov)) {sig * 1000:.1f} mm > {MAX_SIGMA_FRACTION:g} x the radius"
     inl = pts[fit.inliers]
-    evidence, n_need = _evidence_over_plane(inl, fit.center, radius, max(fit.sigma0_m, opt.range_sigma_m))
+    # the model comparisons on at most EVIDENCE_POINTS (strided): a true sphere's gain grows with its points, and a
+    # few hundred of a dense cap already give thousands
+    sub = _strided(inl, EVIDENCE_POINTS)
+    evidence, n_need = _evidence_over_plane(sub, fit.center, radius, max(fit.sigma0_m, opt.range_sigma_m))
     if evidence < MIN_EVIDENCE:
-        return "not a plane", (f"{len(inl)} points fit a plane nearly as well as the sphere (chi-square gain "
+        return "not a plane", (f"{len(sub)} points fit a plane nearly as well as the sphere (chi-square gain "
                                f"{evidence:.1f} < {MIN_EVIDENCE:g}; at {max(fit.sigma0_m, opt.range_sigma_m) * 1000:.0f} mm "
                                f"noise a {2000 * radius:.0f} mm sphere needs ~{n_need:.0f} points on its cap)")
-    edge = _evidence_over_edge(inl, fit.center, radius, max(fit.sigma0_m, opt.range_sigma_m))
+    edge = _evidence_over_edge(sub, fit.center, radius, max(fit.sigma0_m, opt.range_sigma_m))
     if edge < MIN_EDGE_EVIDENCE:
-        return "not an edge", (f"two planes (an edge, a corner) fit its {len(inl)} points nearly as well as the "
+        return "not an edge", (f"two planes (an edge, a corner) fit its {len(sub)} points nearly as well as the "
                                f"sphere (chi-square gain {edge:.1f} < {MIN_EDGE_EVIDENCE:g})")
     normals = (inl - fit.center) / radius
     mean_normal = normals.mean(axis=0)

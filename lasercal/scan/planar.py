@@ -54,6 +54,9 @@ MIXED_PIXEL_SPACINGS = 1.5
 FIT_RADIUS_FRACTION = 0.4
 """The saddle is fitted to the points within this fraction of the side from the centre (the inscribed disk of the
 pattern, less a margin for the blur at its outer edge)."""
+DARK_OFFSET_SIGNIFICANCE = 3.0
+"""The bright quadrants alone give the plane only when the dark ones lie measurably off it (this many sigmas of the
+offset's estimate); otherwise all face points do (twice the points)."""
 BRIGHT_PLANE_MIN_POINTS = 12
 """Fewer bright face points than this and the plane is fitted to all face points (the dark range bias then averages
 in; the offset is not measured)."""
@@ -317,8 +320,15 @@ def fit_checkerboard(points, intensity, size_m: float, center0, origin=None, dia
         plain = least_squares(_saddle_residuals, p1, jac=_saddle_jac, args=(x, y, I), method="trf", bounds=bounds,
                               x_scale=scale)
         huber_c = _huber_threshold(plain.fun)
-        best = least_squares(_saddle_residuals, plain.x, jac=_saddle_jac, args=(x, y, I), method="trf",
-                             bounds=bounds, x_scale=scale, loss="huber", f_scale=huber_c)
+        best = plain
+        if np.any(plain.x[5:] > w_lo + np.log(UNRESOLVED_BLUR_FACTOR)):
+            # a blurred edge has mixed pixels, some far off the model: a robust refit. A sharp edge's samples
+            # either side carry its position, and a robust cost would discount exactly those.
+            best = least_squares(_saddle_residuals, plain.x, jac=_saddle_jac, args=(x, y, I), method="trf",
+                                 bounds=bounds, x_scale=scale, loss="huber", f_scale=huber_c,
+                                 max_nfev=HUBER_MAX_EVALUATIONS)
+        else:
+            huber_c = None
     except ValueError:
         return FitFailure("saddle fit", "the intensity saddle model did not fit")
     x0, y0, th, m, A, logw1, logw2 = best.x
@@ -347,7 +357,17 @@ def fit_checkerboard(points, intensity, size_m: float, center0, origin=None, dia
     center = center0 + x0 * e1 + y0 * e2
     D1, D2 = d1[0] * e1 + d1[1] * e2, d2[0] * e1 + d2[1] * e2
     W1, W2 = _spacing_across(spacing_m, D1, center, origin), _spacing_across(spacing_m, D2, center, origin)
+    # a sharp edge (its blur not resolved) lies anywhere in the gap between the samples seen on its two sides: the
+    # middle of the gap is the best place for it (the tanh at its lower bound need not be there)
+    side = np.sign(A) * np.sign(I - m)
     blur_lo = float(np.exp(w_lo))
+    shift = np.zeros(2)
+    for axis, (across, along, blur_k) in enumerate(((xr, yr, blur1), (yr, xr, blur2))):
+        if blur_k <= UNRESOLVED_BLUR_FACTOR * blur_lo:
+            shift += _mid_gap(across, along, side, size_m) * (d1 if axis == 0 else d2)
+    if np.any(shift):
+        x0, y0 = x0 + shift[0], y0 + shift[1]
+        center = center0 + x0 * e1 + y0 * e2
     resolved = (blur1 > UNRESOLVED_BLUR_FACTOR * blur_lo, blur2 > UNRESOLVED_BLUR_FACTOR * blur_lo)
     if any(resolved) and not all(resolved):
         # the scanner's spot blurs this target, though one edge's blur is not resolved by its samples: that edge
@@ -434,8 +454,17 @@ def _reference_plane(points, intensity, origin):
         if plane is not None:
             pc, n, rms, inl = plane
             n = _facing(n, pc, origin)
-            behind = -float(np.median((points[dark] - pc) @ n))
-            return pc, n, rms, points[bright][inl], intensity[bright][inl], behind
+            d_dark = (points[dark] - pc) @ n
+            behind = -float(np.median(d_dark))
+            # no measurable offset (within 3 sigma of its estimate): the dark points are as good, use them all
+            spread = 1.4826 * float(np.median(np.abs(d_dark + behind)))
+            if abs(behind) > DARK_OFFSET_SIGNIFICANCE * np.hypot(spread / np.sqrt(len(d_dark)),
+                                                                 rms / np.sqrt(np.count_nonzero(inl))):
+                return pc, n, rms, points[bright][inl], intensity[bright][inl], behind
+            allp = fit_plane(points)
+            if allp is not None:
+                pc, n, rms, inl = allp
+                return pc, _facing(n, pc, origin), rms, points[inl], intensity[inl], behind
     plane = fit_plane(points)
     if plane is None:
         return None
@@ -465,6 +494,19 @@ def _fitted_side(along1, along2, intensity, m, A) -> float:
     return float(rho[k - 1] + rho[k])  # twice the midpoint
 
 
+def _mid_gap(across, along, side, size_m) -> float:
+    """Midpoint of the gap, across the edge line ``across = 0``, between the points seen on its two sides (``side``
+    (N,) +1/-1 from the intensity; the side of ``across`` it implies flips with ``along``); 0 when there is none."""
+    near = (np.abs(along) > 0.05 * size_m) & (np.abs(across) < 0.1 * size_m)
+    implied = side[near] * np.sign(along[near])
+    a = across[near]
+    pos, neg = a[implied > 0], a[implied < 0]
+    if len(pos) == 0 or len(neg) == 0:
+        return 0.0
+    lo, hi = np.max(neg), np.min(pos)
+    return float((lo + hi) / 2) if hi > lo else 0.0
+
+
 def _spacing_across(spacing_m: float, direction, center, origin) -> float:
     """Point spacing on a plane along the in-plane unit ``direction`` at ``center``: the spacing at normal
     incidence ``spacing_m`` stretched by 1 / sin(angle between the direction and the ray) (unknown ray: as is)."""
@@ -491,6 +533,11 @@ def _edge_noise_var(across, resid, blur: float, W: float, A: float) -> float:
 HUBER_SIGMAS = 3.0
 """Intensity residuals beyond this many robust sigmas (1.4826 MAD) get a linear, not quadratic, cost in the edge
 fits: mixed pixels far off the model (a spot on two surfaces at once) must not pull the centre."""
+
+
+HUBER_MAX_EVALUATIONS = 25
+"""The robust refit starts from the least-squares solution; a few mixed pixels move it in a few steps (the trf
+iterations' step-size control otherwise crawls at the end)."""
 
 
 def _huber_threshold(resid) -> float:
@@ -592,8 +639,12 @@ def fit_disk(points, intensity, diameter_m: float, center0, origin=None, spacing
         res = least_squares(_disk_residuals, np.array(p0), jac=_disk_jac, args=(x, y, I, R), method="trf",
                             bounds=(lo, hi), x_scale=scale)
         huber_c = _huber_threshold(res.fun)
-        res = least_squares(_disk_residuals, res.x, jac=_disk_jac, args=(x, y, I, R), method="trf",
-                            bounds=(lo, hi), x_scale=scale, loss="huber", f_scale=huber_c)
+        if fit_radius or res.x[4] <= w_lo + np.log(UNRESOLVED_BLUR_FACTOR):
+            huber_c = None  # the size check needs no robust refit, and a sharp edge none (see fit_checkerboard)
+        else:
+            res = least_squares(_disk_residuals, res.x, jac=_disk_jac, args=(x, y, I, R), method="trf",
+                                bounds=(lo, hi), x_scale=scale, loss="huber", f_scale=huber_c,
+                                max_nfev=HUBER_MAX_EVALUATIONS)
     except ValueError:
         return FitFailure("edge fit", "the disk's intensity edge model did not fit")
     x0, y0, a, b, logw = res.x[:5]
