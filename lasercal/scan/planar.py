@@ -54,9 +54,6 @@ MIXED_PIXEL_SPACINGS = 1.5
 FIT_RADIUS_FRACTION = 0.4
 """The saddle is fitted to the points within this fraction of the side from the centre (the inscribed disk of the
 pattern, less a margin for the blur at its outer edge)."""
-DARK_OFFSET_SIGNIFICANCE = 3.0
-"""The bright quadrants alone give the plane only when the dark ones lie measurably off it (this many sigmas of the
-offset's estimate); otherwise all face points do (twice the points)."""
 BRIGHT_PLANE_MIN_POINTS = 12
 """Fewer bright face points than this and the plane is fitted to all face points (the dark range bias then averages
 in; the offset is not measured)."""
@@ -362,9 +359,9 @@ def fit_checkerboard(points, intensity, size_m: float, center0, origin=None, dia
     side = np.sign(A) * np.sign(I - m)
     blur_lo = float(np.exp(w_lo))
     shift = np.zeros(2)
-    for axis, (across, along, blur_k) in enumerate(((xr, yr, blur1), (yr, xr, blur2))):
-        if blur_k <= UNRESOLVED_BLUR_FACTOR * blur_lo:
-            shift += _mid_gap(across, along, side, size_m) * (d1 if axis == 0 else d2)
+    sharp = blur1 <= UNRESOLVED_BLUR_FACTOR * blur_lo and blur2 <= UNRESOLVED_BLUR_FACTOR * blur_lo
+    if sharp:  # no edge of the target is blurred: the scanner's spot is below its sampling (else see below)
+        shift = _mid_gap(xr, yr, side, size_m) * d1 + _mid_gap(yr, xr, side, size_m) * d2
     if np.any(shift):
         x0, y0 = x0 + shift[0], y0 + shift[1]
         center = center0 + x0 * e1 + y0 * e2
@@ -456,15 +453,9 @@ def _reference_plane(points, intensity, origin):
             n = _facing(n, pc, origin)
             d_dark = (points[dark] - pc) @ n
             behind = -float(np.median(d_dark))
-            # no measurable offset (within 3 sigma of its estimate): the dark points are as good, use them all
-            spread = 1.4826 * float(np.median(np.abs(d_dark + behind)))
-            if abs(behind) > DARK_OFFSET_SIGNIFICANCE * np.hypot(spread / np.sqrt(len(d_dark)),
-                                                                 rms / np.sqrt(np.count_nonzero(inl))):
-                return pc, n, rms, points[bright][inl], intensity[bright][inl], behind
-            allp = fit_plane(points)
-            if allp is not None:
-                pc, n, rms, inl = allp
-                return pc, _facing(n, pc, origin), rms, points[inl], intensity[inl], behind
+            # the plane of the bright quadrants only: the dark ones' offset is the scanner's bias, and moving them
+            # back by their own measured offset would add nothing to the plane's offset but a false confidence
+            return pc, n, rms, points[bright][inl], intensity[bright][inl], behind
     plane = fit_plane(points)
     if plane is None:
         return None
