@@ -270,7 +270,7 @@ MM_EXTENT_MIN = 2000.0
 """Extent (file units) above which a terrestrial scan cannot be in metres unless its points are dense."""
 MM_SPACING_MIN = 0.5
 """Median nearest-neighbour spacing (file units) above which such a wide scan is taken to be in millimetres."""
-_MM_EXTENT_SAMPLE = 200_000
+_MM_EXTENT_SAMPLE = 100_000
 """Points sampled for the robust extent of :func:`looks_like_millimetres`."""
 
 
@@ -297,7 +297,7 @@ def looks_like_millimetres(points, *, seed: int = 0) -> tuple[bool, float, float
     if n < 2:
         return False, 0.0, 0.0
     rng = np.random.default_rng(seed)
-    # 200 000 points put 200 in each 0.1 % tail: the extent to a fraction of a percent, in ~10 ms at any size
+    # 100 000 points put 100 in each 0.1 % tail: the extent to a fraction of a percent, in ~5 ms at any size
     sample = points[rng.integers(0, n, _MM_EXTENT_SAMPLE)] if n > _MM_EXTENT_SAMPLE else points
     lo, hi = np.percentile(sample, [0.1, 99.9], axis=0)
     extent = float(np.linalg.norm(hi - lo))
@@ -640,9 +640,10 @@ def _read_e57_scan(node, index: int, path: Path, out: np.ndarray, libe57, progre
                 out[a:b] = local.T
             else:
                 # float64 throughout: a UTM-sized t keeps sub-micrometre precision. The product goes into a
-                # contiguous (3, m) scratch (BLAS into the strided view out[a:b].T is ~20x slower), then one copy.
+                # contiguous (3, m) scratch (into the strided view out[a:b].T it is ~20x slower), then one copy;
+                # einsum, not matmul: BLAS spends more on threading a (3, 3) @ (3, m) product than on the product.
                 xyz = xyz_file[:, :m]
-                np.matmul(R, local, out=xyz)
+                np.einsum("ij,jk->ik", R, local, out=xyz)
                 for k in range(3):
                     xyz[k] += t[k]
                 out[a:b] = xyz.T
