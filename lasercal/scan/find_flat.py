@@ -438,9 +438,12 @@ def _sector_agreement(pts, intensity, c0, diag0, size: float, normal=None) -> tu
     matches = dark == along
     sector = np.where(along, np.where(x > 0, 0, 1), np.where(y > 0, 2, 3))
     fractions, kinds = [float(np.mean(matches))], set()
+    # a sector is tested on its own with SECTOR_MIN_POINTS, or an eighth of the points on a coarse scan (whose
+    # quadrants hold only a few each)
+    min_points = max(3, min(SECTOR_MIN_POINTS, len(matches) // 8))
     for k in range(4):
         in_k = sector == k
-        if np.count_nonzero(in_k) >= SECTOR_MIN_POINTS:
+        if np.count_nonzero(in_k) >= min_points:
             fractions.append(float(np.mean(matches[in_k])))
             kinds.add(k < 2)
     n_tested = len(fractions) - 1
