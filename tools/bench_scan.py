@@ -452,10 +452,13 @@ def bench(args, scan_path: Path, truth: dict) -> dict:
     say("detect ...")
     marks = []
     with PeakRSS() as det:
-        targets = detect_targets(scan, specs, progress=lambda done, total: marks.append(time.perf_counter()))
+        targets = detect_targets(scan, specs, progress=lambda done, total: marks.append(
+            (time.perf_counter(), time.process_time())))
     stage_names = ["grid"] + kinds
-    edges = [det.t0] + marks
-    detect_split = {name: edges[i + 1] - edges[i] for i, name in enumerate(stage_names) if i + 1 < len(edges)}
+    edges = [(det.t0, det.c0)] + marks
+    detect_split = {name: edges[i + 1][0] - edges[i][0] for i, name in enumerate(stage_names) if i + 1 < len(edges)}
+    detect_split_cpu = {name: edges[i + 1][1] - edges[i][1] for i, name in enumerate(stage_names)
+                        if i + 1 < len(edges)}
     say(f"  {len(targets)} targets in {det.seconds:.1f} s ("
         + ", ".join(f"{k} {v:.1f} s" for k, v in detect_split.items()) + ")")
 
@@ -516,6 +519,7 @@ def bench(args, scan_path: Path, truth: dict) -> dict:
         "load": {"seconds": load_best[0], "cpu_seconds": load_best[1], "peak_rss_above_start_bytes": load.peak - rss0,
                  "rss_after_bytes": load.end - rss0, "repeats": args.repeats},
         "detect": {"seconds": det.seconds, "cpu_seconds": det.cpu_seconds, "split_s": detect_split,
+                   "split_cpu_s": detect_split_cpu,
                    "peak_rss_above_start_bytes": det.peak - rss0, "accuracy": found_acc},
         "voting_path": voting,
         "register": registration_out,
@@ -550,8 +554,9 @@ def table(r: dict) -> str:
     row("load (read_scan)", r["load"]["seconds"], r["load"]["peak_rss_above_start_bytes"],
         f"cpu {r['load']['cpu_seconds']:.2f} s, best of {r['load']['repeats']}; grid images built while reading")
     split = ", ".join(f"{k} {v:.2f}" for k, v in r["detect"]["split_s"].items())
+    split_cpu = ", ".join(f"{k} {v:.2f}" for k, v in r["detect"]["split_cpu_s"].items())
     row("detect (3 kinds)", r["detect"]["seconds"], r["detect"]["peak_rss_above_start_bytes"],
-        f"cpu {r['detect']['cpu_seconds']:.2f} s; {split}")
+        f"{split}; cpu {r['detect']['cpu_seconds']:.2f} s: {split_cpu}")
     v = r["voting_path"]
     lines.append(f"{'voting (no pose)':<22}{v['seconds']:9.2f}{'':>13}{'':>7}  cpu {v['cpu_seconds']:.2f} s, "
                  f"{v['points']:,} points, {v['spheres']} spheres")
