@@ -572,7 +572,8 @@ def table(r: dict) -> str:
                      f"{'':>7}  above the loaded scan; cpu {b['cpu_seconds']:.2f} s; {split}")
     q = r["ratios"]
     lines += ["",
-              f"load / raw read    {q['load_over_raw_read']:6.2f}   (goal <= 1.5; cpu {q['load_over_raw_read_cpu']:.2f})",
+              f"load / raw read    {q['load_over_raw_read']:6.2f}   "
+              f"(goal <= 1.5; cpu {q['load_over_raw_read_cpu']:.2f})",
               f"detect / load      {q['detect_over_load']:6.2f}   (goal <= 1)",
               f"baseline / detect  {q['baseline_over_detect']:6.1f}   (goal >= 10; cpu "
               f"{q['baseline_over_detect_cpu']:.1f})" if q["baseline_over_detect"]

@@ -162,7 +162,8 @@ class PartContext:
             row, col = col, row
             images = GridImages(index=np.ascontiguousarray(images.index.T),
                                 range_m=np.ascontiguousarray(images.range_m.T),
-                                intensity=None if images.intensity is None else np.ascontiguousarray(images.intensity.T))
+                                intensity=(None if images.intensity is None
+                                           else np.ascontiguousarray(images.intensity.T)))
         idx = images.index
         step_row = _median_step(idx, lambda k: self._range_el_az(k)[1], axis=0)
         step_col = _median_step(idx, lambda k: self._range_el_az(k)[2], axis=1, wrap=True)

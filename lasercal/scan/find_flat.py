@@ -226,10 +226,12 @@ def _quadrant_candidates(reg: _Regions, size: float, ratio: float, opt: DetectOp
             continue
         if abs(dvec @ reg.normal[a]) > PAIR_MAX_OUT_OF_PLANE * dist:
             continue
-        if not PAIR_INTENSITY_RATIO[0] < (reg.intensity[a] + 1e-6) / (reg.intensity[b] + 1e-6) < PAIR_INTENSITY_RATIO[1]:
+        ratio = (reg.intensity[a] + 1e-6) / (reg.intensity[b] + 1e-6)
+        if not PAIR_INTENSITY_RATIO[0] < ratio < PAIR_INTENSITY_RATIO[1]:
             continue
         out.append(_Candidate((reg.mean[a] + reg.mean[b]) / 2, dvec / dist, (reg.pix[a] + reg.pix[b]) / 2,
-                              float(np.clip(dist * np.sqrt(2), 2 * a_lo, 2 * a_hi)), "pair", (reg.normal[a], max(reg.std[a, 0], reg.std[b, 0]))))
+                              float(np.clip(dist * np.sqrt(2), 2 * a_lo, 2 * a_hi)), "pair",
+                              (reg.normal[a], max(reg.std[a, 0], reg.std[b, 0]))))
         paired.update((a, b))
     # a lone square gives corners only when it is a whole quadrant's worth of points (4 spacings a side): the tiny
     # cores a coarse or grazing sampling leaves are paired or nothing

@@ -218,7 +218,8 @@ def _planar_patch(pts: np.ndarray, opt: DetectOptions) -> bool:
         return False
     rel = pts - pts.mean(axis=0)
     n = np.linalg.svd(rel, full_matrices=False)[2][2]
-    return np.count_nonzero(np.abs(rel @ n) < PLANAR_PATCH_SIGMAS * opt.range_sigma_m) >= PLANAR_PATCH_FRACTION * len(pts)
+    on_plane = np.abs(rel @ n) < PLANAR_PATCH_SIGMAS * opt.range_sigma_m
+    return np.count_nonzero(on_plane) >= PLANAR_PATCH_FRACTION * len(pts)
 
 
 PLANAR_PATCH_SIGMAS = 3.0
@@ -287,7 +288,8 @@ def _failed_test(ctx, fit, pts, nbhd, radius, opt: DetectOptions, grid: bool) ->
     evidence, n_need = _evidence_over_plane(sub, fit.center, radius, max(fit.sigma0_m, opt.range_sigma_m))
     if evidence < MIN_EVIDENCE:
         return "not a plane", (f"{len(sub)} points fit a plane nearly as well as the sphere (chi-square gain "
-                               f"{evidence:.1f} < {MIN_EVIDENCE:g}; at {max(fit.sigma0_m, opt.range_sigma_m) * 1000:.0f} mm "
+                               f"{evidence:.1f} < {MIN_EVIDENCE:g}; "
+                               f"at {max(fit.sigma0_m, opt.range_sigma_m) * 1000:.0f} mm "
                                f"noise a {2000 * radius:.0f} mm sphere needs ~{n_need:.0f} points on its cap)")
     edge = _evidence_over_edge(sub, fit.center, radius, max(fit.sigma0_m, opt.range_sigma_m))
     if edge < MIN_EDGE_EVIDENCE:

@@ -145,4 +145,5 @@ def sandwich_cov(jac: np.ndarray, resid: np.ndarray, n_params: int, huber_c: flo
     return H_inv @ meat @ H_inv * (n / max(n - n_params, 1))
 
 
-__all__ = ["TlsNoise", "correct_range_bias", "floor_cov", "footprint_m", "point_range_sigma", "sandwich_cov", "scale_up"]
+__all__ = ["TlsNoise", "correct_range_bias", "floor_cov", "footprint_m", "point_range_sigma", "sandwich_cov",
+           "scale_up"]

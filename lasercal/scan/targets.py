@@ -166,4 +166,5 @@ def expected_sphere_points(step_rad: float, diameter_m: float, range_m: float) -
     return float(np.pi * alpha ** 2 / step_rad ** 2)
 
 
-__all__ = ["DetectOptions", "DetectReport", "Rejection", "ScanTarget", "angular_step_rad", "detect_targets", "expected_sphere_points"]
+__all__ = ["DetectOptions", "DetectReport", "Rejection", "ScanTarget", "angular_step_rad", "detect_targets",
+           "expected_sphere_points"]
