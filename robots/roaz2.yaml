@@ -26,6 +26,7 @@ cameras:
     frame: thermal_optical
     intrinsics: roaz2_thermal.yaml
     mount: ptu
+    radiometry: {kelvin_per_count: 0.01, offset_k: 0.0}   # 16-bit images in centikelvin (T = 0.01 K * count)
 pan_tilts:
   ptu:
     encoders: false                         # the ROAZ II unit has no pose return: angles are commanded only

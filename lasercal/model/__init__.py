@@ -7,14 +7,14 @@ the file, the dotted key and the fix. Writers are atomic (temp file + fsync + re
 from .calibration import (CameraResult, CaptureResult, Calibration, calibration_from_dict, load_calibration,
                           write_calibration)
 from .intrinsics import camera_from_info, load_camera_info, write_camera_info
-from .robot import CameraSpec, Fiducial, PanTiltSpec, Robot, load_robot, robot_from_dict
+from .robot import CameraSpec, Fiducial, PanTiltSpec, Radiometry, Robot, load_robot, robot_from_dict
 from .session import SCAN_EXTENSIONS, Capture, Session, load_session, session_from_dict, write_session
 from .targets import TargetSpec, parse_target_spec
 from .yamlio import (Fields, pose_field, read_pose, read_yaml, require_finite, write_bytes_atomic, write_json_atomic,
                      write_yaml_atomic)
 
 __all__ = [
-    "Calibration", "CameraResult", "CameraSpec", "Capture", "CaptureResult", "Fiducial", "Fields", "PanTiltSpec",
+    "Calibration", "CameraResult", "CameraSpec", "Capture", "CaptureResult", "Fiducial", "Fields", "PanTiltSpec", "Radiometry",
     "Robot", "SCAN_EXTENSIONS", "Session", "TargetSpec", "calibration_from_dict", "camera_from_info",
     "load_calibration", "load_camera_info", "load_robot", "load_session", "parse_target_spec", "pose_field",
     "read_pose", "read_yaml", "require_finite", "robot_from_dict", "session_from_dict", "write_bytes_atomic",

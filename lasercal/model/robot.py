@@ -37,9 +37,27 @@ class Fiducial:
     xyz_m: np.ndarray
 
 
+@dataclass(frozen=True)
+class Radiometry:
+    """A thermal camera's count-to-temperature line (FORMATS.md): ``T_K = offset_k + kelvin_per_count * count``.
+
+    kelvin_per_count : K per count (> 0; 0.01 for the common 16-bit centikelvin images)
+    offset_k : K at count 0 (0 for centikelvin)
+    """
+
+    kelvin_per_count: float
+    offset_k: float = 0.0
+
+    def kelvin(self, counts):
+        """Counts (any shape, integer or float) -> kelvin, float64."""
+        return self.offset_k + self.kelvin_per_count * np.asarray(counts, dtype=np.float64)
+
+
 @dataclass(frozen=True, eq=False)
 class CameraSpec:
-    """One camera. ``nominal_T_body_cam`` (4, 4) for mount 'body'; None for a pan-tilt camera (use the chain)."""
+    """One camera. ``nominal_T_body_cam`` (4, 4) for mount 'body'; None for a pan-tilt camera (use the chain).
+    ``radiometry``: the thermal camera's count-to-kelvin line, None when the robot file gives none (images are then
+    used as counts)."""
 
     name: str
     modality: str
@@ -48,6 +66,7 @@ class CameraSpec:
     intrinsics: CameraModel
     mount: str
     nominal_T_body_cam: np.ndarray | None
+    radiometry: Radiometry | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -152,6 +171,7 @@ def _camera(name: str, f: Fields, pan_tilts: dict[str, PanTiltSpec]) -> CameraSp
     intrinsics_path = resolve(f.path, f.req("intrinsics", str))
     mount = f.req("mount", str)
     nominal = f.opt("nominal", dict)
+    radiometry = _radiometry(f.sub("radiometry", required=False), name, modality)
     f.done()
     if mount != "body" and mount not in pan_tilts:
         have = ", ".join(pan_tilts) if pan_tilts else "no entries"
@@ -168,7 +188,23 @@ def _camera(name: str, f: Fields, pan_tilts: dict[str, PanTiltSpec]) -> CameraSp
                       fix="the path is relative to the robot file; make one with 'lasercal intrinsics'")
     intrinsics = load_camera_info(intrinsics_path)
     T = pose_field(nominal, f.path, f.key("nominal")) if nominal is not None else None
-    return CameraSpec(name, modality, frame, intrinsics_path, intrinsics, mount, T)
+    return CameraSpec(name, modality, frame, intrinsics_path, intrinsics, mount, T, radiometry)
+
+
+def _radiometry(f: Fields | None, camera: str, modality: str) -> Radiometry | None:
+    """``radiometry: {kelvin_per_count, offset_k}`` of a thermal camera (strict: both keys, finite, slope > 0)."""
+    if f is None:
+        return None
+    if modality != "thermal":
+        raise f.error(None, f"camera '{camera}' is a {modality} camera; radiometry applies to thermal cameras only",
+                      fix="remove the radiometry key, or set modality: thermal")
+    slope = f.req("kelvin_per_count", float)
+    offset = f.req("offset_k", float)
+    f.done()
+    if not slope > 0:
+        raise f.error("kelvin_per_count", f"must be positive, got {slope}",
+                      fix="give kelvin per count (0.01 for centikelvin images: T = 0.01 * count)")
+    return Radiometry(slope, offset)
 
 
 def _tolerance(f: Fields) -> dict:
