@@ -43,6 +43,9 @@ def register(sub) -> None:
     p.add_argument("--e57-step-m", type=float, default=None, metavar="M",
                    help="store E57 coordinates as scaled integers of this step (e.g. 0.0001), as scanners do")
     p.add_argument("--no-ply", action="store_true", help="do not write scan.ply beside scan.e57")
+    p.add_argument("--scene", choices=["calibration", "natural"], default="calibration",
+                   help="calibration: targets (default); natural: no targets, a yard with walls, crates, posts, "
+                        "a warm machine and people (for colorize and verify)")
     p.add_argument("--quiet", action="store_true", help="no progress messages")
     p.set_defaults(func=run)
 
@@ -68,7 +71,7 @@ def run(args) -> int:
                                 zero_offset_rad=tuple(args.zero_offset_rad)),
         site=SiteOptions(n_targets=args.targets), thermal_netd_k=args.netd_k, write_ply=not args.no_ply,
         fixed_camera_every=args.fixed_every, e57_spherical=not args.cartesian_only,
-        e57_coordinate_step_m=args.e57_step_m)
+        e57_coordinate_step_m=args.e57_step_m, scene=args.scene)
     t0 = time.perf_counter()
 
     def progress(msg):

@@ -20,7 +20,8 @@ METHODS = ("mean", "best")
 
 @dataclass(frozen=True)
 class ViewSamples:
-    """One view's samples: ``index`` (M,) int64 point rows, ``values`` (M, C) float32, ``weight`` (M,) > 0."""
+    """One view's samples: ``index`` (M,) int64 point rows (each point at most once), ``values`` (M, C) float32
+    (rows with a NaN are skipped), ``weight`` (M,) > 0."""
 
     index: np.ndarray
     values: np.ndarray
@@ -39,8 +40,12 @@ class Fused:
     n_views: np.ndarray
 
 
-class _Accumulator:
-    def __init__(self, n: int, channels: int, method: str, keep_spread: bool):
+class FusionAccumulator:
+    """The streaming form of :func:`fuse_views`: ``add`` one view at a time, then ``result``."""
+
+    def __init__(self, n: int, channels: int, method: str = "mean", keep_spread: bool = True):
+        if method not in METHODS:
+            raise ValueError(f"method={method!r} but expected one of {METHODS}")
         self.method = method
         self.weight = np.zeros(n, dtype=np.float32)
         self.mean = np.zeros((n, channels), dtype=np.float32)
@@ -51,8 +56,6 @@ class _Accumulator:
         idx = np.asarray(view.index, dtype=np.int64)
         if idx.size == 0:
             return
-        if np.unique(idx).size != idx.size:
-            raise ValueError("a view lists a point twice; give each point once per view")
         x = np.asarray(view.values, dtype=np.float32).reshape(len(idx), -1)
         w = np.asarray(view.weight, dtype=np.float32)
         if not (np.all(np.isfinite(w)) and np.all(w > 0)):
@@ -74,6 +77,17 @@ class _Accumulator:
         self.mean[idx] = mean_new
         self.weight[idx] = w_new
 
+    def result(self) -> Fused:
+        """The fused values (the accumulator's arrays are handed over, not copied: add no more views)."""
+        seen = self.weight > 0
+        value = self.mean
+        value[~seen] = np.nan
+        spread = None
+        if self.m2 is not None:
+            spread = np.full_like(self.m2, np.nan)
+            spread[seen] = np.sqrt(np.maximum(self.m2[seen], 0.0) / self.weight[seen, None])
+        return Fused(value=value, spread=spread, weight=self.weight, n_views=self.n_views)
+
 
 def fuse_views(n_points: int, views: Iterable[ViewSamples], channels: int = 1, method: str = "mean",
                keep_spread: bool = True) -> Fused:
@@ -85,14 +99,7 @@ def fuse_views(n_points: int, views: Iterable[ViewSamples], channels: int = 1, m
     """
     if method not in METHODS:
         raise ValueError(f"method={method!r} but expected one of {METHODS}")
-    acc = _Accumulator(int(n_points), int(channels), method, keep_spread)
+    acc = FusionAccumulator(int(n_points), int(channels), method, keep_spread)
     for view in views:
         acc.add(view)
-    seen = acc.weight > 0
-    value = acc.mean
-    value[~seen] = np.nan
-    spread = None
-    if acc.m2 is not None:
-        spread = np.full_like(acc.m2, np.nan)
-        spread[seen] = np.sqrt(np.maximum(acc.m2[seen], 0.0) / acc.weight[seen, None])
-    return Fused(value=value, spread=spread, weight=acc.weight, n_views=acc.n_views)
+    return acc.result()

@@ -41,6 +41,13 @@ OCCLUSION_ABS_M = 0.02
 OCCLUSION_SLOPE_PX = 3.0
 """A surface's depth within a footprint varies by up to ``z * ifov * tan(incidence)`` per pixel: this many pixels'
 worth (``tan 72 deg``) is allowed on top of :data:`OCCLUSION_ABS_M`, per pixel of splat radius plus one."""
+UNSCANNED_RADIUS_RAD = 0.06
+"""A face the scanner never saw lies beside scanned parts of its object in the image: points with a nearer surface
+within this angle (3.4 deg) have their camera ray checked against the scanner's unknown space."""
+UNSCANNED_SAMPLES = 16
+"""Samples along such a ray, log-spaced from the nearby nearer surface's depth to just before the point."""
+UNSCANNED_NEAR_REL = 0.05
+"""A nearby surface counts as nearer when it is 5 % (plus 0.1 m) nearer than the point."""
 
 
 @dataclass(frozen=True)
@@ -172,11 +179,13 @@ class View:
 
 
 def view_of_scan(camera: CameraModel, T_body_cam, points_body: np.ndarray, blocks: PointBlocks,
-                 sampling: ScanSampling, max_range_m: float = np.inf) -> View:
+                 sampling: ScanSampling, stations=None, max_range_m: float = np.inf) -> View:
     """Project the scan into one image and decide which points are visible (see the module docstring).
 
     camera : lens model; T_body_cam : (4, 4) camera pose in the body frame; points_body : (N, 3) float64;
-    blocks : :class:`PointBlocks` of ``points_body``; sampling : the scan's :class:`ScanSampling`.
+    blocks : :class:`PointBlocks` of ``points_body``; sampling : the scan's :class:`ScanSampling`;
+    stations : the scan stations' range images (lasercal.scan.free_space.StationImage), or None: then faces the
+    scanner never saw cannot hide anything (:func:`hidden_by_unscanned` is skipped).
     """
     T_body_cam = np.asarray(T_body_cam, dtype=np.float64)
     T_cam_body = np.linalg.inv(T_body_cam)
@@ -197,9 +206,50 @@ def view_of_scan(camera: CameraModel, T_body_cam, points_body: np.ndarray, block
     buffer = depth_buffer(camera.height, camera.width, uv, depth, splat)
     col = np.clip(np.rint(uv[:, 0]), 0, camera.width - 1).astype(np.intp)
     row = np.clip(np.rint(uv[:, 1]), 0, camera.height - 1).astype(np.intp)
-    visible = depth <= buffer[row, col] + occlusion_tolerance_m(depth, splat, 1.0 / f_px)
+    # against the nearest surface within one pixel: a silhouette's outer pixel mixes both surfaces, and a face
+    # the scanner saw edge-on may be thinner than a footprint
+    nearest = cv2.erode(buffer, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=float(np.inf))
+    visible = depth <= nearest[row, col] + occlusion_tolerance_m(depth, splat + 1, 1.0 / f_px)
+    if stations:
+        visible &= ~hidden_by_unscanned(stations, T_body_cam, points_body[index], depth, uv, buffer, f_px, visible)
     return View(index=index, uv=uv, depth_m=depth, range_m=rng_m.astype(np.float32), splat_px=splat,
                 visible=visible, depth_buffer=buffer)
+
+
+def hidden_by_unscanned(stations, T_body_cam, points_body, depth_m, uv, buffer, f_px: float,
+                        candidates: np.ndarray) -> np.ndarray:
+    """(M,) bool: the camera ray to the point crosses space just behind a scanned surface that no scan station saw
+    through (:func:`lasercal.scan.free_space.in_object_shadow`): an unscanned face may hide the point.
+
+    Only ``candidates`` (M,) with a nearer surface within :data:`UNSCANNED_RADIUS_RAD` in the image are tested.
+    """
+    from .free_space import in_object_shadow
+
+    H, W = buffer.shape
+    r_px = max(1, int(round(UNSCANNED_RADIUS_RAD * f_px)))
+    finite = np.where(np.isfinite(buffer), buffer, np.float32(1e9)).astype(np.float32)
+    near = cv2.erode(finite, np.ones((2 * r_px + 1, 2 * r_px + 1), np.uint8))
+    col = np.clip(np.rint(uv[:, 0]), 0, W - 1).astype(np.intp)
+    row = np.clip(np.rint(uv[:, 1]), 0, H - 1).astype(np.intp)
+    z_near = near[row, col].astype(np.float64)
+    z = np.asarray(depth_m, dtype=np.float64)
+    z_end = z - np.maximum(0.3, 0.03 * z)
+    test = np.flatnonzero(candidates & (z_near * (1 + UNSCANNED_NEAR_REL) + 0.1 < z) & (z_end > z_near))
+    hidden = np.zeros(len(z), dtype=bool)
+    if test.size == 0:
+        return hidden
+    eye = np.asarray(T_body_cam, dtype=np.float64)[:3, 3]
+    frac = np.linspace(0.0, 1.0, UNSCANNED_SAMPLES)
+    for s in range(0, test.size, 1 << 17):
+        t = test[s:s + (1 << 17)]
+        lo, hi = np.log(z_near[t]), np.log(z_end[t])
+        z_s = np.exp(lo[:, None] + (hi - lo)[:, None] * frac[None, :])            # (m, S) sample depths
+        scale = z_s / z[t][:, None]
+        ray = points_body[t] - eye
+        samples = eye + ray[:, None, :] * scale[:, :, None]
+        shadow = in_object_shadow(stations, samples.reshape(-1, 3)).reshape(len(t), -1)
+        hidden[t] = shadow.any(axis=1)
+    return hidden
 
 
 def depth_buffer(height: int, width: int, uv: np.ndarray, depth_m: np.ndarray, splat_px: np.ndarray) -> np.ndarray:

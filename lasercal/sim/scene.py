@@ -106,6 +106,9 @@ class Scene:
     primitives: list[Primitive] = field(default_factory=list)
     targets: list[Target] = field(default_factory=list)
     ambient_c: float = 15.0
+    interest_body: np.ndarray | None = None
+    """(K, 3) points the scanner window and the capture plan should cover when the scene has no targets
+    (lasercal.sim.natural); None: the targets are what matters"""
 
     # --- building --------------------------------------------------------------------------------------------
     def material(self, name: str, **props) -> int:

@@ -26,6 +26,7 @@ from ..geometry.camera import CameraModel
 from ..geometry.pantilt import PanTiltChain
 from ..geometry.pose import deviation, invert, perturb, pose_dict, rot_z, T_from_R_t
 from .layout import SiteOptions, build_site, scanner_pose
+from .natural import DAYLIGHT, NaturalOptions, build_natural_site, scene_to_dict
 from .pantilt import PanTiltOptions, PanTiltSim
 from .plans import PLANS, StreamOptions, capture_frames, make_plan, make_streams
 from .render import (ThermalOptions, VisibleOptions, render_thermal_clean, render_visible_clean, thermal_counts,
@@ -35,6 +36,7 @@ from .scanner import ScannerOptions, simulate_scan
 from ..model.yamlio import write_yaml_atomic
 
 START = dt.datetime(2026, 12, 12, 10, 0, 0, tzinfo=dt.timezone.utc)
+SCENES = ("calibration", "natural")
 
 
 @dataclass(frozen=True)
@@ -53,6 +55,8 @@ class SimOptions:
     e57_coordinate_step_m : store E57 coordinates as scaled integers of this step (None: float64)
     fixed_camera_every : body-mounted cameras are imaged in every N-th capture only (they see the same scene each
         time; a small demo keeps a few of their images)
+    scene : "calibration" (targets, lasercal.sim.layout) or "natural" (no targets: a yard with walls, crates,
+        posts, a warm machine and people, lasercal.sim.natural; ``natural`` says what it holds)
     """
 
     seed: int = 0
@@ -73,6 +77,8 @@ class SimOptions:
     fixed_camera_every: int = 1
     e57_spherical: bool = True
     e57_coordinate_step_m: float | None = None
+    scene: str = "calibration"
+    natural: NaturalOptions = field(default_factory=NaturalOptions)
 
 
 def _true_pose(nominal: np.ndarray, rng, deg: float, m: float) -> np.ndarray:
@@ -122,8 +128,16 @@ def visible_targets(scene, camera: CameraModel, T_body_cam, margin_px: float = 4
     return out
 
 
-def _target_specs(scene, site: SiteOptions):
-    """The session's ``scan.targets``: one spec per kind of scene target (FORMATS.md target spec)."""
+def _points_in_view(camera: CameraModel, T_body_cam, points_body, margin_px: float = 4.0) -> int:
+    """How many of ``points_body`` (K, 3) project into the image (no occlusion test)."""
+    T_cam_body = invert(T_body_cam)
+    uv = camera.project(np.asarray(points_body) @ T_cam_body[:3, :3].T + T_cam_body[:3, 3])
+    return int(camera.in_image(uv, margin_px).sum())
+
+
+def _target_specs(scene, site: SiteOptions, robot=None):
+    """The session's ``scan.targets``: one spec per kind of scene target (FORMATS.md target spec); a scene without
+    targets names the robot's fiducials (they are in every scan)."""
     size = {"sphere": ("diameter_m", site.sphere_diameter_m), "circle": ("diameter_m", site.disk_diameter_m),
             "checkerboard": ("size_m", site.checkerboard_size_m)}
     kinds = []
@@ -131,6 +145,10 @@ def _target_specs(scene, site: SiteOptions):
         if not t.fiducial and t.kind not in kinds:
             kinds.append(t.kind)
     specs = [{"kind": k, size[k][0]: size[k][1]} for k in kinds]
+    if not specs and robot is not None:
+        f = robot.fiducial_target
+        return {"kind": f.kind, **({"diameter_m": f.diameter_m} if f.diameter_m else {}),
+                **({"size_m": f.size_m} if f.size_m else {})}
     return specs[0] if len(specs) == 1 else specs
 
 
@@ -183,7 +201,12 @@ def simulate_session(robot, out_dir, options: SimOptions = SimOptions(),
     T_body_scanners = [scanner_pose(robot.name, rng, k) for k in range(options.n_scans)]
     eyes = [true_cam[c] for c in true_cam] + [ch.T_body_cam(0, 0) for ch in true_chain.values()]
     eye = np.mean([T[:3, 3] for T in eyes], axis=0) if eyes else np.array([1.0, 0.0, 1.0])
-    scene = build_site(robot, rng, options.site, T_body_scanners[0][:3, 3], eye)
+    if options.scene not in SCENES:
+        raise InputError(f"unknown scene {options.scene!r}", key="--scene", fix=f"use one of {', '.join(SCENES)}")
+    if options.scene == "natural":
+        scene = build_natural_site(robot, rng, options.natural, T_body_scanners[0][:3, 3], eye)
+    else:
+        scene = build_site(robot, rng, options.site, T_body_scanners[0][:3, 3], eye)
     T_file_b = T_file_body(options.georeferenced, rng)
 
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent if out_dir.parent.exists()
@@ -207,6 +230,8 @@ def _render_all(robot, scene, options, rng, tmp, out_dir, true_cam, true_chain, 
     """Render the scans and captures into ``tmp`` and write session.yaml and truth.yaml there."""
     # --- scan ---------------------------------------------------------------------------------------------------
     interest = np.array([t.center_body for t in scene.targets])
+    if scene.interest_body is not None:
+        interest = np.concatenate([interest.reshape(-1, 3), scene.interest_body])
     scans, scan_truth = [], []
     for k, T_body_scanner in enumerate(T_body_scanners):
         if options.scan_window == "full":
@@ -249,6 +274,8 @@ def _render_all(robot, scene, options, rng, tmp, out_dir, true_cam, true_chain, 
         chain = true_chain[cspec.mount]
 
         def score(pan, tilt):
+            if scene.interest_body is not None:  # no targets: aim at the scene's objects
+                return _points_in_view(cspec.intrinsics, chain.T_body_cam(pan, tilt), scene.interest_body)
             return len(visible_targets(scene, cspec.intrinsics, chain.T_body_cam(pan, tilt)))
     plan = make_plan(options.plan, options.n_captures, rng, score)
     duration = (len(plan) + 2) * options.streams.settle_s
@@ -262,6 +289,8 @@ def _render_all(robot, scene, options, rng, tmp, out_dir, true_cam, true_chain, 
 
     topt = ThermalOptions(netd_k=options.thermal_netd_k)
     vopt = VisibleOptions(noise_sigma=options.visible_noise)
+    if options.scene == "natural":
+        vopt = replace(vopt, **DAYLIGHT)
     fixed_clean = {}
     for name, cam in cams.items():
         (tmp / "images" / name).mkdir(parents=True, exist_ok=True)
@@ -319,7 +348,7 @@ def _render_all(robot, scene, options, rng, tmp, out_dir, true_cam, true_chain, 
 
     robot_rel = os.path.relpath(Path(robot.path).resolve(), Path(out_dir).resolve().parent / out_dir.name)
     session = {"schema_version": 1, "robot": robot_rel,
-               "scan": {"file": "scan.e57", "targets": _target_specs(scene, options.site)},
+               "scan": {"file": "scan.e57", "targets": _target_specs(scene, options.site, robot)},
                "captures": captures_yaml}
     header = [f"lasercal simulated session, seed {options.seed}, plan {options.plan}",
               "ground truth is in truth.yaml (not read by the calibration)"]
@@ -328,6 +357,7 @@ def _render_all(robot, scene, options, rng, tmp, out_dir, true_cam, true_chain, 
     T_body_file = invert(T_file_b)
     truth = {
         "schema_version": 1, "robot": robot.name, "seed": options.seed, "plan": options.plan,
+        "scene_kind": options.scene,
         "T_body_scan": pose_dict(T_body_file),
         "scans": scan_truth,
         "cameras": {n: {"T_body_cam": pose_dict(T), "nominal_error": [float(v) for v in deviation(
@@ -346,6 +376,7 @@ def _render_all(robot, scene, options, rng, tmp, out_dir, true_cam, true_chain, 
         "streams": {"thermal_hz": options.streams.thermal_hz, "visible_hz": options.streams.visible_hz,
                     "nuc_gaps_s": [[float(a), float(b)] for a, b in nucs], "start": _iso(0.0)},
         "captures": captures_truth,
+        "scene": scene_to_dict(scene),
     }
     write_yaml_atomic(tmp / "truth.yaml", truth, header_lines=["ground truth of a simulated lasercal session"])
     return truth

@@ -1,0 +1,191 @@
+"""`lasercal colorize`: the thermal 3D model, every scan point with the temperature and colour the cameras saw.
+
+Steps (each a named function below):
+
+1. the scan in the body frame (:func:`lasercal.pipeline.scene.load_body_scan`);
+2. the images and their camera poses (:func:`lasercal.pipeline.scene.capture_views`): fixed cameras at their
+   calibrated pose, pan-tilt captures at their solved angles where the calibration has them;
+3. per image (two at a time, on both cores): the points in view, projected through the lens model, the ones
+   hidden behind a nearer surface removed with a depth buffer of the scan itself
+   (:func:`lasercal.scan.visibility.view_of_scan`), the image sampled bilinearly at the rest
+   (:func:`lasercal.image.sample.sample_bilinear`), thermal counts turned into kelvin by the robot file's
+   radiometry; a fixed camera's geometry is computed once and reused by its captures;
+4. fusion over the views (:class:`lasercal.scan.fusion.FusionAccumulator`), each sample weighted by
+   ``1 / range^2`` (nearer views resolve more) and by :data:`MIXED_PIXEL_WEIGHT` where the camera sees a depth
+   edge within :data:`MIXED_RADIUS_PX` pixels (the pixel mixes the two surfaces through the lens's blur);
+5. a :class:`lasercal.model.thermal_model.ThermalModel` (the command writes it as PLY).
+
+Nothing here parses arguments or prints; progress goes to a callback.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from ..errors import InputError
+from ..model.thermal_model import ThermalModel
+from ..scan.fusion import METHODS, FusionAccumulator, ViewSamples
+from .scene import CameraView, capture_views, load_body_scan
+
+MIXED_PIXEL_WEIGHT = 0.01
+"""Weight of a sample whose pixel lies within MIXED_RADIUS_PX of a depth edge the camera sees: used only when no
+clean view of the point exists (a mixed pixel blends foreground and background temperatures)."""
+MIXED_RADIUS_PX = 2
+"""A thermal lens blurs over about 1-2 px (PSF sigma 0.6 px plus the 2 x 2 pixels of bilinear sampling)."""
+DEPTH_EDGE_REL = 0.05
+"""Neighbouring depths differing by more than 5 % (plus DEPTH_EDGE_ABS_M) are a depth edge in the camera's view."""
+DEPTH_EDGE_ABS_M = 0.05
+
+
+@dataclass(frozen=True)
+class ColorizeOptions:
+    """cameras : names to use (empty: all); method : "mean" (weighted mean with spread) or "best" (the most
+    heavily weighted view: nearest, cleanest); registration : see lasercal.pipeline.scene; workers : images
+    processed at once (threads)."""
+
+    cameras: tuple[str, ...] = ()
+    method: str = "mean"
+    registration: str = "auto"
+    workers: int = 2
+
+
+@dataclass(frozen=True)
+class ViewStats:
+    """One image: how many scan points fell in it and how many it saw (not occluded), and its pose's source."""
+
+    capture: str
+    camera: str
+    modality: str
+    in_view: int
+    visible: int
+    pose_source: str
+
+
+@dataclass(frozen=True, eq=False)
+class ColorizeResult:
+    model: ThermalModel
+    views: list
+    registration: str
+    warnings: list = field(default_factory=list)
+    time_s: dict = field(default_factory=dict)
+
+    @property
+    def n_thermal(self) -> int:
+        return int(np.count_nonzero(np.isfinite(self.model.temperature_k)))
+
+
+def mixed_pixels(depth_buffer: np.ndarray, radius_px: int = MIXED_RADIUS_PX) -> np.ndarray:
+    """(H, W) bool: within ``radius_px`` of a depth edge (or of pixels where the scan has no surface)."""
+    k = np.ones((2 * radius_px + 1, 2 * radius_px + 1), np.uint8)
+    d = np.where(np.isfinite(depth_buffer), depth_buffer, np.float32(1e6)).astype(np.float32)
+    hi = cv2.dilate(d, k)
+    lo = cv2.erode(d, k)
+    return (hi - lo) > DEPTH_EDGE_REL * lo + DEPTH_EDGE_ABS_M
+
+
+def _read_view_image(view: CameraView) -> np.ndarray:
+    from ..image.load import read_image
+
+    img = read_image(view.image, gray=view.spec.modality == "thermal")
+    cam = view.spec.intrinsics
+    if img.shape[:2] != (cam.height, cam.width):
+        raise InputError(f"image is {img.shape[1]}x{img.shape[0]} but the intrinsics of '{view.camera}' say "
+                         f"{cam.width}x{cam.height}", path=str(view.image), fix="check the image belongs to the camera")
+    if view.spec.modality == "visible":
+        img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB) if img.ndim == 2 else cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2RGB)
+    return img
+
+
+def _view_geometry(view: CameraView, body, cache: dict, lock):
+    """The scan's View in this image (cached by camera and pose: a fixed camera's captures share it)."""
+    from ..scan.visibility import view_of_scan
+
+    key = (view.camera, view.T_body_cam.tobytes())
+    with lock:
+        entry = cache.setdefault(key, {"lock": threading.Lock(), "done": None})
+    with entry["lock"]:  # the first thread computes it, the others wait for it
+        if entry["done"] is None:
+            geo = view_of_scan(view.spec.intrinsics, view.T_body_cam, body.points_body, body.blocks, body.sampling,
+                               body.stations)
+            vis = geo.visible
+            uv = geo.uv[vis]
+            mixed = mixed_pixels(geo.depth_buffer)
+            col = np.clip(np.rint(uv[:, 0]), 0, mixed.shape[1] - 1).astype(np.intp)
+            row = np.clip(np.rint(uv[:, 1]), 0, mixed.shape[0] - 1).astype(np.intp)
+            rng = geo.range_m[vis]
+            weight = (1.0 / np.maximum(rng, 0.1) ** 2).astype(np.float32)
+            weight[mixed[row, col]] *= MIXED_PIXEL_WEIGHT
+            entry["done"] = (geo.index[vis], uv, weight, len(geo.index))
+    return entry["done"]
+
+
+def _sample_view(view: CameraView, body, cache, lock):
+    """(ViewSamples, ViewStats) of one image."""
+    from ..image.sample import sample_bilinear
+
+    img = _read_view_image(view)
+    index, uv, weight, n_in_view = _view_geometry(view, body, cache, lock)
+    values = sample_bilinear(img, uv)
+    if view.spec.modality == "thermal":
+        rad = view.spec.radiometry
+        values = (rad.kelvin(values).astype(np.float32) if rad is not None else values)[:, None]
+    stats = ViewStats(view.capture, view.camera, view.spec.modality, n_in_view, len(index), view.pose_source)
+    return ViewSamples(index, values, weight), stats
+
+
+def colorize(session, calibration, calibration_path=None, options: ColorizeOptions = ColorizeOptions(),
+             progress: Callable[[str], None] | None = None) -> ColorizeResult:
+    """Build the thermal model of ``session``'s scan under ``calibration`` (see the module docstring)."""
+    say = progress or (lambda msg: None)
+    if options.method not in METHODS:
+        raise InputError(f"fusion method {options.method!r}", key="--fusion", fix=f"use one of {', '.join(METHODS)}")
+    times = {}
+    t0 = time.perf_counter()
+    body = load_body_scan(session, calibration, calibration_path, options.registration, say)
+    times["scan"] = time.perf_counter() - t0
+    views, warnings = capture_views(session, calibration, options.cameras, prefer_capture_estimates=True)
+    views = [v for v in views if v.image.is_file() or warnings.append(f"{v.capture}/{v.camera}: image {v.image} "
+                                                                      "not found; left out")]
+    if not views:
+        raise InputError("no image of the session can be used", path=str(session.path),
+                         fix="check the captures' images and that the calibration has their cameras")
+    thermal_units = {v.camera: ("kelvin" if v.spec.radiometry is not None else "counts") for v in views
+                     if v.spec.modality == "thermal"}
+    if len(set(thermal_units.values())) > 1:
+        warnings.append("thermal cameras with and without radiometry are mixed: "
+                        + ", ".join(f"{c} in {u}" for c, u in thermal_units.items()))
+    unit = "kelvin" if all(u == "kelvin" for u in thermal_units.values()) else "counts"
+    n = body.n_points
+    thermal = FusionAccumulator(n, 1, options.method, keep_spread=True)
+    visible = FusionAccumulator(n, 3, options.method, keep_spread=False)
+    stats = []
+    cache, lock = {}, threading.Lock()
+    t1 = time.perf_counter()
+    with ThreadPoolExecutor(max_workers=max(1, options.workers)) as pool:
+        futures = [pool.submit(_sample_view, v, body, cache, lock) for v in views]
+        for k, (v, fut) in enumerate(zip(views, futures)):
+            samples, st = fut.result()
+            (thermal if v.spec.modality == "thermal" else visible).add(samples)
+            stats.append(st)
+            say(f"{v.capture}/{v.camera}: {st.visible:,} of {st.in_view:,} points in view seen ({k + 1}/{len(views)})")
+    times["views"] = time.perf_counter() - t1
+    t2 = time.perf_counter()
+    ft, fv = thermal.result(), visible.result()
+    rgb = np.zeros((n, 3), dtype=np.uint8)
+    seen_rgb = np.isfinite(fv.value[:, 0])
+    rgb[seen_rgb] = np.clip(np.rint(fv.value[seen_rgb]), 0, 255).astype(np.uint8)
+    n_views = np.minimum(ft.n_views + fv.n_views, 255).astype(np.uint8)
+    model = ThermalModel(points_body=body.points_body, temperature_k=ft.value[:, 0], rgb=rgb, n_views=n_views,
+                         temperature_std_k=ft.spread[:, 0], unit=unit, body_frame=session.robot.body_frame)
+    times["fusion"] = time.perf_counter() - t2
+    times["total"] = time.perf_counter() - t0
+    if not thermal_units:
+        warnings.append("no thermal image was used: temperature_k is NaN everywhere")
+    return ColorizeResult(model, stats, body.registration, warnings, times)
