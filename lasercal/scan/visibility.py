@@ -38,9 +38,12 @@ MAX_SPLAT_RADIUS_PX = 12
 """Largest splat half-width; nearer surfaces (under a metre from the camera) are drawn with gaps filled by it."""
 OCCLUSION_ABS_M = 0.02
 """Depth margin of a visible point over the buffer: 10 sigma of a 2 mm scanner range noise."""
-OCCLUSION_SLOPE_PX = 3.0
-"""A surface's depth within a footprint varies by up to ``z * ifov * tan(incidence)`` per pixel: this many pixels'
-worth (``tan 72 deg``) is allowed on top of :data:`OCCLUSION_ABS_M`, per pixel of splat radius plus one."""
+OCCLUSION_SLOPE_PX = 1.0
+"""A surface's depth within a footprint varies by ``z * ifov * tan(incidence)`` per pixel: at least this many
+pixels' worth (``tan 45 deg``) is allowed on top of :data:`OCCLUSION_ABS_M`, per pixel of splat radius plus two."""
+SLOPE_SAFETY = 1.5
+"""... or 1.5 times the depth slope the buffer itself shows around the pixel (its median over 5 x 5 pixels, so a
+depth edge does not count but a grazing floor does), whichever is larger."""
 UNSCANNED_RADIUS_RAD = 0.06
 """A face the scanner never saw lies beside scanned parts of its object in the image: points with a nearer surface
 within this angle (3.4 deg) have their camera ray checked against the scanner's unknown space."""
@@ -148,9 +151,26 @@ def estimate_step_rad(points_body: np.ndarray, origin_body: np.ndarray, n_sample
     return float(np.median(ratio)) if ratio.size else 0.001
 
 
-def occlusion_tolerance_m(depth_m, splat_radius_px, ifov_rad: float) -> np.ndarray:
-    """Depth margin (m) by which a point may lie behind the buffer and still count as visible."""
-    return OCCLUSION_ABS_M + OCCLUSION_SLOPE_PX * (np.asarray(splat_radius_px) + 1.0) * np.asarray(depth_m) * ifov_rad
+def occlusion_tolerance_m(depth_m, splat_radius_px, ifov_rad: float, slope_m_per_px=0.0) -> np.ndarray:
+    """Depth margin (m) by which a point may lie behind the buffer and still count as visible: the range noise, plus
+    the surface's depth change over the splat (``splat_radius_px + 2`` pixels: the splat, its pixel and the
+    silhouette pixel of the 3 x 3 test) at the larger of a 45 deg slope and the local slope of the buffer."""
+    per_px = np.maximum(OCCLUSION_SLOPE_PX * np.asarray(depth_m) * ifov_rad,
+                        SLOPE_SAFETY * np.asarray(slope_m_per_px))
+    return OCCLUSION_ABS_M + (np.asarray(splat_radius_px) + 2.0) * per_px
+
+
+def depth_slope(buffer: np.ndarray) -> np.ndarray:
+    """(H, W) float32 depth change per pixel of the surfaces in ``buffer`` (m/px): the larger of the horizontal
+    and vertical central differences, median-filtered over 5 x 5 pixels (a depth edge is a minority there)."""
+    d = np.where(np.isfinite(buffer), buffer, np.float32(0)).astype(np.float32)
+    gx = np.zeros_like(d)
+    gy = np.zeros_like(d)
+    gx[:, 1:-1] = np.abs(d[:, 2:] - d[:, :-2]) / 2
+    gy[1:-1, :] = np.abs(d[2:, :] - d[:-2, :]) / 2
+    g = np.maximum(gx, gy)
+    g[~np.isfinite(buffer)] = 0.0
+    return cv2.medianBlur(g, 5)
 
 
 @dataclass(frozen=True)
@@ -209,7 +229,8 @@ def view_of_scan(camera: CameraModel, T_body_cam, points_body: np.ndarray, block
     # against the nearest surface within one pixel: a silhouette's outer pixel mixes both surfaces, and a face
     # the scanner saw edge-on may be thinner than a footprint
     nearest = cv2.erode(buffer, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=float(np.inf))
-    visible = depth <= nearest[row, col] + occlusion_tolerance_m(depth, splat + 1, 1.0 / f_px)
+    slope = depth_slope(buffer)
+    visible = depth <= nearest[row, col] + occlusion_tolerance_m(depth, splat, 1.0 / f_px, slope[row, col])
     if stations:
         visible &= ~hidden_by_unscanned(stations, T_body_cam, points_body[index], depth, uv, buffer, f_px, visible)
     return View(index=index, uv=uv, depth_m=depth, range_m=rng_m.astype(np.float32), splat_px=splat,
@@ -275,3 +296,29 @@ def depth_buffer(height: int, width: int, uv: np.ndarray, depth_m: np.ndarray, s
                            borderValue=float(np.inf))
         buffer[holes] = filled[holes]
     return buffer
+
+
+def points_visible(camera: CameraModel, T_body_cam, buffer: np.ndarray, points_body: np.ndarray, stations=None
+                   ) -> np.ndarray:
+    """(M,) bool: points (not necessarily scan points: edge points between two returns) that fall in the image and
+    are not hidden, by the same test as :func:`view_of_scan` against its ``buffer`` (a splat of one pixel)."""
+    T_body_cam = np.asarray(T_body_cam, dtype=np.float64)
+    p_cam = transform_to_camera(np.linalg.inv(T_body_cam), points_body, np.float64)
+    uv, ok = project_many(camera, p_cam, np.float64)
+    ok &= camera.in_image(uv)
+    out = np.zeros(len(p_cam), dtype=bool)
+    sel = np.flatnonzero(ok)
+    if sel.size == 0:
+        return out
+    H, W = buffer.shape
+    f_px = 0.5 * (camera.fx + camera.fy)
+    nearest = cv2.erode(buffer, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=float(np.inf))
+    col = np.clip(np.rint(uv[sel, 0]), 0, W - 1).astype(np.intp)
+    row = np.clip(np.rint(uv[sel, 1]), 0, H - 1).astype(np.intp)
+    depth = p_cam[sel, 2]
+    vis = depth <= nearest[row, col] + occlusion_tolerance_m(depth, 1, 1.0 / f_px, depth_slope(buffer)[row, col])
+    if stations:
+        vis &= ~hidden_by_unscanned(stations, T_body_cam, np.asarray(points_body)[sel], depth, uv[sel],
+                                    buffer, f_px, vis)
+    out[sel] = vis
+    return out

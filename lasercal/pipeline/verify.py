@@ -1,0 +1,321 @@
+"""`lasercal verify`: check a calibration without targets, each image against the scan's own edges.
+
+Steps:
+
+1. the scan in the body frame (:func:`lasercal.pipeline.scene.load_body_scan`) and its edges
+   (:func:`lasercal.scan.edges.scan_edges`: depth discontinuities and intensity edges);
+2. every image at the pose the calibration gives it (fixed cameras at their pose, pan-tilt cameras through the
+   calibrated chain at the capture's reported angles: what the robot would use, so the unit's repeatability is
+   part of what is checked);
+3. per image: the scan's depth buffer in that camera, the edge points it sees (not hidden), the image's own
+   edgels (thermal images as raw counts, visible as grey) and the rotation that aligns them
+   (:func:`lasercal.solve.edge_align.align_edges`) with its cluster-robust covariance; a new registration's
+   rotation uncertainty is added;
+4. per camera: the captures' corrections combined in the camera's own frame (a random-effects weighted mean: the
+   scatter between captures, e.g. a pan-tilt's per-move repeatability, widens the result), reported in body axes
+   at the camera's reference pose (pan-tilt cameras at pan = tilt = 0);
+5. the decision, per camera, on each axis: *misaligned* when the correction is significant (beyond
+   :data:`SIGNIFICANT_SIGMAS` sigma) and may reach the tolerance (``|c| + REACH_SIGMAS * sigma >= tolerance``);
+   *unverified* when the images cannot resolve the tolerance (a sigma above :data:`RESOLVE_FRACTION` of it, or
+   too few edges); else *pass*. The session passes when every camera passes; it is misaligned when a camera is.
+
+Nothing here parses arguments or prints.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from ..errors import InputError
+from ..geometry.pose import AXES
+
+TOLERANCE_RAD = 0.001
+"""Default tolerance per rotation axis (FORMATS.md: 1 mrad)."""
+SIGNIFICANT_SIGMAS = 3.0
+"""A correction is significant beyond this many standard deviations (0.3 % false alarms per axis by noise)."""
+REACH_SIGMAS = 2.0
+"""... and counts as reaching the tolerance when ``|c| + 2 sigma >= tolerance``: a 1 mrad error against a 1 mrad
+tolerance is flagged (the estimate falls short of it by 2 sigma only 2 % of the time)."""
+RESOLVE_FRACTION = 0.5
+"""An image or camera whose sigma on an axis exceeds half the tolerance cannot verify it (a correction at the
+tolerance would not be significant)."""
+SEARCH_RAD = 0.015
+"""Largest correction searched for (15 mrad: about 11 px in the 320 x 240 thermal camera, 18 px in the visible)."""
+SMOOTH_PX = {"thermal": 1.0, "visible": 1.0}
+"""Gaussian smoothing (sigma, px) before the image gradients."""
+ROT_AXES = AXES[3:]
+
+
+@dataclass(frozen=True)
+class VerifyOptions:
+    """tolerance_rad : per-axis tolerance; cameras : names to verify (empty: all); registration : see
+    lasercal.pipeline.scene; search_rad : largest correction searched for; workers : images at once."""
+
+    tolerance_rad: float = TOLERANCE_RAD
+    cameras: tuple[str, ...] = ()
+    registration: str = "auto"
+    search_rad: float = SEARCH_RAD
+    workers: int = 2
+
+
+@dataclass(frozen=True, eq=False)
+class ImageCheck:
+    """One image: ``alignment`` (lasercal.solve.edge_align.EdgeAlignment), ``correction`` (3,) and ``cov`` (3, 3)
+    in body axes with the registration's uncertainty, its own ``status`` and ``reason``, the pose's source, the
+    scan edges it sees, and the image's edgels (for the report's overlay)."""
+
+    capture: str
+    camera: str
+    modality: str
+    alignment: object
+    correction: np.ndarray
+    cov: np.ndarray
+    status: str
+    reason: str
+    pose_source: str
+    T_body_cam: np.ndarray
+    n_scan_edges: int
+    n_edgels: int
+    image: str = ""
+
+    @property
+    def sigma(self) -> np.ndarray:
+        return np.sqrt(np.maximum(np.diag(self.cov), 0.0))
+
+
+@dataclass(frozen=True, eq=False)
+class CameraCheck:
+    """One camera: the combined ``correction`` (3,) and ``cov`` (3, 3), body axes at ``T_body_cam_ref``;
+    ``status``, ``reason``; ``n_images`` used; ``between_rad`` (3,) the scatter between captures beyond their own
+    noise (random-effects tau, camera axes)."""
+
+    camera: str
+    correction: np.ndarray
+    cov: np.ndarray
+    status: str
+    reason: str
+    n_images: int
+    T_body_cam_ref: np.ndarray
+    between_rad: np.ndarray
+
+    @property
+    def sigma(self) -> np.ndarray:
+        return np.sqrt(np.maximum(np.diag(self.cov), 0.0))
+
+
+@dataclass(frozen=True, eq=False)
+class VerifyResult:
+    """status : "pass" | "misaligned" | "unverified"; cameras {name: CameraCheck}; images [ImageCheck];
+    reason : why unverified; registration : "calibration" | "fiducials"; n_scan_edges : (depth, intensity)."""
+
+    status: str
+    cameras: dict
+    images: list
+    tolerance_rad: float
+    registration: str
+    reason: str = ""
+    n_scan_edges: tuple = (0, 0)
+    warnings: list = field(default_factory=list)
+    time_s: dict = field(default_factory=dict)
+
+
+def decide(correction, sigma, tolerance_rad: float) -> tuple[str, str]:
+    """(status, reason) of one correction (3,) with its sigma (3,) against the tolerance (see the module)."""
+    c = np.abs(np.asarray(correction, dtype=np.float64))
+    s = np.asarray(sigma, dtype=np.float64)
+    if not (np.all(np.isfinite(c)) and np.all(np.isfinite(s))):
+        return "unverified", "no correction could be estimated"
+    flagged = (c > SIGNIFICANT_SIGMAS * s) & (c + REACH_SIGMAS * s >= tolerance_rad)
+    if flagged.any():
+        k = int(np.argmax(np.where(flagged, c / np.maximum(s, 1e-12), -1)))
+        return "misaligned", (f"{ROT_AXES[k]} correction {np.sign(correction[k]) * c[k] * 1e3:+.2f} "
+                              f"± {s[k] * 1e3:.2f} mrad (tolerance {tolerance_rad * 1e3:g} mrad)")
+    if np.any(s > RESOLVE_FRACTION * tolerance_rad):
+        k = int(np.argmax(s))
+        return "unverified", (f"{ROT_AXES[k]} sigma {s[k] * 1e3:.2f} mrad is above half the tolerance "
+                              f"({tolerance_rad * 1e3:g} mrad): the edges cannot resolve it")
+    return "pass", ""
+
+
+def combine(images: list[ImageCheck], T_body_cam_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Random-effects (DerSimonian-Laird) mean of per-image corrections, per axis of the camera's own frame.
+
+    Returns (correction (3,), cov (3, 3)) in body axes at ``T_body_cam_ref`` and the between-image scatter tau (3,)
+    (camera axes, rad). Images of one pose (a fixed camera) share their scene and its systematic errors: their
+    combination keeps the median single-image sigma as a floor.
+    """
+    R_ref = np.asarray(T_body_cam_ref, dtype=np.float64)[:3, :3]
+    c_cam = np.array([im.T_body_cam[:3, :3].T @ im.correction for im in images])
+    v_cam = np.array([np.diag(im.T_body_cam[:3, :3].T @ im.cov @ im.T_body_cam[:3, :3]) for im in images])
+    v_cam = np.maximum(v_cam, 1e-18)
+    n = len(images)
+    w0 = 1.0 / v_cam
+    mean0 = (w0 * c_cam).sum(0) / w0.sum(0)
+    tau2 = np.zeros(3)
+    if n > 1:
+        Q = (w0 * (c_cam - mean0) ** 2).sum(0)
+        denom = w0.sum(0) - (w0 ** 2).sum(0) / w0.sum(0)
+        tau2 = np.maximum(0.0, (Q - (n - 1)) / np.maximum(denom, 1e-30))
+    w = 1.0 / (v_cam + tau2)
+    mean = (w * c_cam).sum(0) / w.sum(0)
+    var = 1.0 / w.sum(0)
+    poses = {im.T_body_cam.round(6).tobytes() for im in images}
+    floor = np.median(v_cam, axis=0) / len(poses)
+    var = np.maximum(var, floor)
+    return R_ref @ mean, R_ref @ np.diag(var) @ R_ref.T, np.sqrt(tau2)
+
+
+def _image_array(path, modality):
+    from ..image.load import read_image
+
+    img = read_image(path)
+    return img.astype(np.float32)
+
+
+def _check_image(view, body, edges, options, reg_cov, cache, lock, search_px_of) -> ImageCheck:
+    from ..image.edges import image_edgels
+    from ..scan.visibility import points_visible, view_of_scan
+    from ..solve.edge_align import AlignOptions, align_edges
+
+    cam = view.spec.intrinsics
+    key = (view.camera, view.T_body_cam.tobytes())
+    with lock:
+        entry = cache.setdefault(key, {"lock": threading.Lock(), "done": None})
+    with entry["lock"]:
+        if entry["done"] is None:
+            geo = view_of_scan(cam, view.T_body_cam, body.points_body, body.blocks, body.sampling, body.stations)
+            seen = points_visible(cam, view.T_body_cam, geo.depth_buffer, edges.points_body, body.stations)
+            entry["done"] = np.flatnonzero(seen)
+    seen = entry["done"]
+    img = _image_array(view.image, view.spec.modality)
+    if img.shape[:2] != (cam.height, cam.width):
+        raise InputError(f"image is {img.shape[1]}x{img.shape[0]} but the intrinsics of '{view.camera}' say "
+                         f"{cam.width}x{cam.height}", path=str(view.image), fix="check the image belongs to the camera")
+    edgels = image_edgels(img, SMOOTH_PX.get(view.spec.modality, 1.0))
+    al = align_edges(cam, view.T_body_cam, edges.points_body[seen], edges.across_body[seen], edgels,
+                     AlignOptions(search_px=search_px_of(cam)))
+    cov = al.cov + (reg_cov if reg_cov is not None and al.ok else 0.0)
+    status, reason = decide(al.correction_rad, np.sqrt(np.maximum(np.diag(cov), 0)), options.tolerance_rad) if al.ok \
+        else ("unverified", al.reason)
+    return ImageCheck(view.capture, view.camera, view.spec.modality, al, al.correction_rad, cov, status, reason,
+                      view.pose_source, view.T_body_cam, int(seen.size), edgels.n, str(view.image))
+
+
+def verify(session, calibration, calibration_path=None, options: VerifyOptions = VerifyOptions(),
+           progress: Callable[[str], None] | None = None) -> VerifyResult:
+    """Verify ``calibration`` on ``session`` (see the module docstring)."""
+    from ..scan.edges import DEPTH, INTENSITY, scan_edges
+    from .scene import capture_views, load_body_scan
+
+    say = progress or (lambda msg: None)
+    if not options.tolerance_rad > 0:
+        raise InputError(f"tolerance {options.tolerance_rad}", key="--tolerance-rad", fix="give a positive angle")
+    times = {}
+    t0 = time.perf_counter()
+    body = load_body_scan(session, calibration, calibration_path, options.registration, say)
+    times["scan"] = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    edges = scan_edges(body.points_body, body.intensity, body.parts, body.slices, body.origins_body,
+                       body.sampling.step_rad)
+    n_edges = (edges.count(DEPTH), edges.count(INTENSITY))
+    times["scan_edges"] = time.perf_counter() - t1
+    say(f"scan edges: {n_edges[0]:,} depth, {n_edges[1]:,} intensity")
+    views, warnings = capture_views(session, calibration, options.cameras, prefer_capture_estimates=False)
+    views = [v for v in views if v.image.is_file() or warnings.append(f"{v.capture}/{v.camera}: image {v.image} "
+                                                                      "not found; left out")]
+    if not views:
+        raise InputError("no image of the session can be used", path=str(session.path),
+                         fix="check the captures' images and that the calibration has their cameras")
+    reg_cov = None
+    if body.registration_cov is not None:
+        reg_cov = np.asarray(body.registration_cov)[3:, 3:]
+
+    def search_px_of(cam):
+        return float(np.clip(options.search_rad * 0.5 * (cam.fx + cam.fy), 3.0, 40.0))
+
+    t2 = time.perf_counter()
+    cache, lock = {}, threading.Lock()
+    images = []
+    with ThreadPoolExecutor(max_workers=max(1, options.workers)) as pool:
+        futures = [pool.submit(_check_image, v, body, edges, options, reg_cov, cache, lock, search_px_of)
+                   for v in views]
+        for k, (v, fut) in enumerate(zip(views, futures)):
+            im = fut.result()
+            images.append(im)
+            al = im.alignment
+            if al.ok:
+                say(f"{v.capture}/{v.camera}: {al.n_inliers} of {al.n_points} edge points matched, edge RMS "
+                    f"{al.edge_rms_px:.2f} px, correction " + " ".join(f"{x * 1e3:+.2f}" for x in im.correction)
+                    + " ± " + " ".join(f"{x * 1e3:.2f}" for x in im.sigma) + f" mrad: {im.status}")
+            else:
+                say(f"{v.capture}/{v.camera}: {im.reason}")
+    times["images"] = time.perf_counter() - t2
+
+    cameras = {}
+    for name in dict.fromkeys(v.camera for v in views):
+        ims = [im for im in images if im.camera == name and im.alignment.ok]
+        mount = calibration.cameras[name].mount
+        T_ref = calibration.T_body_cam(name) if mount == "body" else calibration.T_body_cam(name, 0.0, 0.0)
+        if not ims:
+            reasons = sorted({im.reason for im in images if im.camera == name})
+            cameras[name] = CameraCheck(name, np.full(3, np.nan), np.full((3, 3), np.nan), "unverified",
+                                        "no image could be aligned: " + "; ".join(reasons), 0, T_ref,
+                                        np.full(3, np.nan))
+            continue
+        c, cov, tau = combine(ims, T_ref)
+        status, reason = decide(c, np.sqrt(np.diag(cov)), options.tolerance_rad)
+        cameras[name] = CameraCheck(name, c, cov, status, reason, len(ims), T_ref, tau)
+    statuses = [c.status for c in cameras.values()]
+    if "misaligned" in statuses:
+        status, reason = "misaligned", ""
+    elif "unverified" in statuses:
+        status = "unverified"
+        reason = "; ".join(f"camera '{c.camera}': {c.reason}" for c in cameras.values() if c.status == "unverified")
+    else:
+        status, reason = "pass", ""
+    times["total"] = time.perf_counter() - t0
+    return VerifyResult(status, cameras, images, options.tolerance_rad, body.registration, reason, n_edges,
+                        warnings, times)
+
+
+def _rot(v) -> dict:
+    return {k: float(x) for k, x in zip(ROT_AXES, v)}
+
+
+def verify_dict(result: VerifyResult) -> dict:
+    """The FORMATS.md JSON (``status``, per camera and capture ``edge_rms_px``, ``correction``, ``sigma``), with
+    extra keys: per camera its combined ``correction``/``sigma``/``status``; per capture ``status``,
+    ``n_points``, ``n_inliers``, ``edge_rms_corrected_px``; the tolerance and the registration used."""
+    cams = {}
+    for name, cc in result.cameras.items():
+        caps = {}
+        for im in result.images:
+            if im.camera != name:
+                continue
+            al = im.alignment
+            entry = {"edge_rms_px": float(al.edge_rms_px) if al.ok else None,
+                     "correction": _rot(im.correction) if al.ok else None,
+                     "sigma": _rot(im.sigma) if al.ok else None,
+                     "status": im.status, "n_points": int(al.n_points), "n_inliers": int(al.n_inliers),
+                     "edge_rms_corrected_px": float(al.edge_rms_corrected_px) if al.ok else None,
+                     "pose": im.pose_source}
+            if im.reason:
+                entry["reason"] = im.reason
+            caps[im.capture] = entry
+        d = {"status": cc.status, "correction": _rot(cc.correction) if cc.n_images else None,
+             "sigma": _rot(cc.sigma) if cc.n_images else None, "n_images": cc.n_images, "captures": caps}
+        if cc.reason:
+            d["reason"] = cc.reason
+        cams[name] = d
+    out = {"status": result.status if result.status != "unverified" else "unverified", "cameras": cams,
+           "tolerance_rad": float(result.tolerance_rad), "registration": result.registration,
+           "scan_edges": {"depth": int(result.n_scan_edges[0]), "intensity": int(result.n_scan_edges[1])}}
+    if result.reason:
+        out["reason"] = result.reason
+    return out

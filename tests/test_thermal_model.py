@@ -1,0 +1,52 @@
+"""The thermal model PLY: written atomically, read back exactly, and readable by open3d with every property."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lasercal.errors import InputError
+from lasercal.model.thermal_model import ThermalModel, read_thermal_model, write_thermal_model
+
+
+def _model(n=2000, seed=0):
+    rng = np.random.default_rng(seed)
+    t = rng.uniform(280, 330, n).astype(np.float32)
+    t[rng.random(n) < 0.3] = np.nan
+    return ThermalModel(points_body=rng.normal(size=(n, 3)) * 10 + [531_000.0, 4_571_000.0, 12.0],
+                        temperature_k=t, rgb=rng.integers(0, 256, (n, 3)).astype(np.uint8),
+                        n_views=rng.integers(0, 13, n).astype(np.uint8),
+                        temperature_std_k=rng.random(n).astype(np.float32), body_frame="base_link",
+                        comments=("command: lasercal colorize s --calibration c --out m.ply",))
+
+
+def test_round_trip(tmp_path):
+    m = _model()
+    path = write_thermal_model(tmp_path / "m.ply", m)
+    r = read_thermal_model(path)
+    assert np.array_equal(r.points_body, m.points_body)          # doubles, exactly (georeferenced scale)
+    assert np.array_equal(r.temperature_k, m.temperature_k, equal_nan=True)
+    assert np.array_equal(r.rgb, m.rgb) and np.array_equal(r.n_views, m.n_views)
+    assert r.unit == "kelvin" and r.body_frame == "base_link" and r.comments == m.comments
+    assert [p.name for p in tmp_path.iterdir()] == ["m.ply"]      # no temp file left behind
+
+
+def test_open3d_reads_every_property(tmp_path):
+    o3d = pytest.importorskip("open3d")
+    m = _model(500)
+    write_thermal_model(tmp_path / "m.ply", m)
+    pc = o3d.t.io.read_point_cloud(str(tmp_path / "m.ply"))
+    assert np.array_equal(pc.point.positions.numpy(), m.points_body)
+    assert np.array_equal(pc.point.temperature_k.numpy()[:, 0], m.temperature_k, equal_nan=True)
+    assert np.array_equal(pc.point.colors.numpy(), m.rgb)
+    assert np.array_equal(pc.point.n_views.numpy()[:, 0], m.n_views)
+    legacy = o3d.io.read_point_cloud(str(tmp_path / "m.ply"))
+    assert len(legacy.points) == 500 and legacy.has_colors()
+
+
+def test_truncated_file_is_an_error(tmp_path):
+    path = write_thermal_model(tmp_path / "m.ply", _model(100))
+    data = path.read_bytes()
+    path.write_bytes(data[:-10])
+    with pytest.raises(InputError, match="truncated"):
+        read_thermal_model(path)
