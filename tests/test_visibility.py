@@ -98,6 +98,5 @@ def test_unscanned_face_hides_what_is_behind_it(world):
 def test_points_visible_matches_view(world):
     v = view_of_scan(world["camera"], world["T_body_cam"], world["points"], world["blocks"], world["sampling"],
                      [world["station"]])
-    again = points_visible(world["camera"], world["T_body_cam"], v.depth_buffer, world["points"][v.index],
-                           [world["station"]])
+    again = points_visible(world["camera"], world["T_body_cam"], v, world["points"][v.index])
     assert np.mean(again == v.visible) > 0.97

@@ -7,7 +7,8 @@ Steps:
 2. every image at the pose the calibration gives it (fixed cameras at their pose, pan-tilt cameras through the
    calibrated chain at the capture's reported angles: what the robot would use, so the unit's repeatability is
    part of what is checked);
-3. per image: the scan's depth buffer in that camera, the edge points it sees (not hidden), the image's own
+3. per image: the scan's depth buffer in that camera, the edge points it sees (not hidden; a depth edge only where
+   the camera too looks past the near object just beyond it: it sees the contour as the scanner did), the image's own
    edgels (thermal images as raw counts, visible as grey) and the rotation that aligns them
    (:func:`lasercal.solve.edge_align.align_edges`) with its cluster-robust covariance; a new registration's
    rotation uncertainty is added;
@@ -55,13 +56,16 @@ ROT_AXES = AXES[3:]
 @dataclass(frozen=True)
 class VerifyOptions:
     """tolerance_rad : per-axis tolerance; cameras : names to verify (empty: all); registration : see
-    lasercal.pipeline.scene; search_rad : largest correction searched for; workers : images at once."""
+    lasercal.pipeline.scene; search_rad : largest correction searched for; workers : images at once;
+    capture_poses : verify the calibration's own per-capture estimates where it has them (the captures it was
+    made from) instead of the chain at the reported angles."""
 
     tolerance_rad: float = TOLERANCE_RAD
     cameras: tuple[str, ...] = ()
     registration: str = "auto"
     search_rad: float = SEARCH_RAD
     workers: int = 2
+    capture_poses: bool = False
 
 
 @dataclass(frozen=True, eq=False)
@@ -180,7 +184,8 @@ def _image_array(path, modality):
 
 def _check_image(view, body, edges, options, reg_cov, cache, lock, search_px_of) -> ImageCheck:
     from ..image.edges import image_edgels
-    from ..scan.visibility import points_visible, view_of_scan
+    from ..scan.edges import DEPTH
+    from ..scan.visibility import contour_seen, points_visible, view_of_scan
     from ..solve.edge_align import AlignOptions, align_edges
 
     cam = view.spec.intrinsics
@@ -190,7 +195,15 @@ def _check_image(view, body, edges, options, reg_cov, cache, lock, search_px_of)
     with entry["lock"]:
         if entry["done"] is None:
             geo = view_of_scan(cam, view.T_body_cam, body.points_body, body.blocks, body.sampling, body.stations)
-            seen = points_visible(cam, view.T_body_cam, geo.depth_buffer, edges.points_body, body.stations)
+            # an edge counts when the camera sees both sides of it: a depth edge only where the camera, too, looks
+            # past the near object just beyond it (else it sees a face the scanner did not, the side of a post or
+            # the top of a crate, and its own contour is elsewhere); an intensity edge with both returns seen
+            seen = points_visible(cam, view.T_body_cam, geo, edges.points_body)
+            depth = np.flatnonzero(seen & (edges.kind == DEPTH))
+            seen[depth] &= contour_seen(cam, view.T_body_cam, geo, edges.points_body[depth],
+                                        edges.across_body[depth], body.stations)
+            flat = np.flatnonzero(seen & (edges.kind != DEPTH))
+            seen[flat] &= points_visible(cam, view.T_body_cam, geo, edges.across_body[flat])
             entry["done"] = np.flatnonzero(seen)
     seen = entry["done"]
     img = _image_array(view.image, view.spec.modality)
@@ -226,7 +239,8 @@ def verify(session, calibration, calibration_path=None, options: VerifyOptions =
     n_edges = (edges.count(DEPTH), edges.count(INTENSITY))
     times["scan_edges"] = time.perf_counter() - t1
     say(f"scan edges: {n_edges[0]:,} depth, {n_edges[1]:,} intensity")
-    views, warnings = capture_views(session, calibration, options.cameras, prefer_capture_estimates=False)
+    views, warnings = capture_views(session, calibration, options.cameras,
+                                    prefer_capture_estimates=options.capture_poses)
     views = [v for v in views if v.image.is_file() or warnings.append(f"{v.capture}/{v.camera}: image {v.image} "
                                                                       "not found; left out")]
     if not views:

@@ -4,16 +4,20 @@ contour) and intensity edges (reflectance boundaries on one surface), found on e
 Pairs of neighbouring returns along the grid's rows and columns are tested:
 
 - depth edge: the ranges differ by more than :data:`JUMP_REL` (plus :data:`JUMP_ABS_M`). The edge point is on the
-  near surface, at the near return's range along the beam halfway between the two returns: the true contour lies
-  anywhere between the two beams, and halfway is its unbiased estimate (the near return itself would sit half a
-  step inside the object on every contour). Kept only when the near surface is not grazing the scanner just before
+  near surface, along the beam halfway between the two returns (the true contour lies anywhere between the two
+  beams, and halfway is its unbiased estimate: the near return itself would sit half a step inside the object on
+  every contour), at the near surface's range extrapolated half a step from its last returns. Kept only when the near surface is not grazing the scanner just before
   the edge (:data:`GRAZING_SLOPE_MAX`): a grazing near side is the limb of a curved object (post, tank, person),
   whose contour seen from a camera metres away is elsewhere on the surface (the parallax of a limb is about
   ``r (1 - cos(angle between the views))``, pixels for a 0.3 m tank). Its near side must also span
   :data:`MIN_RUN_CELLS` returns (thinner objects give a contour pair a camera cannot separate).
-- intensity edge: both returns on one surface (no jump around them), intensities differing by more than
+- intensity edge: both returns on one surface (no jump around them, no crease: :data:`KINK_TOL_M`), intensities
+  differing by more than
   :data:`INTENSITY_STEP` and by more than the neighbouring pairs (a local maximum along the line); the edge point
-  is the midpoint of the two returns (both on the surface).
+  is placed like a depth edge's: along the beam halfway between them, at the nearer surface's range extrapolated
+  half a step (the midpoint of a pair across the rim of a feature proud of its background by 2 cm, a poster on a
+  wall, would be 1 cm behind the rim and shifted by the parallax between scanner and camera: 0.3 mrad at 14 m
+  seen 25 deg apart).
 
 Organised scans use their grid (rowIndex / columnIndex); others are first binned at the scan's angular step as
 seen from their station. Frames: body frame in and out (metres).
@@ -34,6 +38,11 @@ GRAZING_SLOPE_MAX = 1.7
 (tan 60 deg): the edge is then a limb, not a crease, and is dropped."""
 MIN_RUN_CELLS = 3
 """The near side of a depth edge must span this many returns without a jump."""
+KINK_TOL_M = 0.012
+"""An intensity edge must not sit on a crease: the range steps just before and just after it agree within 1.2 cm
+(3 sigma of their difference for a 2 mm range noise). At a crease (the floor meeting a crate) the boundary is
+where the two planes meet, which neither return's extrapolation finds; a step with equal slopes on both sides
+(the rim of a poster proud of a wall) is kept."""
 INTENSITY_STEP = 0.08
 """A reflectance boundary: normalised intensities of neighbours differ by 0.08 (8 sigma of a 0.01 intensity
 noise, and more than the change of a smooth surface's return over one step)."""
@@ -47,8 +56,9 @@ class ScanEdges:
 
     points_body : (M, 3) float64 edge points, body frame
     kind : (M,) int8, DEPTH or INTENSITY
-    across_body : (M, 3) float64 a point across the edge (the far return of a depth edge, the second return of an
-        intensity pair): with the edge point it gives the edge's normal direction in an image
+    across_body : (M, 3) float64 a point just across the edge at the edge's own range (on the far return's beam for a
+        depth edge: empty space beside the contour; the second return of an intensity pair): with the edge point
+        it gives the edge's normal direction in an image, towards the far side
     """
 
     points_body: np.ndarray
@@ -79,6 +89,14 @@ def _grid_of(part_points, origin, row, col, grid, step_rad):
     return index
 
 
+def _between_beams(near: np.ndarray, other: np.ndarray, origin: np.ndarray, range_m: np.ndarray) -> np.ndarray:
+    """The edge between two neighbouring returns: along the beam halfway between them (the boundary lies anywhere
+    between the two beams), at ``range_m`` (M,)."""
+    mid = (near - origin) / np.linalg.norm(near - origin, axis=1)[:, None] + \
+        (other - origin) / np.linalg.norm(other - origin, axis=1)[:, None]
+    return origin + mid / np.linalg.norm(mid, axis=1)[:, None] * np.asarray(range_m)[:, None]
+
+
 def _pairs(index: np.ndarray, rng: np.ndarray, inten: np.ndarray | None, axis: int, points: np.ndarray,
            origin: np.ndarray):
     """Depth and intensity edges between neighbours along ``axis`` of one station's grid."""
@@ -101,7 +119,7 @@ def _pairs(index: np.ndarray, rng: np.ndarray, inten: np.ndarray | None, axis: i
     back = np.where(near_left, -1, 1)                       # direction away from the edge, into the near surface
     ok = np.ones(len(jr), dtype=bool)
     r_near = r[jr, c_near]
-    step_m = None
+    step_m = np.zeros(len(jr))
     for k in range(1, MIN_RUN_CELLS):
         c_k = c_near + back * k
         inside = (c_k >= 0) & (c_k < cols)
@@ -112,25 +130,24 @@ def _pairs(index: np.ndarray, rng: np.ndarray, inten: np.ndarray | None, axis: i
         ok &= inside & same[jr, lo]
         if k == 2:
             step_m = r_near - r[jr, c_k]                    # range change over two returns towards the edge
-    if step_m is not None:
+    if MIN_RUN_CELLS >= 3:
         i_near = idx[jr, c_near]
         i_back = idx[jr, np.clip(c_near + 2 * back, 0, cols - 1)]
         lateral = np.linalg.norm(points[np.maximum(i_near, 0)] - points[np.maximum(i_back, 0)], axis=1)
         with np.errstate(invalid="ignore", divide="ignore"):
             slope = step_m / np.sqrt(np.maximum(lateral ** 2 - step_m ** 2, 1e-12))
         ok &= ~(slope > GRAZING_SLOPE_MAX)
-    jr, c_near, c_far = jr[ok], c_near[ok], c_far[ok]
+    jr, c_near, c_far, step_m = jr[ok], c_near[ok], c_far[ok], step_m[ok]
     if jr.size:
-        i_near = idx[jr, c_near]
-        i_far = idx[jr, c_far]
-        d_near = points[i_near] - origin
+        i_near, i_far = idx[jr, c_near], idx[jr, c_far]
+        # the near surface continues for half a step past its last return: its range there, extrapolated from the
+        # last three returns (a face seen obliquely recedes towards its edge; the last return's own range would put
+        # the edge nearer the scanner, and a camera elsewhere would see it shifted into the object)
+        r_edge = rng[i_near] + 0.25 * np.nan_to_num(step_m)
+        out_p.append(_between_beams(points[i_near], points[i_far], origin, r_edge))
+        out_k.append(np.full(len(jr), DEPTH, dtype=np.int8))
         d_far = points[i_far] - origin
-        r_n = np.linalg.norm(d_near, axis=1)
-        mid = d_near / r_n[:, None] + d_far / np.linalg.norm(d_far, axis=1)[:, None]
-        edge = origin + mid / np.linalg.norm(mid, axis=1)[:, None] * r_n[:, None]
-        out_p.append(edge)
-        out_k.append(np.full(len(edge), DEPTH, dtype=np.int8))
-        out_x.append(points[i_far])
+        out_x.append(origin + d_far / np.linalg.norm(d_far, axis=1)[:, None] * r_edge[:, None])
 
     # --- intensity edges on one surface -------------------------------------------------------------------------------
     if inten is not None:
@@ -142,13 +159,22 @@ def _pairs(index: np.ndarray, rng: np.ndarray, inten: np.ndarray | None, axis: i
         nxt[:, :-1] = dI[:, 1:]
         flat_around = np.zeros_like(same)
         flat_around[:, 1:-1] = same[:, :-2] & same[:, 2:]
-        edge = (dI > INTENSITY_STEP) & (dI >= prev) & (dI > nxt) & same & flat_around
+        no_kink = np.zeros_like(same)
+        with np.errstate(invalid="ignore"):
+            no_kink[:, 1:-1] = np.abs((r[:, 3:] - r[:, 2:-1]) - (r[:, 1:-2] - r[:, :-3])) <= KINK_TOL_M
+        edge = (dI > INTENSITY_STEP) & (dI >= prev) & (dI > nxt) & same & flat_around & no_kink
         er, ec = np.nonzero(edge)
         if er.size:
             ia, ib = idx[er, ec], idx[er, ec + 1]
-            out_p.append(0.5 * (points[ia] + points[ib]))
+            a_near = rng[ia] <= rng[ib]
+            i_near, i_other = np.where(a_near, ia, ib), np.where(a_near, ib, ia)
+            i_back = np.where(a_near, idx[er, np.maximum(ec - 1, 0)], idx[er, np.minimum(ec + 2, cols - 1)])
+            # the near surface extrapolated half a step to the boundary: a coplanar boundary (paint on a wall) and
+            # the rim of a feature proud of its background (a poster) alike
+            r_edge = rng[i_near] + 0.5 * (rng[i_near] - rng[i_back])
+            out_p.append(_between_beams(points[i_near], points[i_other], origin, r_edge))
             out_k.append(np.full(len(er), INTENSITY, dtype=np.int8))
-            out_x.append(points[ib])
+            out_x.append(points[i_other])
     return out_p, out_k, out_x
 
 

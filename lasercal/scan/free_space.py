@@ -28,7 +28,9 @@ DEPTH_PER_WIDTH = 1.5
 """An object is taken to be at most 1.5 times as deep as it is wide (its narrower extent in the scanner's view): a
 post 0.2 m wide hides nothing 0.3 m behind it."""
 JUMP_REL = 0.03
-"""Neighbouring returns more than 3 % (plus 5 cm) apart in range belong to different surfaces (object widths)."""
+"""Neighbouring returns more than 3 % (plus JUMP_ABS_M) apart in range belong to different surfaces (object
+widths)."""
+JUMP_ABS_M = 0.05
 SURFACE_MARGIN_M = 0.03
 """A point this close to a scanned surface (in front or behind) is on it (15 sigma of a 2 mm range noise)."""
 
@@ -51,24 +53,40 @@ class StationImage:
     range_min: np.ndarray
     zone_m: np.ndarray
 
-    def lookup(self, points_body: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def __post_init__(self):
+        # columns and rows at a constant step (a scanner's grid) are looked up by arithmetic, else by interpolation
+        for name, ang in (("_col", self.az_col), ("_row", -self.el_row)):
+            n = len(ang)
+            step = (ang[-1] - ang[0]) / max(n - 1, 1)
+            linear = n < 2 or np.max(np.abs(ang - (ang[0] + step * np.arange(n)))) < 0.25 * abs(step)
+            object.__setattr__(self, name, (float(ang[0]), float(step) if step else 1.0, bool(linear)))
+
+    def _index(self, values, table, spec) -> np.ndarray:
+        a0, step, linear = spec
+        if linear:
+            i = np.rint((values - a0) / step)
+        else:
+            i = np.rint(np.interp(values, table, np.arange(len(table))))
+        return np.clip(i, 0, len(table) - 1).astype(np.intp)
+
+    def lookup(self, points_body: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``(range, surface range, zone depth, inside)`` (each (M,)) of body points along this station's rays."""
         T = self.T_station_body
-        local = np.asarray(points_body, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
-        r = np.linalg.norm(local, axis=1)
-        az = np.arctan2(local[:, 1], local[:, 0])
-        el = np.arctan2(local[:, 2], np.hypot(local[:, 0], local[:, 1]))
+        local = (np.asarray(points_body, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+        x, y, z = local[:, 0], local[:, 1], local[:, 2]
+        rho = np.sqrt(x * x + y * y)
+        r = np.sqrt(rho * rho + z * z)
+        az = np.arctan2(y, x)
+        el = np.arctan2(z, rho)
         a0 = self.az_col[0]
         az = a0 + np.mod(az - a0, 2 * np.pi)          # into the unwrapped range of the columns
-        step_c = (self.az_col[-1] - a0) / max(len(self.az_col) - 1, 1)
-        step_r = (self.el_row[0] - self.el_row[-1]) / max(len(self.el_row) - 1, 1)
+        step_c = abs(self._col[1])
+        step_r = abs(self._row[1])
         inside = ((az <= self.az_col[-1] + step_c) & (el <= self.el_row[0] + step_r)
                   & (el >= self.el_row[-1] - step_r))
-        col = np.clip(np.rint(np.interp(az, self.az_col, np.arange(len(self.az_col)))), 0,
-                      len(self.az_col) - 1).astype(np.intp)
-        row = np.clip(np.rint(np.interp(-el, -self.el_row, np.arange(len(self.el_row)))), 0,
-                      len(self.el_row) - 1).astype(np.intp)
-        return r, self.range_min[row, col].astype(np.float64), self.zone_m[row, col].astype(np.float64), inside
+        col = self._index(az, self.az_col, self._col)
+        row = self._index(-el, -self.el_row, self._row)
+        return r, self.range_min[row, col], self.zone_m[row, col], inside
 
 
 def station_image(points_body: np.ndarray, T_body_station: np.ndarray, row=None, col=None, grid=None,
@@ -126,7 +144,7 @@ def _extent_m(rng: np.ndarray, step_rad: float, axis: int) -> np.ndarray:
     jump = np.ones(a.shape, dtype=bool)                          # a run starts at column 0 and after each jump
     with np.errstate(invalid="ignore"):
         jump[:, 1:] = ~(finite[:, 1:] & finite[:, :-1] &
-                        (np.abs(a[:, 1:] - a[:, :-1]) <= JUMP_REL * np.minimum(a[:, 1:], a[:, :-1]) + 0.05))
+                        (np.abs(a[:, 1:] - a[:, :-1]) <= JUMP_REL * np.minimum(a[:, 1:], a[:, :-1]) + JUMP_ABS_M))
     run = np.cumsum(jump.ravel()).reshape(a.shape) - 1           # run id of each cell, row-major
     length = np.bincount(run.ravel())
     out = (length[run] * step_rad * np.where(finite, a, 0.0)).astype(np.float32)

@@ -47,8 +47,12 @@ depth edge does not count but a grazing floor does), whichever is larger."""
 UNSCANNED_RADIUS_RAD = 0.06
 """A face the scanner never saw lies beside scanned parts of its object in the image: points with a nearer surface
 within this angle (3.4 deg) have their camera ray checked against the scanner's unknown space."""
-UNSCANNED_SAMPLES = 16
-"""Samples along such a ray, log-spaced from the nearby nearer surface's depth to just before the point."""
+UNSCANNED_MAX_RAYS = 120_000
+"""Rays marched per image at most: a large image is marched on a coarser pixel grid (every k-th pixel in each
+direction) and each marched depth holds for its k x k block, taking the block's smallest (conservative)."""
+UNSCANNED_STEP_M = 0.06
+"""Such a pixel's ray is marched in steps of 6 cm (half the unknown depth behind the thinnest objects, 0.12 m for
+a post 8 cm wide) from the nearby nearer surface's depth to just before its own surface."""
 UNSCANNED_NEAR_REL = 0.05
 """A nearby surface counts as nearer when it is 5 % (plus 0.1 m) nearer than the point."""
 
@@ -184,6 +188,8 @@ class View:
     splat_px : (M,) int16 splat half-width of each point in the depth buffer
     visible : (M,) bool, not hidden behind a nearer surface
     depth_buffer : (H, W) float32 depth of the nearest surface per pixel (inf where the scan has none)
+    unknown_depth : (H, W) float32 depth beyond which a face the scanner never saw may hide things (inf: none;
+        :func:`unscanned_depth`)
     """
 
     index: np.ndarray
@@ -193,6 +199,7 @@ class View:
     splat_px: np.ndarray
     visible: np.ndarray
     depth_buffer: np.ndarray
+    unknown_depth: np.ndarray | None = None
 
     def visible_index(self) -> np.ndarray:
         return self.index[self.visible]
@@ -205,7 +212,7 @@ def view_of_scan(camera: CameraModel, T_body_cam, points_body: np.ndarray, block
     camera : lens model; T_body_cam : (4, 4) camera pose in the body frame; points_body : (N, 3) float64;
     blocks : :class:`PointBlocks` of ``points_body``; sampling : the scan's :class:`ScanSampling`;
     stations : the scan stations' range images (lasercal.scan.free_space.StationImage), or None: then faces the
-    scanner never saw cannot hide anything (:func:`hidden_by_unscanned` is skipped).
+    scanner never saw cannot hide anything (:func:`unscanned_depth` is skipped).
     """
     T_body_cam = np.asarray(T_body_cam, dtype=np.float64)
     T_cam_body = np.linalg.inv(T_body_cam)
@@ -231,46 +238,69 @@ def view_of_scan(camera: CameraModel, T_body_cam, points_body: np.ndarray, block
     nearest = cv2.erode(buffer, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=float(np.inf))
     slope = depth_slope(buffer)
     visible = depth <= nearest[row, col] + occlusion_tolerance_m(depth, splat, 1.0 / f_px, slope[row, col])
-    if stations:
-        visible &= ~hidden_by_unscanned(stations, T_body_cam, points_body[index], depth, uv, buffer, f_px, visible)
+    unknown = unscanned_depth(camera, T_body_cam, buffer, stations)
+    visible &= depth <= unknown[row, col] + OCCLUSION_ABS_M
     return View(index=index, uv=uv, depth_m=depth, range_m=rng_m.astype(np.float32), splat_px=splat,
-                visible=visible, depth_buffer=buffer)
+                visible=visible, depth_buffer=buffer, unknown_depth=unknown)
 
 
-def hidden_by_unscanned(stations, T_body_cam, points_body, depth_m, uv, buffer, f_px: float,
-                        candidates: np.ndarray) -> np.ndarray:
-    """(M,) bool: the camera ray to the point crosses space just behind a scanned surface that no scan station saw
-    through (:func:`lasercal.scan.free_space.in_object_shadow`): an unscanned face may hide the point.
+def unscanned_depth(camera: CameraModel, T_body_cam, buffer: np.ndarray, stations) -> np.ndarray:
+    """(H, W) float32: per pixel, the depth along its ray where it first enters space just behind a scanned surface
+    that no scan station saw through (:func:`lasercal.scan.free_space.in_object_shadow`), inf where it does not
+    before its own surface: anything behind that depth may be hidden by a face the scanner never saw.
 
-    Only ``candidates`` (M,) with a nearer surface within :data:`UNSCANNED_RADIUS_RAD` in the image are tested.
+    Only pixels with a nearer surface within :data:`UNSCANNED_RADIUS_RAD` in the image are marched (unscanned faces
+    lie beside scanned parts of their object), in steps of :data:`UNSCANNED_STEP_M`.
     """
     from .free_space import in_object_shadow
 
     H, W = buffer.shape
+    out = np.full((H, W), np.inf, dtype=np.float32)
+    if not stations:
+        return out
+    f_px = 0.5 * (camera.fx + camera.fy)
     r_px = max(1, int(round(UNSCANNED_RADIUS_RAD * f_px)))
     finite = np.where(np.isfinite(buffer), buffer, np.float32(1e9)).astype(np.float32)
     near = cv2.erode(finite, np.ones((2 * r_px + 1, 2 * r_px + 1), np.uint8))
-    col = np.clip(np.rint(uv[:, 0]), 0, W - 1).astype(np.intp)
-    row = np.clip(np.rint(uv[:, 1]), 0, H - 1).astype(np.intp)
-    z_near = near[row, col].astype(np.float64)
-    z = np.asarray(depth_m, dtype=np.float64)
-    z_end = z - np.maximum(0.3, 0.03 * z)
-    test = np.flatnonzero(candidates & (z_near * (1 + UNSCANNED_NEAR_REL) + 0.1 < z) & (z_end > z_near))
-    hidden = np.zeros(len(z), dtype=bool)
-    if test.size == 0:
-        return hidden
-    eye = np.asarray(T_body_cam, dtype=np.float64)[:3, 3]
-    frac = np.linspace(0.0, 1.0, UNSCANNED_SAMPLES)
-    for s in range(0, test.size, 1 << 17):
-        t = test[s:s + (1 << 17)]
-        lo, hi = np.log(z_near[t]), np.log(z_end[t])
-        z_s = np.exp(lo[:, None] + (hi - lo)[:, None] * frac[None, :])            # (m, S) sample depths
-        scale = z_s / z[t][:, None]
-        ray = points_body[t] - eye
-        samples = eye + ray[:, None, :] * scale[:, :, None]
-        shadow = in_object_shadow(stations, samples.reshape(-1, 3)).reshape(len(t), -1)
-        hidden[t] = shadow.any(axis=1)
-    return hidden
+    k = max(1, int(np.ceil(np.sqrt(H * W / UNSCANNED_MAX_RAYS))))
+    if k > 1:   # a block's rays run from its nearest nearby surface to its farthest own surface
+        blk = np.ones((k, k), np.uint8)
+        far = np.where(finite < 1e8, finite, np.float32(0))
+        finite_k = cv2.dilate(far, blk, anchor=(0, 0))[::k, ::k]
+        finite_k[finite_k <= 0] = 1e9
+        near_k = cv2.erode(near, blk, anchor=(0, 0))[::k, ::k]
+    else:
+        finite_k, near_k = finite, near
+    z_end_k = finite_k - np.maximum(0.3, 0.03 * finite_k)
+    hk, wk = finite_k.shape
+    cand = np.flatnonzero((((near_k * (1 + UNSCANNED_NEAR_REL) + 0.1) < finite_k) & (z_end_k > near_k)
+                           & (finite_k < 1e8)).ravel())
+    if cand.size == 0:
+        return out
+    v, u = np.divmod(cand, wk)
+    centre = (k - 1) / 2.0
+    rays = camera.unproject(np.column_stack([u * k + centre, v * k + centre]).astype(np.float64))  # z = 1
+    T = np.asarray(T_body_cam, dtype=np.float64)
+    rays_body = rays @ T[:3, :3].T
+    eye = T[:3, 3]
+    z = near_k.ravel()[cand].astype(np.float64)
+    end = z_end_k.ravel()[cand]
+    first = np.full(cand.size, np.inf)
+    active = np.arange(cand.size)
+    while active.size:
+        pts = eye + rays_body[active] * z[active, None]
+        hit = in_object_shadow(stations, pts)
+        first[active[hit]] = z[active[hit]]
+        z[active] += UNSCANNED_STEP_M
+        active = active[~hit & (z[active] < end[active])]
+    small = np.full(hk * wk, np.inf, dtype=np.float32)
+    small[cand] = first
+    small = small.reshape(hk, wk)
+    if k == 1:
+        return small
+    big = np.repeat(np.repeat(small, k, axis=0), k, axis=1)[:H, :W]
+    # a block's value also covers the neighbouring blocks' border pixels (its rays stood for their centre)
+    return cv2.erode(big, np.ones((k + 1, k + 1), np.uint8), borderType=cv2.BORDER_REPLICATE)
 
 
 def depth_buffer(height: int, width: int, uv: np.ndarray, depth_m: np.ndarray, splat_px: np.ndarray) -> np.ndarray:
@@ -298,10 +328,9 @@ def depth_buffer(height: int, width: int, uv: np.ndarray, depth_m: np.ndarray, s
     return buffer
 
 
-def points_visible(camera: CameraModel, T_body_cam, buffer: np.ndarray, points_body: np.ndarray, stations=None
-                   ) -> np.ndarray:
+def points_visible(camera: CameraModel, T_body_cam, view: View, points_body: np.ndarray) -> np.ndarray:
     """(M,) bool: points (not necessarily scan points: edge points between two returns) that fall in the image and
-    are not hidden, by the same test as :func:`view_of_scan` against its ``buffer`` (a splat of one pixel)."""
+    are not hidden, by the same test as :func:`view_of_scan` against its ``view`` (a splat of one pixel)."""
     T_body_cam = np.asarray(T_body_cam, dtype=np.float64)
     p_cam = transform_to_camera(np.linalg.inv(T_body_cam), points_body, np.float64)
     uv, ok = project_many(camera, p_cam, np.float64)
@@ -310,6 +339,7 @@ def points_visible(camera: CameraModel, T_body_cam, buffer: np.ndarray, points_b
     sel = np.flatnonzero(ok)
     if sel.size == 0:
         return out
+    buffer = view.depth_buffer
     H, W = buffer.shape
     f_px = 0.5 * (camera.fx + camera.fy)
     nearest = cv2.erode(buffer, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=float(np.inf))
@@ -317,8 +347,69 @@ def points_visible(camera: CameraModel, T_body_cam, buffer: np.ndarray, points_b
     row = np.clip(np.rint(uv[sel, 1]), 0, H - 1).astype(np.intp)
     depth = p_cam[sel, 2]
     vis = depth <= nearest[row, col] + occlusion_tolerance_m(depth, 1, 1.0 / f_px, depth_slope(buffer)[row, col])
-    if stations:
-        vis &= ~hidden_by_unscanned(stations, T_body_cam, np.asarray(points_body)[sel], depth, uv[sel],
-                                    buffer, f_px, vis)
+    if view.unknown_depth is not None:
+        vis &= depth <= view.unknown_depth[row, col] + OCCLUSION_ABS_M
     out[sel] = vis
+    return out
+
+
+EDGE_RAY_STEP_M = 0.01
+"""Rays just beyond a contour are sampled every centimetre near the contour's own depth (where the unscanned rest
+of its object would be: a ray grazing a crease crosses it over a few centimetres only)."""
+CONTOUR_OFFSET_PX = 2.0
+"""The far side of a contour is tested this far beyond it in the image (past the blur of the edge)."""
+
+
+def contour_seen(camera: CameraModel, T_body_cam, view: View, edge_points_body: np.ndarray,
+                 across_body: np.ndarray, stations=None, depth_m: float = 1.0) -> np.ndarray:
+    """(M,) bool: the camera sees a scan depth edge as a contour of its own: just beyond the edge point in the image
+    (:data:`CONTOUR_OFFSET_PX` towards ``across_body``, a point beside the contour at its depth) the camera looks
+    past the near object, i.e. the depth buffer there is well behind the edge, and the ray there does not cross the
+    unknown space behind the near object's scanned surface within ``depth_m`` of the edge (where its unscanned rest
+    may be: a crease the camera sees between two faces, or the top of a crate seen from above the scanner)."""
+    from .free_space import JUMP_ABS_M, JUMP_REL, in_object_shadow
+
+    T_body_cam = np.asarray(T_body_cam, dtype=np.float64)
+    T_cam_body = np.linalg.inv(T_body_cam)
+    P = np.asarray(edge_points_body, dtype=np.float64)
+    X = np.asarray(across_body, dtype=np.float64)
+    p_cam = transform_to_camera(T_cam_body, P, np.float64)
+    x_cam = transform_to_camera(T_cam_body, X, np.float64)
+    uv_p, ok = project_many(camera, p_cam, np.float64)
+    uv_x, ok_x = project_many(camera, x_cam, np.float64)
+    step_px = np.linalg.norm(uv_x - uv_p, axis=1)
+    out = np.zeros(len(P), dtype=bool)
+    ok &= ok_x & (step_px > 1e-6)
+    sel = np.flatnonzero(ok)
+    if sel.size == 0:
+        return out
+    s = CONTOUR_OFFSET_PX / step_px[sel]
+    q_cam = p_cam[sel] + (x_cam[sel] - p_cam[sel]) * s[:, None]
+    uv_q, ok_q = project_many(camera, q_cam, np.float64)
+    ok_q &= camera.in_image(uv_q)
+    H, W = view.depth_buffer.shape
+    col = np.clip(np.rint(uv_q[:, 0]), 0, W - 1).astype(np.intp)
+    row = np.clip(np.rint(uv_q[:, 1]), 0, H - 1).astype(np.intp)
+    z = p_cam[sel, 2]
+    beyond = view.depth_buffer[row, col] > z * (1 + JUMP_REL) + JUMP_ABS_M
+    res = ok_q & beyond
+    if stations and res.any():
+        t_idx = np.flatnonzero(res)
+        eye = T_body_cam[:3, 3]
+        q_body = q_cam[t_idx] @ T_body_cam[:3, :3].T + eye
+        ray = q_body - eye
+        d_q = np.linalg.norm(ray, axis=1)
+        ray /= d_q[:, None]
+        hidden = np.zeros(len(t_idx), dtype=bool)
+        n = int(np.ceil((depth_m + 0.05) / EDGE_RAY_STEP_M))
+        active = np.arange(len(t_idx))
+        for k in range(n):
+            t = d_q[active] - 0.05 + k * EDGE_RAY_STEP_M
+            hit = in_object_shadow(stations, eye + ray[active] * t[:, None])
+            hidden[active[hit]] = True
+            active = active[~hit]
+            if active.size == 0:
+                break
+        res[t_idx] &= ~hidden
+    out[sel] = res
     return out

@@ -12,9 +12,10 @@ Procedure (as Levinson and Thrun's edge alignment, refined to sub-pixel as a cha
 1. project the edge points and their across-points (lens model applied) and the Jacobian of each pixel with
    respect to ``w``; keep one point per :data:`DECIMATE_PX` cell (scan edges are denser than pixels along an edge,
    and neighbouring points would count the same image noise twice);
-2. coarse search: the image shift (integer pixels within the search radius) that minimises the mean truncated
-   squared distance to the nearest edgel (an OpenCV distance transform of the edgel map), turned into a rotation;
-3. fine fit: iterate association and Gauss-Newton. Each point is paired with the nearest edgel within a gate whose
+2. coarse search: the image shifts (integer pixels within the search radius) that minimise the mean truncated
+   squared distance to the nearest edgel (an OpenCV distance transform of the edgel map), turned into rotations;
+3. fine fit, from zero and from the two best shifts (the one with the most points ending within :data:`MATCH_PX`
+   of an edgel wins, zero unless beaten by :data:`SWITCH_MARGIN`): iterate association and Gauss-Newton. Each point is paired with the nearest edgel within a gate whose
    gradient is not across the scan edge's image direction (:data:`NORMAL_COS_MIN`); the residual is the point's
    distance to the edgel's line (along the edgel's normal); Tukey weights on a robust scale; the gate shrinks to
    :data:`GATE_SIGMAS` scales. The last step re-projects exactly.
@@ -37,7 +38,7 @@ from ..geometry.camera import CameraModel
 
 DECIMATE_PX = 1.0
 """One edge point per cell of this size (pixels)."""
-CLUSTER_PX = 16
+CLUSTER_PX = 40
 """Cell size (pixels) of the clusters of the robust covariance: a few edge blurs and a short run of one edge."""
 NORMAL_COS_MIN = 0.5
 """An edgel is a candidate for a scan edge point only if its gradient is within 60 deg of the scan edge's normal
@@ -51,6 +52,13 @@ GATE_SIGMAS = 3.0
 MIN_GATE_PX = 1.0
 MIN_SCALE_PX = 0.15
 """Floor of the robust residual scale (sub-pixel edgels of synthetic images can agree to a few hundredths)."""
+MATCH_PX = 1.0
+"""Candidate solutions (from zero and from the best coarse shifts) are compared by how many points end within 1 px
+of a compatible edgel."""
+SWITCH_MARGIN = 0.5
+"""A solution away from zero correction replaces the one from zero only with 50 % more such matches (a scene with
+few or repetitive edges can score almost as well several pixels off: the calibration is the better prior; a real
+error beyond the association gate leaves the fit from zero with few matches)."""
 COARSE_TRUNCATE_PX = 4.0
 """Distances beyond this count as this in the coarse search (an unmatched point costs the same anywhere)."""
 
@@ -114,25 +122,78 @@ def _decimate(uv: np.ndarray, cell: float) -> np.ndarray:
     return np.sort(first)
 
 
-def _coarse_shift(uv: np.ndarray, dist: np.ndarray, radius: int) -> tuple[np.ndarray, float]:
-    """Integer (du, dv) within ``radius`` minimising the mean truncated squared distance, and that cost."""
+def _coarse_shifts(uv: np.ndarray, dist: np.ndarray, radius: int, n_best: int = 2) -> list[np.ndarray]:
+    """The ``n_best`` integer shifts (du, dv) within ``radius`` of lowest mean truncated squared distance to the
+    edgels (local minima of the cost, at least 3 px apart), best first."""
     H, W = dist.shape
-    best, best_cost = np.zeros(2), np.inf
     u0 = np.rint(uv[:, 0]).astype(np.int64)
     v0 = np.rint(uv[:, 1]).astype(np.int64)
     d2 = np.minimum(dist, COARSE_TRUNCATE_PX) ** 2
     outside = COARSE_TRUNCATE_PX ** 2
-    for dv in range(-radius, radius + 1):
+    n = 2 * radius + 1
+    cost = np.empty((n, n))
+    for i, dv in enumerate(range(-radius, radius + 1)):
         v = v0 + dv
         vin = (v >= 0) & (v < H)
-        for du in range(-radius, radius + 1):
+        for j, du in enumerate(range(-radius, radius + 1)):
             u = u0 + du
             ok = vin & (u >= 0) & (u < W)
-            cost = (d2[v[ok], u[ok]].sum() + outside * (len(u) - ok.sum())) / len(u)
-            # prefer the smaller shift on ties (a flat cost: nothing to align)
-            if cost < best_cost - 1e-12 or (abs(cost - best_cost) <= 1e-12 and du * du + dv * dv < best @ best):
-                best, best_cost = np.array([du, dv], float), cost
-    return best, best_cost
+            cost[i, j] = (d2[v[ok], u[ok]].sum() + outside * (len(u) - ok.sum())) / len(u)
+    out = []
+    order = np.argsort(cost, axis=None, kind="stable")
+    for k in order:
+        i, j = divmod(int(k), n)
+        sh = np.array([j - radius, i - radius], float)
+        if all(np.abs(sh - o).max() >= 3 for o in out):
+            out.append(sh)
+        if len(out) == n_best:
+            break
+    return out
+
+
+def _associate(uv, d_img, edgels, tree, gate):
+    """Nearest edgel within ``gate`` whose gradient is compatible with each point's edge direction: (has (M,),
+    edgel uv (M, 2), edgel normal (M, 2))."""
+    rows = np.arange(len(uv))
+    dd, ii = tree.query(uv, k=4, distance_upper_bound=gate)
+    cand_n = edgels.normal[np.minimum(ii, edgels.n - 1)]
+    good = np.isfinite(dd) & (np.abs(np.einsum("nkj,nj->nk", cand_n, d_img)) >= NORMAL_COS_MIN)
+    pick = np.argmax(good, axis=1)          # the nearest compatible of the 4 nearest
+    has = good[rows, pick]
+    idx = np.where(has, ii[rows, pick], 0)
+    return has, edgels.uv[idx], edgels.normal[idx]
+
+
+def _fine_fit(camera, T_body_cam, p, uv0, J, d_img, edgels, tree, w, options):
+    """Association and Gauss-Newton from ``w``, re-linearised twice. Returns (w, edgel uv, edgel normals, inliers,
+    scale, matches within MATCH_PX at the end) or None when too few points match."""
+    gate, scale = GATE_START_PX, 1.0
+    per_pass = max(options.iterations // 3, 2)
+    for outer in range(3):
+        uv_lin, J_lin = _project(camera, T_body_cam, p, w) if outer or np.any(w) else (uv0, J)
+        base_w = w.copy()
+        for it in range(per_pass):
+            uv = uv_lin + np.einsum("nij,j->ni", J_lin, w - base_w)
+            has, e_uv, e_n = _associate(uv, d_img, edgels, tree, gate)
+            if int(has.sum()) < options.min_points:
+                return None
+            r = np.einsum("ni,ni->n", uv - e_uv, e_n)
+            a = np.einsum("nij,ni->nj", J_lin, e_n)          # d r / d w
+            scale = max(1.4826 * float(np.median(np.abs(r[has]))), MIN_SCALE_PX)
+            u = r / (TUKEY_C * scale)
+            wt = np.where(has & (np.abs(u) < 1), (1 - u ** 2) ** 2, 0.0)
+            H = (a * wt[:, None]).T @ a
+            try:
+                step = -np.linalg.solve(H + 1e-12 * np.trace(H) * np.eye(3), (a * wt[:, None]).T @ r)
+            except np.linalg.LinAlgError:
+                return None
+            w = w + step
+            inl = wt > 0
+            if outer or it >= 1:
+                gate = max(GATE_SIGMAS * scale, MIN_GATE_PX)
+    uv_end, _ = _project(camera, T_body_cam, p, w)
+    has, _, e_n_end = _associate(uv_end, d_img, edgels, tree, MATCH_PX)
+    return w, e_uv, e_n, inl, scale, int(has.sum())
 
 
 def _project(camera, T_body_cam, points_body, w):
@@ -176,49 +237,20 @@ def align_edges(camera: CameraModel, T_body_cam, edge_points_body, across_body, 
     d_img /= np.maximum(np.linalg.norm(d_img, axis=1, keepdims=True), 1e-9)
     _, J = _project(camera, T_body_cam, p, np.zeros(3))
 
-    # --- coarse: image shift on the distance transform ------------------------------------------------------------
+    # --- coarse: image shifts on the distance transform; the fine fit from zero and from the best shift ------------
     dist = cv2.distanceTransform((1 - edgels.mask()).astype(np.uint8), cv2.DIST_L2, 3)
-    shift, _ = _coarse_shift(uv0, dist, int(np.ceil(options.search_px)))
-    w = np.linalg.lstsq(J.reshape(-1, 3), np.tile(shift, len(p)), rcond=None)[0] if shift.any() else np.zeros(3)
-
-    # --- fine: association and Gauss-Newton, re-linearised about the current rotation ------------------------------
+    shifts = _coarse_shifts(uv0, dist, int(np.ceil(options.search_px)))
     tree = cKDTree(edgels.uv)
-    gate, scale = GATE_START_PX, 1.0
-    inl = np.zeros(len(p), dtype=bool)
-    e_uv = np.zeros((len(p), 2))
-    e_n = np.zeros((len(p), 2))
-    rows = np.arange(len(p))
-    per_pass = max(options.iterations // 3, 2)
-    for outer in range(3):
-        uv_lin, J_lin = _project(camera, T_body_cam, p, w) if outer else (uv0, J)
-        base_w = w.copy() if outer else np.zeros(3)
-        for it in range(per_pass):
-            uv = uv_lin + np.einsum("nij,j->ni", J_lin, w - base_w)
-            dd, ii = tree.query(uv, k=4, distance_upper_bound=gate)
-            cand_n = edgels.normal[np.minimum(ii, edgels.n - 1)]
-            good = np.isfinite(dd) & (np.abs(np.einsum("nkj,nj->nk", cand_n, d_img)) >= NORMAL_COS_MIN)
-            pick = np.argmax(good, axis=1)          # the nearest compatible of the 4 nearest
-            has = good[rows, pick]
-            idx = ii[rows, pick]
-            e_uv[has] = edgels.uv[idx[has]]
-            e_n[has] = edgels.normal[idx[has]]
-            r = np.einsum("ni,ni->n", uv - e_uv, e_n)
-            a = np.einsum("nij,ni->nj", J_lin, e_n)          # d r / d w
-            if int(has.sum()) < options.min_points:
-                return _failed(f"{int(has.sum())} scan edge points matched an image edge (fewer than "
-                               f"{options.min_points})", n_points)
-            scale = max(1.4826 * float(np.median(np.abs(r[has]))), MIN_SCALE_PX)
-            u = r / (TUKEY_C * scale)
-            wt = np.where(has & (np.abs(u) < 1), (1 - u ** 2) ** 2, 0.0)
-            H = (a * wt[:, None]).T @ a
-            try:
-                step = -np.linalg.solve(H + 1e-12 * np.trace(H) * np.eye(3), (a * wt[:, None]).T @ r)
-            except np.linalg.LinAlgError:
-                return _failed("the matched edges do not determine the rotation (degenerate)", n_points)
-            w = w + step
-            inl = wt > 0
-            if outer or it >= 1:
-                gate = max(GATE_SIGMAS * scale, MIN_GATE_PX)
+    best = None
+    for shift in [np.zeros(2)] + [sh for sh in shifts if np.any(sh)]:
+        w0 = np.linalg.lstsq(J.reshape(-1, 3), np.tile(shift, len(p)), rcond=None)[0] if np.any(shift) \
+            else np.zeros(3)
+        fit = _fine_fit(camera, T_body_cam, p, uv0, J, d_img, edgels, tree, w0, options)
+        if fit is not None and (best is None or fit[-1] > best[-1] * (1 + SWITCH_MARGIN)):
+            best = fit
+    if best is None:
+        return _failed(f"fewer than {options.min_points} scan edge points matched an image edge", n_points)
+    w, e_uv, e_n, inl, scale, _ = best
 
     # --- final residuals and the cluster-robust covariance ----------------------------------------------------------
     uv_w, J_w = _project(camera, T_body_cam, p, w)
