@@ -1,6 +1,7 @@
 """`lasercal verify`: check a calibration without targets, each image against the scan's own edges.
 
-Steps:
+Steps (:func:`verify` runs them; :func:`prepare_scene`, :func:`check_images`, :func:`camera_checks` and
+:func:`overall` are the named steps, for a caller that checks several calibrations on one scan):
 
 1. the scan in the body frame (:func:`lasercal.pipeline.scene.load_body_scan`) and its edges
    (:func:`lasercal.scan.edges.scan_edges`: depth discontinuities and intensity edges);
@@ -220,46 +221,48 @@ def _check_image(view, body, edges, options, reg_cov, cache, lock, search_px_of)
                       view.pose_source, view.T_body_cam, int(seen.size), edgels.n, str(view.image))
 
 
-def verify(session, calibration, calibration_path=None, options: VerifyOptions = VerifyOptions(),
-           progress: Callable[[str], None] | None = None) -> VerifyResult:
-    """Verify ``calibration`` on ``session`` (see the module docstring)."""
+@dataclass(frozen=True, eq=False)
+class VerifyScene:
+    """What verify needs of the scan, computed once: ``body`` (lasercal.pipeline.scene.BodyScan), ``edges``
+    (lasercal.scan.edges.ScanEdges) and the time it took."""
+
+    body: object
+    edges: object
+    time_s: dict = field(default_factory=dict)
+
+
+def prepare_scene(session, calibration, calibration_path=None, registration: str = "auto",
+                  progress: Callable[[str], None] | None = None) -> VerifyScene:
+    """Steps 1 of the module docstring: the scan in the body frame and its edges."""
     from ..scan.edges import DEPTH, INTENSITY, scan_edges
-    from .scene import capture_views, load_body_scan
+    from .scene import load_body_scan
 
     say = progress or (lambda msg: None)
-    if not options.tolerance_rad > 0:
-        raise InputError(f"tolerance {options.tolerance_rad}", key="--tolerance-rad", fix="give a positive angle")
-    times = {}
     t0 = time.perf_counter()
-    body = load_body_scan(session, calibration, calibration_path, options.registration, say)
-    times["scan"] = time.perf_counter() - t0
+    body = load_body_scan(session, calibration, calibration_path, registration, say)
     t1 = time.perf_counter()
     edges = scan_edges(body.points_body, body.intensity, body.parts, body.slices, body.origins_body,
                        body.sampling.step_rad)
-    n_edges = (edges.count(DEPTH), edges.count(INTENSITY))
-    times["scan_edges"] = time.perf_counter() - t1
-    say(f"scan edges: {n_edges[0]:,} depth, {n_edges[1]:,} intensity")
-    views, warnings = capture_views(session, calibration, options.cameras,
-                                    prefer_capture_estimates=options.capture_poses)
-    views = [v for v in views if v.image.is_file() or warnings.append(f"{v.capture}/{v.camera}: image {v.image} "
-                                                                      "not found; left out")]
-    if not views:
-        raise InputError("no image of the session can be used", path=str(session.path),
-                         fix="check the captures' images and that the calibration has their cameras")
-    reg_cov = None
-    if body.registration_cov is not None:
-        reg_cov = np.asarray(body.registration_cov)[3:, 3:]
+    say(f"scan edges: {edges.count(DEPTH):,} depth, {edges.count(INTENSITY):,} intensity")
+    return VerifyScene(body, edges, {"scan": t1 - t0, "scan_edges": time.perf_counter() - t1})
+
+
+def check_images(views, scene: VerifyScene, options: VerifyOptions = VerifyOptions(),
+                 progress: Callable[[str], None] | None = None) -> list[ImageCheck]:
+    """Step 3: every view (lasercal.pipeline.scene.CameraView) against the scan's edges, two at a time."""
+    say = progress or (lambda msg: None)
+    body = scene.body
+    reg_cov = np.asarray(body.registration_cov)[3:, 3:] if body.registration_cov is not None else None
 
     def search_px_of(cam):
         return float(np.clip(options.search_rad * 0.5 * (cam.fx + cam.fy), 3.0, 40.0))
 
-    t2 = time.perf_counter()
     cache, lock = {}, threading.Lock()
     images = []
     with ThreadPoolExecutor(max_workers=max(1, options.workers)) as pool:
-        futures = [pool.submit(_check_image, v, body, edges, options, reg_cov, cache, lock, search_px_of)
+        futures = [pool.submit(_check_image, v, body, scene.edges, options, reg_cov, cache, lock, search_px_of)
                    for v in views]
-        for k, (v, fut) in enumerate(zip(views, futures)):
+        for v, fut in zip(views, futures):
             im = fut.result()
             images.append(im)
             al = im.alignment
@@ -269,10 +272,13 @@ def verify(session, calibration, calibration_path=None, options: VerifyOptions =
                     + " ± " + " ".join(f"{x * 1e3:.2f}" for x in im.sigma) + f" mrad: {im.status}")
             else:
                 say(f"{v.capture}/{v.camera}: {im.reason}")
-    times["images"] = time.perf_counter() - t2
+    return images
 
+
+def camera_checks(images: list[ImageCheck], calibration, tolerance_rad: float) -> dict:
+    """Steps 4 and 5: per camera, the combined correction and the decision."""
     cameras = {}
-    for name in dict.fromkeys(v.camera for v in views):
+    for name in dict.fromkeys(im.camera for im in images):
         ims = [im for im in images if im.camera == name and im.alignment.ok]
         mount = calibration.cameras[name].mount
         T_ref = calibration.T_body_cam(name) if mount == "body" else calibration.T_body_cam(name, 0.0, 0.0)
@@ -283,18 +289,51 @@ def verify(session, calibration, calibration_path=None, options: VerifyOptions =
                                         np.full(3, np.nan))
             continue
         c, cov, tau = combine(ims, T_ref)
-        status, reason = decide(c, np.sqrt(np.diag(cov)), options.tolerance_rad)
+        status, reason = decide(c, np.sqrt(np.diag(cov)), tolerance_rad)
         cameras[name] = CameraCheck(name, c, cov, status, reason, len(ims), T_ref, tau)
+    return cameras
+
+
+def overall(cameras: dict) -> tuple[str, str]:
+    """The session's status and, when unverified, why."""
     statuses = [c.status for c in cameras.values()]
     if "misaligned" in statuses:
-        status, reason = "misaligned", ""
-    elif "unverified" in statuses:
-        status = "unverified"
-        reason = "; ".join(f"camera '{c.camera}': {c.reason}" for c in cameras.values() if c.status == "unverified")
-    else:
-        status, reason = "pass", ""
-    times["total"] = time.perf_counter() - t0
-    return VerifyResult(status, cameras, images, options.tolerance_rad, body.registration, reason, n_edges,
+        return "misaligned", ""
+    if "unverified" in statuses:
+        return "unverified", "; ".join(f"camera '{c.camera}': {c.reason}" for c in cameras.values()
+                                       if c.status == "unverified")
+    return "pass", ""
+
+
+def verify(session, calibration, calibration_path=None, options: VerifyOptions = VerifyOptions(),
+           progress: Callable[[str], None] | None = None, scene: VerifyScene | None = None) -> VerifyResult:
+    """Verify ``calibration`` on ``session`` (see the module docstring). ``scene``: a :func:`prepare_scene` result
+    to reuse (the same session and registration)."""
+    from ..scan.edges import DEPTH, INTENSITY
+    from .scene import capture_views
+
+    say = progress or (lambda msg: None)
+    if not options.tolerance_rad > 0:
+        raise InputError(f"tolerance {options.tolerance_rad}", key="--tolerance-rad", fix="give a positive angle")
+    t0 = time.perf_counter()
+    if scene is None:
+        scene = prepare_scene(session, calibration, calibration_path, options.registration, say)
+    times = dict(scene.time_s)
+    views, warnings = capture_views(session, calibration, options.cameras,
+                                    prefer_capture_estimates=options.capture_poses)
+    views = [v for v in views if v.image.is_file() or warnings.append(f"{v.capture}/{v.camera}: image {v.image} "
+                                                                      "not found; left out")]
+    if not views:
+        raise InputError("no image of the session can be used", path=str(session.path),
+                         fix="check the captures' images and that the calibration has their cameras")
+    t2 = time.perf_counter()
+    images = check_images(views, scene, options, say)
+    times["images"] = time.perf_counter() - t2
+    cameras = camera_checks(images, calibration, options.tolerance_rad)
+    status, reason = overall(cameras)
+    times["total"] = time.perf_counter() - t0 + sum(scene.time_s.values())
+    n_edges = (scene.edges.count(DEPTH), scene.edges.count(INTENSITY))
+    return VerifyResult(status, cameras, images, options.tolerance_rad, scene.body.registration, reason, n_edges,
                         warnings, times)
 
 
