@@ -32,6 +32,8 @@ def register(sub) -> None:
     p.add_argument("--registration", choices=["auto", "calibration", "fiducials"], default="auto",
                    help="scan to body: the calibration's (same scan), the hull fiducials (another scan), or auto")
     p.add_argument("--preview", metavar="PNG", default=None, help="also write a rendered view of the model")
+    p.add_argument("--no-history", action="store_true",
+                   help="do not keep the view and summary in the calibration folder's history (OUT/history)")
     p.add_argument("--quiet", action="store_true", help="no progress messages")
     p.set_defaults(func=run)
 
@@ -89,12 +91,43 @@ def run(args) -> int:
                                             f"command: {command}"))
     progress(f"writing {args.out}")
     write_thermal_model(args.out, model)
-    if args.preview:
-        from ..model import write_bytes_atomic
+    lines = summary_lines(result, args.out)
+    out_dir = _history_dir(args.calibration) if not args.no_history else None
+    png = None
+    if args.preview or out_dir is not None:
         from ..report.thermal_model import thermal_model_png
 
-        write_bytes_atomic(args.preview, thermal_model_png(model, title=f"thermal model: {session.robot.name}"))
+        progress("rendering a view of the model")
+        png = thermal_model_png(model, title=f"thermal model: {session.robot.name}")
+    if args.preview:
+        from ..model import write_bytes_atomic
+
+        write_bytes_atomic(args.preview, png)
+    if out_dir is not None:
+        import json
+
+        from ..model.history import add_version, input_hashes
+
+        data = {"model": str(Path(args.out).resolve()), "points": int(model.n_points),
+                "with_temperature": int(result.n_thermal), "unit": model.unit, "lines": lines,
+                "views": [vars(v) for v in result.views], "registration": result.registration}
+        inputs = input_hashes({"session.yaml": session.path, "calibration": Path(args.calibration)})
+        v = add_version(out_dir, "colorize", {"thermal_model.png": png, "colorize.json":
+                                              json.dumps(data, indent=1).encode()},
+                        {"command": command, "inputs": inputs, "summary": {"model": data["model"],
+                                                                           "with_temperature": data["with_temperature"]}})
+        lines.append(f"kept a view and the summary as version {v.number} in {out_dir}/history (for the report)")
     for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)
-    print("\n".join(summary_lines(result, args.out)))
+    print("\n".join(lines))
     return 0
+
+
+def _history_dir(calibration_path):
+    """The calibration's output folder when it keeps a history (written by lasercal calibrate), else None."""
+    from pathlib import Path
+
+    from ..model.history import HISTORY
+
+    out = Path(calibration_path).resolve().parent
+    return out if (out / HISTORY).is_dir() else None

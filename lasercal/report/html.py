@@ -46,6 +46,8 @@ SECTIONS = (
     ("scene", "Scene"),
     ("scan", "Scan registration and targets"),
     ("repeatability", "Repeatability"),
+    ("thermal_model", "Thermal 3D model"),
+    ("verify", "Check without targets (verify)"),
     ("diagnostics", "Warnings and outliers"),
     ("provenance", "Inputs and command"),
 )
@@ -890,11 +892,21 @@ footer { color:var(--muted); font-size:12px; text-align:center; padding:10px; }
 """
 
 
+def _history_sections(page: Page) -> str:
+    """The thermal model and verify sections, drawn by their own modules from OUT/history (colorize, verify)."""
+    from .thermal_model import thermal_model_section
+    from .verify_fig import verify_section
+
+    out = page.inputs.out_dir
+    return _section("thermal_model", thermal_model_section(out)) + _section("verify", verify_section(out))
+
+
 def render_html(page: Page) -> str:
     cal = page.inputs.calibration
     nav = "".join(f'<a href="#{sid}">{esc(title)}</a>' for sid, title in SECTIONS)
     body = "".join([_summary(page), _poses(page), _residuals(page), _images(page), _scene_section(page),
-                    _scan(page), _repeatability(page), _diagnostics(page), _provenance(page)])
+                    _scan(page), _repeatability(page), _history_sections(page), _diagnostics(page),
+                    _provenance(page)])
     title = f"lasercal calibration report: {cal.robot}"
     return (f'<!DOCTYPE html>\n<html lang="en">\n<head>\n<meta charset="utf-8">\n<title>{esc(title)}</title>\n'
             f'<meta name="generator" content="lasercal {esc(__version__)}">\n<style>{CSS}</style>\n</head>\n<body>\n'
