@@ -34,6 +34,13 @@ DAYLIGHT = {"light_body": SUN_DISTANCE_M * np.array([np.cos(np.radians(40)) * np
             "light_power": 0.7 * SUN_DISTANCE_M ** 2, "ambient": 0.3}
 """Visible lighting of the yard (lasercal.sim.render.VisibleOptions fields): a sun 40 deg high to the front right,
 far enough to be parallel light (irradiance 0.7 of full scale on a surface facing it), and a skylight ambient."""
+HALL_LIGHT = {"light_body": np.array([6.0, 0.0, 4.5]), "light_power": 30.0, "ambient": 0.35}
+"""Lighting of the enclosed hall: a lamp under the roof above the middle of the hall."""
+
+
+def lighting(options: "NaturalOptions") -> dict:
+    """The VisibleOptions fields that light the natural scene."""
+    return HALL_LIGHT if options.enclosed else DAYLIGHT
 
 
 @dataclass(frozen=True)
@@ -46,6 +53,8 @@ class NaturalOptions:
     machine : a warm machine (cabinet with a hot panel, a tank, a hot exhaust pipe)
     distance_m : (near, far) distance of the objects in front of the cameras
     wall_distance_m : distance of the building wall in front of the cameras
+    enclosed : a hall instead of a yard: walls all round and a roof 7 m up (a full-dome scan then returns almost
+        every beam: the 40 M-point benchmark scene), lit by lamps under the roof instead of the sun
     """
 
     n_crates: int = 7
@@ -54,6 +63,7 @@ class NaturalOptions:
     machine: bool = True
     distance_m: tuple[float, float] = (4.0, 11.0)
     wall_distance_m: float = 14.0
+    enclosed: bool = False
 
 
 def _mat(scene: Scene, rng: np.random.Generator, name: str, reflectance, albedo, dT_k, emissivity) -> int:
@@ -107,6 +117,20 @@ def add_building(scene: Scene, rng, ground_z: float, x_wall: float, eye: np.ndar
     scene.add_rect([x_wall - 0.015, 0.0, ground_z + 3.2], ey, ez, 16.0, 0.15, band, owner="band")
     out.append(np.array([x_wall, y_eye, ground_z + 3.2]))
     return out
+
+
+def add_hall(scene: Scene, rng, ground_z: float, x_wall: float, height_m: float = 7.0, half_width_m: float = 12.0):
+    """Walls behind and beside the robot and a roof: with the front wall, a closed hall."""
+    ex, ey, ez = np.eye(3)
+    wall = _mat(scene, rng, "hall_wall", (0.4, 0.55), (0.5, 0.65), (0.0, 1.0), 0.93)
+    roof = _mat(scene, rng, "roof", (0.3, 0.45), (0.6, 0.75), (2.0, 4.0), 0.9)
+    x_back = -8.0
+    xc, xh = (x_wall + x_back) / 2, (x_wall - x_back) / 2
+    z_mid = ground_z + height_m / 2
+    scene.add_rect([x_back, 0.0, z_mid], ey, ez, half_width_m, height_m / 2, wall, owner="hall_wall")
+    for y in (-half_width_m, half_width_m):
+        scene.add_rect([xc, y, z_mid], ex, ez, xh, height_m / 2, wall, owner="hall_wall")
+    scene.add_rect([xc, 0.0, ground_z + height_m], ex, ey, xh, half_width_m, roof, owner="roof")
 
 
 def add_crates(scene: Scene, rng, n: int, ground_z: float, eye: np.ndarray, distance_m) -> list[np.ndarray]:
@@ -217,6 +241,8 @@ def build_natural_site(robot, rng: np.random.Generator, options: NaturalOptions,
     if options.machine:
         interest += add_machine(scene, rng, ground_z, eye, options.distance_m)
     interest += add_people(scene, rng, options.n_people, ground_z, eye, options.distance_m)
+    if options.enclosed:
+        add_hall(scene, rng, ground_z, x_wall)
     scene.interest_body = np.array(interest, dtype=np.float64).reshape(-1, 3)
     return scene
 

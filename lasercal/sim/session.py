@@ -26,7 +26,8 @@ from ..geometry.camera import CameraModel
 from ..geometry.pantilt import PanTiltChain
 from ..geometry.pose import deviation, invert, perturb, pose_dict, rot_z, T_from_R_t
 from .layout import SiteOptions, build_site, scanner_pose
-from .natural import DAYLIGHT, NaturalOptions, build_natural_site, scene_to_dict
+from .natural import NaturalOptions, build_natural_site, scene_to_dict
+from .natural import lighting as natural_lighting
 from .pantilt import PanTiltOptions, PanTiltSim
 from .plans import PLANS, StreamOptions, capture_frames, make_plan, make_streams
 from .render import (ThermalOptions, VisibleOptions, render_thermal_clean, render_visible_clean, thermal_counts,
@@ -290,7 +291,7 @@ def _render_all(robot, scene, options, rng, tmp, out_dir, true_cam, true_chain, 
     topt = ThermalOptions(netd_k=options.thermal_netd_k)
     vopt = VisibleOptions(noise_sigma=options.visible_noise)
     if options.scene == "natural":
-        vopt = replace(vopt, **DAYLIGHT)
+        vopt = replace(vopt, **natural_lighting(options.natural))
     fixed_clean = {}
     for name, cam in cams.items():
         (tmp / "images" / name).mkdir(parents=True, exist_ok=True)
