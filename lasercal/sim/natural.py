@@ -53,6 +53,8 @@ class NaturalOptions:
     machine : a warm machine (cabinet with a hot panel, a tank, a hot exhaust pipe)
     distance_m : (near, far) distance of the objects in front of the cameras
     wall_distance_m : distance of the building wall in front of the cameras
+    wall_features : the building wall's door, windows, posters, radiator and band (False: a plain wall; with no
+        objects either, a scene without edges, for checking that verify says it cannot)
     enclosed : a hall instead of a yard: walls all round and a roof 7 m up (a full-dome scan then returns almost
         every beam: the 40 M-point benchmark scene), lit by lamps under the roof instead of the sun
     """
@@ -63,6 +65,7 @@ class NaturalOptions:
     machine: bool = True
     distance_m: tuple[float, float] = (4.0, 11.0)
     wall_distance_m: float = 14.0
+    wall_features: bool = True
     enclosed: bool = False
 
 
@@ -80,7 +83,8 @@ def _yaw_R(yaw: float) -> np.ndarray:
     return rot_z(yaw)[:3, :3]
 
 
-def add_building(scene: Scene, rng, ground_z: float, x_wall: float, eye: np.ndarray) -> list[np.ndarray]:
+def add_building(scene: Scene, rng, ground_z: float, x_wall: float, eye: np.ndarray, features: bool = True
+                 ) -> list[np.ndarray]:
     """The wall in front (facing the robot) with a door, windows, posters, a radiator and a painted band, and a
     side wall; returns the centres of its features."""
     ex, ey, ez = np.eye(3)
@@ -88,7 +92,10 @@ def add_building(scene: Scene, rng, ground_z: float, x_wall: float, eye: np.ndar
     scene.add_rect([x_wall, 0.0, ground_z + 3.5], ey, ez, 16.0, 3.5, wall, owner="wall")
     side = _mat(scene, rng, "concrete", (0.45, 0.6), (0.55, 0.7), (-0.5, 0.5), 0.94)
     scene.add_rect([x_wall / 2, -9.0, ground_z + 2.5], ex, ez, x_wall / 2 + 1, 2.5, side, owner="wall")
-    out = []
+    out = [np.array([x_wall, float(eye[1]) + dy, ground_z + h]) for dy in np.arange(-6.0, 6.1, 1.5)
+           for h in (1.0, 3.0)]
+    if not features:
+        return out
     front = -ex  # features sit 2-4 cm proud of the wall, facing the robot
     y_eye = float(eye[1])
     slots = np.linspace(y_eye - 7.0, y_eye + 7.0, 7) + rng.uniform(-0.4, 0.4, 7)
@@ -235,7 +242,7 @@ def build_natural_site(robot, rng: np.random.Generator, options: NaturalOptions,
                           post_axis=post)
     eye = np.asarray(eye_body, float)
     x_wall = float(eye[0] + options.wall_distance_m)
-    interest = add_building(scene, rng, ground_z, x_wall, eye)
+    interest = add_building(scene, rng, ground_z, x_wall, eye, options.wall_features)
     interest += add_crates(scene, rng, options.n_crates, ground_z, eye, options.distance_m)
     interest += add_posts(scene, rng, options.n_posts, ground_z, eye, options.distance_m)
     if options.machine:
