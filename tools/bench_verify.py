@@ -1,7 +1,7 @@
 """Detection and false-alarm rates of `lasercal verify` on simulated scenes without any target, over many seeds.
 
 Each seed is a natural ROAZ II session (lasercal.sim.natural: a yard with a building wall, crates, posts, a warm
-machine and people; 0.036 deg scan; a 320x240 thermal camera on a pan-tilt without pose return, 0.3 mrad per-move
+machine and people; 0.045 deg scan, 4 captures; a 320x240 thermal camera on a pan-tilt without pose return, 0.3 mrad per-move
 repeatability; a fixed 1278x958 visible camera), rendered once into the cache. On each, verify runs (same scan, the
 calibration's own registration) with:
 
@@ -11,7 +11,8 @@ calibration's own registration) with:
 - the thermal camera off by 1.5 mrad (T_tilt_cam rotated about a random axis across its optical axis: about
   1.1 px of image shift): must be flagged, exit 1;
 - the visible camera off by 1 mrad (about its centre, a random axis across its optical axis: 1.2 px): flagged;
-- for information, the thermal camera rolled 1.5 mrad about its optical axis (0.1 px at 100 px from the centre).
+- with --roll, for information, the thermal camera rolled 1.5 mrad about its optical axis (0.1 px at 100 px from
+  the centre).
 
 Also the reported sigma against the scatter of the right calibration's corrections (z = correction / sigma per
 axis; the truth is zero) and the edge RMS. Results go to JSON as each seed finishes (a rerun skips done seeds).
@@ -19,9 +20,9 @@ axis; the truth is zero) and the edge RMS. Results go to JSON as each seed finis
     .venv/bin/python tools/bench_verify.py                # 50 seeds: a table, and out/bench/bench_verify.json
     .venv/bin/python tools/bench_verify.py --seeds 5      # a quick look
 
-Options: --seeds, --first-seed, --captures, --step-deg, --cache DIR, --jobs (simulation workers), --out JSON.
-Rendering takes 2-7 min per seed on a loaded 2-core machine (the scan's ray casting and the visible render), a
-verify of 12 images about a minute.
+Options: --seeds, --first-seed, --captures, --step-deg, --roll, --cache DIR, --jobs (simulation workers), --out JSON.
+A seed costs about a minute of CPU to render (the scan's ray casting and the visible render) and 20 s per case to
+verify (8 images).
 """
 
 from __future__ import annotations
@@ -38,7 +39,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-CASES = ("truth", "thermal_1.5mrad", "visible_1mrad", "thermal_roll_1.5mrad")
+CASES = ("truth", "thermal_1.5mrad", "visible_1mrad")
+ROLL_CASE = "thermal_roll_1.5mrad"
 
 
 def simulate(seed: int, out: Path, captures: int, step_deg: float) -> None:
@@ -71,7 +73,7 @@ def perturbed(cal, camera: str, rotvec_cam):
     return replace(cal, pan_tilts={**cal.pan_tilts, c.mount: PanTiltChain(ch.T_body_pan, ch.T_pan_tilt, T)})
 
 
-def run_seed(seed: int, session_dir: Path) -> dict:
+def run_seed(seed: int, session_dir: Path, roll: bool = False) -> dict:
     import numpy as np
 
     from lasercal.model import load_session
@@ -87,8 +89,9 @@ def run_seed(seed: int, session_dir: Path) -> dict:
         return angle * np.array([np.cos(phi), np.sin(phi), 0.0])
 
     cals = {"truth": truth, "thermal_1.5mrad": perturbed(truth, "thermal", across(0.0015)),
-            "visible_1mrad": perturbed(truth, "visible", across(0.001)),
-            "thermal_roll_1.5mrad": perturbed(truth, "thermal", np.array([0.0, 0.0, 0.0015 * rng.choice([-1, 1])]))}
+            "visible_1mrad": perturbed(truth, "visible", across(0.001))}
+    if roll:
+        cals[ROLL_CASE] = perturbed(truth, "thermal", np.array([0.0, 0.0, 0.0015 * rng.choice([-1, 1])]))
     options = VerifyOptions(registration="calibration")
     t = time.perf_counter()
     scene = prepare_scene(session, truth, None, "calibration")
@@ -113,7 +116,7 @@ def summarise(results: list[dict]) -> dict:
 
     n = len(results)
     s = {"seeds": n}
-    for case in CASES:
+    for case in CASES + (ROLL_CASE,):
         st = [r["cases"][case]["status"] for r in results if case in r["cases"]]
         s[case] = {k: st.count(k) for k in ("pass", "misaligned", "unverified")}
     # the right calibration: per-camera z-scores of the combined corrections, per-image ones
@@ -133,8 +136,10 @@ def summarise(results: list[dict]) -> dict:
 def print_table(s: dict) -> None:
     print(f"\nverify on {s['seeds']} natural scenes (no targets); tolerance 1 mrad")
     print(f"{'case':<24} {'pass':>5} {'misaligned':>11} {'unverified':>11}")
-    for case in CASES:
+    for case in CASES + (ROLL_CASE,):
         c = s[case]
+        if not sum(c.values()):
+            continue
         print(f"{case:<24} {c['pass']:>5} {c['misaligned']:>11} {c['unverified']:>11}")
     for cam in ("thermal", "visible"):
         t = s[f"truth_{cam}"]
@@ -148,8 +153,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=50)
     ap.add_argument("--first-seed", type=int, default=1000)
-    ap.add_argument("--captures", type=int, default=6)
-    ap.add_argument("--step-deg", type=float, default=0.036)
+    ap.add_argument("--captures", type=int, default=4)
+    ap.add_argument("--step-deg", type=float, default=0.045)
+    ap.add_argument("--roll", action="store_true", help="also the thermal camera rolled 1.5 mrad (information)")
     ap.add_argument("--cache", default=str(ROOT / "out" / "bench" / "verify"))
     ap.add_argument("--jobs", type=int, default=2, help="sessions rendered at once (child processes)")
     ap.add_argument("--out", default=str(ROOT / "out" / "bench" / "bench_verify.json"))
@@ -173,7 +179,7 @@ def main(argv=None) -> int:
         for seed in todo:
             t = time.perf_counter()
             futures[seed].result()
-            r = run_seed(seed, session_of(seed))
+            r = run_seed(seed, session_of(seed), args.roll)
             done[seed] = r
             res = [done[s] for s in seeds if s in done]
             out_path.parent.mkdir(parents=True, exist_ok=True)
