@@ -43,7 +43,6 @@ def register(sub) -> None:
 
 
 def summary_lines(result) -> list[str]:
-    import numpy as np
 
     tol = result.tolerance_rad
     lines = [f"verify: {result.status.upper()}  (tolerance {tol * 1e3:g} mrad per axis; scan edges: "
@@ -78,7 +77,6 @@ def summary_lines(result) -> list[str]:
 
 def run(args) -> int:
     import json
-    from pathlib import Path
 
     from ..errors import DegenerateError, InputError
     from ..model import load_calibration, load_session

@@ -76,11 +76,11 @@ class RefineResult:
 def visible_edges_3d(view, body, smooth_px: float = 1.0):
     """Edgels of a visible image put on the scan surface its pixels see: (points (K, 3), across (K, 3)) body
     frame. Edgels whose pixel sees no scan surface are dropped."""
-    from ..geometry.projection import transform_to_camera  # noqa: F401  (same frames as the projection module)
+    import cv2
+
     from ..image.edges import image_edgels
     from ..image.load import read_image
     from ..scan.visibility import view_of_scan
-    import cv2
 
     cam = view.spec.intrinsics
     img = read_image(view.image).astype(np.float32)

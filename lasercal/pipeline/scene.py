@@ -22,7 +22,7 @@ from typing import Callable
 import numpy as np
 
 from ..errors import InputError, LasercalError
-from ..geometry.pose import invert, transform_points
+from ..geometry.pose import transform_points
 
 REGISTRATIONS = ("auto", "calibration", "fiducials")
 DETAILS_NAME = "calibration_details.json"
@@ -229,7 +229,3 @@ def capture_views(session, calibration, cameras=(), prefer_capture_estimates: bo
                                     "angles (another session?); using the chain")
             out.append(CameraView(cap.id, cam, spec, path, np.asarray(T, dtype=np.float64), source))
     return out, warnings
-
-
-def T_cam_body(view: CameraView) -> np.ndarray:
-    return invert(view.T_body_cam)

@@ -176,11 +176,11 @@ def combine(images: list[ImageCheck], T_body_cam_ref: np.ndarray) -> tuple[np.nd
     return R_ref @ mean, R_ref @ np.diag(var) @ R_ref.T, np.sqrt(tau2)
 
 
-def _image_array(path, modality):
+def _image_array(path) -> np.ndarray:
+    """The image as read, in float32 (thermal: raw counts, 8- or 16-bit; visible: grey)."""
     from ..image.load import read_image
 
-    img = read_image(path)
-    return img.astype(np.float32)
+    return read_image(path).astype(np.float32)
 
 
 def _check_image(view, body, edges, options, reg_cov, cache, lock, search_px_of) -> ImageCheck:
@@ -207,7 +207,7 @@ def _check_image(view, body, edges, options, reg_cov, cache, lock, search_px_of)
             seen[flat] &= points_visible(cam, view.T_body_cam, geo, edges.across_body[flat])
             entry["done"] = np.flatnonzero(seen)
     seen = entry["done"]
-    img = _image_array(view.image, view.spec.modality)
+    img = _image_array(view.image)
     if img.shape[:2] != (cam.height, cam.width):
         raise InputError(f"image is {img.shape[1]}x{img.shape[0]} but the intrinsics of '{view.camera}' say "
                          f"{cam.width}x{cam.height}", path=str(view.image), fix="check the image belongs to the camera")

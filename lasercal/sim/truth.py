@@ -5,7 +5,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 
 from ..geometry.pantilt import PanTiltChain
 from ..geometry.pose import T_from_pose_dict, rot_y, rot_z
