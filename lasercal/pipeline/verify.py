@@ -275,8 +275,9 @@ def check_images(views, scene: VerifyScene, options: VerifyOptions = VerifyOptio
     return images
 
 
-def camera_checks(images: list[ImageCheck], calibration, tolerance_rad: float) -> dict:
-    """Steps 4 and 5: per camera, the combined correction and the decision."""
+def camera_checks(images: list[ImageCheck], calibration, tolerance_rad: float, registration_cov=None) -> dict:
+    """Steps 4 and 5: per camera, the combined correction and the decision. ``registration_cov``: (3, 3) rotation
+    covariance of a new registration (body axes), to say when it is what limits the check."""
     cameras = {}
     for name in dict.fromkeys(im.camera for im in images):
         ims = [im for im in images if im.camera == name and im.alignment.ok]
@@ -290,6 +291,12 @@ def camera_checks(images: list[ImageCheck], calibration, tolerance_rad: float) -
             continue
         c, cov, tau = combine(ims, T_ref)
         status, reason = decide(c, np.sqrt(np.diag(cov)), tolerance_rad)
+        if status == "unverified" and registration_cov is not None:
+            reg = np.sqrt(np.diag(registration_cov))
+            if np.any(reg > RESOLVE_FRACTION * tolerance_rad):
+                reason += (f" (the scan's new registration through the hull fiducials alone is ± "
+                           + " ".join(f"{v * 1e3:.2f}" for v in reg) + " mrad: verify on the calibration's own "
+                           "scan, --registration calibration, or scan the fiducials from closer)")
         cameras[name] = CameraCheck(name, c, cov, status, reason, len(ims), T_ref, tau)
     return cameras
 
@@ -329,7 +336,9 @@ def verify(session, calibration, calibration_path=None, options: VerifyOptions =
     t2 = time.perf_counter()
     images = check_images(views, scene, options, say)
     times["images"] = time.perf_counter() - t2
-    cameras = camera_checks(images, calibration, options.tolerance_rad)
+    reg = scene.body.registration_cov
+    cameras = camera_checks(images, calibration, options.tolerance_rad,
+                            np.asarray(reg)[3:, 3:] if reg is not None else None)
     status, reason = overall(cameras)
     times["total"] = time.perf_counter() - t0 + sum(scene.time_s.values())
     n_edges = (scene.edges.count(DEPTH), scene.edges.count(INTENSITY))
