@@ -54,3 +54,18 @@ def test_best_view_and_nan_samples():
         FusionAccumulator(3, 1, method="median")
     with pytest.raises(ValueError):
         fuse_views(3, [ViewSamples(idx, np.ones((3, 1)), np.array([1.0, 0.0, 1.0]))])
+
+
+def test_a_group_of_images_fuses_as_its_images():
+    """k images from one pose given as their mean and variance (count=k) fuse exactly as the k images one by one."""
+    rng = np.random.default_rng(2)
+    n = 300
+    idx = np.arange(n)
+    other = ViewSamples(idx, rng.normal(300, 1, (n, 1)).astype(np.float32), np.full(n, 0.5, np.float32))
+    frames = rng.normal(301, 0.2, (5, n, 1)).astype(np.float32)
+    w = np.full(n, 2.0, np.float32)
+    one_by_one = fuse_views(n, [other] + [ViewSamples(idx, f, w) for f in frames])
+    grouped = fuse_views(n, [other, ViewSamples(idx, frames.mean(0), w, count=5, variance=frames.var(0))])
+    assert np.allclose(one_by_one.value, grouped.value, atol=1e-4)
+    assert np.allclose(one_by_one.spread, grouped.spread, atol=1e-4)
+    assert np.array_equal(one_by_one.n_views, grouped.n_views)

@@ -9,7 +9,8 @@ Steps (each a named function below):
    hidden behind a nearer surface removed with a depth buffer of the scan itself
    (:func:`lasercal.scan.visibility.view_of_scan`), the image sampled bilinearly at the rest
    (:func:`lasercal.image.sample.sample_bilinear`), thermal counts turned into kelvin by the robot file's
-   radiometry; a fixed camera's geometry is computed once and reused by its captures;
+   radiometry; a fixed camera's captures (one pose) are one view: their mean image sampled once, their variance
+   kept for the spread;
 4. fusion over the views (:class:`lasercal.scan.fusion.FusionAccumulator`), each sample weighted by
    ``1 / range^2`` (nearer views resolve more) and by :data:`MIXED_PIXEL_WEIGHT` where the camera sees a depth
    edge within :data:`MIXED_RADIUS_PX` pixels (the pixel mixes the two surfaces through the lens's blur);
@@ -126,18 +127,34 @@ def _view_geometry(view: CameraView, body, cache: dict, lock):
     return entry["done"]
 
 
-def _sample_view(view: CameraView, body, cache, lock):
-    """(ViewSamples, ViewStats) of one image."""
+def _sample_group(views: list[CameraView], body, cache, lock):
+    """(ViewSamples, [ViewStats]) of the images of one camera at one pose: their mean image sampled once (a
+    bilinear sample of the mean is the mean of the samples), with the images' variance for the spread."""
     from ..image.sample import sample_bilinear
 
-    img = _read_view_image(view)
-    index, uv, weight, n_in_view = _view_geometry(view, body, cache, lock)
-    values = sample_bilinear(img, uv)
-    if view.spec.modality == "thermal":
-        rad = view.spec.radiometry
+    first = views[0]
+    index, uv, weight, n_in_view = _view_geometry(first, body, cache, lock)
+    total = None
+    total2 = None
+    for v in views:
+        img = _read_view_image(v).astype(np.float64)
+        total = img if total is None else total + img
+        if first.spec.modality == "thermal" and len(views) > 1:
+            total2 = img * img if total2 is None else total2 + img * img
+    k = len(views)
+    mean = (total / k).astype(np.float32)
+    values = sample_bilinear(mean, uv)
+    variance = None
+    if total2 is not None:
+        var_img = np.maximum(total2 / k - (total / k) ** 2, 0.0).astype(np.float32)
+        variance = sample_bilinear(var_img, uv)[:, None]
+    if first.spec.modality == "thermal":
+        rad = first.spec.radiometry
         values = (rad.kelvin(values).astype(np.float32) if rad is not None else values)[:, None]
-    stats = ViewStats(view.capture, view.camera, view.spec.modality, n_in_view, len(index), view.pose_source)
-    return ViewSamples(index, values, weight), stats
+        if variance is not None and rad is not None:
+            variance = variance * np.float32(rad.kelvin_per_count ** 2)
+    stats = [ViewStats(v.capture, v.camera, v.spec.modality, n_in_view, len(index), v.pose_source) for v in views]
+    return ViewSamples(index, values, weight, count=k, variance=variance), stats
 
 
 def colorize(session, calibration, calibration_path=None, options: ColorizeOptions = ColorizeOptions(),
@@ -167,14 +184,20 @@ def colorize(session, calibration, calibration_path=None, options: ColorizeOptio
     visible = FusionAccumulator(n, 3, options.method, keep_spread=False)
     stats = []
     cache, lock = {}, threading.Lock()
+    groups: dict = {}
+    for v in views:                      # images of one camera at one pose are sampled as one (their mean)
+        groups.setdefault((v.camera, v.T_body_cam.tobytes()), []).append(v)
     t1 = time.perf_counter()
     with ThreadPoolExecutor(max_workers=max(1, options.workers)) as pool:
-        futures = [pool.submit(_sample_view, v, body, cache, lock) for v in views]
-        for k, (v, fut) in enumerate(zip(views, futures)):
-            samples, st = fut.result()
-            (thermal if v.spec.modality == "thermal" else visible).add(samples)
-            stats.append(st)
-            say(f"{v.capture}/{v.camera}: {st.visible:,} of {st.in_view:,} points in view seen ({k + 1}/{len(views)})")
+        futures = [pool.submit(_sample_group, g, body, cache, lock) for g in groups.values()]
+        done = 0
+        for g, fut in zip(groups.values(), futures):
+            samples, sts = fut.result()
+            (thermal if g[0].spec.modality == "thermal" else visible).add(samples)
+            stats += sts
+            done += len(g)
+            say(f"{g[0].camera} ({', '.join(v.capture for v in g)}): {sts[0].visible:,} of {sts[0].in_view:,} "
+                f"points in view seen ({done}/{len(views)} images)")
     times["views"] = time.perf_counter() - t1
     t2 = time.perf_counter()
     ft, fv = thermal.result(), visible.result()

@@ -21,11 +21,16 @@ METHODS = ("mean", "best")
 @dataclass(frozen=True)
 class ViewSamples:
     """One view's samples: ``index`` (M,) int64 point rows (each point at most once), ``values`` (M, C) float32
-    (rows with a NaN are skipped), ``weight`` (M,) > 0."""
+    (rows with a NaN are skipped), ``weight`` (M,) > 0 per image.
+
+    ``count`` > 1 stands for that many images taken from one pose (a fixed camera's captures): ``values`` is then
+    their mean, ``variance`` (M, C) their variance per point (or None), and each counts with ``weight``."""
 
     index: np.ndarray
     values: np.ndarray
     weight: np.ndarray
+    count: int = 1
+    variance: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -62,7 +67,8 @@ class FusionAccumulator:
             raise ValueError("view weights must be finite and positive")
         good = np.isfinite(x).all(axis=1)
         idx, x, w = idx[good], x[good], w[good]
-        self.n_views[idx] += 1
+        self.n_views[idx] += int(view.count)
+        w = w * np.float32(view.count)                 # a group of images weighs as its images together
         if self.method == "best":
             better = w > self.weight[idx]
             self.mean[idx[better]] = x[better]
@@ -73,7 +79,10 @@ class FusionAccumulator:
         delta = x - self.mean[idx]
         mean_new = self.mean[idx] + delta * (w / w_new)[:, None]
         if self.m2 is not None:
+            # Chan's merge of two weighted groups: the new group's own spread plus the shift between the groups
             self.m2[idx] += (w[:, None] * delta) * (x - mean_new)
+            if view.variance is not None:
+                self.m2[idx] += w[:, None] * np.asarray(view.variance, dtype=np.float32).reshape(len(good), -1)[good]
         self.mean[idx] = mean_new
         self.weight[idx] = w_new
 
