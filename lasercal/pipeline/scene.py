@@ -46,7 +46,8 @@ class BodyScan:
     registration : "calibration" (the calibration's T_body_scan) or "fiducials" (registered anew)
     registration_cov : (6, 6) covariance of the new registration at the fiducials' centroid (body axes, x y z
         roll pitch yaw), None for the calibration's own
-    blocks, sampling, stations : for :func:`lasercal.scan.visibility.view_of_scan`
+    blocks, sampling, stations : for :func:`lasercal.scan.visibility.view_of_scan` (no stations when some part
+        has neither a grid nor a pose)
     """
 
     points_body: np.ndarray
@@ -61,6 +62,8 @@ class BodyScan:
     sampling: object
     stations: list = field(default_factory=list)
     path: str = ""
+    located: np.ndarray | None = None
+    """(K,) bool: the part's scanner position is known (an organised grid or a scan pose)"""
 
     @property
     def n_points(self) -> int:
@@ -173,15 +176,25 @@ def load_body_scan(session, calibration, calibration_path=None, registration: st
     slices = scan.part_slices()
     origins = np.array([transform_points(T_body_scan, part.T_file_scan[:3, 3][None])[0] for part in scan.parts])
     steps = np.array([estimate_step_rad(p[sl], origins[k]) for k, sl in enumerate(slices)])
+    located = np.array([part.is_organised or not np.allclose(part.T_file_scan, np.eye(4)) for part in scan.parts])
     blocks = PointBlocks.from_points(p)
-    stations = []
+    stations, unplaced = [], []
     for k, (part, sl) in enumerate(zip(scan.parts, slices)):
         T_body_station = T_body_scan @ part.T_file_scan
         if part.is_organised:
             stations.append(station_image(p[sl], T_body_station, part.row, part.col, part.grid))
-        else:
+        elif not np.allclose(part.T_file_scan, np.eye(4)):
             stations.append(station_image(p[sl], T_body_station, step_rad=steps[k]))
+        else:
+            unplaced.append(part.name)
+    if unplaced:
+        # an unorganised part without a pose: the scanner's position is unknown, so neither its free space nor its
+        # grid can be rebuilt; its sample spacing is taken as constant (the median neighbour distance)
+        stations = []
+        say(f"warning: scan part(s) {', '.join(unplaced)} have no grid and no pose (the scanner's position is "
+            "unknown): faces the scanner did not see cannot hide anything, and its edges are not found")
     return BodyScan(points_body=p, intensity=scan.intensity, parts=scan.parts, slices=slices, origins_body=origins,
+                    located=located,
                     T_body_scan=T_body_scan, registration=use, registration_cov=cov, blocks=blocks,
                     sampling=ScanSampling(tuple(slices), origins, steps), stations=stations,
                     path=str(session.scan_file))

@@ -240,6 +240,10 @@ def prepare_scene(session, calibration, calibration_path=None, registration: str
     say = progress or (lambda msg: None)
     t0 = time.perf_counter()
     body = load_body_scan(session, calibration, calibration_path, registration, say)
+    if body.located is not None and not body.located.all():
+        raise InputError("the scan has neither an organised grid (rowIndex/columnIndex) nor a scan pose, so the "
+                         "scanner's position and its depth edges cannot be found", path=str(session.scan_file),
+                         fix="give the scanner's own export (E57 with its grid, or with each scan's pose)")
     t1 = time.perf_counter()
     edges = scan_edges(body.points_body, body.intensity, body.parts, body.slices, body.origins_body,
                        body.sampling.step_rad)
@@ -294,7 +298,7 @@ def camera_checks(images: list[ImageCheck], calibration, tolerance_rad: float, r
         if status == "unverified" and registration_cov is not None:
             reg = np.sqrt(np.diag(registration_cov))
             if np.any(reg > RESOLVE_FRACTION * tolerance_rad):
-                reason += (f" (the scan's new registration through the hull fiducials alone is ± "
+                reason += (" (the scan's new registration through the hull fiducials alone is ± "
                            + " ".join(f"{v * 1e3:.2f}" for v in reg) + " mrad: verify on the calibration's own "
                            "scan, --registration calibration, or scan the fiducials from closer)")
         cameras[name] = CameraCheck(name, c, cov, status, reason, len(ims), T_ref, tau)
