@@ -122,6 +122,7 @@ def test_decision_rule():
     assert decide([0.0, 0.0, 0.0], s, 1e-3)[0] == "pass"
     assert decide([0.0, 1.0e-3, 0.0], s, 1e-3)[0] == "misaligned"          # at the tolerance: flagged
     assert decide([0.0, 0.7e-3, 0.0], s, 1e-3)[0] == "pass"                # significant but well within it
+    assert decide([0.0, 0.8e-3, -0.6e-3], s, 1e-3)[0] == "misaligned"      # 1 mrad split between two axes
     assert decide([0.0, 0.0, 0.0], [0.6e-3, 0.1e-3, 0.1e-3], 1e-3)[0] == "unverified"
     assert decide([np.nan] * 3, s, 1e-3)[0] == "unverified"
 

@@ -102,11 +102,13 @@ def run_seed(seed: int, session_dir: Path, roll: bool = False) -> dict:
         out["cases"][name] = {
             "status": r.status, "reason": r.reason, "time_s": time.perf_counter() - t,
             "cameras": {c: {"status": cc.status, "correction_rad": cc.correction.tolist(),
-                            "sigma_rad": cc.sigma.tolist(), "between_rad": cc.between_rad.tolist(),
+                            "sigma_rad": cc.sigma.tolist(), "cov_rad2": cc.cov.tolist(),
+                            "between_rad": cc.between_rad.tolist(),
                             "n_images": cc.n_images, "reason": cc.reason} for c, cc in r.cameras.items()},
             "images": [{"capture": im.capture, "camera": im.camera, "status": im.status,
                         "edge_rms_px": im.alignment.edge_rms_px, "n_inliers": im.alignment.n_inliers,
-                        "correction_rad": im.correction.tolist(), "sigma_rad": im.sigma.tolist()}
+                        "correction_rad": im.correction.tolist(), "sigma_rad": im.sigma.tolist(),
+                        "cov_rad2": im.cov.tolist()}
                        for im in r.images]}
     return out
 

@@ -16,10 +16,10 @@ Steps (:func:`verify` runs them; :func:`prepare_scene`, :func:`check_images`, :f
 4. per camera: the captures' corrections combined in the camera's own frame (a random-effects weighted mean: the
    scatter between captures, e.g. a pan-tilt's per-move repeatability, widens the result), reported in body axes
    at the camera's reference pose (pan-tilt cameras at pan = tilt = 0);
-5. the decision, per camera, on each axis: *misaligned* when the correction is significant (beyond
-   :data:`SIGNIFICANT_SIGMAS` sigma) and may reach the tolerance (``|c| + REACH_SIGMAS * sigma >= tolerance``);
-   *unverified* when the images cannot resolve the tolerance (a sigma above :data:`RESOLVE_FRACTION` of it, or
-   too few edges); else *pass*. The session passes when every camera passes; it is misaligned when a camera is.
+5. the decision, per camera, on the rotation as a whole (:func:`decide`): *misaligned* when the correction is
+   significant (Mahalanobis norm beyond :data:`SIGNIFICANT_CHI2`) and its angle may reach the tolerance
+   (``|c| + REACH_SIGMAS * sigma >= tolerance``); *unverified* when the images cannot resolve the tolerance (a
+   sigma above :data:`RESOLVE_FRACTION` of it in some direction, or too few edges); else *pass*. The session passes when every camera passes; it is misaligned when a camera is.
 
 Nothing here parses arguments or prints.
 """
@@ -39,11 +39,13 @@ from ..geometry.pose import AXES
 
 TOLERANCE_RAD = 0.001
 """Default tolerance per rotation axis (FORMATS.md: 1 mrad)."""
-SIGNIFICANT_SIGMAS = 3.0
-"""A correction is significant beyond this many standard deviations (0.3 % false alarms per axis by noise)."""
+SIGNIFICANT_CHI2 = 14.16
+"""A rotation is significant when its Mahalanobis norm squared exceeds the 99.73 % point of chi-square with 3
+degrees of freedom (the 3-sigma level of one axis: 0.27 % false alarms by noise alone)."""
 REACH_SIGMAS = 2.0
-"""... and counts as reaching the tolerance when ``|c| + 2 sigma >= tolerance``: a 1 mrad error against a 1 mrad
-tolerance is flagged (the estimate falls short of it by 2 sigma only 2 % of the time)."""
+"""... and counts as reaching the tolerance when ``|c| + 2 sigma >= tolerance`` (sigma along the rotation's own
+axis): a 1 mrad error against a 1 mrad tolerance is flagged (the estimate falls 2 sigma short only 2 % of the
+time)."""
 RESOLVE_FRACTION = 0.5
 """An image or camera whose sigma on an axis exceeds half the tolerance cannot verify it (a correction at the
 tolerance would not be significant)."""
@@ -130,21 +132,34 @@ class VerifyResult:
     time_s: dict = field(default_factory=dict)
 
 
-def decide(correction, sigma, tolerance_rad: float) -> tuple[str, str]:
-    """(status, reason) of one correction (3,) with its sigma (3,) against the tolerance (see the module)."""
-    c = np.abs(np.asarray(correction, dtype=np.float64))
-    s = np.asarray(sigma, dtype=np.float64)
-    if not (np.all(np.isfinite(c)) and np.all(np.isfinite(s))):
+def decide(correction, cov, tolerance_rad: float) -> tuple[str, str]:
+    """(status, reason) of one rotation correction (3,) with its covariance (3, 3) against the tolerance.
+
+    The rotation is judged as a whole, whatever its axis (a 1 mrad error split between pitch and yaw is a 1 mrad
+    error): *misaligned* when it is significant (Mahalanobis norm squared beyond :data:`SIGNIFICANT_CHI2`) and its
+    angle may reach the tolerance (``|c| + REACH_SIGMAS * sigma_along_c >= tolerance``); *unverified* when some
+    direction's sigma exceeds :data:`RESOLVE_FRACTION` of the tolerance; else *pass*.
+    """
+    c = np.asarray(correction, dtype=np.float64)
+    cov = np.asarray(cov, dtype=np.float64)
+    if cov.shape == (3,):                      # per-axis sigmas given
+        cov = np.diag(cov ** 2)
+    if not (np.all(np.isfinite(c)) and np.all(np.isfinite(cov))):
         return "unverified", "no correction could be estimated"
-    flagged = (c > SIGNIFICANT_SIGMAS * s) & (c + REACH_SIGMAS * s >= tolerance_rad)
-    if flagged.any():
-        k = int(np.argmax(np.where(flagged, c / np.maximum(s, 1e-12), -1)))
-        return "misaligned", (f"{ROT_AXES[k]} correction {np.sign(correction[k]) * c[k] * 1e3:+.2f} "
-                              f"± {s[k] * 1e3:.2f} mrad (tolerance {tolerance_rad * 1e3:g} mrad)")
-    if np.any(s > RESOLVE_FRACTION * tolerance_rad):
-        k = int(np.argmax(s))
-        return "unverified", (f"{ROT_AXES[k]} sigma {s[k] * 1e3:.2f} mrad is above half the tolerance "
-                              f"({tolerance_rad * 1e3:g} mrad): the edges cannot resolve it")
+    angle = float(np.linalg.norm(c))
+    sig = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    axes = " ".join(f"{k.split('_')[0]} {v * 1e3:+.2f}" for k, v in zip(ROT_AXES, c))
+    if angle > 0:
+        d2 = float(c @ np.linalg.pinv(cov) @ c)
+        sigma_along = float(np.sqrt(max((c / angle) @ cov @ (c / angle), 0.0)))
+        if d2 > SIGNIFICANT_CHI2 and angle + REACH_SIGMAS * sigma_along >= tolerance_rad:
+            return "misaligned", (f"rotation {angle * 1e3:.2f} ± {sigma_along * 1e3:.2f} mrad ({axes} mrad; "
+                                  f"tolerance {tolerance_rad * 1e3:g} mrad)")
+    worst = float(np.sqrt(max(np.linalg.eigvalsh(cov).max(), 0.0)))
+    if worst > RESOLVE_FRACTION * tolerance_rad:
+        k = int(np.argmax(sig))
+        return "unverified", (f"sigma up to {worst * 1e3:.2f} mrad ({ROT_AXES[k]} {sig[k] * 1e3:.2f}) is above half "
+                              f"the tolerance ({tolerance_rad * 1e3:g} mrad): the edges cannot resolve it")
     return "pass", ""
 
 
@@ -215,8 +230,7 @@ def _check_image(view, body, edges, options, reg_cov, cache, lock, search_px_of)
     al = align_edges(cam, view.T_body_cam, edges.points_body[seen], edges.across_body[seen], edgels,
                      AlignOptions(search_px=search_px_of(cam)))
     cov = al.cov + (reg_cov if reg_cov is not None and al.ok else 0.0)
-    status, reason = decide(al.correction_rad, np.sqrt(np.maximum(np.diag(cov), 0)), options.tolerance_rad) if al.ok \
-        else ("unverified", al.reason)
+    status, reason = decide(al.correction_rad, cov, options.tolerance_rad) if al.ok else ("unverified", al.reason)
     return ImageCheck(view.capture, view.camera, view.spec.modality, al, al.correction_rad, cov, status, reason,
                       view.pose_source, view.T_body_cam, int(seen.size), edgels.n, str(view.image))
 
@@ -294,7 +308,7 @@ def camera_checks(images: list[ImageCheck], calibration, tolerance_rad: float, r
                                         np.full(3, np.nan))
             continue
         c, cov, tau = combine(ims, T_ref)
-        status, reason = decide(c, np.sqrt(np.diag(cov)), tolerance_rad)
+        status, reason = decide(c, cov, tolerance_rad)
         if status == "unverified" and registration_cov is not None:
             reg = np.sqrt(np.diag(registration_cov))
             if np.any(reg > RESOLVE_FRACTION * tolerance_rad):
