@@ -4,8 +4,9 @@ The scan's depth discontinuities and intensity edges are projected into every im
 calibration (fixed cameras at their pose, pan-tilt cameras through the chain at the capture's reported angles),
 hidden ones removed, and laid onto the image's own edges (thermal images as raw counts); per image the alignment
 error (edge_rms_px, at the calibration) and the small rotation that best aligns them (correction, about the body
-axes, with its sigma). Per camera the captures are combined; a camera is misaligned when its correction is
-significant (beyond 3 sigma) and may reach the tolerance (|correction| + 2 sigma >= tolerance, default 1 mrad).
+axes, with its sigma). Per camera the captures are combined; a camera is misaligned when its correction, a rotation
+judged as a whole whatever its axis, is significant (beyond 3 sigma) and its angle may reach the tolerance
+(angle + 2 sigma >= tolerance, default 1 mrad).
 
 Exit 0: every camera within tolerance; 1: a camera is misaligned; 2: could not verify (too few edges, or edges
 that cannot resolve the tolerance), with the reason. With --refine the thermal camera's rotation (every camera's
