@@ -100,3 +100,22 @@ def test_points_visible_matches_view(world):
                      [world["station"]])
     again = points_visible(world["camera"], world["T_body_cam"], v, world["points"][v.index])
     assert np.mean(again == v.visible) > 0.97
+
+
+@pytest.mark.parametrize("col_sign,row_sign", [(1, -1), (-1, -1), (1, 1), (-1, 1)])
+def test_station_image_any_grid_direction(col_sign, row_sign):
+    """A station's range image finds each return's own cell whichever way its columns and rows run (scanners
+    differ: clockwise or counter-clockwise, top row first or last)."""
+    from lasercal.scan.free_space import station_image
+
+    rows, cols, step = 40, 90, np.radians(0.2)
+    r_idx, c_idx = np.mgrid[0:rows, 0:cols]
+    az = col_sign * (c_idx - cols / 2) * step
+    el = row_sign * (r_idx - rows / 2) * step
+    rng_m = 5.0 + 0.01 * c_idx + 0.02 * r_idx
+    local = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1) * rng_m[..., None]
+    T = T_from_R_t(rot_z(0.7)[:3, :3], [1.0, -2.0, 0.5])
+    pts = transform_points(T, local.reshape(-1, 3))
+    st = station_image(pts, T, r_idx.ravel(), c_idx.ravel(), (rows, cols))
+    r, surface, _, inside = st.lookup(pts)
+    assert inside.all() and np.abs(r - surface).max() < 1e-3

@@ -55,18 +55,21 @@ class StationImage:
 
     def __post_init__(self):
         # columns and rows at a constant step (a scanner's grid) are looked up by arithmetic, else by interpolation
-        for name, ang in (("_col", self.az_col), ("_row", -self.el_row)):
+        for name, ang in (("_col", self.az_col), ("_row", self.el_row)):
             n = len(ang)
             step = (ang[-1] - ang[0]) / max(n - 1, 1)
             linear = n < 2 or np.max(np.abs(ang - (ang[0] + step * np.arange(n)))) < 0.25 * abs(step)
             object.__setattr__(self, name, (float(ang[0]), float(step) if step else 1.0, bool(linear)))
 
-    def _index(self, values, table, spec) -> np.ndarray:
+    @staticmethod
+    def _index(values, table, spec) -> np.ndarray:
         a0, step, linear = spec
         if linear:
             i = np.rint((values - a0) / step)
-        else:
+        elif table[-1] >= table[0]:
             i = np.rint(np.interp(values, table, np.arange(len(table))))
+        else:
+            i = np.rint(np.interp(values, table[::-1], np.arange(len(table))[::-1]))
         return np.clip(i, 0, len(table) - 1).astype(np.intp)
 
     def lookup(self, points_body: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -76,17 +79,19 @@ class StationImage:
         x, y, z = local[:, 0], local[:, 1], local[:, 2]
         rho = np.sqrt(x * x + y * y)
         r = np.sqrt(rho * rho + z * z)
-        az = np.arctan2(y, x)
         el = np.arctan2(z, rho)
-        a0 = self.az_col[0]
-        az = a0 + np.mod(az - a0, 2 * np.pi)          # into the unwrapped range of the columns
-        step_c = abs(self._col[1])
-        step_r = abs(self._row[1])
-        inside = ((az <= self.az_col[-1] + step_c) & (el <= self.el_row[0] + step_r)
-                  & (el >= self.el_row[-1] - step_r))
+        lo, hi = min(self.az_col[0], self.az_col[-1]), max(self.az_col[0], self.az_col[-1])
+        az = lo + np.mod(np.arctan2(y, x) - lo, 2 * np.pi)          # into the unwrapped range of the columns
+        step_c, step_r = abs(self._col[1]), abs(self._row[1])
+        e_lo, e_hi = min(self.el_row[0], self.el_row[-1]), max(self.el_row[0], self.el_row[-1])
+        inside = (az <= hi + step_c) & (el <= e_hi + step_r) & (el >= e_lo - step_r)
         col = self._index(az, self.az_col, self._col)
-        row = self._index(-el, -self.el_row, self._row)
+        row = self._index(el, self.el_row, self._row)
         return r, self.range_min[row, col], self.zone_m[row, col], inside
+
+
+ANGLE_SAMPLE = 2_000_000
+"""The angles of an organised grid's rows and columns are measured on at most this many of its points."""
 
 
 def station_image(points_body: np.ndarray, T_body_station: np.ndarray, row=None, col=None, grid=None,
@@ -96,11 +101,16 @@ def station_image(points_body: np.ndarray, T_body_station: np.ndarray, row=None,
     row, col, grid : the scan's organised grid (as read from E57), or None to bin the points at ``step_rad``.
     """
     T_station_body = np.linalg.inv(np.asarray(T_body_station, dtype=np.float64))
-    local = np.asarray(points_body, dtype=np.float64) @ T_station_body[:3, :3].T + T_station_body[:3, 3]
-    r = np.linalg.norm(local, axis=1)
-    az = np.arctan2(local[:, 1], local[:, 0])
-    el = np.arctan2(local[:, 2], np.hypot(local[:, 0], local[:, 1]))
+    pts = np.asarray(points_body, dtype=np.float64)
+    r = np.linalg.norm(pts - np.asarray(T_body_station, dtype=np.float64)[:3, 3], axis=1)
+
+    def angles(q):
+        local = q @ T_station_body[:3, :3].T + T_station_body[:3, 3]
+        return (np.arctan2(local[:, 1], local[:, 0]),
+                np.arctan2(local[:, 2], np.hypot(local[:, 0], local[:, 1])))
+
     if row is None or grid is None:
+        az, el = angles(pts)
         step = float(step_rad or 0.001)
         ref = float(np.angle(np.mean(np.exp(1j * az))))
         az_u = ref + np.mod(az - ref + np.pi, 2 * np.pi) - np.pi
@@ -114,17 +124,16 @@ def station_image(points_body: np.ndarray, T_body_station: np.ndarray, row=None,
         rows, cols = grid
         row = np.asarray(row, dtype=np.int64)
         col = np.asarray(col, dtype=np.int64)
-        # measured angles of the grid: circular mean azimuth per column, mean elevation per row
-        c_sum = np.bincount(col, np.cos(az), cols) + 1j * np.bincount(col, np.sin(az), cols)
-        c_n = np.bincount(col, minlength=cols)
-        have = np.flatnonzero(c_n > 0)
-        az_have = np.unwrap(np.angle(c_sum[have]))
-        if az_have[-1] < az_have[0]:          # columns run the other way: keep the lookup increasing
-            raise ValueError("scan columns do not increase with azimuth")
-        az_col = np.interp(np.arange(cols), have, az_have)
-        e_n = np.bincount(row, minlength=rows)
+        # measured angles of the grid, on a subsample: circular mean azimuth per column, mean elevation per row
+        sub = slice(None, None, max(1, len(pts) // ANGLE_SAMPLE))
+        az, el = angles(pts[sub])
+        cs, rs = col[sub], row[sub]
+        c_sum = np.bincount(cs, np.cos(az), cols) + 1j * np.bincount(cs, np.sin(az), cols)
+        have = np.flatnonzero(np.bincount(cs, minlength=cols) > 0)
+        az_col = np.interp(np.arange(cols), have, np.unwrap(np.angle(c_sum[have])))
+        e_n = np.bincount(rs, minlength=rows)
         e_have = np.flatnonzero(e_n > 0)
-        el_row = np.interp(np.arange(rows), e_have, np.bincount(row, el, rows)[e_have] / e_n[e_have])
+        el_row = np.interp(np.arange(rows), e_have, np.bincount(rs, el, rows)[e_have] / e_n[e_have])
     rows, cols = grid
     rng = np.full(rows * cols, np.inf, dtype=np.float32)
     np.minimum.at(rng, row * cols + col, r.astype(np.float32))
