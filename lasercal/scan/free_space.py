@@ -80,9 +80,10 @@ class StationImage:
         rho = np.sqrt(x * x + y * y)
         r = np.sqrt(rho * rho + z * z)
         el = np.arctan2(z, rho)
-        lo, hi = min(self.az_col[0], self.az_col[-1]), max(self.az_col[0], self.az_col[-1])
-        az = lo + np.mod(np.arctan2(y, x) - lo, 2 * np.pi)          # into the unwrapped range of the columns
         step_c, step_r = abs(self._col[1]), abs(self._row[1])
+        lo = min(self.az_col[0], self.az_col[-1]) - step_c
+        hi = max(self.az_col[0], self.az_col[-1])
+        az = lo + np.mod(np.arctan2(y, x) - lo, 2 * np.pi)          # into the unwrapped range of the columns
         e_lo, e_hi = min(self.el_row[0], self.el_row[-1]), max(self.el_row[0], self.el_row[-1])
         inside = (az <= hi + step_c) & (el <= e_hi + step_r) & (el >= e_lo - step_r)
         col = self._index(az, self.az_col, self._col)
