@@ -95,7 +95,7 @@ def run_seed(seed: int, session_dir: Path, roll: bool = False) -> dict:
     options = VerifyOptions(registration="calibration")
     t = time.perf_counter()
     scene = prepare_scene(session, truth, None, "calibration")
-    out = {"seed": seed, "scene_s": time.perf_counter() - t, "cases": {}}
+    out = {"seed": seed, "scene_s": time.perf_counter() - t, "cases": {}, "systematic_in_cov": True}
     for name, cal in cals.items():
         t = time.perf_counter()
         r = verify(session, cal, None, options, scene=scene)
@@ -111,6 +111,39 @@ def run_seed(seed: int, session_dir: Path, roll: bool = False) -> dict:
                         "cov_rad2": im.cov.tolist()}
                        for im in r.images]}
     return out
+
+
+def rescore(results: list[dict], cache_of) -> list[dict]:
+    """Re-decide every stored case with the current rule (lasercal.pipeline.verify.decide), adding the systematic
+    term to records made before it existed; returns the records with updated statuses."""
+    import numpy as np
+
+    from lasercal.model import load_session
+    from lasercal.pipeline.verify import TOLERANCE_RAD, decide, systematic_cov
+    from lasercal.sim.truth import calibration_from_truth
+
+    for r in results:
+        if r.get("systematic_in_cov"):
+            continue
+        session = load_session(cache_of(r["seed"]))
+        truth = calibration_from_truth(cache_of(r["seed"]), session.robot, with_captures=False)
+        for case in r["cases"].values():
+            statuses = []
+            for cam, cc in case["cameras"].items():
+                if not cc["n_images"]:
+                    statuses.append(cc["status"])
+                    continue
+                mount = truth.cameras[cam].mount
+                T_ref = truth.T_body_cam(cam) if mount == "body" else truth.T_body_cam(cam, 0.0, 0.0)
+                cov = np.array(cc["cov_rad2"]) + systematic_cov(session.robot.cameras[cam].intrinsics, T_ref[:3, :3])
+                cc["status"], cc["reason"] = decide(np.array(cc["correction_rad"]), cov, TOLERANCE_RAD)
+                cc["cov_rad2"], cc["sigma_rad"] = cov.tolist(), np.sqrt(np.diag(cov)).tolist()
+                statuses.append(cc["status"])
+            case["status"] = ("misaligned" if "misaligned" in statuses else
+                              "unverified" if "unverified" in statuses else "pass")
+        r["systematic_in_cov"] = True
+        r["rescored"] = True
+    return results
 
 
 def summarise(results: list[dict]) -> dict:
@@ -161,6 +194,8 @@ def main(argv=None) -> int:
     ap.add_argument("--cache", default=str(ROOT / "out" / "bench" / "verify"))
     ap.add_argument("--jobs", type=int, default=2, help="sessions rendered at once (child processes)")
     ap.add_argument("--out", default=str(ROOT / "out" / "bench" / "bench_verify.json"))
+    ap.add_argument("--rescore", action="store_true",
+                    help="only re-decide the stored results with the current rule and print the table")
     args = ap.parse_args(argv)
     cache = Path(args.cache)
     cache.mkdir(parents=True, exist_ok=True)
@@ -175,6 +210,11 @@ def main(argv=None) -> int:
     def session_of(seed):
         return cache / f"natural_seed{seed}_step{args.step_deg}_cap{args.captures}"
 
+    if args.rescore:
+        res = rescore([done[s] for s in seeds if s in done], session_of)
+        out_path.write_text(json.dumps({"settings": vars(args), "summary": summarise(res), "results": res}, indent=1))
+        print_table(summarise(res))
+        return 0
     todo = [s for s in seeds if s not in done]
     with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
         futures = {s: pool.submit(simulate, s, session_of(s), args.captures, args.step_deg) for s in todo}

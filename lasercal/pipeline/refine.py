@@ -123,7 +123,7 @@ def refine_rotations(session, calibration, result, thermal_only: bool = True, sc
     """Refine the rotations of ``calibration``'s cameras on ``session`` (``result``: its verify result)."""
     from ..scan.edges import INTENSITY, ScanEdges
     from .scene import capture_views
-    from .verify import VerifyOptions, check_images, combine, prepare_scene
+    from .verify import VerifyOptions, _systematic_like, check_images, combine, prepare_scene
 
     options = VerifyOptions(tolerance_rad=result.tolerance_rad, registration=result.registration)
     if scene is None:
@@ -161,6 +161,7 @@ def refine_rotations(session, calibration, result, thermal_only: bool = True, sc
         T_ref = calibration.T_body_cam(name) if calibration.cameras[name].mount == "body" else \
             calibration.T_body_cam(name, 0.0, 0.0)
         c_body, cov_body, _ = combine(ims, T_ref)
+        cov_body = cov_body + _systematic_like(ims, T_ref)
         R_ref = T_ref[:3, :3]
         c_cam = R_ref.T @ c_body
         cov_cam = R_ref.T @ cov_body @ R_ref

@@ -51,6 +51,13 @@ RESOLVE_FRACTION = 0.5
 tolerance would not be significant)."""
 SEARCH_RAD = 0.015
 """Largest correction searched for (15 mrad: about 11 px in the 320 x 240 thermal camera, 18 px in the visible)."""
+SYSTEMATIC_SHIFT_PX = 0.15
+"""The part of an image's error its own residual scatter cannot show: where the scan puts a scene's edges (its
+sampling, the extrapolation of a surface to its contour, the parallax of what the scanner and the camera see)
+is off by a fraction of a pixel that is common to the whole image. Measured by tools/bench_verify.py on the right
+calibration: corrections of 0.1-0.2 px RMS in image shift against a reported 0.02-0.05 px; added in quadrature to
+the image-shift axes (about the camera's x and y), not to the roll about its optical axis (whose reported sigma
+matches its scatter)."""
 SMOOTH_PX = {"thermal": 1.0, "visible": 1.0}
 """Gaussian smoothing (sigma, px) before the image gradients."""
 ROT_AXES = AXES[3:]
@@ -90,6 +97,8 @@ class ImageCheck:
     n_scan_edges: int
     n_edgels: int
     image: str = ""
+    systematic: np.ndarray | None = None
+    """(3, 3) the part of ``cov`` that is SYSTEMATIC_SHIFT_PX (common to images of one scene: combined once)"""
 
     @property
     def sigma(self) -> np.ndarray:
@@ -163,6 +172,25 @@ def decide(correction, cov, tolerance_rad: float) -> tuple[str, str]:
     return "pass", ""
 
 
+def systematic_cov(camera, R_body_cam: np.ndarray) -> np.ndarray:
+    """(3, 3) body-axes covariance of :data:`SYSTEMATIC_SHIFT_PX` for a camera model at orientation R_body_cam."""
+    f = 0.5 * (camera.fx + camera.fy)
+    s = SYSTEMATIC_SHIFT_PX / f
+    R = np.asarray(R_body_cam, dtype=np.float64)
+    return R @ np.diag([s * s, s * s, 0.0]) @ R.T
+
+
+def _systematic_like(images, T_ref) -> np.ndarray:
+    """The images' systematic covariance, moved to the reference orientation (the same camera: the same term)."""
+    im = next((i for i in images if i.systematic is not None), None)
+    if im is None:
+        return np.zeros((3, 3))
+    R = im.T_body_cam[:3, :3]
+    local = R.T @ im.systematic @ R
+    R_ref = np.asarray(T_ref, dtype=np.float64)[:3, :3]
+    return R_ref @ local @ R_ref.T
+
+
 def combine(images: list[ImageCheck], T_body_cam_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Random-effects (DerSimonian-Laird) mean of per-image corrections, per axis of the camera's own frame.
 
@@ -172,7 +200,8 @@ def combine(images: list[ImageCheck], T_body_cam_ref: np.ndarray) -> tuple[np.nd
     """
     R_ref = np.asarray(T_body_cam_ref, dtype=np.float64)[:3, :3]
     c_cam = np.array([im.T_body_cam[:3, :3].T @ im.correction for im in images])
-    v_cam = np.array([np.diag(im.T_body_cam[:3, :3].T @ im.cov @ im.T_body_cam[:3, :3]) for im in images])
+    own = [im.cov - (im.systematic if im.systematic is not None else 0.0) for im in images]
+    v_cam = np.array([np.diag(im.T_body_cam[:3, :3].T @ c @ im.T_body_cam[:3, :3]) for im, c in zip(images, own)])
     v_cam = np.maximum(v_cam, 1e-18)
     n = len(images)
     w0 = 1.0 / v_cam
@@ -230,9 +259,12 @@ def _check_image(view, body, edges, options, reg_cov, cache, lock, search_px_of)
     al = align_edges(cam, view.T_body_cam, edges.points_body[seen], edges.across_body[seen], edgels,
                      AlignOptions(search_px=search_px_of(cam)))
     cov = al.cov + (reg_cov if reg_cov is not None and al.ok else 0.0)
+    sys_cov = systematic_cov(cam, view.T_body_cam[:3, :3])
+    if al.ok:
+        cov = cov + sys_cov
     status, reason = decide(al.correction_rad, cov, options.tolerance_rad) if al.ok else ("unverified", al.reason)
     return ImageCheck(view.capture, view.camera, view.spec.modality, al, al.correction_rad, cov, status, reason,
-                      view.pose_source, view.T_body_cam, int(seen.size), edgels.n, str(view.image))
+                      view.pose_source, view.T_body_cam, int(seen.size), edgels.n, str(view.image), sys_cov)
 
 
 @dataclass(frozen=True, eq=False)
@@ -308,6 +340,7 @@ def camera_checks(images: list[ImageCheck], calibration, tolerance_rad: float, r
                                         np.full(3, np.nan))
             continue
         c, cov, tau = combine(ims, T_ref)
+        cov = cov + _systematic_like(ims, T_ref)      # common to the images of one scene: once, not averaged
         status, reason = decide(c, cov, tolerance_rad)
         if status == "unverified" and registration_cov is not None:
             reg = np.sqrt(np.diag(registration_cov))
