@@ -8,7 +8,7 @@ from .calibration import (CameraResult, CaptureResult, Calibration, calibration_
                           write_calibration)
 from .details import DETAILS_NAME, CalibrationDetails, load_details, write_details
 from .intrinsics import camera_from_info, load_camera_info, write_camera_info
-from .robot import CameraSpec, Fiducial, PanTiltSpec, Robot, load_robot, robot_from_dict
+from .robot import CameraSpec, Fiducial, PanTiltSpec, Radiometry, Robot, load_robot, robot_from_dict
 from .session import SCAN_EXTENSIONS, Capture, Session, load_session, session_from_dict, write_session
 from .targets import TargetSpec, parse_target_spec
 from .yamlio import (Fields, pose_field, read_pose, read_yaml, require_finite, write_bytes_atomic, write_json_atomic,
@@ -17,8 +17,8 @@ from .yamlio import (Fields, pose_field, read_pose, read_yaml, require_finite, w
 __all__ = [
     "Calibration", "calibration_from_dict", "CalibrationDetails", "camera_from_info", "CameraResult", "CameraSpec",
     "Capture", "CaptureResult", "DETAILS_NAME", "Fiducial", "Fields", "load_calibration", "load_camera_info",
-    "load_details", "load_robot", "load_session", "PanTiltSpec", "parse_target_spec", "pose_field", "read_pose",
-    "read_yaml", "require_finite", "Robot", "robot_from_dict", "SCAN_EXTENSIONS", "Session", "session_from_dict",
-    "TargetSpec", "write_bytes_atomic", "write_calibration", "write_camera_info", "write_details",
+    "load_details", "load_robot", "load_session", "PanTiltSpec", "Radiometry", "parse_target_spec", "pose_field",
+    "read_pose", "read_yaml", "require_finite", "Robot", "robot_from_dict", "SCAN_EXTENSIONS", "Session",
+    "session_from_dict", "TargetSpec", "write_bytes_atomic", "write_calibration", "write_camera_info", "write_details",
     "write_json_atomic", "write_session", "write_yaml_atomic",
 ]
