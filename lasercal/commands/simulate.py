@@ -20,6 +20,9 @@ def register(sub) -> None:
     p.add_argument("--plan", default="calibration", choices=["calibration", "fixed", "excursion", "powerup"],
                    help="capture plan: calibration sweep, fixed position (Test 1), excursions (Test 2), power-up")
     p.add_argument("--captures", type=int, default=12, help="number of captures (default 12)")
+    p.add_argument("--positions", metavar="FILE", default=None,
+                   help="capture these pan-tilt positions, in order (a plan from 'lasercal plan SESSION --json "
+                        "--out plan.json', or a CSV with header pan_rad,tilt_rad); overrides --plan and --captures")
     p.add_argument("--scan-step-deg", type=float, default=0.036,
                    help="scanner angular step in degrees (default 0.036, FARO 1/5 resolution)")
     p.add_argument("--scan-window", choices=["auto", "full"], default="auto",
@@ -47,6 +50,21 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
+def _positions(path, robot) -> tuple:
+    """(pan, tilt) per capture from a plan file; the simulator moves every pan-tilt to the same angles."""
+    from ..errors import InputError
+    from ..model.plan import read_plan_positions
+
+    out = []
+    for k, angles in enumerate(read_plan_positions(path)):
+        unknown = [n for n in angles if n not in robot.pan_tilts]
+        if unknown:
+            raise InputError(f"capture {k + 1} names pan-tilt '{unknown[0]}', which robot '{robot.name}' does not "
+                             f"have", path=str(path), fix=f"use one of: {', '.join(robot.pan_tilts) or 'none'}")
+        out.append(next(iter(angles.values())))
+    return tuple(out)
+
+
 def run(args) -> int:
     from ..errors import InputError
     from ..model import load_robot
@@ -60,8 +78,10 @@ def run(args) -> int:
         raise InputError(f"--scan-step-deg {args.scan_step_deg} is outside 0.005..1 deg",
                          fix="FARO resolutions are 0.009 (1/1) to 0.072 deg (1/8)")
     robot = load_robot(args.robot)
+    positions = _positions(args.positions, robot) if args.positions else ()
     options = SimOptions(
-        seed=args.seed, plan=args.plan, n_captures=args.captures, scan_step_deg=args.scan_step_deg,
+        seed=args.seed, plan="positions" if positions else args.plan,
+        n_captures=len(positions) or args.captures, positions=positions, scan_step_deg=args.scan_step_deg,
         scan_window=args.scan_window, range_sigma_m=args.range_sigma_m, n_scans=args.scans,
         georeferenced=not args.local_frame, mounting_error=tuple(args.mounting_error),
         pan_tilt=PanTiltOptions(jitter_rad=args.jitter_rad, encoder_noise_rad=args.encoder_noise_rad,

@@ -5,7 +5,8 @@ Plans (what the robot's pan-tilt is commanded to, capture by capture):
 - ``fixed``: one position imaged repeatedly over time (ROAZ II Test 1);
 - ``excursion``: the unit driven away to a random position and back to the same commanded position
   (ROAZ II Test 2);
-- ``powerup``: a few captures taken after start-up, at spread positions (the quick check).
+- ``powerup``: a few captures taken after start-up, at spread positions (the quick check);
+- ``positions``: the pan-tilt positions given, in order (e.g. a plan from ``lasercal plan``).
 
 Streams: each camera runs at its own rate; the thermal camera stops for 1.5-2 s at each non-uniformity correction
 (NUC). A capture is taken when the unit has settled, on a thermal frame, with the visible frame nearest in time.
@@ -14,11 +15,11 @@ Streams: each camera runs at its own rate; the thermal camera stops for 1.5-2 s 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
-PLANS = ("calibration", "fixed", "excursion", "powerup")
+PLANS = ("calibration", "fixed", "excursion", "powerup", "positions")
 
 
 @dataclass(frozen=True)
@@ -42,11 +43,15 @@ def candidate_angles(score: Callable[[float, float], int], min_targets: int,
 
 
 def make_plan(plan: str, n_captures: int, rng: np.random.Generator,
-              score: Callable[[float, float], int] | None, min_targets: int = 6) -> list[PlannedCapture]:
+              score: Callable[[float, float], int] | None, min_targets: int = 6,
+              positions: Sequence[tuple[float, float]] = ()) -> list[PlannedCapture]:
     """The captures of ``plan``. ``score(pan, tilt)`` counts the targets the pan-tilt camera would see (None when
-    the robot has no pan-tilt: every capture then has ``commanded=None``)."""
+    the robot has no pan-tilt: every capture then has ``commanded=None``). ``positions`` (pan, tilt) radians: the
+    captures of plan ``positions`` (``n_captures`` is then ignored); captures at one position share a group."""
     if plan not in PLANS:
         raise ValueError(f"plan={plan!r} but expected one of {PLANS}")
+    if plan == "positions":
+        return positions_plan(positions)
     ids = [f"c{k + 1:03d}" for k in range(n_captures)]
     if score is None:
         return [PlannedCapture(i, None, "fixed") for i in ids]
@@ -86,6 +91,18 @@ def make_plan(plan: str, n_captures: int, rng: np.random.Generator,
         picks.append(cands[len(picks) % len(cands)])
     return [PlannedCapture(i, (round(c[0], 4), round(c[1], 4)), f"p{k:02d}") for k, (i, c) in
             enumerate(zip(ids, picks))]
+
+
+def positions_plan(positions: Sequence[tuple[float, float]]) -> list[PlannedCapture]:
+    """One capture per (pan, tilt) in ``positions`` (radians, commanded), in order; repeated positions share a
+    repeatability group."""
+    pos = [(float(p), float(t)) for p, t in positions]
+    if not pos:
+        raise ValueError("plan 'positions' needs at least one (pan, tilt) position")
+    groups: dict[tuple[float, float], str] = {}
+    return [PlannedCapture(f"c{k + 1:03d}", (round(p, 6), round(t, 6)),
+                           groups.setdefault((round(p, 6), round(t, 6)), f"p{len(groups):02d}"))
+            for k, (p, t) in enumerate(pos)]
 
 
 @dataclass(frozen=True)

@@ -51,6 +51,7 @@ class SimOptions:
     write_ply : also write the scan as PLY (file frame, float64)
     e57_spherical : also store sphericalRange/Azimuth/Elevation in the E57 (twice the size)
     e57_coordinate_step_m : store E57 coordinates as scaled integers of this step (None: float64)
+    positions : (pan, tilt) radians of plan "positions", one capture each, in order (``n_captures`` ignored)
     fixed_camera_every : body-mounted cameras are imaged in every N-th capture only (they see the same scene each
         time; a small demo keeps a few of their images)
     """
@@ -73,6 +74,7 @@ class SimOptions:
     fixed_camera_every: int = 1
     e57_spherical: bool = True
     e57_coordinate_step_m: float | None = None
+    positions: tuple = ()
 
 
 def _true_pose(nominal: np.ndarray, rng, deg: float, m: float) -> np.ndarray:
@@ -161,6 +163,12 @@ def simulate_session(robot, out_dir, options: SimOptions = SimOptions(),
                          fix="choose a new --out folder (results are never overwritten)")
     if options.plan not in PLANS:
         raise InputError(f"unknown plan {options.plan!r}", key="--plan", fix=f"use one of {', '.join(PLANS)}")
+    if (options.plan == "positions") != bool(options.positions):
+        raise InputError("plan 'positions' and a list of positions go together", key="--positions",
+                         fix="give --positions FILE (a plan from 'lasercal plan --json' or a pan_rad,tilt_rad CSV)")
+    if options.positions and not robot.pan_tilts:
+        raise InputError(f"robot '{robot.name}' has no pan-tilt, so pan-tilt positions mean nothing",
+                         path=str(robot.path), key="--positions", fix="drop --positions")
     rng = np.random.default_rng(options.seed)
     deg, m = options.mounting_error
 
@@ -250,7 +258,7 @@ def _render_all(robot, scene, options, rng, tmp, out_dir, true_cam, true_chain, 
 
         def score(pan, tilt):
             return len(visible_targets(scene, cspec.intrinsics, chain.T_body_cam(pan, tilt)))
-    plan = make_plan(options.plan, options.n_captures, rng, score)
+    plan = make_plan(options.plan, options.n_captures, rng, score, positions=options.positions)
     duration = (len(plan) + 2) * options.streams.settle_s
     thermal_s, visible_s, nucs = make_streams(duration, rng, options.streams)
     frames = capture_frames(len(plan), thermal_s, visible_s, options.streams)
