@@ -105,8 +105,9 @@ def _capture(f: Fields, robot: Robot) -> Capture:
     return Capture(cid, stamp, pan_tilt, images)
 
 
-def session_from_dict(data, path) -> Session:
-    """Validate a parsed session.yaml (read from ``path``); loads the robot it names."""
+def session_from_dict(data, path, *, require_captures: bool = True) -> Session:
+    """Validate a parsed session.yaml (read from ``path``); loads the robot it names. ``require_captures=False``
+    accepts ``captures: []`` (or none): a session planned before any image is taken (``lasercal plan``)."""
     path = Path(path).resolve()
     f = Fields(data, path)
     check_schema_version(f)
@@ -138,9 +139,9 @@ def session_from_dict(data, path) -> Session:
                       fix=f"export the scan as one of: {' '.join(SCAN_EXTENSIONS)}")
     if not scan_file.is_file():
         raise s.error("file", f"scan file {scan_file} not found", fix="the path is relative to session.yaml")
-    items = f.req("captures", list)
+    items = f.req("captures", list) if require_captures else (f.opt("captures", list) or [])
     f.done()
-    if not items:
+    if not items and require_captures:
         raise f.error("captures", "has no captures", fix="add at least one capture with images")
     captures, seen = [], {}
     for i, item in enumerate(items):
@@ -153,12 +154,13 @@ def session_from_dict(data, path) -> Session:
     return Session(path, path.parent, robot_path, robot, scan_file, targets, tuple(captures), description, specs)
 
 
-def load_session(path_or_dir) -> Session:
-    """Read and validate a session: ``SESSION_DIR`` (its session.yaml) or the path of the YAML file itself."""
+def load_session(path_or_dir, *, require_captures: bool = True) -> Session:
+    """Read and validate a session: ``SESSION_DIR`` (its session.yaml) or the path of the YAML file itself.
+    ``require_captures=False``: a session without captures yet is accepted (for planning)."""
     path = Path(path_or_dir)
     if path.is_dir():
         path = path / SESSION_FILE
-    return session_from_dict(read_yaml(path), path)
+    return session_from_dict(read_yaml(path), path, require_captures=require_captures)
 
 
 def write_session(path, session: dict, header_lines=("lasercal calibration session",)) -> Path:
