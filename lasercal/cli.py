@@ -18,7 +18,7 @@ from . import __version__
 
 # Subcommand modules under lasercal/commands, in the order --help lists them.
 COMMANDS = ["simulate", "validate", "scan_info", "scan_targets", "register", "sync", "intrinsics", "calibrate", "pose", "export",
-            "report", "repeatability", "check", "history"]
+            "report", "repeatability", "check", "history", "plan", "design"]
 
 
 def build_parser() -> argparse.ArgumentParser:

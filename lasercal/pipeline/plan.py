@@ -75,7 +75,7 @@ class PlanRun:
     captures : the planned (or the session's) PlanCapture list; prediction : their Prediction; designs : pan-tilt ->
     Design (empty with evaluate); candidates : pan-tilt -> Candidates; targets : PlanTargets; rig : PlanRig;
     registration_sigma (6,) at the fiducials' centroid; curve : {"planned": {n: {camera: sigma (6,)}}, "random":
-    {n: {camera: RMS sigma over draws (6,)}}}; scan_points_body : (M, 3) a subsample for the picture;
+    {n: {camera: median sigma over the draws (6,)}}}; scan_points_body : (M, 3) a subsample for the picture;
     fiducials_body (F, 3); log : progress lines; warnings : messages for a person.
     """
 
@@ -263,7 +263,8 @@ def _choose(rig, targets, options, occluders, job, n, note):
 
 def _curve(rig, targets, options, occluders, candidates, designs, job, note):
     """Predicted sigma (with the registration) against the number of captures: planned by the same design and
-    random (RMS over RANDOM_DRAWS draws of distinct candidates), for the picture. One pan-tilt only."""
+    random (the median over RANDOM_DRAWS draws of distinct candidates; a few draws of few captures are nearly
+    degenerate), for the picture. One pan-tilt only."""
     from ..solve.plan import design, plan_captures, predict
 
     ptu, cand = next(iter(candidates.items()))
@@ -292,8 +293,7 @@ def _curve(rig, targets, options, occluders, candidates, designs, job, note):
         draws = [sigmas(rng.choice(K, size=n, replace=False)) for _ in range(RANDOM_DRAWS)]
         draws = [d for d in draws if d is not None]
         if draws:
-            random[n] = {c: np.sqrt(np.mean([np.minimum(d[c], 1.0) ** 2 for d in draws if c in d], axis=0))
-                         for c in draws[0]}
+            random[n] = {c: np.median([d[c] for d in draws if c in d], axis=0) for c in draws[0]}
     return {"planned": planned, "random": random}
 
 

@@ -420,7 +420,7 @@ def candidate_grid(pan_range: tuple, tilt_range: tuple, step_rad: float) -> np.n
         return lo + (hi - lo - (n - 1) * step_rad) / 2 + step_rad * np.arange(n)
 
     pans, tilts = axis(*pan_range), axis(*tilt_range)
-    return np.array([(p, t) for p in pans for t in tilts], float).reshape(-1, 2)
+    return np.round(np.array([(p, t) for p in pans for t in tilts], float).reshape(-1, 2), 9)
 
 
 def candidate_information(rig: PlanRig, targets: PlanTargets, ptu: str, positions: np.ndarray,
