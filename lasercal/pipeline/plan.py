@@ -76,7 +76,8 @@ class PlanRun:
     Design (empty with evaluate); candidates : pan-tilt -> Candidates; targets : PlanTargets; rig : PlanRig;
     registration_sigma (6,) at the fiducials' centroid; curve : {"planned": {n: {camera: sigma (6,)}}, "random":
     {n: {camera: median sigma over the draws (6,)}}}; scan_points_body : (M, 3) a subsample for the picture;
-    fiducials_body (F, 3); log : progress lines; warnings : messages for a person.
+    fiducials_body (F, 3); log : progress lines; warnings : messages for a person; occluders : the
+    Occluders of the scan (None without), to predict further plans of the same scene.
     """
 
     session: object
@@ -93,6 +94,7 @@ class PlanRun:
     fiducials_body: np.ndarray | None = None
     log: list = field(default_factory=list)
     warnings: list = field(default_factory=list)
+    occluders: object = None
 
 
 # --- inputs ----------------------------------------------------------------------------------------------------------
@@ -222,7 +224,7 @@ def plan_session(session, job: PlanJob = PlanJob(), progress: Callable[[str], No
     fid = robot.fiducials_xyz_m
     return PlanRun(session, job, captures, prediction, designs, candidates, targets, rig,
                    np.asarray(side.registration.sigma_at_fiducials, float), curve,
-                   _subsample(points), fid, log, warnings)
+                   _subsample(points), fid, log, warnings, occluders)
 
 
 def _candidates_for(rig, targets, options, occluders, job, ptu, n, others, note):

@@ -1,0 +1,434 @@
+"""Capture-plan benchmark: does `lasercal plan` predict the sigma `calibrate` reports, and do planned captures beat
+random ones and the demo's sweep?
+
+Per seed (the ROAZ II robot, robots/roaz2.yaml; the simulator draws the site, the true mounting and the scan from
+the seed, so every session of one seed shares them):
+
+1. ``demo``: a session of today's demo plan (lasercal.sim "calibration" sweep, ``--captures`` captures, fixed camera
+   every ``--fixed-every``-th);
+2. ``plan``: `plan` on that session's scan chooses ``--captures`` positions (A-optimal, candidates on the demo
+   sweep's own range: pan -0.45..0.45, tilt -0.2..0.1 rad, 0.05 rad grid); ``random``: as many distinct positions
+   drawn uniformly from the same candidates (those that see 5 or more targets); ``fewer``: the fewest planned
+   captures whose predicted sigma (with the registration) reaches the demo plan's on every axis of every camera;
+3. each is rendered (``--positions``) and calibrated with the real ``calibrate``; its sigma is predicted by
+   ``plan --evaluate`` on the session itself (the nominal poses, as before a field day) and, as a second figure,
+   from the session's own calibration (``--calibration``: the poses known, as when re-planning).
+
+Compared per axis (x y z roll pitch yaw; the visible camera and the thermal camera on its chain at pan = tilt = 0):
+predicted / reported sigma (goal within 20 %), and RMS over the sessions of error / predicted sigma (goal 1 within
+25 %; the RMS of N samples is known to 1/sqrt(2N)). Planned against random and demo: the predicted and the
+reported sigma, and the RMS error, with and without the registration's share.
+
+``--jitter-rad`` (default 0.002) is the unit's per-move repeatability in the simulator: calibrate's angle prior for
+a unit without pose return is 2 mrad (``pipeline.calibrate.ANGLE_SIGMA_RAD``), so the sessions follow the model
+both calibrate and plan assume; with the simulator's own 0.3 mrad the prior-dominated axes are over-predicted by
+both alike.
+
+``--fit-noise SEEDS``: refit the detection noise model (``solve.visibility.DETECTION_SIGMA``) on separate seeds: each
+image's targets are detected at the truth's predictions and the detections compared with the true projections;
+prints the coefficients and the claimed-against-actual ratios.
+
+Prints markdown tables; writes out/bench/bench_plan.json atomically.
+
+  .venv/bin/python tools/bench_plan.py                   # 4 seeds, 8 captures, 0.05 deg scan (renders ~5 min/session)
+  .venv/bin/python tools/bench_plan.py --fit-noise 101 102
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import shlex
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tools"))
+AXES = ("x_m", "y_m", "z_m", "roll_rad", "pitch_rad", "yaw_rad")
+LABELS = ("x", "y", "z", "roll", "pitch", "yaw")
+PAN_RANGE = (-0.45, 0.45)
+TILT_RANGE = (-0.20, 0.10)
+"""The demo sweep's grid (lasercal.sim.plans.candidate_angles): the planner gets the same working range."""
+GOAL_REPORTED = 0.20
+GOAL_SPREAD = 0.25
+
+
+def say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--seeds", type=int, default=4, help="seeds (default 4)")
+    p.add_argument("--first-seed", type=int, default=1)
+    p.add_argument("--captures", type=int, default=8, help="captures of the demo plan and of the plan (default 8)")
+    p.add_argument("--fixed-every", type=int, default=3, help="fixed camera imaged every N-th capture (default 3)")
+    p.add_argument("--step-deg", type=float, default=0.05, help="scan step (default 0.05 deg)")
+    p.add_argument("--jitter-rad", type=float, default=0.002, help="pan-tilt per-move repeatability (default 2 mrad)")
+    p.add_argument("--cache", default=str(ROOT / "out" / "bench" / "plan"))
+    p.add_argument("--out", default=str(ROOT / "out" / "bench" / "bench_plan.json"))
+    p.add_argument("--fit-noise", type=int, nargs="*", default=None, metavar="SEED",
+                   help="refit the detection noise model on these seeds' demo sessions instead")
+    p.add_argument("--no-fewer", action="store_true", help="skip the 'fewer captures' session")
+    return p.parse_args(argv)
+
+
+# --- sessions -------------------------------------------------------------------------------------------------------
+
+def session_path(args, seed: int, name: str) -> Path:
+    return Path(args.cache) / (f"seed{seed:03d}_step{args.step_deg:g}_fix{args.fixed_every}_jit{args.jitter_rad:g}"
+                               f"_{name}")
+
+
+def ensure_session(args, seed: int, name: str, positions=None) -> Path:
+    """Render a session (cached): the demo sweep, or the given (pan, tilt) positions."""
+    from lasercal.model import load_robot
+    from lasercal.sim.pantilt import PanTiltOptions
+    from lasercal.sim.session import SimOptions, simulate_session
+
+    out = session_path(args, seed, name)
+    if (out / "truth.yaml").is_file():
+        return out
+    opts = SimOptions(seed=seed, n_captures=args.captures, scan_step_deg=args.step_deg, write_ply=False,
+                      e57_spherical=False, fixed_camera_every=args.fixed_every,
+                      pan_tilt=PanTiltOptions(jitter_rad=args.jitter_rad))
+    if positions is not None:
+        opts = SimOptions(**{**opts.__dict__, "plan": "positions", "positions": tuple(map(tuple, positions))})
+    say(f"  rendering {out.name}")
+    t0 = time.perf_counter()
+    simulate_session(load_robot(ROOT / "robots" / "roaz2.yaml"), out, opts)
+    say(f"    {time.perf_counter() - t0:.0f} s")
+    return out
+
+
+# --- one session: calibrate, predict, compare ----------------------------------------------------------------------
+
+def true_chain(truth: dict):
+    from bench_accuracy import true_chain_reported_scale
+
+    return true_chain_reported_scale(truth, "ptu")
+
+
+def measure(path: Path, fixed_every: int) -> dict:
+    """Calibrate the session and predict it (nominal; from its own calibration); per camera the reported sigma,
+    the predicted ones and the error against the truth (thermal: the chain at pan = tilt = 0)."""
+    import numpy as np
+    import yaml
+
+    from lasercal.geometry.pose import T_from_pose_dict, deviation
+    from lasercal.model import load_session
+    from lasercal.pipeline.calibrate import calibrate
+    from lasercal.pipeline.plan import PlanJob, plan_session
+
+    truth = yaml.safe_load((path / "truth.yaml").read_text())
+    session = load_session(path)
+    t0 = time.perf_counter()
+    run = calibrate(session)
+    t_cal = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    nominal = plan_session(session, PlanJob(evaluate=True, fixed_every=fixed_every, curve=False))
+    t_plan = time.perf_counter() - t0
+    known = plan_session(session, PlanJob(evaluate=True, fixed_every=fixed_every, curve=False,
+                                          calibration=run.calibration))
+    out = {"session": str(path), "calibrate_s": t_cal, "predict_s": t_plan, "cameras": {},
+           "n_observations": len(run.problem.observations), "outliers": len(run.result.outliers),
+           "chi2_reduced": float(run.result.chi2_reduced),
+           "variance_factors": run.details["diagnostics"]["variance_factors"]}
+    chain = true_chain(truth)
+    for cam, spec in session.robot.cameras.items():
+        if cam not in run.result.per_camera:
+            continue
+        T, reported = run.pose_sigma(cam, 0.0, 0.0)
+        if spec.mount == "body":
+            err = deviation(T, T_from_pose_dict(truth["cameras"][cam]["T_body_cam"]))
+        else:
+            err = deviation(T, chain.T_body_cam(0.0, 0.0))
+        _, cov_px = run.result.pose_cov(cam, 0.0, 0.0)
+        pn, pk = nominal.prediction.cameras.get(cam), known.prediction.cameras.get(cam)
+        out["cameras"][cam] = {
+            "reported": reported.tolist(), "reported_pixels": np.sqrt(np.diag(cov_px)).tolist(),
+            "predicted": pn.sigma.tolist() if pn else None, "predicted_pixels": pn.sigma_pixels.tolist() if pn else None,
+            "predicted_known_poses": pk.sigma.tolist() if pk else None, "error": err.tolist(),
+            "n_captures_used": len(run.calibration.captures)}
+    return out
+
+
+# --- per seed ---------------------------------------------------------------------------------------------------------
+
+def one_seed(args, seed: int) -> dict:
+    import numpy as np
+
+    from lasercal.model import load_session
+    from lasercal.pipeline.plan import PlanJob, plan_session
+    from lasercal.solve.plan import design, plan_captures, predict
+
+    say(f"seed {seed}")
+    demo = ensure_session(args, seed, "demo")
+    session = load_session(demo)
+    t0 = time.perf_counter()
+    job = PlanJob(n_captures=args.captures, pan_range=PAN_RANGE, tilt_range=TILT_RANGE, fixed_every=args.fixed_every,
+                  curve=False)
+    planned = plan_session(session, job)
+    t_plan = time.perf_counter() - t0
+    cand = planned.candidates["ptu"]
+    demo_pred = plan_session(session, PlanJob(evaluate=True, fixed_every=args.fixed_every, curve=False)).prediction
+    rng = np.random.default_rng(1000 + seed)
+    rand_idx = rng.choice(len(cand.positions), size=args.captures, replace=False)
+    positions = {"plan": [c.pan_tilt["ptu"] for c in planned.captures],
+                 "random": [tuple(cand.positions[i]) for i in rand_idx]}
+    # the fewest planned captures that reach the demo plan's predicted sigma on every axis of every camera
+    from lasercal.pipeline.plan import plan_options
+
+    options = plan_options(job)
+    fewer = None
+    for n in range(3, args.captures + 1):
+        d = design(cand, n, options.criterion, options.solver)
+        caps = plan_captures([{"ptu": tuple(cand.positions[i])} for i in d.chosen], planned.rig, args.fixed_every)
+        pred = predict(planned.rig, planned.targets, caps, options, planned.occluders)
+        ok = all(np.all(pred.cameras[c].sigma <= demo_pred.cameras[c].sigma * (1 + 1e-9))
+                 for c in demo_pred.cameras if c in pred.cameras)
+        if ok:
+            fewer = {"n": n, "positions": [tuple(cand.positions[i]) for i in d.chosen],
+                     "predicted": {c: p.sigma.tolist() for c, p in pred.cameras.items()},
+                     "predicted_pixels": {c: p.sigma_pixels.tolist() for c, p in pred.cameras.items()}}
+            break
+    sessions = {"demo": demo, "plan": ensure_session(args, seed, f"plan{args.captures}", positions["plan"]),
+                "random": ensure_session(args, seed, f"random{args.captures}", positions["random"])}
+    if fewer and fewer["n"] < args.captures and not args.no_fewer:
+        sessions["fewer"] = ensure_session(args, seed, f"plan{fewer['n']}", fewer["positions"])
+    results = {}
+    for name, path in sessions.items():
+        say(f"  calibrate {name}: {path.name}")
+        try:
+            results[name] = measure(path, args.fixed_every)
+        except Exception as exc:  # a failed calibration is a finding: reported, the others go on
+            import traceback
+
+            results[name] = {"failed": f"{type(exc).__name__}: {exc}",
+                             "where": traceback.format_exc().strip().splitlines()[-3:]}
+            say(f"    FAILED: {exc}")
+            continue
+        r = results[name]
+        say(f"    calibrate {r['calibrate_s']:.0f} s, predict {r['predict_s']:.1f} s, "
+            f"{r['n_observations']} detections, chi2/dof {r['chi2_reduced']:.2f}")
+    return {"seed": seed, "plan_s": t_plan, "positions": positions, "fewer": fewer,
+            "candidates": int(len(cand.positions)), "design": planned.designs["ptu"].__dict__ | {
+                "chosen": planned.designs["ptu"].chosen.tolist(), "weights": planned.designs["ptu"].weights.tolist()},
+            "sessions": results}
+
+
+# --- summaries --------------------------------------------------------------------------------------------------------
+
+def summarise(seeds: list) -> dict:
+    import numpy as np
+
+    out = {"reported": {}, "spread": {}, "versus": {}, "fewer": []}
+    rows = [(s["seed"], kind, cam, r) for s in seeds for kind, res in s["sessions"].items() if "cameras" in res
+            for cam, r in res["cameras"].items()]
+    for cam in sorted({c for _, _, c, _ in rows}):
+        mine = [r for _, _, c, r in rows if c == cam and r["predicted"] is not None]
+        pred = np.array([r["predicted"] for r in mine])
+        known = np.array([r["predicted_known_poses"] for r in mine])
+        rep = np.array([r["reported"] for r in mine])
+        err = np.array([r["error"] for r in mine])
+        ratio, ratio_k = pred / rep, known / rep
+        z = err / pred
+        n = len(mine)
+        out["reported"][cam] = {"n": n, "ratio_mean": ratio.mean(0).tolist(), "ratio_min": ratio.min(0).tolist(),
+                                "ratio_max": ratio.max(0).tolist(),
+                                "within_goal": float(np.mean(np.abs(ratio - 1) <= GOAL_REPORTED)),
+                                "known_ratio_mean": ratio_k.mean(0).tolist(), "known_ratio_min": ratio_k.min(0).tolist(),
+                                "known_ratio_max": ratio_k.max(0).tolist()}
+        rms_z = np.sqrt((z ** 2).mean(0))
+        out["spread"][cam] = {"n": n, "rms_err_over_pred": rms_z.tolist(), "slack_1sigma": float(1 / np.sqrt(2 * n)),
+                              "rms_err_over_reported": np.sqrt(((err / rep) ** 2).mean(0)).tolist(),
+                              "within_goal": bool(np.all(np.abs(rms_z - 1) <= GOAL_SPREAD))}
+    for cam in sorted({c for _, _, c, _ in rows}):
+        per = {}
+        for other in ("random", "demo"):
+            pairs = [(s["sessions"]["plan"]["cameras"][cam], s["sessions"][other]["cameras"][cam]) for s in seeds
+                     if "cameras" in s["sessions"].get("plan", {}) and "cameras" in s["sessions"].get(other, {})
+                     and cam in s["sessions"]["plan"]["cameras"] and cam in s["sessions"][other]["cameras"]]
+            if not pairs:
+                continue
+
+            def gm(key, pairs=pairs):
+                return np.exp(np.mean([np.log(np.asarray(b[key]) / np.asarray(a[key])) for a, b in pairs], axis=0))
+
+            e_p = np.sqrt(np.mean([np.square(a["error"]) for a, _ in pairs], axis=0))
+            e_o = np.sqrt(np.mean([np.square(b["error"]) for _, b in pairs], axis=0))
+            per[other] = {"n": len(pairs), "predicted_ratio": gm("predicted").tolist(),
+                          "predicted_pixels_ratio": gm("predicted_pixels").tolist(),
+                          "reported_ratio": gm("reported").tolist(), "reported_pixels_ratio": gm("reported_pixels").tolist(),
+                          "rms_error_ratio": (e_o / e_p).tolist()}
+        out["versus"][cam] = per
+    for s in seeds:
+        f = s.get("fewer")
+        if not f:
+            continue
+        row = {"seed": s["seed"], "n": f["n"]}
+        if "fewer" in s["sessions"] and "cameras" in s["sessions"]["fewer"] and "cameras" in s["sessions"]["demo"]:
+            row["reported_over_demo"] = {c: (np.asarray(s["sessions"]["fewer"]["cameras"][c]["reported"])
+                                             / np.asarray(s["sessions"]["demo"]["cameras"][c]["reported"])).tolist()
+                                         for c in s["sessions"]["fewer"]["cameras"]
+                                         if c in s["sessions"]["demo"]["cameras"]}
+        out["fewer"].append(row)
+    return out
+
+
+def _row(vals, fmt="{:.2f}") -> str:
+    return " | ".join(fmt.format(v) for v in vals)
+
+
+def tables(summary: dict, captures: int) -> str:
+    lines = ["## Predicted against the sigma calibrate reports (predicted / reported per axis; goal 1 +- 0.20)", "",
+             "| camera | n | poses | " + " | ".join(LABELS) + " | sessions within 20 % on every axis |",
+             "|---|---|---|" + "---|" * 6 + "---|"]
+    for cam, r in summary["reported"].items():
+        lines.append(f"| {cam} | {r['n']} | nominal: mean | {_row(r['ratio_mean'])} | {100 * r['within_goal']:.0f} % "
+                     f"of axes |")
+        lines.append(f"| | | nominal: min..max | " + " | ".join(f"{a:.2f}..{b:.2f}" for a, b in
+                                                               zip(r["ratio_min"], r["ratio_max"])) + " | |")
+        lines.append(f"| | | calibrated: min..max | " + " | ".join(f"{a:.2f}..{b:.2f}" for a, b in
+                                                                  zip(r["known_ratio_min"], r["known_ratio_max"]))
+                     + " | |")
+    lines += ["", "## Predicted sigma against the spread of the errors over sessions (RMS of error / predicted; goal "
+                  "1 +- 0.25)", "", "| camera | n | " + " | ".join(LABELS) + " | 1-sigma sampling | error / reported |",
+              "|---|---|" + "---|" * 6 + "---|---|"]
+    for cam, r in summary["spread"].items():
+        lines.append(f"| {cam} | {r['n']} | {_row(r['rms_err_over_pred'])} | {r['slack_1sigma']:.2f} | "
+                     f"{_row(r['rms_err_over_reported'])} |")
+    lines += ["", f"## {captures} planned captures against {captures} random ones and the demo sweep (geometric mean "
+                  "over seeds of other / planned; > 1: the plan is better)", "",
+              "| camera | against | n | quantity | " + " | ".join(LABELS) + " |", "|---|---|---|---|" + "---|" * 6]
+    for cam, per in summary["versus"].items():
+        for other, r in per.items():
+            for key, label in (("predicted_ratio", "predicted sigma"), ("predicted_pixels_ratio",
+                                                                       "predicted, without registration"),
+                               ("reported_ratio", "reported sigma"), ("reported_pixels_ratio",
+                                                                      "reported, without registration"),
+                               ("rms_error_ratio", "RMS error")):
+                lines.append(f"| {cam} | {other} | {r['n']} | {label} | {_row(r[key])} |")
+    lines += ["", "## Fewer planned captures that reach the demo plan's predicted sigma", ""]
+    for f in summary["fewer"]:
+        extra = ""
+        if "reported_over_demo" in f:
+            extra = "; reported sigma / the demo's: " + "; ".join(
+                f"{c} " + " ".join(f"{v:.2f}" for v in r) for c, r in f["reported_over_demo"].items())
+        lines.append(f"- seed {f['seed']}: {f['n']} planned captures instead of {captures}{extra}")
+    return "\n".join(lines)
+
+
+# --- the detection noise model ------------------------------------------------------------------------------------------
+
+def fit_noise(args, seeds) -> dict:
+    """Detect every image's targets at the truth's predictions; per modality and kind fit sigma = a (r_ref / r)^b
+    to the ACTUAL errors against the true projections (b from the claimed sigmas' log-log slope, a from the errors)."""
+    import numpy as np
+    import yaml
+
+    from lasercal.geometry.pose import T_from_pose_dict, invert
+    from lasercal.image.detect import ExpectedTarget, detect_targets
+    from lasercal.image.load import read_image
+    from lasercal.model import load_session
+    from lasercal.solve.visibility import DETECTION_SIGMA, REFERENCE_RADIUS_PX
+
+    rows = []
+    for seed in seeds:
+        path = ensure_session(args, seed, "demo")
+        truth = yaml.safe_load((path / "truth.yaml").read_text())
+        session = load_session(path)
+        targets = {t["id"]: t for t in truth["targets"] if not t["fiducial"]}
+        sizes = {t["kind"]: t["size_m"] for t in targets.values()}
+        for cap in session.captures:
+            for cam_name, img_path in cap.images.items():
+                spec = session.robot.cameras[cam_name]
+                cam = spec.intrinsics
+                ct = truth["captures"][cap.id]["cameras"][cam_name]
+                T = T_from_pose_dict(ct["T_body_cam"])
+                Tc = invert(T)
+                exp = []
+                for tid, uv in ct["targets_px"].items():
+                    t = targets[tid]
+                    p = Tc[:3, :3] @ np.asarray(t["center_body"]) + Tc[:3, 3]
+                    exp.append(ExpectedTarget(np.asarray(uv, float), float(cam.fx * t["size_m"] / 2 / p[2]),
+                                              t["kind"], None, tid))
+                img = read_image(img_path)
+                dets = detect_targets(img, cam, spec.modality, list(sizes), sizes, expected=exp,
+                                      search_radius_px=4.0)
+                for d in dets:
+                    tid = d.extra.get("target_id")
+                    if not d.usable or tid not in ct["targets_px"]:
+                        continue
+                    e = np.asarray(d.uv) - np.asarray(ct["targets_px"][tid])
+                    r = next(x.radius_px for x in exp if x.target_id == tid)
+                    rows.append((spec.modality, targets[tid]["kind"], r, float(np.sqrt(np.trace(d.cov) / 2)),
+                                 float(np.sqrt(np.mean(e ** 2)))))
+    out = {}
+    for key in sorted({(m, k) for m, k, *_ in rows}):
+        g = np.array([r[2:] for r in rows if (r[0], r[1]) == key])
+        R, S, E = g[:, 0], g[:, 1], g[:, 2]
+        if len(g) >= 6 and np.ptp(np.log(R)) > 0.2:
+            b = -float(np.polyfit(np.log(R / REFERENCE_RADIUS_PX), np.log(S), 1)[0])
+        else:
+            b = DETECTION_SIGMA.get(key, (0, 1.0))[1]
+        shape = (REFERENCE_RADIUS_PX / R) ** b
+        a = float(np.sqrt(np.mean(E ** 2 / shape ** 2)))
+        a_claimed = float(np.sqrt(np.mean(S ** 2 / shape ** 2)))
+        out[f"{key[0]}/{key[1]}"] = {"n": int(len(g)), "radius_px": [float(R.min()), float(R.max())], "a_px": a,
+                                     "b": b, "a_claimed_px": a_claimed, "actual_over_claimed": a / a_claimed,
+                                     "model_now": list(DETECTION_SIGMA.get(key, (None, None)))}
+    return out
+
+
+# --- main -------------------------------------------------------------------------------------------------------------
+
+def _write_json_atomic(path: Path, data: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    with os.fdopen(fd, "w") as f:
+        json.dump(data, f, indent=1, default=float)
+        f.write("\n")
+    os.replace(tmp, path)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    import lasercal
+
+    t0 = time.perf_counter()
+    generated = {"time": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+                 "lasercal_version": lasercal.__version__,
+                 "command": " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv])}
+    settings = {k: v for k, v in vars(args).items()}
+    if args.fit_noise is not None:
+        fit = fit_noise(args, args.fit_noise or [101, 102])
+        print("| modality/kind | n | radius px | a px (actual) | b | a px (claimed) | actual / claimed | model now |")
+        print("|---|---|---|---|---|---|---|---|")
+        for k, r in fit.items():
+            print(f"| {k} | {r['n']} | {r['radius_px'][0]:.1f}..{r['radius_px'][1]:.1f} | {r['a_px']:.4f} | "
+                  f"{r['b']:.2f} | {r['a_claimed_px']:.4f} | {r['actual_over_claimed']:.2f} | {r['model_now']} |")
+        _write_json_atomic(Path(args.out).with_name("bench_plan_noise.json"),
+                           {"schema_version": 1, "generated": generated, "settings": settings, "fit": fit})
+        return 0
+    seeds = []
+    for seed in range(args.first_seed, args.first_seed + args.seeds):
+        seeds.append(one_seed(args, seed))
+        _write_json_atomic(Path(args.out), {"schema_version": 1, "generated": generated, "settings": settings,
+                                            "seeds": seeds, "partial": True})
+    summary = summarise(seeds)
+    print(tables(summary, args.captures))
+    _write_json_atomic(Path(args.out), {"schema_version": 1, "generated": generated, "settings": settings,
+                                        "seeds": seeds, "summary": summary,
+                                        "time_s": round(time.perf_counter() - t0, 1)})
+    say(f"wrote {args.out} ({time.perf_counter() - t0:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
