@@ -86,11 +86,17 @@ def session_path(args, seed: int, name: str) -> Path:
 
 
 def ensure_session(args, seed: int, name: str, positions=None) -> Path:
-    """Render a session (cached): the demo sweep, or the given (pan, tilt) positions."""
+    """Render a session (cached): the demo sweep, or the given (pan, tilt) positions (the folder name carries a
+    hash of them, so a changed plan is rendered anew)."""
+    import hashlib
+
     from lasercal.model import load_robot
     from lasercal.sim.pantilt import PanTiltOptions
     from lasercal.sim.session import SimOptions, simulate_session
 
+    if positions is not None:
+        text = ";".join(f"{a:.6f},{b:.6f}" for a, b in positions)
+        name = f"{name}_{hashlib.sha1(text.encode()).hexdigest()[:8]}"
     out = session_path(args, seed, name)
     if (out / "truth.yaml").is_file():
         return out
@@ -114,31 +120,30 @@ def true_chain(truth: dict):
     return true_chain_reported_scale(truth, "ptu")
 
 
-def measure(path: Path, fixed_every: int) -> dict:
-    """Calibrate the session and predict it (nominal; from its own calibration); per camera the reported sigma,
-    the predicted ones and the error against the truth (thermal: the chain at pan = tilt = 0)."""
+def calibrated(path: Path) -> dict:
+    """Calibrate the session with the real ``calibrate`` (cached beside it: NAME.calibration.yaml and
+    NAME.calibrate.json): per camera the reported sigma (with and without the registration) and the error against
+    the truth (thermal: the chain at pan = tilt = 0)."""
     import numpy as np
     import yaml
 
     from lasercal.geometry.pose import T_from_pose_dict, deviation
-    from lasercal.model import load_session
+    from lasercal.model import load_session, write_calibration
     from lasercal.pipeline.calibrate import calibrate
-    from lasercal.pipeline.plan import PlanJob, plan_session
 
+    cache = path.with_name(path.name + ".calibrate.json")
+    if cache.is_file():
+        return json.loads(cache.read_text())
     truth = yaml.safe_load((path / "truth.yaml").read_text())
     session = load_session(path)
     t0 = time.perf_counter()
     run = calibrate(session)
-    t_cal = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    nominal = plan_session(session, PlanJob(evaluate=True, fixed_every=fixed_every, curve=False))
-    t_plan = time.perf_counter() - t0
-    known = plan_session(session, PlanJob(evaluate=True, fixed_every=fixed_every, curve=False,
-                                          calibration=run.calibration))
-    out = {"session": str(path), "calibrate_s": t_cal, "predict_s": t_plan, "cameras": {},
+    out = {"session": str(path), "calibrate_s": time.perf_counter() - t0, "cameras": {},
            "n_observations": len(run.problem.observations), "outliers": len(run.result.outliers),
-           "chi2_reduced": float(run.result.chi2_reduced),
-           "variance_factors": run.details["diagnostics"]["variance_factors"]}
+           "chi2_reduced": float(run.result.chi2_reduced), "captures_used": len(run.calibration.captures),
+           "variance_factors": run.details["diagnostics"]["variance_factors"],
+           "calibration": str(path.with_name(path.name + ".calibration.yaml"))}
+    write_calibration(out["calibration"], run.calibration, "tools/bench_plan.py")
     chain = true_chain(truth)
     for cam, spec in session.robot.cameras.items():
         if cam not in run.result.per_camera:
@@ -149,12 +154,30 @@ def measure(path: Path, fixed_every: int) -> dict:
         else:
             err = deviation(T, chain.T_body_cam(0.0, 0.0))
         _, cov_px = run.result.pose_cov(cam, 0.0, 0.0)
+        out["cameras"][cam] = {"reported": reported.tolist(), "reported_pixels": np.sqrt(np.diag(cov_px)).tolist(),
+                               "error": err.tolist()}
+    _write_json_atomic(cache, out)
+    return out
+
+
+def measure(path: Path, fixed_every: int) -> dict:
+    """The calibration of the session (:func:`calibrated`) beside its predicted sigma: from the nominal poses, as
+    before a field day, and from the session's own calibration (the poses known)."""
+    from lasercal.model import load_calibration, load_session
+    from lasercal.pipeline.plan import PlanJob, plan_session
+
+    out = calibrated(path)
+    session = load_session(path)
+    t0 = time.perf_counter()
+    nominal = plan_session(session, PlanJob(evaluate=True, fixed_every=fixed_every, curve=False))
+    out["predict_s"] = time.perf_counter() - t0
+    known = plan_session(session, PlanJob(evaluate=True, fixed_every=fixed_every, curve=False,
+                                          calibration=load_calibration(out["calibration"])))
+    for cam, r in out["cameras"].items():
         pn, pk = nominal.prediction.cameras.get(cam), known.prediction.cameras.get(cam)
-        out["cameras"][cam] = {
-            "reported": reported.tolist(), "reported_pixels": np.sqrt(np.diag(cov_px)).tolist(),
-            "predicted": pn.sigma.tolist() if pn else None, "predicted_pixels": pn.sigma_pixels.tolist() if pn else None,
-            "predicted_known_poses": pk.sigma.tolist() if pk else None, "error": err.tolist(),
-            "n_captures_used": len(run.calibration.captures)}
+        r["predicted"] = pn.sigma.tolist() if pn else None
+        r["predicted_pixels"] = pn.sigma_pixels.tolist() if pn else None
+        r["predicted_known_poses"] = pk.sigma.tolist() if pk else None
     return out
 
 

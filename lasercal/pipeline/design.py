@@ -56,14 +56,17 @@ class DesignRun:
 
 
 def _ptu_poses(robot, name, job):
-    """T_body_cam of a pan-tilt camera across the working range: pan positions 0.8 of a field of view apart."""
+    """T_body_cam of a pan-tilt camera across the working range: pan positions 0.8 of a field of view apart, at
+    the two ends of the tilt range (or the middle, when the range is within a field of view)."""
     spec = robot.cameras[name]
     chain = robot.pan_tilts[spec.mount].nominal
     hfov = 2 * np.arctan2(spec.intrinsics.width / 2, spec.intrinsics.fx)
+    vfov = 2 * np.arctan2(spec.intrinsics.height / 2, spec.intrinsics.fy)
     lo, hi = job.pan_range
     n = max(1, int(np.ceil((hi - lo) / (0.8 * hfov))) + 1)
-    tilt = 0.5 * (job.tilt_range[0] + job.tilt_range[1])
-    return [chain.T_body_cam(float(p), tilt) for p in np.linspace(lo, hi, n)]
+    t_lo, t_hi = job.tilt_range
+    tilts = [0.5 * (t_lo + t_hi)] if t_hi - t_lo < 0.5 * vfov else [t_lo + 0.25 * vfov, t_hi - 0.25 * vfov]
+    return [chain.T_body_cam(float(p), float(t)) for p in np.linspace(lo, hi, n) for t in tilts]
 
 
 def design_site(robot, job: DesignJob = DesignJob(), progress: Callable[[str], None] | None = None) -> DesignRun:
