@@ -27,7 +27,7 @@ def scene():
     rig = plan_rig(robot)
     chain = robot.pan_tilts["ptu"].nominal
     poses = {"visible": [robot.cameras["visible"].nominal_T_body_cam],
-             "thermal": [chain.T_body_cam(p, t) for p in (-0.4, 0.0, 0.4) for t in (-0.15, 0.05)]}
+             "thermal": [chain.T_body_cam(p, t) for p in (-0.3, 0.3) for t in (-0.15, 0.05)]}
     targets = suggested_targets({n: c.intrinsics for n, c in robot.cameras.items()}, poses, 5.0, 10.0,
                                 {"visible": "sphere", "thermal": "sphere"}, {"sphere": 0.145})
     reg = RegistrationPrior(np.diag([4e-4, 4e-4, 4e-4, 5e-4, 2.5e-4, 2.5e-4]) ** 2, np.array([0.0, 0.6, 1.0]))

@@ -54,6 +54,9 @@ LABELS = ("x", "y", "z", "roll", "pitch", "yaw")
 PAN_RANGE = (-0.45, 0.45)
 TILT_RANGE = (-0.20, 0.10)
 """The demo sweep's grid (lasercal.sim.plans.candidate_angles): the planner gets the same working range."""
+B_RANGE = (0.5, 2.0)
+"""Bounds of the fitted size exponent (an edge fit's sigma falls as r^-0.5, an area fit's as r^-1; lit visible
+spheres fall faster, their contrast falls with the distance too)."""
 GOAL_REPORTED = 0.20
 GOAL_SPREAD = 0.25
 
@@ -395,16 +398,21 @@ def fit_noise(args, seeds) -> dict:
     out = {}
     for key in sorted({(m, k) for m, k, *_ in rows}):
         g = np.array([r[2:] for r in rows if (r[0], r[1]) == key])
+        # a detection more than 1 px off, or claiming more than 1 px, is a failed fit or a wrong association (the
+        # solver's outlier test removes those), not the noise of a good one
+        g = g[(g[:, 1] < 1.0) & (g[:, 2] < 1.0)]
         R, S, E = g[:, 0], g[:, 1], g[:, 2]
-        if len(g) >= 6 and np.ptp(np.log(R)) > 0.2:
-            b = -float(np.polyfit(np.log(R / REFERENCE_RADIUS_PX), np.log(S), 1)[0])
-        else:
-            b = DETECTION_SIGMA.get(key, (0, 1.0))[1]
+        b = DETECTION_SIGMA.get(key, (0, 1.0))[1]
+        if len(g) >= 10 and np.ptp(np.log(R)) > 0.3:
+            b = float(np.clip(-np.polyfit(np.log(R / REFERENCE_RADIUS_PX), np.log(S), 1)[0], B_RANGE[0], B_RANGE[1]))
         shape = (REFERENCE_RADIUS_PX / R) ** b
-        a = float(np.sqrt(np.mean(E ** 2 / shape ** 2)))
-        a_claimed = float(np.sqrt(np.mean(S ** 2 / shape ** 2)))
-        out[f"{key[0]}/{key[1]}"] = {"n": int(len(g)), "radius_px": [float(R.min()), float(R.max())], "a_px": a,
-                                     "b": b, "a_claimed_px": a_claimed, "actual_over_claimed": a / a_claimed,
+        z = E / shape
+        keep = z <= 5 * np.median(z)                 # trimmed: a few biased fits do not set the noise of all
+        a = float(np.sqrt(np.mean(z[keep] ** 2)))
+        a_claimed = float(np.sqrt(np.mean((S / shape)[keep] ** 2)))
+        out[f"{key[0]}/{key[1]}"] = {"n": int(len(g)), "n_trimmed": int((~keep).sum()),
+                                     "radius_px": [float(R.min()), float(R.max())], "a_px": a, "b": b,
+                                     "a_claimed_px": a_claimed, "actual_over_claimed": a / a_claimed,
                                      "model_now": list(DETECTION_SIGMA.get(key, (None, None)))}
     return out
 
@@ -431,10 +439,12 @@ def main(argv=None) -> int:
     settings = {k: v for k, v in vars(args).items()}
     if args.fit_noise is not None:
         fit = fit_noise(args, args.fit_noise or [101, 102])
-        print("| modality/kind | n | radius px | a px (actual) | b | a px (claimed) | actual / claimed | model now |")
+        print("| modality/kind | n (trimmed) | radius px | a px (actual) | b | a px (claimed) | actual / claimed | "
+              "model now |")
         print("|---|---|---|---|---|---|---|---|")
         for k, r in fit.items():
-            print(f"| {k} | {r['n']} | {r['radius_px'][0]:.1f}..{r['radius_px'][1]:.1f} | {r['a_px']:.4f} | "
+            print(f"| {k} | {r['n']} ({r['n_trimmed']}) | {r['radius_px'][0]:.1f}..{r['radius_px'][1]:.1f} | "
+                  f"{r['a_px']:.4f} | "
                   f"{r['b']:.2f} | {r['a_claimed_px']:.4f} | {r['actual_over_claimed']:.2f} | {r['model_now']} |")
         _write_json_atomic(Path(args.out).with_name("bench_plan_noise.json"),
                            {"schema_version": 1, "generated": generated, "settings": settings, "fit": fit})

@@ -558,7 +558,7 @@ def _relaxation_problem(cand: Candidates, criterion: str):
             if block.size:
                 Li[np.ix_(block, block)] = np.linalg.inv(np.linalg.cholesky(full[np.ix_(block, block)]))
     P = Li[order]                                   # rows in [interest, nuisance] order
-    Ms = np.einsum("ij,kjl,ml->kim", P, cand.information, P)
+    Ms = P @ cand.information @ P.T                 # (K, m, m): one batched matrix product
     Ms = 0.5 * (Ms + Ms.transpose(0, 2, 1))
     M0 = P @ cand.base @ P.T
     M0 = 0.5 * (M0 + M0.T)

@@ -221,17 +221,21 @@ REFERENCE_RADIUS_PX = 8.0
 """Apparent radius at which the coefficients of :data:`DETECTION_SIGMA` are given."""
 
 DETECTION_SIGMA = {
-    ("thermal", "sphere"): (0.0062, 1.0),
-    ("thermal", "circle"): (0.0062, 1.0),
-    ("thermal", "checkerboard"): (0.016, 1.0),
-    ("visible", "sphere"): (0.045, 1.5),
-    ("visible", "circle"): (0.05, 1.5),
-    ("visible", "checkerboard"): (0.008, 1.0),
+    ("thermal", "sphere"): (0.0068, 0.6),
+    ("thermal", "circle"): (0.0080, 0.5),
+    ("thermal", "checkerboard"): (0.0185, 1.0),
+    ("visible", "sphere"): (0.10, 1.7),
+    ("visible", "circle"): (0.070, 0.5),
+    ("visible", "checkerboard"): (0.046, 1.0),
 }
 """(sigma px at :data:`REFERENCE_RADIUS_PX`, exponent b): ``sigma = a (r_ref / r)^b`` per modality and kind, at the
 reference contrast to noise (thermal: :data:`REFERENCE_NETD_K` against :data:`REFERENCE_CONTRAST_K`; visible:
-:data:`REFERENCE_NOISE_GREY` grey levels). PROVISIONAL: from the bundled demo session; refitted by
-tools/bench_plan.py --fit-noise."""
+:data:`REFERENCE_NOISE_GREY` grey levels). Fitted by ``tools/bench_plan.py --fit-noise 101 102 103`` on the
+simulator's ROAZ II sessions (0.05 deg scan; 151 thermal and 169 visible detections made at the true predictions):
+``a`` is the RMS of the ACTUAL errors against the true projections (trimmed at 5x the median), ``b`` the log-log
+slope of the detectors' claimed sigmas (clipped to 0.5..2). The detectors claim 0.75-1.0x these for thermal
+targets and 0.35-0.7x for visible ones; calibrate scales a camera's covariances up by its residuals (variance
+factor) when they are optimistic, so the actual errors are what its sigma rests on."""
 
 PICKED_SIGMA_PX = 0.5
 """A point picked by hand in an image (a careful click at the target's centre)."""
