@@ -33,7 +33,7 @@ DEFAULT_PAN_RANGE = (-np.pi, np.pi)
 DEFAULT_TILT_RANGE = (-0.5, 0.5)
 """Candidate ranges when the user gives none: the whole pan circle, tilt +-29 degrees (a unit's usual span); only the
 positions that see enough targets become candidates."""
-RANDOM_DRAWS = 20
+RANDOM_DRAWS = 12
 """Random plans drawn per capture count for the comparison curve."""
 
 
@@ -183,6 +183,9 @@ def plan_session(session, job: PlanJob = PlanJob(), progress: Callable[[str], No
         say(msg)
 
     robot = session.robot
+    if job.evaluate and not session.captures:
+        raise InputError("has no captures to evaluate", path=str(session.path),
+                         fix="drop --evaluate to plan the captures")
     side, points = _scan_side(session, note, job.occlusion)
     targets = plan_targets(session, side)
     if len(targets) < 4:
@@ -195,9 +198,6 @@ def plan_session(session, job: PlanJob = PlanJob(), progress: Callable[[str], No
 
     designs, candidates, curve = {}, {}, {}
     if job.evaluate:
-        if not session.captures:
-            raise InputError("has no captures to evaluate", path=str(session.path),
-                             fix="drop --evaluate to plan the captures")
         captures = [PlanCapture(c.id, dict(c.pan_tilt), tuple(c.images)) for c in session.captures]
         span = np.array([a for c in captures for a in c.pan_tilt.values()]).reshape(-1, 2)
         at = evaluation_angles(span)[1:]
