@@ -268,7 +268,8 @@ def summarise(seeds: list) -> dict:
         out["reported"][cam] = {"n": n, "ratio_mean": ratio.mean(0).tolist(), "ratio_min": ratio.min(0).tolist(),
                                 "ratio_max": ratio.max(0).tolist(),
                                 "within_goal": float(np.mean(np.abs(ratio - 1) <= GOAL_REPORTED)),
-                                "known_ratio_mean": ratio_k.mean(0).tolist(), "known_ratio_min": ratio_k.min(0).tolist(),
+                                "known_ratio_mean": ratio_k.mean(0).tolist(),
+                                "known_ratio_min": ratio_k.min(0).tolist(),
                                 "known_ratio_max": ratio_k.max(0).tolist()}
         rms_z = np.sqrt((z ** 2).mean(0))
         out["spread"][cam] = {"n": n, "rms_err_over_pred": rms_z.tolist(), "slack_1sigma": float(1 / np.sqrt(2 * n)),
@@ -290,7 +291,8 @@ def summarise(seeds: list) -> dict:
             e_o = np.sqrt(np.mean([np.square(b["error"]) for _, b in pairs], axis=0))
             per[other] = {"n": len(pairs), "predicted_ratio": gm("predicted").tolist(),
                           "predicted_pixels_ratio": gm("predicted_pixels").tolist(),
-                          "reported_ratio": gm("reported").tolist(), "reported_pixels_ratio": gm("reported_pixels").tolist(),
+                          "reported_ratio": gm("reported").tolist(),
+                          "reported_pixels_ratio": gm("reported_pixels").tolist(),
                           "rms_error_ratio": (e_o / e_p).tolist()}
         out["versus"][cam] = per
     for s in seeds:
@@ -318,9 +320,9 @@ def tables(summary: dict, captures: int) -> str:
     for cam, r in summary["reported"].items():
         lines.append(f"| {cam} | {r['n']} | nominal: mean | {_row(r['ratio_mean'])} | {100 * r['within_goal']:.0f} % "
                      f"of axes |")
-        lines.append(f"| | | nominal: min..max | " + " | ".join(f"{a:.2f}..{b:.2f}" for a, b in
+        lines.append("| | | nominal: min..max | " + " | ".join(f"{a:.2f}..{b:.2f}" for a, b in
                                                                zip(r["ratio_min"], r["ratio_max"])) + " | |")
-        lines.append(f"| | | calibrated: min..max | " + " | ".join(f"{a:.2f}..{b:.2f}" for a, b in
+        lines.append("| | | calibrated: min..max | " + " | ".join(f"{a:.2f}..{b:.2f}" for a, b in
                                                                   zip(r["known_ratio_min"], r["known_ratio_max"]))
                      + " | |")
     lines += ["", "## Predicted sigma against the spread of the errors over sessions (RMS of error / predicted; goal "
@@ -350,7 +352,7 @@ def tables(summary: dict, captures: int) -> str:
     return "\n".join(lines)
 
 
-# --- the detection noise model ------------------------------------------------------------------------------------------
+# --- the detection noise model ----------------------------------------------------------------------------------------
 
 def fit_noise(args, seeds) -> dict:
     """Detect every image's targets at the truth's predictions; per modality and kind fit sigma = a (r_ref / r)^b

@@ -53,6 +53,7 @@ class DesignRun:
     warnings: list = field(default_factory=list)
     advice: list = field(default_factory=list)
     log: list = field(default_factory=list)
+    min_px: float = 0.0
 
 
 def _ptu_poses(robot, name, job):
@@ -120,7 +121,7 @@ def design_site(robot, job: DesignJob = DesignJob(), progress: Callable[[str], N
         plan, warnings = _check_layout(robot, targets, fid, job, noise, note)
         advice = advice_for(warnings)
     return DesignRun(robot, job, cameras, {LAYOUT_KIND: size}, targets, fid, plan,
-                     [w.message for w in warnings], advice, log)
+                     [w.message for w in warnings], advice, log, float(min_px))
 
 
 def _check_layout(robot, targets, fid, job, noise, note):
@@ -169,7 +170,7 @@ def design_document(run: DesignRun, command: str | None = None) -> dict:
         "generated": {"time": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
                       "lasercal_version": __version__, **({"command": command} if command else {})},
         "robot": run.robot.name, "distance_m": list(run.job.distance_m),
-        "min_pixels_across": run.job.min_px or None,
+        "min_pixels_across": run.min_px,
         "cameras": run.cameras,
         "target_size_m": dict(run.sizes_m),
         "layout": {"kind": LAYOUT_KIND,
@@ -182,13 +183,15 @@ def design_document(run: DesignRun, command: str | None = None) -> dict:
                       "registration_sigma_at_fiducials": deviation_dict(fid.sigma_at_centroid),
                       "spread_m": fid.span_m, "farthest_target_from_fiducials_m": lever,
                       "registration_sigma_at_farthest_target_m": float(
-                          np.linalg.norm(fid.sigma_at_centroid[:3]) + lever * np.linalg.norm(fid.sigma_at_centroid[3:]))},
+                          np.linalg.norm(fid.sigma_at_centroid[:3])
+                          + lever * np.linalg.norm(fid.sigma_at_centroid[3:]))},
     }
     if run.plan:
-        doc["check_plan"] = {"captures": run.plan["captures"],
-                             "predicted_sigma": {c: deviation_dict(s) for c, s in run.plan["predicted_sigma"].items()},
+        plan = run.plan
+        doc["check_plan"] = {"captures": plan["captures"],
+                             "predicted_sigma": {c: deviation_dict(s) for c, s in plan["predicted_sigma"].items()},
                              "predicted_sigma_without_registration": {
-                                 c: deviation_dict(s) for c, s in run.plan["predicted_sigma_without_registration"].items()}}
+                                 c: deviation_dict(s) for c, s in plan["predicted_sigma_without_registration"].items()}}
     return doc
 
 

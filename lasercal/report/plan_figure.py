@@ -37,7 +37,8 @@ def draw_sigma_curve(ax_t, ax_r, curve: dict, camera: str, n_plan: int | None, c
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, ncol=2)
         ax.set_yscale("log")
-    ax_t.set_title(f"{camera}: predicted sigma against captures (planned solid, median of random draws dashed)", fontsize=9)
+    ax_t.set_title(f"{camera}: predicted sigma against captures (planned solid, median of random draws dashed)",
+                   fontsize=9)
 
 
 def plan_png(run, size_in=(15.0, 8.0)) -> bytes:
