@@ -214,6 +214,11 @@ def plan_session(session, job: PlanJob = PlanJob(), progress: Callable[[str], No
             at = evaluation_angles(cand.positions)[1:]
     prediction = predict(rig, targets, captures, options, occluders, at=at)
     warnings += [w.message for w in prediction.warnings]
+    for cam in robot.cameras:
+        if cam not in prediction.cameras:
+            warnings.append(f"camera {cam!r} sees no target at these captures: it cannot be calibrated")
+        elif not prediction.cameras[cam].determined:
+            warnings.append(f"camera {cam!r}: these captures do not determine its chain (vary pan and tilt)")
     for cid, cams in prediction.n_seen.items():
         for cam, k in cams.items():
             if rig.mounts[cam] != "body" and k < options.min_targets:

@@ -328,8 +328,11 @@ def predict(rig: PlanRig, targets: PlanTargets, captures: Sequence[PlanCapture],
     problem, state, n_seen = planned_problem(rig, targets, captures, options, occluders)
     bound = crb(problem, state)
     cameras = {}
+    full_rank = bound.rank == bound.n_params
     for cam, mount in problem.mounts.items():
-        determined = bound.rank == bound.n_params
+        # a rank deficit is a direction no observation fixes: a chain axis never varied, as a rule (the targets
+        # have their priors; a fixed camera with 3 or more targets in view its 6 parameters)
+        determined = full_rank or mount == "body"
         if mount == "body":
             T, C = bound.pose_cov(cam)
             extra = ()
