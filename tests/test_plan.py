@@ -134,6 +134,21 @@ def test_design_beats_random_plans(scene):
 
 
 @pytest.mark.slow
+def test_d_optimal_design(scene):
+    robot, rig, targets = scene
+    keep = np.arange(0, len(targets), 2)                 # half the targets: a smaller cone, a faster solve
+    small = PlanTargets([targets.ids[i] for i in keep], [targets.kinds[i] for i in keep], targets.size_m[keep],
+                        targets.centres_body[keep], targets.cov_body[keep], targets.normals_body[keep])
+    cand = candidate_information(rig, small, "ptu", candidate_grid((-0.45, 0.45), (-0.2, 0.1), 0.1),
+                                 PlanOptions(min_targets=3), n_captures=5)
+    d = design(cand, 5, "D")
+    assert d.bound <= d.objective + 0.05                 # -log det: the relaxation bounds it (1e-3 tolerance)
+    rng = np.random.default_rng(1)
+    random = [design_value(cand, rng.choice(len(cand.positions), 5, replace=False), "D") for _ in range(30)]
+    assert d.objective < min(random)
+
+
+@pytest.mark.slow
 def test_predicted_sigma_against_solver_and_error_spread(scene):
     """On synthetic data of a planned geometry (detections = true projections + Gaussian noise of the planned
     covariances, target priors and angles drawn from their priors), the joint solver reports the predicted sigma

@@ -9,7 +9,9 @@ the seed, so every session of one seed shares them):
 2. ``plan``: `plan` on that session's scan chooses ``--captures`` positions (A-optimal, candidates on the demo
    sweep's own range: pan -0.45..0.45, tilt -0.2..0.1 rad, 0.05 rad grid); ``random``: as many distinct positions
    drawn uniformly from the same candidates (those that see 5 or more targets); ``fewer``: the fewest planned
-   captures whose predicted sigma (with the registration) reaches the demo plan's on every axis of every camera;
+   captures whose predicted sigma (with the registration) reaches the demo plan's on the pan-tilt camera's x, y, z
+   and roll (its pitch and yaw at pan = tilt = 0 rest on the captures' angle priors without pose return, 2 mrad /
+   sqrt(N), which fewer captures cannot beat; the fixed camera's follows the number of its own images);
 3. each is rendered (``--positions``) and calibrated with the real ``calibrate``; its sigma is predicted by
    ``plan --evaluate`` on the session itself (the nominal poses, as before a field day) and, as a second figure,
    from the session's own calibration (``--calibration``: the poses known, as when re-planning).
@@ -54,6 +56,8 @@ LABELS = ("x", "y", "z", "roll", "pitch", "yaw")
 PAN_RANGE = (-0.45, 0.45)
 TILT_RANGE = (-0.20, 0.10)
 """The demo sweep's grid (lasercal.sim.plans.candidate_angles): the planner gets the same working range."""
+FEWER_AXES = [0, 1, 2, 3]
+"""x, y, z, roll: the pan-tilt camera's axes that a choice of positions decides (see one_seed)."""
 B_RANGE = (0.5, 2.0)
 """Bounds of the fitted size exponent (an edge fit's sigma falls as r^-0.5, an area fit's as r^-1; lit visible
 spheres fall faster, their contrast falls with the distance too)."""
@@ -207,22 +211,28 @@ def one_seed(args, seed: int) -> dict:
     rand_idx = rng.choice(len(cand.positions), size=args.captures, replace=False)
     positions = {"plan": [c.pan_tilt["ptu"] for c in planned.captures],
                  "random": [tuple(cand.positions[i]) for i in rand_idx]}
-    # the fewest planned captures that reach the demo plan's predicted sigma on every axis of every camera
+    # the fewest planned captures that reach the demo plan's predicted sigma on the pan-tilt camera's x, y, z and roll
+    # (FEWER_AXES); its pitch and yaw at pan = tilt = 0 rest on the captures' angle priors when the unit has no pose
+    # return (2 mrad / sqrt(N)), which no choice of fewer positions can beat; the fixed camera's sigma follows the
+    # number of its own images, which the pan-tilt plan does not choose
     from lasercal.pipeline.plan import plan_options
 
     options = plan_options(job)
-    fewer = None
+    fewer, by_n = None, {}
+    ptu_cam = planned.rig.camera_on("ptu")
     for n in range(3, args.captures + 1):
         d = design(cand, n, options.criterion, options.solver)
         caps = plan_captures([{"ptu": tuple(cand.positions[i])} for i in d.chosen], planned.rig, args.fixed_every)
         pred = predict(planned.rig, planned.targets, caps, options, planned.occluders)
-        ok = all(np.all(pred.cameras[c].sigma <= demo_pred.cameras[c].sigma * (1 + 1e-9))
-                 for c in demo_pred.cameras if c in pred.cameras)
-        if ok:
-            fewer = {"n": n, "positions": [tuple(cand.positions[i]) for i in d.chosen],
-                     "predicted": {c: p.sigma.tolist() for c, p in pred.cameras.items()},
-                     "predicted_pixels": {c: p.sigma_pixels.tolist() for c, p in pred.cameras.items()}}
-            break
+        if ptu_cam not in pred.cameras or not pred.cameras[ptu_cam].determined:
+            continue
+        by_n[n] = {"positions": [tuple(cand.positions[i]) for i in d.chosen],
+                   "predicted": {c: p.sigma.tolist() for c, p in pred.cameras.items()},
+                   "predicted_pixels": {c: p.sigma_pixels.tolist() for c, p in pred.cameras.items()}}
+        ok = np.all(pred.cameras[ptu_cam].sigma[FEWER_AXES] <= demo_pred.cameras[ptu_cam].sigma[FEWER_AXES]
+                    * (1 + 1e-9))
+        if ok and fewer is None:
+            fewer = {"n": n, **by_n[n]}
     sessions = {"demo": demo, "plan": ensure_session(args, seed, f"plan{args.captures}", positions["plan"]),
                 "random": ensure_session(args, seed, f"random{args.captures}", positions["random"])}
     if fewer and fewer["n"] < args.captures and not args.no_fewer:
@@ -242,7 +252,8 @@ def one_seed(args, seed: int) -> dict:
         r = results[name]
         say(f"    calibrate {r['calibrate_s']:.0f} s, predict {r['predict_s']:.1f} s, "
             f"{r['n_observations']} detections, chi2/dof {r['chi2_reduced']:.2f}")
-    return {"seed": seed, "plan_s": t_plan, "positions": positions, "fewer": fewer,
+    return {"seed": seed, "plan_s": t_plan, "positions": positions, "fewer": fewer, "planned_by_n": by_n,
+            "demo_predicted": {c: p.sigma.tolist() for c, p in demo_pred.cameras.items()},
             "candidates": int(len(cand.positions)), "design": planned.designs["ptu"].__dict__ | {
                 "chosen": planned.designs["ptu"].chosen.tolist(), "weights": planned.designs["ptu"].weights.tolist()},
             "sessions": results}

@@ -39,7 +39,8 @@ def register(sub) -> None:
     p.add_argument("--captures", type=int, default=None, metavar="N", help="positions to plan (default 8)")
     p.add_argument("--evaluate", action="store_true", help="predict the sigma of the session's own captures")
     p.add_argument("--criterion", choices=["A", "D"], default="A",
-                   help="A: least sum of squared per-axis sigmas (default); D: largest information determinant")
+                   help="A: least sum of squared per-axis sigmas (default, seconds); D: largest determinant of the "
+                        "cameras' information (minutes)")
     p.add_argument("--pan-range", type=_range, default=None, metavar="A..B",
                    help="candidate pan angles, radians as the unit reports them (default the whole circle); "
                         "write --pan-range=-0.6..0.6 (with =) when it starts below zero")

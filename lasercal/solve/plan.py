@@ -46,10 +46,13 @@ MIN_CAPTURE_TARGETS = 5
 """Fewest targets a pan-tilt capture should see: calibrate's own PnP of a capture needs 5 (``MIN_MATCHES``)."""
 EXCHANGE_ROUNDS = 30
 """Most rounds of single exchanges after rounding the relaxation (each takes the best improving swap)."""
-SCS_SETTINGS = {"eps_abs": 1e-5, "eps_rel": 1e-5, "max_iters": 20000}
-"""The first-order conic solver's tolerances: the relaxation is a bound and a ranking of positions, and the exact
-objective of the rounded plan is evaluated afterwards, so 1e-5 is ample. (An interior-point solver such as
-Clarabel forms a dense system of size s(s+1)/2 for a PSD cone of side s ~ 110: minutes per iteration.)"""
+SCS_SETTINGS = {"A": {"eps_abs": 1e-5, "eps_rel": 1e-5, "max_iters": 20000},
+                "D": {"eps_abs": 1e-3, "eps_rel": 1e-3, "max_iters": 5000}}
+"""The first-order conic solver's tolerances per criterion: the relaxation is a bound and a ranking of positions,
+and the exact objective of the rounded plan is evaluated afterwards. A: 1e-5, seconds. D: its log-det cone makes
+SCS slow (measured on the demo, 8 of 98 candidates: 370 s at 1e-5, 120 s at 1e-3 with the same choice and a
+bound 0.004 apart), so 1e-3. (An interior-point solver such as Clarabel forms a dense system of size s(s+1)/2 for
+a PSD cone of side s ~ 110: minutes per iteration.)"""
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -534,9 +537,9 @@ def _relaxation(cand: Candidates, n: int, criterion: str, solver: str):
     _, prob, w, n_param = _RELAXATIONS[key]
     n_param.value = float(n)
     try:
-        prob.solve(solver=solver, warm_start=True, **(SCS_SETTINGS if solver == "SCS" else {}))
+        prob.solve(solver=solver, warm_start=True, **(SCS_SETTINGS[criterion] if solver == "SCS" else {}))
     except cp.error.SolverError:
-        prob.solve(solver="SCS", **SCS_SETTINGS)
+        prob.solve(solver="SCS", **SCS_SETTINGS[criterion])
     if w.value is None:
         raise DegenerateError(f"the convex relaxation of the {criterion}-optimal design failed ({prob.status})",
                               fix="give more candidate positions (wider ranges, a finer step) or more captures")
