@@ -82,6 +82,10 @@ def parse_args(argv=None):
     p.add_argument("--fit-noise", type=int, nargs="*", default=None, metavar="SEED",
                    help="refit the detection noise model on these seeds' demo sessions instead")
     p.add_argument("--no-fewer", action="store_true", help="skip the 'fewer captures' session")
+    p.add_argument("--spread-seeds", type=int, default=0, metavar="N",
+                   help="also the spread tier: N more seeds (from --spread-first) of the demo sweep with the thermal "
+                        "camera alone (fast renders), error against truth over predicted sigma")
+    p.add_argument("--spread-first", type=int, default=201)
     return p.parse_args(argv)
 
 
@@ -259,6 +263,61 @@ def one_seed(args, seed: int) -> dict:
             "sessions": results}
 
 
+# --- the spread tier --------------------------------------------------------------------------------------------------
+
+def thermal_robot(cache: Path) -> Path:
+    """robots/roaz2.yaml without the fixed visible camera (its renders are the slow part), in the cache folder."""
+    import yaml
+
+    folder = Path(cache) / "robot_thermal"
+    if not (folder / "roaz2t.yaml").is_file():
+        folder.mkdir(parents=True, exist_ok=True)
+        data = yaml.safe_load((ROOT / "robots" / "roaz2.yaml").read_text())
+        del data["cameras"]["visible"]
+        (folder / "roaz2_thermal.yaml").write_text((ROOT / "robots" / "roaz2_thermal.yaml").read_text())
+        (folder / "roaz2t.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
+    return folder / "roaz2t.yaml"
+
+
+def spread_seed(args, seed: int) -> dict:
+    """One session of the demo sweep with the thermal camera alone: calibrated, predicted, error against truth."""
+    from lasercal.model import load_robot
+    from lasercal.sim.pantilt import PanTiltOptions
+    from lasercal.sim.session import SimOptions, simulate_session
+
+    out = session_path(args, seed, "thermal_demo")
+    if not (out / "truth.yaml").is_file():
+        say(f"  rendering {out.name}")
+        t0 = time.perf_counter()
+        simulate_session(load_robot(thermal_robot(args.cache)), out, SimOptions(
+            seed=seed, n_captures=args.captures, scan_step_deg=args.step_deg, write_ply=False, e57_spherical=False,
+            pan_tilt=PanTiltOptions(jitter_rad=args.jitter_rad)))
+        say(f"    {time.perf_counter() - t0:.0f} s")
+    try:
+        return {"seed": seed, **measure(out, 1)}
+    except Exception as exc:  # reported and counted
+        return {"seed": seed, "failed": f"{type(exc).__name__}: {exc}"}
+
+
+def spread_summary(rows: list) -> dict:
+    import numpy as np
+
+    ok = [r for r in rows if "cameras" in r and "thermal" in r["cameras"]
+          and r["cameras"]["thermal"]["predicted"] is not None]
+    if not ok:
+        return {"n": 0, "failed": len(rows)}
+    err = np.array([r["cameras"]["thermal"]["error"] for r in ok])
+    pred = np.array([r["cameras"]["thermal"]["predicted"] for r in ok])
+    rep = np.array([r["cameras"]["thermal"]["reported"] for r in ok])
+    n = len(ok)
+    z = np.sqrt(((err / pred) ** 2).mean(0))
+    return {"n": n, "failed": len(rows) - n, "rms_err_over_pred": z.tolist(),
+            "rms_err_over_reported": np.sqrt(((err / rep) ** 2).mean(0)).tolist(),
+            "pred_over_reported_mean": (pred / rep).mean(0).tolist(), "rms_err": np.sqrt((err ** 2).mean(0)).tolist(),
+            "rms_pred": np.sqrt((pred ** 2).mean(0)).tolist(), "slack_1sigma": float(1 / np.sqrt(2 * n)),
+            "within_goal": bool(np.all(np.abs(z - 1) <= GOAL_SPREAD))}
+
+
 # --- summaries --------------------------------------------------------------------------------------------------------
 
 def summarise(seeds: list) -> dict:
@@ -318,6 +377,20 @@ def summarise(seeds: list) -> dict:
                                          if c in s["sessions"]["demo"]["cameras"]}
         out["fewer"].append(row)
     return out
+
+
+def spread_table(t: dict) -> str:
+    if not t.get("n"):
+        return f"spread tier: no session calibrated ({t.get('failed', 0)} failed)"
+    lines = [f"## Spread tier: {t['n']} seeds of the demo sweep, thermal camera alone ({t['failed']} failed); chain at "
+             "pan = tilt = 0", "", "| quantity | " + " | ".join(LABELS) + " |", "|---|" + "---|" * 6,
+             f"| RMS error / predicted sigma (goal 1 +- 0.25; 1-sigma sampling {t['slack_1sigma']:.2f}) | "
+             f"{_row(t['rms_err_over_pred'])} |",
+             f"| RMS error / reported sigma | {_row(t['rms_err_over_reported'])} |",
+             f"| mean predicted / reported | {_row(t['pred_over_reported_mean'])} |",
+             f"| RMS error (mm, mrad) | {_row([v * 1e3 for v in t['rms_err']], '{:.3f}')} |",
+             f"| RMS predicted sigma (mm, mrad) | {_row([v * 1e3 for v in t['rms_pred']], '{:.3f}')} |"]
+    return "\n".join(lines)
 
 
 def _row(vals, fmt="{:.2f}") -> str:
@@ -463,14 +536,25 @@ def main(argv=None) -> int:
                            {"schema_version": 1, "generated": generated, "settings": settings, "fit": fit})
         return 0
     seeds = []
-    for seed in range(args.first_seed, args.first_seed + args.seeds):
+    for seed in range(args.first_seed, args.first_seed + args.seeds if args.seeds > 0 else args.first_seed):
         seeds.append(one_seed(args, seed))
         _write_json_atomic(Path(args.out), {"schema_version": 1, "generated": generated, "settings": settings,
                                             "seeds": seeds, "partial": True})
-    summary = summarise(seeds)
-    print(tables(summary, args.captures))
+    summary = summarise(seeds) if seeds else {}
+    spread = []
+    for seed in range(args.spread_first, args.spread_first + args.spread_seeds):
+        say(f"spread tier: seed {seed}")
+        spread.append(spread_seed(args, seed))
+        _write_json_atomic(Path(args.out), {"schema_version": 1, "generated": generated, "settings": settings,
+                                            "seeds": seeds, "summary": summary, "spread": spread, "partial": True})
+    if spread:
+        summary["spread_tier"] = spread_summary(spread)
+    if seeds:
+        print(tables(summary, args.captures))
+    if spread:
+        print(spread_table(summary["spread_tier"]))
     _write_json_atomic(Path(args.out), {"schema_version": 1, "generated": generated, "settings": settings,
-                                        "seeds": seeds, "summary": summary,
+                                        "seeds": seeds, "summary": summary, "spread": spread,
                                         "time_s": round(time.perf_counter() - t0, 1)})
     say(f"wrote {args.out} ({time.perf_counter() - t0:.0f} s)")
     return 0
