@@ -203,8 +203,9 @@ def test_predicted_sigma_against_solver_and_error_spread(scene):
     slack = 2.5 / np.sqrt(2 * n_seeds)
     for cam in problem.mounts:
         ratio = np.mean(reported[cam], axis=0) / pred.cameras[cam].sigma
-        assert np.all(np.abs(ratio - 1) <= 0.20), (cam, ratio)
         z = np.sqrt(np.mean((np.array(errors[cam]) / pred.cameras[cam].sigma) ** 2, axis=0))
+        print(f"{cam}: reported / predicted {np.round(ratio, 3)}, RMS error / predicted {np.round(z, 3)}")
+        assert np.all(np.abs(ratio - 1) <= 0.20), (cam, ratio)
         assert np.all(np.abs(z - 1) <= 0.25 + slack), (cam, z)
 
 

@@ -76,7 +76,8 @@ class PlanRun:
     Design (empty with evaluate); candidates : pan-tilt -> Candidates; targets : PlanTargets; rig : PlanRig;
     registration_sigma (6,) at the fiducials' centroid; curve : {"planned": {n: {camera: sigma (6,)}}, "random":
     {n: {camera: median sigma over the draws (6,)}}}; scan_points_body : (M, 3) a subsample for the picture;
-    fiducials_body (F, 3); log : progress lines; warnings : messages for a person; occluders : the
+    fiducials_body (F, 3); curve["registration"] : {camera: sigma (6,) of the registration alone};
+    log : progress lines; warnings : messages for a person; occluders : the
     Occluders of the scan (None without), to predict further plans of the same scene.
     """
 
@@ -301,7 +302,14 @@ def _curve(rig, targets, options, occluders, candidates, designs, job, note):
         draws = [d for d in draws if d is not None]
         if draws:
             random[n] = {c: np.median([d[c] for d in draws if c in d], axis=0) for c in draws[0]}
-    return {"planned": planned, "random": random}
+    reg = {}
+    if rig.registration is not None:
+        from ..solve.plan import with_registration
+
+        for c in rig.cameras:
+            T = rig.T_body_cam(c, {ptu: (0.0, 0.0)})
+            reg[c] = np.sqrt(np.diag(with_registration(T, np.zeros((6, 6)), rig.registration)))
+    return {"planned": planned, "random": random, "registration": reg}
 
 
 def _subsample(points, n: int = 20000):
@@ -345,8 +353,10 @@ def plan_document(run: PlanRun, command: str | None = None) -> dict:
     }
     if run.curve:
         doc["sigma_against_captures"] = {
-            kind: {str(n): {c: deviation_dict(s) for c, s in row.items()} for n, row in rows.items()}
-            for kind, rows in run.curve.items()}
+            kind: {str(n): {c: deviation_dict(s) for c, s in row.items()} for n, row in run.curve[kind].items()}
+            for kind in ("planned", "random")}
+        doc["sigma_of_the_registration_alone"] = {c: deviation_dict(s) for c, s in
+                                                  run.curve.get("registration", {}).items()}
     return doc
 
 

@@ -29,16 +29,27 @@ def draw_sigma_curve(ax_t, ax_r, curve: dict, camera: str, n_plan: int | None, c
             ax = ax_t if a < 3 else ax_r
             ax.plot(ns, S[:, a], style, color=colours[a % 3], ms=3.5, lw=1.3 if kind == "planned" else 1.0,
                     label=f"{AXIS_LABELS[a]} {kind}")
+    floor = curve.get("registration", {}).get(camera)
+    if floor is not None:
+        for a in range(6):
+            (ax_t if a < 3 else ax_r).axhline(floor[a] * 1e3, color=colours[a % 3], lw=0.8, ls=":",
+                                              label=f"{AXIS_LABELS[a]} registration alone")
+    from matplotlib.ticker import ScalarFormatter
+
     for ax, unit in ((ax_t, "mm"), (ax_r, "mrad")):
         if n_plan:
             ax.axvline(n_plan, color="#777777", lw=0.8, ls=":")
         ax.set_ylabel(f"sigma ({unit})")
         ax.set_xlabel("captures")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, ncol=2)
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=6.5, ncol=3)
         ax.set_yscale("log")
-    ax_t.set_title(f"{camera}: predicted sigma against captures (planned solid, median of random draws dashed)",
-                   fontsize=9)
+        for axis in (ax.yaxis,):
+            axis.set_major_formatter(ScalarFormatter())
+            axis.set_minor_formatter(ScalarFormatter())
+        ax.tick_params(axis="y", which="minor", labelsize=7)
+    ax_t.set_title(f"{camera} at pan = tilt = 0: predicted sigma (with the registration) against captures\n"
+                   "planned solid, median of random plans dashed, the registration's share dotted", fontsize=9)
 
 
 def plan_png(run, size_in=(15.0, 8.0)) -> bytes:
@@ -74,7 +85,7 @@ def plan_png(run, size_in=(15.0, 8.0)) -> bytes:
                                         axis=1))) if len(targets) else 5.0
     draw_scene(ax, scene, "xy", frustum_m=reach)
     mode = "evaluated" if run.job.evaluate else f"{run.job.criterion}-optimal"
-    ax.set_title(f"{run.session.robot.name}: {len(run.captures)} captures ({mode}), targets and frustums from above",
+    ax.set_title(f"{run.session.robot.name}: {len(run.captures)} captures ({mode}); targets and frustums from above",
                  fontsize=10)
     ax.legend(fontsize=8, loc="upper left")
     ptu_cams = [c for c in rig.cameras if rig.mounts[c] != "body"]
