@@ -147,3 +147,22 @@ def test_simulator_positions_plan(tmp_path):
     r = lasercal("simulate", "--robot", ROOT / "robots" / "roaz2.yaml", "--out", tmp_path / "s",
                  "--positions", tmp_path / "bad.csv")
     assert r.returncode == 2 and "pan_rad,tilt_rad" in r.stderr and not (tmp_path / "s").exists()
+
+
+def test_plan_from_a_picked_targets_list(tmp_path):
+    """A session whose scan targets are a picked-points list (no scan read, no image needed)."""
+    truth = yaml.safe_load((DEMO / "truth.yaml").read_text())
+    (tmp_path / "picks.csv").write_text("id,x,y,z\n" + "".join(
+        f"{t['id']},{t['center_scan'][0]:.4f},{t['center_scan'][1]:.4f},{t['center_scan'][2]:.4f}\n"
+        for t in truth["targets"]))
+    session = {"schema_version": 1, "robot": str(ROOT / "robots" / "roaz2.yaml"),
+               "scan": {"file": str(DEMO / "scan.e57"), "targets": {"kind": "picked", "file": "picks.csv"}},
+               "captures": []}
+    (tmp_path / "session.yaml").write_text(yaml.safe_dump(session))
+    r = lasercal("plan", tmp_path, "--json", "--captures", 4, "--pan-range=-0.45..0.45", "--tilt-range=-0.2..0.1",
+                 "--step-rad", 0.1, "--quiet")
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)
+    assert len(doc["captures"]) == 4 and all(c["targets_seen"]["thermal"] >= 5 for c in doc["captures"])
+    # hand-picked points (3 mm in the scan, half a pixel in the images) give millimetres, not tenths
+    assert doc["predicted_sigma"]["thermal"]["x_m"] > 2e-3

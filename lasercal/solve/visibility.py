@@ -204,7 +204,9 @@ def visibility(camera: CameraModel, T_body_cam: np.ndarray, targets: PlanTargets
         p = np.where(finite & (p_cam[:, 2] > 0), p_u * p_v, 0.0)
     else:
         p = in_frustum.astype(float)
-    sized = (2 * radius >= options.min_diameter_px) & (rng >= options.range_m[0]) & (rng <= options.range_m[1])
+    # a picked point has no known size (0): it is seen wherever its centre is in view
+    sized = ((2 * radius >= options.min_diameter_px) | (targets.size_m <= 0)) & (rng >= options.range_m[0]) & \
+        (rng <= options.range_m[1])
     candidate = sized & facing & (p >= MIN_P_IN_VIEW)
     occluded = np.zeros(n, bool)
     if occluders is not None and np.any(candidate):
