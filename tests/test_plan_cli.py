@@ -149,6 +149,7 @@ def test_simulator_positions_plan(tmp_path):
     assert r.returncode == 2 and "pan_rad,tilt_rad" in r.stderr and not (tmp_path / "s").exists()
 
 
+@pytest.mark.slow
 def test_plan_from_a_picked_targets_list(tmp_path):
     """A session whose scan targets are a picked-points list (no scan read, no image needed)."""
     truth = yaml.safe_load((DEMO / "truth.yaml").read_text())
