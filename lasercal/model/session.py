@@ -127,9 +127,10 @@ def _capture(f: Fields, robot: Robot) -> Capture:
     return Capture(cid, stamp, pan_tilt, images, picks)
 
 
-def session_from_dict(data, path, robot_path=None) -> Session:
+def session_from_dict(data, path, robot_path=None, *, require_captures: bool = True) -> Session:
     """Validate a parsed session.yaml (read from ``path``); loads the robot it names, or ``robot_path`` instead
-    (``--robot FILE``: a session copied away from its robot file)."""
+    (``--robot FILE``: a session copied away from its robot file). ``require_captures=False`` accepts
+    ``captures: []`` (or none): a session planned before any image is taken (``lasercal plan``)."""
     path = Path(path).resolve()
     f = Fields(data, path)
     check_schema_version(f)
@@ -173,9 +174,9 @@ def session_from_dict(data, path, robot_path=None) -> Session:
                       fix=f"export the scan as one of: {' '.join(SCAN_EXTENSIONS)}")
     if not scan_file.is_file():
         raise s.error("file", f"scan file {scan_file} not found", fix="the path is relative to session.yaml")
-    items = f.req("captures", list)
+    items = f.req("captures", list) if require_captures else (f.opt("captures", list) or [])
     f.done()
-    if not items:
+    if not items and require_captures:
         raise f.error("captures", "has no captures", fix="add at least one capture with images")
     captures, seen = [], {}
     for i, item in enumerate(items):
@@ -189,13 +190,14 @@ def session_from_dict(data, path, robot_path=None) -> Session:
                    pick_sigma_px)
 
 
-def load_session(path_or_dir, robot_path=None) -> Session:
+def load_session(path_or_dir, robot_path=None, *, require_captures: bool = True) -> Session:
     """Read and validate a session: ``SESSION_DIR`` (its session.yaml) or the path of the YAML file itself;
-    ``robot_path`` replaces the robot file the session names (``--robot FILE``)."""
+    ``robot_path`` replaces the robot file the session names (``--robot FILE``). ``require_captures=False``: a
+    session without captures yet is accepted (for planning)."""
     path = Path(path_or_dir)
     if path.is_dir():
         path = path / SESSION_FILE
-    return session_from_dict(read_yaml(path), path, robot_path)
+    return session_from_dict(read_yaml(path), path, robot_path, require_captures=require_captures)
 
 
 def write_session(path, session: dict, header_lines=("lasercal calibration session",)) -> Path:
