@@ -399,7 +399,7 @@ def test_camera_info_stdout_and_files(cal, robot_file, tmp_path, capsys):
     for name in c.cameras:
         m = load_camera_info(tmp_path / "ci" / f"{name}.yaml")
         ref = robot.cameras[name].intrinsics
-        assert (m.width, m.height, m.name, m.distortion_model) == (ref.width, ref.height, ref.name,
+        assert (m.width, m.height, m.name, m.distortion_model) == (ref.width, ref.height, name,
                                                                     ref.distortion_model)
         assert np.array_equal(m.K, ref.K) and np.array_equal(m.dist, ref.dist)
     out, _ = run_ok([path, "--format", "camera_info", "--camera", "thermal"], capsys)

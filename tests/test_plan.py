@@ -158,8 +158,8 @@ def test_predicted_sigma_against_solver_and_error_spread(scene):
 
     from lasercal.geometry.pantilt import PanTiltChain
     from lasercal.geometry.pose import deviation
-    from lasercal.solve.covariance import exp_so3
-    from lasercal.solve.joint import Observation, solve_joint
+    from lasercal.geometry.lie import exp_so3
+    from lasercal.solve.joint import JointOptions, Observation, solve_joint
 
     robot, rig, targets = scene
     options = PlanOptions()
@@ -193,8 +193,8 @@ def test_predicted_sigma_against_solver_and_error_spread(scene):
         c0 = rig.registration.centroid_body
         priors = c0 + (priors - c0) @ exp_so3(reg_err[3:]).T + reg_err[:3]
         pb = replace(problem, observations=obs, targets_body=priors,
-                     angles={k: {"ptu": a["ptu"]} for k, a in state.angles.items()}, loss="linear")
-        res = solve_joint(pb, reject_outliers=False, own_estimates=False)
+                     angles={k: {"ptu": a["ptu"]} for k, a in state.angles.items()})
+        res = solve_joint(pb, options=JointOptions(loss="linear", reject_outliers=False, own_estimates=False))
         for cam in problem.mounts:
             T, C = res.pose_cov(cam, 0.0, 0.0)
             T_true = truth.poses[cam] if problem.mounts[cam] == "body" else true_chain.T_body_cam(0.0, 0.0)

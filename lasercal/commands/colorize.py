@@ -66,7 +66,6 @@ def summary_lines(result, path) -> list[str]:
 
 
 def run(args) -> int:
-    import shlex
     from pathlib import Path
 
     from ..model import load_calibration, load_session
@@ -83,7 +82,7 @@ def run(args) -> int:
     cal = load_calibration(args.calibration)
     options = ColorizeOptions(cameras=tuple(args.camera), method=args.fusion, registration=args.registration)
     result = colorize(session, cal, args.calibration, options, progress)
-    command = shlex.join(["lasercal", *sys.argv[1:]])
+    command = args.command_line
     from dataclasses import replace
 
     model = replace(result.model, comments=(f"robot {session.robot.name}, session {session.path}",

@@ -82,7 +82,7 @@ def run(args) -> int:
                     pan_range=args.pan_range or DEFAULT_PAN_RANGE, tilt_range=args.tilt_range or DEFAULT_TILT_RANGE,
                     predict=not args.no_check_plan)
     result = design_site(robot, job, progress)
-    doc = design_document(result, "lasercal " + " ".join(sys.argv[1:]) if sys.argv else None)
+    doc = design_document(result, args.command_line)
     if args.json:
         print(json.dumps(to_plain(doc), indent=2, allow_nan=False))
         return 0

@@ -66,7 +66,6 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    import shlex
     from pathlib import Path
 
     from ..errors import InputError
@@ -102,8 +101,7 @@ def run(args) -> int:
                   contrast_k=args.contrast_k, noise_grey=args.visible_noise, fixed_every=args.fixed_every,
                   occlusion=not args.no_occlusion, curve=bool(args.figure))
     result = plan_session(session, job, progress)
-    command = "lasercal " + " ".join(shlex.quote(a) for a in (sys.argv[1:] if sys.argv and "lasercal" in
-                                                              sys.argv[0] else ["plan", args.session]))
+    command = args.command_line
     doc = plan_document(result, command)
     if args.out:
         write_plan(args.out, doc)

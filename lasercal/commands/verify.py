@@ -130,12 +130,6 @@ def _out_dir(calibration_path):
     return out if (out / HISTORY).is_dir() else None
 
 
-def _command() -> str:
-    import shlex
-
-    return shlex.join(["lasercal", *sys.argv[1:]])
-
-
 def keep_history(args, session, result, data, lines):
     """Keep the verify result (verify.json, verify.txt, the overlays) as a 'verify' version of the calibration's
     folder, for the report; None when the calibration has no history folder."""
@@ -147,14 +141,11 @@ def keep_history(args, session, result, data, lines):
     if out is None:
         return None
     files = {"verify.json": json.dumps(data, indent=1).encode(), "verify.txt": ("\n".join(lines) + "\n").encode()}
-    try:
-        from ..report.verify_fig import overlay_pngs
+    from ..report.verify_fig import overlay_pngs
 
-        files.update(overlay_pngs(result))
-    except ImportError:
-        pass
+    files.update(overlay_pngs(result))
     inputs = {"session.yaml": session.path, "calibration": args.calibration, "scan": session.scan_file}
-    v = add_version(out, "verify", files, {"command": _command(), "inputs": input_hashes(inputs),
+    v = add_version(out, "verify", files, {"command": args.command_line, "inputs": input_hashes(inputs),
                                            "summary": {"status": data["status"]}})
     return v.number
 
@@ -173,7 +164,7 @@ def refine_and_keep(args, session, cal, result, lines, progress):
     if not ref.changed:
         return {"changed": False, "reason": ref.reason}
     out = _out_dir(args.calibration)
-    command = _command()
+    command = args.command_line
     cal_bytes, _ = calibration_yaml_bytes(ref.calibration, command)
     info = {"changed": True, "cameras": ref.summary()}
     if out is not None:

@@ -300,7 +300,7 @@ def planned_problem(rig: PlanRig, targets: PlanTargets, captures: Sequence[PlanC
                            targets_body=targets.centres_body, targets_cov=targets.cov_body, captures=caps,
                            angles=angles, encoders={p: bool(rig.encoders[p]) for p in ptus},
                            angle_sigma_rad={p: float(rig.angle_sigma_rad[p]) for p in ptus},
-                           observations=observations, initial=initial, loss="linear")
+                           observations=observations, initial=initial)
     state = JointState({c: np.asarray(rig.poses[c], float) for c in cams if mounts[c] == "body"},
                        {p: rig.chains[p] for p in ptus}, {k: dict(v) for k, v in angles.items()},
                        targets.centres_body.copy())
