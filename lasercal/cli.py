@@ -24,8 +24,9 @@ import sys
 from . import __version__
 
 # Subcommand modules under lasercal/commands, in the order --help lists them.
-COMMANDS = ["simulate", "validate", "scan_info", "scan_targets", "register", "sync", "intrinsics", "calibrate", "pose",
-            "export", "report", "repeatability", "check", "history", "pick"]
+COMMANDS = ["simulate", "validate", "scan_info", "scan_targets", "register", "sync", "intrinsics", "stereo",
+            "design", "plan", "calibrate", "pose", "export", "report", "repeatability", "check", "history", "pick",
+            "colorize", "verify", "doctor", "completion"]
 
 
 def build_parser() -> argparse.ArgumentParser:

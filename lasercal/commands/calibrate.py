@@ -25,6 +25,8 @@ def register(sub) -> None:
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("session", help="session folder or its session.yaml")
     p.add_argument("--out", required=True, help="output folder (created; earlier results are kept in history/)")
+    p.add_argument("--robot", metavar="R.yaml", help="robot description to use instead of the one session.yaml names "
+                   "(a session copied away from its robot file)")
     p.add_argument("--no-report", action="store_true", help="do not write report.html")
     p.add_argument("--quiet", action="store_true", help="no progress messages")
     p.set_defaults(func=run)
@@ -68,15 +70,13 @@ def run(args) -> int:
     from ..pipeline.calibrate import calibrate
     from ._common import left_out_cameras, warning_lines
 
+    from ..progress import Reporter
+
     t0 = time.perf_counter()
-
-    def progress(msg):
-        if not args.quiet:
-            print(f"[{time.perf_counter() - t0:6.1f} s] {msg}", file=sys.stderr, flush=True)
-
+    progress = Reporter(enabled=not args.quiet)   # timestamped messages, a bar per long step (stderr)
     out = Path(args.out)
     check_out_dir(out)
-    session = load_session(args.session)
+    session = load_session(args.session, args.robot)
     image_bytes = sum(p.stat().st_size for c in session.captures for p in c.images.values() if p.is_file())
     check_out_dir(out, need_bytes=0 if args.no_report else 2 * image_bytes)
     result = calibrate(session, progress)

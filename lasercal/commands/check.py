@@ -27,6 +27,7 @@ def register(sub) -> None:
     p.add_argument("session", help="session folder (or session.yaml) of the power-up captures")
     p.add_argument("--calibration", required=True, help="OUT_DIR/calibration.yaml to check against")
     p.add_argument("--json", action="store_true", help="print the result as JSON (FORMATS.md)")
+    p.add_argument("--robot", metavar="R.yaml", help="robot description to use instead of the one session.yaml names")
     p.add_argument("--tolerance-rad", type=float, default=0.001, help="per-axis angle tolerance (default 0.001)")
     p.add_argument("--tolerance-m", type=float, default=0.002, help="per-axis translation tolerance (default 0.002)")
     p.add_argument("--update", default=None, metavar="OUT_DIR",
@@ -93,7 +94,7 @@ def run(args) -> int:
 
     if args.update:
         check_out_dir(args.update, option="--update")
-    session = load_session(args.session)
+    session = load_session(args.session, args.robot)
     cal_path = published_file(args.calibration)  # one version's files, whatever is published meanwhile
     cal = load_calibration(cal_path)
     det_path = details_path(cal_path)

@@ -17,6 +17,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..errors import InputError
 from .picks import DEFAULT_PICK_SIGMA_PX
 from .robot import Robot, load_robot
 from .targets import TargetSpec, parse_target_spec
@@ -140,8 +141,10 @@ def _capture(f: Fields, robot: Robot) -> Capture:
     return Capture(cid, stamp, pan_tilt, images, picks)
 
 
-def session_from_dict(data, path) -> Session:
-    """Validate a parsed session.yaml (read from ``path``); loads the robot it names."""
+def session_from_dict(data, path, robot_path=None, *, require_captures: bool = True) -> Session:
+    """Validate a parsed session.yaml (read from ``path``); loads the robot it names, or ``robot_path`` instead
+    (``--robot FILE``: a session copied away from its robot file). ``require_captures=False`` accepts
+    ``captures: []`` (or none): a session planned before any image is taken (``lasercal plan``)."""
     path = Path(path).resolve()
     f = Fields(data, path)
     check_schema_version(f)
@@ -150,9 +153,17 @@ def session_from_dict(data, path) -> Session:
     if not 0.01 <= pick_sigma_px <= 50.0:
         raise f.error("pick_sigma_px", f"{pick_sigma_px} px is not a plausible picking sigma",
                       fix="give the standard deviation of a hand-picked image point in px, e.g. 1.0")
-    robot_path = resolve(path, f.req("robot", str))
+    named = resolve(path, f.req("robot", str))
+    if robot_path is not None:
+        robot_path = Path(robot_path).expanduser().resolve()
+        if not robot_path.is_file():
+            raise InputError(f"robot file {robot_path} not found", path=str(robot_path), key="--robot",
+                             fix="give the robot description (robots/NAME.yaml)")
+    else:
+        robot_path = named
     if not robot_path.is_file():
-        raise f.error("robot", f"robot file {robot_path} not found", fix="the path is relative to session.yaml")
+        raise f.error("robot", f"robot file {robot_path} not found",
+                      fix="the path is relative to session.yaml; for a session copied elsewhere give --robot FILE")
     robot = load_robot(robot_path)
     s = f.sub("scan")
     scan_file = resolve(path, s.req("file", str))
@@ -177,9 +188,9 @@ def session_from_dict(data, path) -> Session:
                       fix=f"export the scan as one of: {' '.join(SCAN_EXTENSIONS)}")
     if not scan_file.is_file():
         raise s.error("file", f"scan file {scan_file} not found", fix="the path is relative to session.yaml")
-    items = f.req("captures", list)
+    items = f.req("captures", list) if require_captures else (f.opt("captures", list) or [])
     f.done()
-    if not items:
+    if not items and require_captures:
         raise f.error("captures", "has no captures", fix="add at least one capture with images")
     captures, seen = [], {}
     for i, item in enumerate(items):
@@ -193,12 +204,14 @@ def session_from_dict(data, path) -> Session:
                    pick_sigma_px)
 
 
-def load_session(path_or_dir) -> Session:
-    """Read and validate a session: ``SESSION_DIR`` (its session.yaml) or the path of the YAML file itself."""
+def load_session(path_or_dir, robot_path=None, *, require_captures: bool = True) -> Session:
+    """Read and validate a session: ``SESSION_DIR`` (its session.yaml) or the path of the YAML file itself;
+    ``robot_path`` replaces the robot file the session names (``--robot FILE``). ``require_captures=False``: a
+    session without captures yet is accepted (for planning)."""
     path = Path(path_or_dir)
     if path.is_dir():
         path = path / SESSION_FILE
-    return session_from_dict(read_yaml(path), path)
+    return session_from_dict(read_yaml(path), path, robot_path, require_captures=require_captures)
 
 
 def write_session(path, session: dict, header_lines=("lasercal calibration session",)) -> Path:
