@@ -372,17 +372,18 @@ def _(tmp, mp):
 
     real = ii.calibrate
 
-    def weak(views, board, size, **kw):  # the figure the campaign measured on six weak views
+    def weak(views, board, size, *args, **kw):  # the figure the campaign measured on six weak views
         from dataclasses import replace
 
-        res = real(views, board, size, **kw)
+        res = real(views, board, size, *args, **kw)
         K = np.array(res.camera.K, float)
         K[0, 2] = -161.9
         return replace(res, camera=replace(res.camera, K=K))
-    import lasercal.commands.intrinsics  # noqa: F401  (calibrate is imported from image.intrinsics at run time)
-    mp.setattr(ii, "calibrate", weak)
+    import lasercal.image.board_views as bv
+
+    mp.setattr(bv, "calibrate", weak)   # board_views imports calibrate from image.intrinsics by name
     boards = _board_images(tmp)
-    return Case(["intrinsics", *map(str, boards), "--board", "chessboard:9x6:0.03", "--out",
+    return Case(["intrinsics", *map(str, boards), "--board", "chessboard:9x6:0.03", "--force", "--out",
                  str(tmp / "o" / "c.yaml")], 2, "principal point (-161.9", writes=tmp / "o")
 
 
