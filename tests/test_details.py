@@ -51,7 +51,9 @@ def test_round_trip_of_the_real_output(demo_out, raw):
     d = load_details(demo_out / DETAILS_NAME)
     _same(details_to_dict(d), raw)
     _same(json.loads(details_bytes(d)), raw)
-    assert details_path(demo_out) == details_path(demo_out / "calibration.yaml") == demo_out / DETAILS_NAME
+    assert details_path(demo_out) == demo_out / DETAILS_NAME
+    # beside a published calibration.yaml (a link through OUT/current): the same version's own details file
+    assert details_path(demo_out / "calibration.yaml").resolve() == (demo_out / DETAILS_NAME).resolve()
     # the record agrees with calibration.yaml it was written with
     cal = load_calibration(demo_out / "calibration.yaml")
     assert d.provenance.command == cal.generated["command"] and d.provenance.time == cal.generated["time"]
