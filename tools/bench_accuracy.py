@@ -51,6 +51,7 @@ from dataclasses import replace
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # this checkout's lasercal, not the one the venv's editable install points at
 SCHEMA_VERSION = 1
 AXES = ("x_m", "y_m", "z_m", "roll_rad", "pitch_rad", "yaw_rad")
 AXIS_LABELS = ("x", "y", "z", "roll", "pitch", "yaw")
@@ -693,6 +694,7 @@ def main(argv=None) -> int:
     import lasercal
 
     t_start = time.perf_counter()
+    say(f"lasercal {lasercal.__version__} from {Path(lasercal.__file__).parent}")
     cache = Path(args.cache)
     seeds = list(range(args.first_seed, args.first_seed + max(args.seeds, 1)))
     if args.no_end_to_end:
@@ -751,6 +753,7 @@ def main(argv=None) -> int:
         "schema_version": SCHEMA_VERSION,
         "generated": {"time": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
                       "lasercal_version": lasercal.__version__,
+                      "lasercal_path": str(Path(lasercal.__file__).parent),
                       "command": " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv])},
         "settings": {"seeds": seeds, "step_deg": args.step_deg, "captures": args.captures,
                      "stat_seeds": args.stat_seeds, "outlier_fraction": OUTLIER_FRACTION, "slack_z": SLACK_Z,

@@ -38,6 +38,7 @@ from dataclasses import fields
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # this checkout's lasercal, not the one the venv's editable install points at
 
 
 def load_baseline(tree: Path, into: Path):

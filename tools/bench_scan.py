@@ -47,6 +47,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # this checkout's lasercal, not the one the venv's editable install points at
 SCHEMA_VERSION = 1
 TRUTH_SCHEMA_VERSION = 1
 MATCH_M = 0.05

@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # this checkout's lasercal, not the one the venv's editable install points at
 
 
 def main(argv=None) -> int:
