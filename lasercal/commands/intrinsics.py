@@ -145,6 +145,7 @@ def run(args) -> int:
     else:
         for line in summary_lines(run_):
             print(line)
+    refuse_implausible(result)   # a principal point outside the image: never written, not even with --force
     if not plaus.passed and not args.force:
         raise InputError(f"calibration of {len(result.used)} views is implausible: {plaus.summary()}",
                          path=args.out, fix="nothing was written; check the board spec and the views (per-view "
@@ -162,6 +163,25 @@ def run(args) -> int:
 
 
 # --- shared with the stereo command ---------------------------------------------------------------------------------
+
+
+def refuse_implausible(result) -> None:
+    """Raise DegenerateError (exit 2, nothing written) for intrinsics no real camera has: a principal point outside
+    the image or a focal length that is not positive. Weak views (few, or all facing the camera) give such results
+    with a small formal RMS; a warning would let them through into a robot's configuration. (The finer plausibility
+    tests live in :mod:`lasercal.image.intrinsics`.)"""
+    from ..errors import DegenerateError
+
+    c = result.camera
+    problems = []
+    if not (0.0 <= c.cx <= c.width and 0.0 <= c.cy <= c.height):
+        problems.append(f"principal point ({c.cx:.1f}, {c.cy:.1f}) px lies outside the {c.width}x{c.height} image")
+    if not (c.fx > 0 and c.fy > 0):
+        problems.append(f"focal length fx {c.fx:.1f}, fy {c.fy:.1f} px is not positive")
+    if problems:
+        raise DegenerateError("implausible intrinsics from " f"{len(result.used)} views: " + "; ".join(problems),
+                              fix="add views with the board tilted 20-45 deg and near the image corners (the views "
+                                  "given do not constrain the principal point); nothing was written")
 
 
 def detection_aids(args):
@@ -183,6 +203,9 @@ def intrinsics_options(args):
 
     if args.bootstrap < 0:
         raise InputError(f"--bootstrap {args.bootstrap} is negative", key="--bootstrap", fix="give 0 or more")
+    if not args.outlier_factor > 1.0:
+        raise InputError(f"--outlier-factor {args.outlier_factor:g} must be above 1 (a multiple of the median view "
+                         f"error)", key="--outlier-factor", fix="e.g. --outlier-factor 3 (the default)")
     return IntrinsicsOptions(model=args.model, fix=tuple(args.fix or ()), max_views=getattr(args, "max_views", None),
                              selection=getattr(args, "selection", "greedy"), outlier_factor=args.outlier_factor,
                              bootstrap=args.bootstrap, seed=args.seed, jobs=args.jobs).normalised()

@@ -13,6 +13,7 @@ them all and lists every problem, :mod:`lasercal.model.picks` reads them), not w
 from __future__ import annotations
 
 import difflib
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,7 +21,7 @@ from ..errors import InputError
 from .picks import DEFAULT_PICK_SIGMA_PX
 from .robot import Robot, load_robot
 from .targets import TargetSpec, parse_target_spec
-from .yamlio import Fields, check_schema_version, identifier, iso_stamp, read_yaml, resolve, write_yaml_atomic
+from .yamlio import Fields, check_schema_version, iso_stamp, read_yaml, resolve, safe_name, write_yaml_atomic
 
 SCAN_EXTENSIONS = (".e57", ".ply", ".pcd", ".las", ".laz", ".xyz", ".txt", ".csv")
 SESSION_FILE = "session.yaml"
@@ -80,8 +81,21 @@ def _stamp(f: Fields):
                       fix="write e.g. 2026-12-12T10:00:00.000Z") from None
 
 
+ANGLE_MAX_RAD = 4 * math.pi
+"""Largest pan or tilt angle read (two turns either way): beyond it the number is not radians (degrees,
+encoder counts) or garbage, and the chain's trigonometry of 1e300 is meaningless."""
+
+
+def _angle(f: Fields, name: str) -> float:
+    value = f.req(name, float)
+    if abs(value) > ANGLE_MAX_RAD:
+        raise f.error(name, f"{value:g} rad is outside -{ANGLE_MAX_RAD:.4g}..{ANGLE_MAX_RAD:.4g} (two turns)",
+                      fix="give the angle the unit reports, in radians")
+    return value
+
+
 def _capture(f: Fields, robot: Robot) -> Capture:
-    cid = f.req("id", identifier)
+    cid = f.req("id", safe_name)  # picks files are named CAPTURE_CAMERA.csv
     stamp = _stamp(f)
     pf = f.sub("pan_tilt", required=False)
     images_f = f.sub("images")
@@ -107,7 +121,7 @@ def _capture(f: Fields, robot: Robot) -> Capture:
                 raise pf.error(str(name), f"pan-tilt '{name}' does not exist in robot '{robot.name}' "
                                f"(pan_tilts: {have})", fix="use the pan-tilt names of the robot file")
             a = pf.sub(name)
-            pan_tilt[str(name)] = (a.req("pan_rad", float), a.req("tilt_rad", float))
+            pan_tilt[str(name)] = (_angle(a, "pan_rad"), _angle(a, "tilt_rad"))
             a.done()
         pf.done()
     for cam in images:
