@@ -5,7 +5,8 @@ line (scan frame, metres; sx, sy, sz are standard deviations; coordinates may be
 "point list picking" export (x,y,z / index,x,y,z / label,x,y,z) or a CSV id,x,y,z of picked points is read too,
 every coordinate with the standard deviation --pick-sigma-m. Which targets are the robot's fiducials is found from
 their distance pattern, without an initial guess; a symmetric fiducial layout is refused with the fiducial to move.
-The fit weights every target by its covariance and the fiducials' body coordinates by --sigma-body-m.
+The fit weights every target by its covariance and the fiducials' body coordinates by their survey error: the
+robot file's fiducials.sigma_m (per point if given there; default 1 mm), or --sigma-body-m for all of them.
 
 Prints a summary ("matched 5 of 6 fiducials, RMS 0.8 mm, worst F3 1.4 mm") and, with --out, writes YAML:
 schema_version, generated {time, lasercal_version, command}, robot, body_frame, targets, T_body_scan {xyz_m,
@@ -33,9 +34,10 @@ def register(subparsers) -> None:
     parser.add_argument("--tol-m", type=float, default=None,
                         help="matching tolerance on distances and positions, m (default 0.010, "
                              "lasercal.scan.register.DEFAULT_TOL_M: about 6 sigma of a distance for 0.7 mm sphere "
-                             "centres and 1 mm CAD coordinates)")
-    parser.add_argument("--sigma-body-m", type=float, default=0.001,
-                        help="standard deviation of the fiducials' body coordinates, m (default 0.001)")
+                             "centres and 1 mm CAD coordinates; wider for fiducials surveyed worse than 1.2 mm)")
+    parser.add_argument("--sigma-body-m", type=float, default=None,
+                        help="standard deviation of every fiducial's body coordinates, m (default: the robot "
+                             "file's fiducials.sigma_m, 0.001 when it gives none)")
     parser.add_argument("--pick-sigma-m", type=float, default=None,
                         help="picked points only: standard deviation of each coordinate, m (default 0.003, "
                              "lasercal.pipeline.scan_side.PICK_SIGMA_M, as for a session's picked targets)")
@@ -101,14 +103,12 @@ def run(args) -> int:
     from ..errors import InputError
     from ..model import load_robot, write_yaml_atomic
     from ..provenance import utc_timestamp
-    from ..scan.register import DEFAULT_TOL_M, register_scan
+    from ..scan.register import register_scan
     from ..scan.target_list import read_target_list
 
-    if args.tol_m is None:
-        args.tol_m = DEFAULT_TOL_M
-    if not args.tol_m > 0:
+    if args.tol_m is not None and not args.tol_m > 0:
         raise InputError(f"--tol-m {args.tol_m} must be positive", fix="give the tolerance in metres, e.g. 0.010")
-    if not args.sigma_body_m > 0:
+    if args.sigma_body_m is not None and not args.sigma_body_m > 0:
         raise InputError(f"--sigma-body-m {args.sigma_body_m} must be positive",
                          fix="give the standard deviation of the fiducials' CAD coordinates in metres, e.g. 0.001")
     if args.pick_sigma_m is None:

@@ -28,12 +28,19 @@ COLLINEAR_RMS_M = 0.005
 line would be unobservable)."""
 
 
+FIDUCIAL_SIGMA_M = 0.001
+"""Survey error of a fiducial's body coordinates (m per axis) when the robot file states none: a total station or a
+careful CAD model (same value as lasercal.scan.register.DEFAULT_SIGMA_BODY_M)."""
+
+
 @dataclass(frozen=True, eq=False)
 class Fiducial:
-    """A body-fixed control point: ``xyz_m`` (3,) in the body frame, metres."""
+    """A body-fixed control point: ``xyz_m`` (3,) in the body frame, metres, surveyed (CAD, total station) to
+    ``sigma_m`` per axis (m): the registration weights it by that and counts it in T_body_scan's covariance."""
 
     id: str
     xyz_m: np.ndarray
+    sigma_m: float = FIDUCIAL_SIGMA_M
 
 
 @dataclass(frozen=True)
@@ -99,6 +106,11 @@ class Robot:
         """(N, 3) fiducial coordinates in the body frame, in file order."""
         return np.array([f.xyz_m for f in self.fiducials])
 
+    @property
+    def fiducials_sigma_m(self) -> np.ndarray:
+        """(N,) survey standard deviations of the fiducials' coordinates (m per axis), in file order."""
+        return np.array([f.sigma_m for f in self.fiducials], dtype=np.float64)
+
     def camera(self, name: str) -> CameraSpec:
         """The camera ``name``, or :class:`InputError` listing the robot's cameras."""
         if name not in self.cameras:
@@ -118,20 +130,36 @@ class Robot:
         return self.pan_tilts[spec.mount].nominal.T_body_cam(pan_rad, tilt_rad)
 
 
+SURVEY_SIGMA_MAX_M = 0.05
+"""A fiducial surveyed worse than this (m) cannot be matched by its distance pattern among scene targets."""
+
+
+def _survey_sigma(f: Fields, default: float) -> float:
+    """The optional ``sigma_m`` of ``fiducials`` or of one of its points: the survey error, m per axis."""
+    sigma = f.opt("sigma_m", float, default)
+    if not 0 < sigma <= SURVEY_SIGMA_MAX_M:
+        raise f.error("sigma_m", f"must be in (0, {SURVEY_SIGMA_MAX_M}] m, got {sigma}",
+                      fix="give the standard deviation per axis of the fiducials' body coordinates in metres "
+                          "(about 0.001 for a total station, 0.002-0.005 for CAD on a welded hull)")
+    return float(sigma)
+
+
 def _fiducials(f: Fields) -> tuple[TargetSpec, tuple[Fiducial, ...]]:
     target = parse_target_spec(f.req("target", dict), f.path, f.key("target"))
+    sigma_all = _survey_sigma(f, FIDUCIAL_SIGMA_M)
     points = f.req("points", list)
     f.done()
     fiducials, seen = [], {}
     for i, item in enumerate(points):
         p = Fields(item, f.path, f"{f.key('points')}[{i}]")
         fid, xyz = p.req("id", identifier), p.req("xyz_m", XYZ)
+        sigma = _survey_sigma(p, sigma_all)
         p.done()
         if fid in seen:
             raise p.error("id", f"duplicate fiducial id '{fid}' (also points[{seen[fid]}])",
                           fix="give each fiducial a unique id")
         seen[fid] = i
-        fiducials.append(Fiducial(fid, xyz))
+        fiducials.append(Fiducial(fid, xyz, sigma))
     if len(fiducials) < 3:
         raise f.error("points", f"has {len(fiducials)} fiducials; at least 3 non-collinear are needed",
                       fix="add fiducials (body-frame xyz_m from CAD or a total station) until there are 3 or more")

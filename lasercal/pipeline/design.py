@@ -114,7 +114,8 @@ def design_site(robot, job: DesignJob = DesignJob(), progress: Callable[[str], N
     targets = suggested_targets({n: s.intrinsics for n, s in robot.cameras.items()}, poses, near, far,
                                 {n: LAYOUT_KIND for n in robot.cameras}, {LAYOUT_KIND: size})
     note(f"layout: {len(targets)} targets at {near:g} and {far:g} m across the cameras' views")
-    fid = check_fiducials(robot.fiducials_xyz_m, [f.id for f in robot.fiducials])
+    fid = check_fiducials(robot.fiducials_xyz_m, [f.id for f in robot.fiducials],
+                          body_sigma_m=robot.fiducials_sigma_m)
     note(f"fiducials: {fid.status} ({fid.checked} layouts checked)")
     plan, warnings, advice = {}, [], []
     if job.predict:

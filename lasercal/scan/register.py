@@ -16,8 +16,10 @@ Three steps, each a pure function on arrays (no files, no printing):
   ``T_body_scan`` in the per-axis deviation of FORMATS.md.
 - :func:`register_scan` does both and returns a :class:`Registration` with its diagnostics and warnings.
 
-Noise model and tolerances: sphere centres from a terrestrial scanner carry about 0.5-1 mm per axis, CAD or total
-station coordinates about 1 mm. A distance between two targets then has a standard deviation of about
+Noise model and tolerances: sphere centres from a terrestrial scanner carry about 0.05-1 mm per axis (the sphere
+fit averages hundreds of points), CAD or total station coordinates about 1 mm (the robot file's
+``fiducials.sigma_m``, per fiducial if its points say so; that survey error usually dominates the registration's
+covariance). A distance between two targets then has a standard deviation of about
 ``sqrt(2 (0.7^2 + 1^2)) = 1.7 mm``; the default matching tolerance ``tol_m = 0.010`` is about 6 of those, so true
 matches are never missed while random scene targets rarely fit a fiducial triangle. Scale it with the noise
 (``tol_m ~ 6 sqrt(2 (sigma_scan^2 + sigma_body^2))``), and never below about 4 mm.
@@ -38,6 +40,10 @@ from ..geometry.pose import T_from_R_t, skew
 
 DEFAULT_TOL_M = 0.010
 """Matching tolerance on distances and on fiducial positions (metres), about 6 sigma of a distance (see above)."""
+
+DEFAULT_SIGMA_BODY_M = 0.001
+"""Survey error of the fiducials' body coordinates (m per axis) when the robot file gives none: a total station or
+a careful CAD model (the robot file's ``fiducials.sigma_m``)."""
 
 COLLINEAR_RMS_M = 0.005
 """Points whose RMS distance from their best-fit line is below this are collinear (rotation about it unknown)."""
@@ -98,6 +104,26 @@ def _line_check(points: np.ndarray, ids: Sequence[str]) -> None:
         raise DegenerateError(f"fiducials {', '.join(ids)} are collinear (RMS {off_line_rms * 1e3:.2f} mm off one "
                               "line): the rotation about that line is not determined",
                               fix=f"add a fiducial off the line through {a}-{b} (at least 0.1 m off it)")
+
+
+def _body_sigmas(sigma_body_m, n: int) -> np.ndarray:
+    """(n,) per-point standard deviations of the body coordinates (m) from a scalar or an (n,) sequence."""
+    sb = np.asarray(sigma_body_m, dtype=np.float64)
+    if sb.ndim == 0:
+        sb = np.full(n, float(sb))
+    if sb.shape != (n,):
+        raise ValueError(f"sigma_body_m has shape {sb.shape} but expected a scalar or ({n},)")
+    if not np.all(sb >= 0):   # also catches NaN
+        raise ValueError(f"sigma_body_m={sigma_body_m} must be >= 0")
+    return sb
+
+
+def matching_tolerance_m(sigma_body_m=DEFAULT_SIGMA_BODY_M) -> float:
+    """The default matching tolerance for fiducials surveyed to ``sigma_body_m`` (m; the largest of them counts):
+    :data:`DEFAULT_TOL_M`, widened to ``6 sqrt(2) sigma_body`` (6 sigma of a distance) when the survey is coarser
+    than about 1.2 mm, so that true matches are not missed on a robot whose fiducials come from drawings."""
+    worst = float(np.max(np.asarray(sigma_body_m, dtype=np.float64)))
+    return max(DEFAULT_TOL_M, 6.0 * np.sqrt(2.0) * worst)
 
 
 def _ids(fiducial_ids, m: int) -> list[str]:
@@ -428,12 +454,13 @@ class RigidFit:
         return np.sqrt(np.diag(self.cov_at_centroid))
 
 
-def fit_rigid(points_scan, points_body, cov_scan=None, sigma_body_m: float = 0.001, *,
+def fit_rigid(points_scan, points_body, cov_scan=None, sigma_body_m=DEFAULT_SIGMA_BODY_M, *,
               sigma_scan_m: float = 0.001, ids: Sequence[str] | None = None, max_iterations: int = 20) -> RigidFit:
     """Weighted least-squares ``T_body_scan`` from matched points, with its covariance.
 
     Model: ``p_body + e_body = R (p_scan + e_scan) + t`` with ``e_scan ~ N(0, cov_scan[k])`` in the scan frame and
-    ``e_body ~ N(0, sigma_body_m^2 I)``; each residual is weighted by ``(R cov_scan[k] R^T + sigma_body_m^2 I)^-1``.
+    ``e_body ~ N(0, sigma_body_m[k]^2 I)`` (the survey error of the body coordinates); each residual is weighted by
+    ``(R cov_scan[k] R^T + sigma_body_m[k]^2 I)^-1``.
     Start: weighted Kabsch (scipy ``Rotation.align_vectors``) about local origins; then Gauss-Newton on the left
     perturbation of :func:`lasercal.geometry.pose.perturb`, re-rotating the weights every iteration.
 
@@ -445,8 +472,9 @@ def fit_rigid(points_scan, points_body, cov_scan=None, sigma_body_m: float = 0.0
         The same fiducials in the body frame (m).
     cov_scan : (N, 3, 3) float, optional
         Covariances of ``points_scan`` (m^2, scan axes). None: isotropic ``sigma_scan_m``.
-    sigma_body_m : float
-        Isotropic standard deviation of the body coordinates (CAD / total station), m.
+    sigma_body_m : float or (N,) float
+        Isotropic standard deviation of the body coordinates (CAD / total station survey), m; one for all points
+        or one per point (the robot file's ``fiducials.sigma_m``, :class:`lasercal.model.robot.Fiducial`).
     sigma_scan_m : float
         Used only when ``cov_scan`` is None.
     ids : sequence of str, optional
@@ -469,18 +497,18 @@ def fit_rigid(points_scan, points_body, cov_scan=None, sigma_body_m: float = 0.0
         C = np.asarray(cov_scan, dtype=np.float64)
         if C.shape != (n, 3, 3):
             raise ValueError(f"cov_scan.shape={C.shape} but expected ({n}, 3, 3)")
-    if not sigma_body_m >= 0:
-        raise ValueError(f"sigma_body_m={sigma_body_m} must be >= 0")
+    sb = _body_sigmas(sigma_body_m, n)
     _line_check(B, ids)
-    if np.any(np.linalg.eigvalsh(0.5 * (C + C.transpose(0, 2, 1))).min(axis=1) <= 0) and sigma_body_m == 0:
-        raise ValueError("cov_scan must be positive definite when sigma_body_m is 0")
+    singular = np.linalg.eigvalsh(0.5 * (C + C.transpose(0, 2, 1))).min(axis=1) <= 0
+    if np.any(singular & (sb == 0)):
+        raise ValueError("cov_scan must be positive definite where sigma_body_m is 0")
 
     o_scan, o_body = P.mean(axis=0), B.mean(axis=0)
     q, b = P - o_scan, B - o_body           # local coordinates: no cancellation at UTM scale
-    var_body = float(sigma_body_m) ** 2
+    var_body = sb ** 2                      # (N,)
 
     def weights(R):
-        return np.linalg.inv(R @ C @ R.T + var_body * np.eye(3))
+        return np.linalg.inv(R @ C @ R.T + var_body[:, None, None] * np.eye(3))
 
     # Weighted Kabsch start, each point weighted by the inverse of its mean variance.
     w = 1.0 / (np.trace(C, axis1=1, axis2=2) / 3 + var_body)
@@ -567,8 +595,8 @@ class Registration:
     fit: RigidFit = field(repr=False)
 
 
-def register_scan(targets_scan, cov_scan, robot_fiducials, *, tol_m: float = DEFAULT_TOL_M,
-                  sigma_body_m: float = 0.001, sigma_scan_m: float = 0.001) -> Registration:
+def register_scan(targets_scan, cov_scan, robot_fiducials, *, tol_m: float | None = None,
+                  sigma_body_m=None, sigma_scan_m: float = 0.001) -> Registration:
     """Find the fiducials among the scan targets and fit ``T_body_scan``.
 
     Parameters
@@ -578,11 +606,12 @@ def register_scan(targets_scan, cov_scan, robot_fiducials, *, tol_m: float = DEF
     cov_scan : (N, 3, 3) float or None
         Their covariances (m^2, scan axes); None: isotropic ``sigma_scan_m``.
     robot_fiducials : sequence of (id, xyz_body) or of ``lasercal.model.Fiducial``
-        The robot's fiducials, body frame, m.
-    tol_m : float
-        Matching tolerance, see :func:`match_fiducials`.
-    sigma_body_m : float
-        Standard deviation of the fiducials' body coordinates (m).
+        The robot's fiducials, body frame, m (a ``Fiducial`` also carries its survey ``sigma_m``).
+    tol_m : float, optional
+        Matching tolerance, see :func:`match_fiducials`; None: :func:`matching_tolerance_m` of the survey sigma.
+    sigma_body_m : float, optional
+        Standard deviation of the fiducials' body coordinates (m), for all of them. None: each ``Fiducial``'s
+        ``sigma_m`` (the robot file's), :data:`DEFAULT_SIGMA_BODY_M` for ``(id, xyz)`` pairs.
 
     Raises
     ------
@@ -590,11 +619,15 @@ def register_scan(targets_scan, cov_scan, robot_fiducials, *, tol_m: float = DEF
         See :func:`match_fiducials` and :func:`fit_rigid`.
     """
     P = _points(targets_scan, "targets_scan")
-    ids, xyz = [], []
+    ids, xyz, survey = [], [], []
     for f in robot_fiducials:
         fid, p = (f.id, f.xyz_m) if hasattr(f, "xyz_m") else f
         ids.append(str(fid))
         xyz.append(np.asarray(p, dtype=np.float64))
+        survey.append(float(getattr(f, "sigma_m", DEFAULT_SIGMA_BODY_M)))
+    sb_all = _body_sigmas(survey if sigma_body_m is None else sigma_body_m, len(ids))
+    if tol_m is None:
+        tol_m = matching_tolerance_m(sb_all) if len(ids) else DEFAULT_TOL_M
     if len(set(ids)) != len(ids):
         raise ValueError(f"duplicate fiducial ids in {ids}")
     F = _points(np.array(xyz).reshape(-1, 3), "robot_fiducials xyz")
@@ -611,7 +644,7 @@ def register_scan(targets_scan, cov_scan, robot_fiducials, *, tol_m: float = DEF
     match = match_fiducials(P, F, tol_m=tol_m, fiducial_ids=ids)
     f_idx = np.array(list(match.matches))
     s_idx = np.array(list(match.matches.values()))
-    fit = fit_rigid(P[s_idx], F[f_idx], C[s_idx], sigma_body_m=sigma_body_m, ids=[ids[i] for i in f_idx])
+    fit = fit_rigid(P[s_idx], F[f_idx], C[s_idx], sigma_body_m=sb_all[f_idx], ids=[ids[i] for i in f_idx])
 
     matched_ids = [ids[i] for i in f_idx]
     residuals = {fid: float(v) for fid, v in zip(matched_ids, fit.residuals_m)}
@@ -628,7 +661,7 @@ def register_scan(targets_scan, cov_scan, robot_fiducials, *, tol_m: float = DEF
     if chi2_per_dof > 4.0:
         warnings.append(f"residuals are {np.sqrt(chi2_per_dof):.1f}x the stated noise (chi2/dof "
                         f"{chi2_per_dof:.1f}): the sigmas are optimistic; check the fiducial coordinates or raise "
-                        "sigma_body_m")
+                        "the fiducials' sigma_m in the robot file")
     unmatched = [ids[i] for i in range(len(F)) if i not in match.matches]
     if unmatched:
         o = P.mean(axis=0)

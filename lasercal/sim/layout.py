@@ -164,12 +164,29 @@ def target_positions(rng: np.random.Generator, n: int, eye_body: np.ndarray, gro
     return np.array(pts)[np.sort(order)]
 
 
+def survey_fiducials(robot, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """{fiducial id: (3,) true centre, body frame, m}: the robot file's coordinates plus its survey error, drawn
+    N(0, sigma_m^2) per axis with each fiducial's ``sigma_m`` (lasercal.model.robot.Fiducial). The robot file is a
+    measurement of the hull (total station, CAD), not the hull itself: the registration's covariance counts that
+    error, so a simulated session must have it."""
+    return {f.id: np.asarray(f.xyz_m, float) + rng.normal(0.0, float(f.sigma_m), 3) for f in robot.fiducials}
+
+
+def fiducial_centres(robot, fiducials_body: dict | None) -> list[tuple[str, np.ndarray]]:
+    """(id, (3,) body-frame centre) of each fiducial: ``fiducials_body`` (true, surveyed positions) when given,
+    the robot file's coordinates otherwise."""
+    return [(f.id, np.asarray(f.xyz_m, float) if fiducials_body is None else np.asarray(fiducials_body[f.id], float))
+            for f in robot.fiducials]
+
+
 def build_site(robot, rng: np.random.Generator, options: SiteOptions, scanner_xyz_body: np.ndarray,
-               eye_body: np.ndarray) -> Scene:
+               eye_body: np.ndarray, fiducials_body: dict | None = None) -> Scene:
     """The complete scene: ground and walls, the hull, the robot's fiducials and the scene targets.
 
     robot : lasercal.model.Robot (fiducials and their target spec are taken from it)
     scanner_xyz_body, eye_body : (3,) where the scanner stands and where the cameras look from
+    fiducials_body : {id: (3,)} the fiducials' true centres (:func:`survey_fiducials`); None: exactly the robot
+        file's coordinates. The hull is built on the robot file's (the drawing's) coordinates either way.
     """
     scene = Scene()
     mats = materials(scene)
@@ -178,11 +195,11 @@ def build_site(robot, rng: np.random.Generator, options: SiteOptions, scanner_xy
     add_ground_and_walls(scene, mats, ground_z)
     fid_d = robot.fiducial_target.diameter_m or options.sphere_diameter_m
     centre = fid_xyz.mean(axis=0)
-    for f in robot.fiducials:
-        out = np.asarray(f.xyz_m) - centre
+    for fid, xyz in fiducial_centres(robot, fiducials_body):
+        out = xyz - centre
         out[2] = 0.0
         post = -out / max(np.linalg.norm(out), 1e-9)  # the post points back into the hull
-        add_sphere_target(scene, mats, f.id, f.xyz_m, fid_d, None, "fiducial", heated=False, fiducial=True,
+        add_sphere_target(scene, mats, fid, xyz, fid_d, None, "fiducial", heated=False, fiducial=True,
                           post_axis=post)
     positions = target_positions(rng, options.n_targets, eye_body, ground_z, options.target_distance_m)
     look = (np.asarray(scanner_xyz_body) + np.asarray(eye_body)) / 2

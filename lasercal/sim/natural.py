@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry.pose import rot_z
-from .layout import add_hull, add_sphere_target, materials as site_materials
+from .layout import add_hull, add_sphere_target, fiducial_centres, materials as site_materials
 from .scene import Primitive, Scene
 
 
@@ -220,11 +220,12 @@ def add_people(scene: Scene, rng, n: int, ground_z: float, eye: np.ndarray, dist
 
 
 def build_natural_site(robot, rng: np.random.Generator, options: NaturalOptions, scanner_xyz_body: np.ndarray,
-                       eye_body: np.ndarray) -> Scene:
+                       eye_body: np.ndarray, fiducials_body: dict | None = None) -> Scene:
     """The natural scene for ``robot`` (lasercal.model.Robot): hull, fiducials, ground, building, objects.
 
     scanner_xyz_body, eye_body : (3,) where the scanner stands and where the cameras look from. The scene has no
     targets besides the robot's fiducials; ``scene.interest_body`` holds the objects' centres.
+    fiducials_body : the fiducials' true centres (lasercal.sim.layout.survey_fiducials); None: the robot file's.
     """
     scene = Scene()
     mats = site_materials(scene)
@@ -234,11 +235,11 @@ def build_natural_site(robot, rng: np.random.Generator, options: NaturalOptions,
     scene.add_rect([6.0, 0.0, ground_z], [1, 0, 0], [0, 1, 0], 24.0, 18.0, ground, owner="ground")
     fid_d = robot.fiducial_target.diameter_m or 0.145
     centre = fid_xyz.mean(axis=0)
-    for f in robot.fiducials:
-        out = np.asarray(f.xyz_m) - centre
+    for fid, xyz in fiducial_centres(robot, fiducials_body):
+        out = xyz - centre
         out[2] = 0.0
         post = -out / max(np.linalg.norm(out), 1e-9)
-        add_sphere_target(scene, mats, f.id, f.xyz_m, fid_d, None, "fiducial", heated=False, fiducial=True,
+        add_sphere_target(scene, mats, fid, xyz, fid_d, None, "fiducial", heated=False, fiducial=True,
                           post_axis=post)
     eye = np.asarray(eye_body, float)
     x_wall = float(eye[0] + options.wall_distance_m)

@@ -25,7 +25,7 @@ from ..errors import InputError
 from ..geometry.camera import CameraModel
 from ..geometry.pantilt import PanTiltChain
 from ..geometry.pose import deviation, invert, perturb, pose_dict, rot_z, T_from_R_t
-from .layout import SiteOptions, build_site, scanner_pose
+from .layout import SiteOptions, build_site, scanner_pose, survey_fiducials
 from .natural import NaturalOptions, build_natural_site, scene_to_dict
 from .natural import lighting as natural_lighting
 from .pantilt import PanTiltOptions, PanTiltSim
@@ -38,6 +38,9 @@ from ..model.yamlio import write_yaml_atomic
 
 START = dt.datetime(2026, 12, 12, 10, 0, 0, tzinfo=dt.timezone.utc)
 SCENES = ("calibration", "natural")
+SURVEY_STREAM = 0x5EED_F1D
+"""Second entry of the seed sequence of the fiducials' survey error: its own stream, so that turning the survey error
+on or off leaves every other draw of a seed (mounting, site, scan noise, images) as it was."""
 
 
 @dataclass(frozen=True)
@@ -55,6 +58,9 @@ class SimOptions:
     e57_spherical : also store sphericalRange/Azimuth/Elevation in the E57 (twice the size)
     e57_coordinate_step_m : store E57 coordinates as scaled integers of this step (None: float64)
     positions : (pan, tilt) radians of plan "positions", one capture each, in order (``n_captures`` ignored)
+    fiducial_survey : the true fiducials are the robot file's coordinates plus N(0, sigma_m^2) per axis (the
+        file's ``fiducials.sigma_m``: its survey error, which the registration's covariance counts), drawn from
+        their own stream of the seed so that the rest of the session does not change; False: exactly the file's
     fixed_camera_every : body-mounted cameras are imaged in every N-th capture only (they see the same scene each
         time; a small demo keeps a few of their images)
     scene : "calibration" (targets, lasercal.sim.layout) or "natural" (no targets: a yard with walls, crates,
@@ -82,6 +88,7 @@ class SimOptions:
     scene: str = "calibration"
     natural: NaturalOptions = field(default_factory=NaturalOptions)
     positions: tuple = ()
+    fiducial_survey: bool = True
 
 
 def _true_pose(nominal: np.ndarray, rng, deg: float, m: float) -> np.ndarray:
@@ -212,10 +219,12 @@ def simulate_session(robot, out_dir, options: SimOptions = SimOptions(),
     eye = np.mean([T[:3, 3] for T in eyes], axis=0) if eyes else np.array([1.0, 0.0, 1.0])
     if options.scene not in SCENES:
         raise InputError(f"unknown scene {options.scene!r}", key="--scene", fix=f"use one of {', '.join(SCENES)}")
+    fid_true = (survey_fiducials(robot, np.random.default_rng([options.seed, SURVEY_STREAM]))
+                if options.fiducial_survey else None)
     if options.scene == "natural":
-        scene = build_natural_site(robot, rng, options.natural, T_body_scanners[0][:3, 3], eye)
+        scene = build_natural_site(robot, rng, options.natural, T_body_scanners[0][:3, 3], eye, fid_true)
     else:
-        scene = build_site(robot, rng, options.site, T_body_scanners[0][:3, 3], eye)
+        scene = build_site(robot, rng, options.site, T_body_scanners[0][:3, 3], eye, fid_true)
     T_file_b = T_file_body(options.georeferenced, rng)
 
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent if out_dir.parent.exists()
@@ -232,6 +241,18 @@ def simulate_session(robot, out_dir, options: SimOptions = SimOptions(),
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return truth
+
+
+def _survey_truth(robot, scene) -> dict:
+    """{id: {sigma_m, file_xyz_m, true_xyz_m, error_m}} of every fiducial: how far the robot file's coordinates are
+    from the simulated hull's (the survey error the registration has to carry)."""
+    true = {t.id: np.asarray(t.center_body, float) for t in scene.targets if t.fiducial}
+    out = {}
+    for f in robot.fiducials:
+        file_xyz = np.asarray(f.xyz_m, float)
+        out[f.id] = {"sigma_m": float(f.sigma_m), "file_xyz_m": [float(v) for v in file_xyz],
+                     "true_xyz_m": [float(v) for v in true[f.id]], "error_m": [float(v) for v in file_xyz - true[f.id]]}
+    return out
 
 
 def _render_all(robot, scene, options, rng, tmp, out_dir, true_cam, true_chain, ptus, T_body_scanners, T_file_b,
@@ -368,6 +389,7 @@ def _render_all(robot, scene, options, rng, tmp, out_dir, true_cam, true_chain, 
         "schema_version": 1, "robot": robot.name, "seed": options.seed, "plan": options.plan,
         "scene_kind": options.scene,
         "T_body_scan": pose_dict(T_body_file),
+        "fiducial_survey": _survey_truth(robot, scene),
         "scans": scan_truth,
         "cameras": {n: {"T_body_cam": pose_dict(T), "nominal_error": [float(v) for v in deviation(
             cams[n].nominal_T_body_cam, T)]} for n, T in true_cam.items()},

@@ -141,14 +141,17 @@ def advice_for(warnings) -> list[str]:
 
 
 def check_fiducials(fiducials_body: np.ndarray, ids, tol_m: float | None = None,
-                    scan_sigma_m: float = SCAN_SIGMA_M, body_sigma_m: float = CAD_SIGMA_M) -> FiducialCheck:
+                    scan_sigma_m: float = SCAN_SIGMA_M, body_sigma_m=CAD_SIGMA_M) -> FiducialCheck:
     """Run the registration's matching on the fiducial layout itself, whole and with each fiducial hidden (a
-    scanner rarely sees every one), so that a symmetric layout is found at the desk rather than at the dock."""
-    from ..scan.register import DEFAULT_TOL_M, fit_rigid, match_fiducials
+    scanner rarely sees every one), so that a symmetric layout is found at the desk rather than at the dock.
+
+    ``body_sigma_m``: the survey error of the fiducials (m, scalar or (N,), the robot file's ``fiducials.sigma_m``):
+    it sets the matching tolerance (unless ``tol_m``) and the registration sigma the layout will give."""
+    from ..scan.register import fit_rigid, match_fiducials, matching_tolerance_m
 
     F = np.asarray(fiducials_body, float).reshape(-1, 3)
     ids = [str(i) for i in ids]
-    tol = DEFAULT_TOL_M if tol_m is None else tol_m
+    tol = matching_tolerance_m(body_sigma_m) if tol_m is None else tol_m
     problems = []
     subsets = [None] + (list(range(len(F))) if len(F) > 3 else [])
     for hidden in subsets:
