@@ -234,6 +234,19 @@ def test_robot_loads(robot_dir):
         robot.nominal_T_body_cam("thermo")
 
 
+def test_robot_fiducial_survey_sigma(robot_dir):
+    """fiducials.sigma_m (survey error, m per axis): 1 mm when absent, one for all, overridden per point."""
+    robot = load_robot(robot_file(robot_dir))
+    np.testing.assert_array_equal(robot.fiducials_sigma_m, [0.001] * 4)
+
+    def edit(d):
+        d["fiducials"]["sigma_m"] = 0.003
+        d["fiducials"]["points"][2]["sigma_m"] = 0.0005
+    robot = load_robot(robot_file(robot_dir, edit))
+    np.testing.assert_array_equal(robot.fiducials_sigma_m, [0.003, 0.003, 0.0005, 0.003])
+    assert robot.fiducials[2].sigma_m == 0.0005
+
+
 def test_repository_robots_load():
     root = Path(__file__).resolve().parents[1] / "robots"
     for name in ("roaz2", "tigre"):
@@ -273,6 +286,10 @@ ROBOT_ERRORS = [
     (lambda d: d["cameras"]["thermal"].update(frame="visible_optical"), "cameras.thermal.frame", ["also used"]),
     (lambda d: d["pan_tilts"].update(ptu2=copy.deepcopy(d["pan_tilts"]["ptu"])), "pan_tilts.ptu2", ["no camera"]),
     (lambda d: d.update(repeatability_tolerance={"x_m": 0.01}), "repeatability_tolerance.y_m", ["missing"]),
+    (lambda d: d["fiducials"].update(sigma_m=0.0), "fiducials.sigma_m", ["must be in (0, 0.05]"]),
+    (lambda d: d["fiducials"].update(sigma_m=1.0), "fiducials.sigma_m", ["must be in (0, 0.05]", "metres"]),
+    (lambda d: d["fiducials"]["points"][2].update(sigma_m="1 mm"), "fiducials.points[2].sigma_m", ["number"]),
+    (lambda d: d["fiducials"].update(sigma_mm=1.0), "fiducials.sigma_mm", ["unknown key", "did you mean 'sigma_m'"]),
 ]
 
 

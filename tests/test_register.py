@@ -153,6 +153,95 @@ def test_fit_rigid_full_covariance_matches_monte_carlo_without_matching():
     assert np.all(np.abs(ratio - 1) < 0.2), ratio
 
 
+def _survey_robot(per_point: bool):
+    """robots/roaz2.yaml as it is (survey sigma 1 mm by default) or with fiducials.sigma_m 3 mm and F3 at 0.5 mm."""
+    from lasercal.model.robot import load_robot, robot_from_dict
+
+    if not per_point:
+        return load_robot(ROBOT)
+    data = yaml.safe_load(ROBOT.read_text())
+    data["fiducials"]["sigma_m"] = 0.003
+    data["fiducials"]["points"][2]["sigma_m"] = 0.0005
+    return robot_from_dict(data, ROBOT)
+
+
+@pytest.mark.parametrize("per_point", [False, True])
+def test_sigma_is_the_error_spread_with_the_simulated_survey_error(per_point):
+    """The simulator's world has the robot file's survey error (lasercal.sim.layout.survey_fiducials) and the
+    registration weights by the robot file's sigma_m: over 200 seeds (fresh T_scan_body, survey draw and sphere
+    noise of the simulated FARO's size, 0.12 / 0.07 mm along / across the ray) the normalised error at the fiducials
+    has RMS within 20 % of 1 on every axis (the RMS of 200 samples is known to ~5 %, so 20 % is 4 of those)."""
+    from lasercal.sim.layout import survey_fiducials
+
+    robot = _survey_robot(per_point)
+    assert robot.fiducials_sigma_m[2] == (0.0005 if per_point else 0.001)
+    z = []
+    for seed in range(200):
+        rng = np.random.default_rng(seed)
+        true = survey_fiducials(robot, rng)
+        T_scan_body = utm_pose(rng)
+        body = np.vstack([np.array([true[f.id] for f in robot.fiducials]), scene_body(rng, ROAZ2, 15)])
+        points = transform_points(T_scan_body, body)
+        cov = line_of_sight_cov(rng, points, transform_points(T_scan_body, np.array([[6.0, -4.0, 1.5]]))[0],
+                                sigma_range=0.00012, sigma_cross=0.00007)
+        points = points + np.einsum("kij,kj->ki", np.linalg.cholesky(cov), rng.standard_normal(points.shape))
+        reg = register_scan(points, cov, robot.fiducials)        # sigma_body from the robot file
+        assert len(reg.matches) == 6
+        z.append(centroid_error(reg, invert(T_scan_body)) / reg.sigma_at_fiducials)
+    rms = np.sqrt(np.mean(np.square(z), axis=0))
+    assert np.all(np.abs(rms - 1) < 0.2), rms
+
+
+def test_exact_fiducials_make_the_sigma_pessimistic():
+    """The finding this fixes: without survey error in the world the same registration's sigma is ~10x its error."""
+    robot = _survey_robot(False)
+    rng = np.random.default_rng(5)
+    z = []
+    for _ in range(30):
+        T_scan_body = utm_pose(rng)
+        points = transform_points(T_scan_body, np.vstack([ROAZ2, scene_body(rng, ROAZ2, 15)]))
+        cov = line_of_sight_cov(rng, points, points.mean(axis=0) + [8.0, 3.0, 1.0], 0.00012, 0.00007)
+        points = points + np.einsum("kij,kj->ki", np.linalg.cholesky(cov), rng.standard_normal(points.shape))
+        reg = register_scan(points, cov, robot.fiducials)
+        z.append(centroid_error(reg, invert(T_scan_body)) / reg.sigma_at_fiducials)
+        exact = register_scan(points, cov, robot.fiducials, sigma_body_m=1e-9)   # no survey error stated
+        assert np.all(exact.sigma_at_fiducials < 0.2 * reg.sigma_at_fiducials)
+    assert np.all(np.sqrt(np.mean(np.square(z), axis=0)) < 0.3)
+
+
+def test_per_point_survey_sigma_weights_the_fit():
+    """A fiducial surveyed 10x worse than the others barely pulls the fit, and the covariance grows with sigma."""
+    rng = np.random.default_rng(8)
+    T_scan_body = utm_pose(rng)
+    points = transform_points(T_scan_body, ROAZ2)
+    cov = np.broadcast_to(np.eye(3) * 1e-8, (6, 3, 3)).copy()
+    body = ROAZ2.copy()
+    body[2] += [0.004, -0.003, 0.0]                                   # F3 surveyed 5 mm off
+    even = fit_rigid(points, body, cov, sigma_body_m=0.001)
+    weighted = fit_rigid(points, body, cov, sigma_body_m=[0.001, 0.001, 0.01, 0.001, 0.001, 0.001])
+    err = [np.abs(deviation(f.T_body_scan, invert(T_scan_body))[3:]).max() for f in (even, weighted)]
+    assert err[1] < 0.2 * err[0], err
+    assert np.all(fit_rigid(points, ROAZ2, cov, sigma_body_m=0.002).sigma > 1.9 * even.sigma)
+    with pytest.raises(ValueError, match="shape"):
+        fit_rigid(points, body, cov, sigma_body_m=[0.001, 0.002])
+    with pytest.raises(ValueError, match=">= 0"):
+        fit_rigid(points, body, cov, sigma_body_m=-0.001)
+
+
+def test_matching_tolerance_widens_with_a_coarse_survey():
+    from lasercal.scan.register import DEFAULT_TOL_M, matching_tolerance_m
+
+    assert matching_tolerance_m(0.001) == DEFAULT_TOL_M
+    assert matching_tolerance_m([0.001, 0.004]) == pytest.approx(6 * np.sqrt(2) * 0.004)
+    rng = np.random.default_rng(9)
+    sloppy = [(i, p + rng.normal(0, 0.004, 3)) for i, p in zip(IDS, ROAZ2)]   # a 4 mm CAD survey
+    pts, cov, T_true, truth = make_scan(rng, ROAZ2, np.arange(6))
+    from lasercal.model.robot import Fiducial
+
+    reg = register_scan(pts, cov, [Fiducial(i, p, 0.004) for i, p in sloppy])
+    assert len(reg.matches) == 6 and reg.tol_m > DEFAULT_TOL_M and reg.chi2_per_dof < 4
+
+
 # --- matching ---------------------------------------------------------------------------------------------------------
 
 def test_matching_40_targets_and_8_fiducials():
