@@ -203,6 +203,33 @@ def test_deterministic_for_a_seed(tmp_path):
     simulate_session(load_robot(ROBOT), tmp_path / "c", replace(tiny, seed=12))
     assert not filecmp.cmp(a_dir / "images/thermal/c001.png", tmp_path / "c/images/thermal/c001.png",
                            shallow=False)
+    # the survey error has its own stream: without it, only the fiducials move (onto the robot file's coordinates)
+    simulate_session(load_robot(ROBOT), tmp_path / "d", replace(tiny, fiducial_survey=False))
+    d = yaml.safe_load((tmp_path / "d" / "truth.yaml").read_text())
+    for key in ("T_body_scan", "cameras", "pan_tilts", "captures"):
+        assert d[key] == a[key], key
+    assert [t for t in d["targets"] if not t["fiducial"]] == [t for t in a["targets"] if not t["fiducial"]]
+    file_xyz = {f.id: list(f.xyz_m) for f in load_robot(ROBOT).fiducials}
+    assert {t["id"]: t["center_body"] for t in d["targets"] if t["fiducial"]} == file_xyz
+    assert all(v["error_m"] == [0.0, 0.0, 0.0] for v in d["fiducial_survey"].values())
+
+
+def test_fiducials_carry_the_robot_files_survey_error(truth):
+    """The true fiducials are the robot file's coordinates plus N(0, sigma_m^2) per axis, recorded in truth.yaml."""
+    robot = load_robot(ROBOT)
+    survey = truth["fiducial_survey"]
+    centres = {t["id"]: np.array(t["center_body"]) for t in truth["targets"] if t["fiducial"]}
+    assert set(survey) == set(centres) == {f.id for f in robot.fiducials}
+    z = []
+    for f in robot.fiducials:
+        s = survey[f.id]
+        assert s["sigma_m"] == f.sigma_m == 0.001
+        np.testing.assert_allclose(s["file_xyz_m"], f.xyz_m, atol=0)
+        np.testing.assert_allclose(s["true_xyz_m"], centres[f.id], atol=0)
+        np.testing.assert_allclose(np.array(s["file_xyz_m"]) - s["true_xyz_m"], s["error_m"], atol=1e-15)
+        z.extend(np.array(s["error_m"]) / f.sigma_m)
+    # 18 standard normal draws: none beyond 4.5, RMS within [0.4, 1.7] (chi2 with 18 dof, 0.1 % tails)
+    assert np.max(np.abs(z)) < 4.5 and 0.4 < np.sqrt(np.mean(np.square(z))) < 1.7, z
 
 
 def test_existing_session_is_never_overwritten(session_dir, capsys):

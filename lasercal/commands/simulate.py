@@ -46,6 +46,9 @@ def register(sub) -> None:
     p.add_argument("--e57-step-m", type=float, default=None, metavar="M",
                    help="store E57 coordinates as scaled integers of this step (e.g. 0.0001), as scanners do")
     p.add_argument("--no-ply", action="store_true", help="do not write scan.ply beside scan.e57")
+    p.add_argument("--exact-fiducials", action="store_true",
+                   help="place the fiducials exactly at the robot file's coordinates (default: plus its survey "
+                        "error, N(0, fiducials.sigma_m^2) per axis, as on a real hull)")
     p.add_argument("--scene", choices=["calibration", "natural"], default="calibration",
                    help="calibration: targets (default); natural: no targets, a yard with walls, crates, posts, "
                         "a warm machine and people (for colorize and verify)")
@@ -91,7 +94,7 @@ def run(args) -> int:
                                 zero_offset_rad=tuple(args.zero_offset_rad)),
         site=SiteOptions(n_targets=args.targets), thermal_netd_k=args.netd_k, write_ply=not args.no_ply,
         fixed_camera_every=args.fixed_every, e57_spherical=not args.cartesian_only,
-        e57_coordinate_step_m=args.e57_step_m, scene=args.scene)
+        e57_coordinate_step_m=args.e57_step_m, scene=args.scene, fiducial_survey=not args.exact_fiducials)
     t0 = time.perf_counter()
 
     def progress(msg):
