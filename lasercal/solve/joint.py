@@ -59,7 +59,9 @@ from ..errors import DegenerateError
 from ..geometry.camera import CameraModel
 from ..geometry.lie import deviation, perturb_rodrigues, right_deviation, whitener
 from ..geometry.pose import invert, inverse_transform_points
+from .consensus import capture_consensus, consensus_flag, outlier_cost
 from .covariance import CHAIN_FREE, ParameterCovariance, chain_from_params, covariance_from_jacobian, sigma6
+from .integrity import CaptureCheck, CaptureFlag, check_capture, integrity_flag
 from .residuals import (AnglePrior, Epipolar, FixedCameraReprojection, JacobianTriplets, PanTiltReprojection,
                         ParameterLayout, TargetPrior, fixed_camera_terms)
 from .residuals.reprojection import project_batch  # noqa: F401  (part of this module's API: tests, diagnostics)
@@ -81,6 +83,13 @@ detections even with 30-50% outliers: with the median, 30% outliers of a few hun
 GRADUATED_SPREAD = 3.0
 """A graduated stage's loss scale is this multiple of that percentile (wide enough that the good detections sit in
 the quadratic part)."""
+AMBIGUITY_CHI2 = 9.21
+"""Default: a capture is ambiguous when a clearly different pose of it costs less than this chi2 more than the best
+(2 ln 100: a likelihood ratio below 100)."""
+INTEGRITY_FALSE_ALARM = 1e-3
+"""Default: a capture fails its integrity test at a p-value below this (one good capture in a thousand is left out:
+24 captures of a session lose one about every 40 calibrations; a wrong match kept in a capture of a few detections
+is hundreds of sigmas off)."""
 GRADUATED_SHRINK = 4.0
 """Each graduated stage is at least this much narrower than the previous one (8 stages reach 3 sigma from 3 px at
 0.008 px detections)."""
@@ -121,6 +130,20 @@ class JointOptions:
     scale_covariance_by_chi2 : multiply ``(J^T J)^-1`` by the reduced chi2. Off by default: the inputs' sigmas are
         the model, and a chi2 that is far from 1 is a finding to report, not to hide
     jacobian : "analytic" (default) or "2-point" (finite differences with ``jac_sparsity``: a check, slower)
+    consensus : in the outlier rounds, each pan-tilt capture's angles and inliers from an exhaustive consensus over
+        its detections, the chain held, with the angle prior (:mod:`lasercal.solve.consensus`): a capture left with
+        few good detections among wrong ones keeps the good ones, and a capture that two poses explain is left out
+        and flagged ("ambiguous"), as is one that no detection supports ("no_support"). False: a robust refit of
+        each capture's angles from where the joint fit left them (before issue 18)
+    ambiguity_chi2 : cost margin (chi2) below which a clearly different pose makes a capture ambiguous
+        (:data:`AMBIGUITY_CHI2`, a likelihood ratio of 100)
+    integrity : after the final fit, test each capture of each camera against the calibration of the others
+        (:mod:`lasercal.solve.integrity`, leave-one-capture-out); the worst failing one is left out and flagged
+        ("integrity"), the rest re-solved and tested again
+    integrity_false_alarm : p-value below which a capture fails (:data:`INTEGRITY_FALSE_ALARM`)
+    max_integrity_rounds : captures left out by the integrity test at most (one per round; failures beyond are
+        reported in ``JointResult.capture_checks`` but kept: that many failing captures point at the noise model,
+        e.g. an angle sigma or detection covariances that are too small, not at the captures)
     """
 
     loss: str = "cauchy"
@@ -138,6 +161,11 @@ class JointOptions:
     own_estimates: bool = True
     scale_covariance_by_chi2: bool = False
     jacobian: str = "analytic"
+    consensus: bool = True
+    ambiguity_chi2: float = AMBIGUITY_CHI2
+    integrity: bool = True
+    integrity_false_alarm: float = INTEGRITY_FALSE_ALARM
+    max_integrity_rounds: int = 4
 
     def __post_init__(self):
         if self.loss not in LOSSES:
@@ -146,10 +174,13 @@ class JointOptions:
             raise ValueError(f"JointOptions.jacobian={self.jacobian!r} but expected one of {JACOBIANS}")
         if self.loss_scale_px is not None and not self.loss_scale_px > 0:
             raise ValueError(f"JointOptions.loss_scale_px={self.loss_scale_px!r} but expected > 0 or None")
-        for name in ("loss_scale_sigma", "outlier_threshold", "tolerance"):
+        if not 0 < self.integrity_false_alarm < 1:
+            raise ValueError(f"JointOptions.integrity_false_alarm={self.integrity_false_alarm!r} but expected in "
+                             f"(0, 1)")
+        for name in ("loss_scale_sigma", "outlier_threshold", "tolerance", "ambiguity_chi2"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"JointOptions.{name}={getattr(self, name)!r} but expected > 0")
-        for name in ("max_outlier_rounds", "max_graduated_stages"):
+        for name in ("max_outlier_rounds", "max_graduated_stages", "max_integrity_rounds"):
             if getattr(self, name) < 0:
                 raise ValueError(f"JointOptions.{name}={getattr(self, name)!r} but expected >= 0")
         for name in ("max_final_rounds", "stage_max_nfev", "max_nfev", "angle_refit_max_nfev"):
@@ -330,6 +361,11 @@ class CapturePose:
         truth); ``own_cov_pixels`` only the detections' noise (the spread expected between repeated captures).
     angles : (pan, tilt) estimated for this capture, None for a fixed camera
     rms_px, worst_px : over this capture's inlier detections of this camera; n_points : their number
+    flag : why the capture was left out of the solve (:class:`~lasercal.solve.integrity.CaptureFlag`), None when it
+        is in. A flagged capture's joint pose is the chain at the prior angles (its covariance says so): do not use
+        it as a measurement
+    check : its integrity test (:class:`~lasercal.solve.integrity.CaptureCheck`) at the final fit, None when not
+        run or left out
     """
 
     joint: PoseEstimate
@@ -341,6 +377,8 @@ class CapturePose:
     worst_px: float
     n_points: int
     n_outliers: int
+    flag: CaptureFlag | None = None
+    check: CaptureCheck | None = None
 
 
 @dataclass(frozen=True)
@@ -374,6 +412,10 @@ class JointResult:
     n_iterations : Jacobian evaluations over all stages; n_residuals, n_params
     success, message : of the final least-squares run; time_s : wall time of the solve
     options : the JointOptions of the solve (a re-solve, e.g. leave-one-target-out, starts from them)
+    flags : the captures left out of the solve, each a :class:`~lasercal.solve.integrity.CaptureFlag` with the
+        reason (consensus order, then integrity order); their detections are not in ``inliers``
+    capture_checks : capture -> camera -> :class:`~lasercal.solve.integrity.CaptureCheck` of the captures in the
+        final fit (empty with ``options.integrity`` False)
     """
 
     state: JointState
@@ -399,6 +441,13 @@ class JointResult:
     message: str
     time_s: float
     options: JointOptions = JointOptions()
+    flags: tuple = ()
+    capture_checks: dict = field(default_factory=dict)
+
+    @property
+    def flagged(self) -> set:
+        """The (capture, camera) pairs left out of the solve."""
+        return {(f.capture, f.camera) for f in self.flags}
 
     def pose_cov(self, camera: str, pan_rad: float | None = None, tilt_rad: float | None = None,
                  include_angle_noise: bool = False):
@@ -872,13 +921,22 @@ def _solve_joint(problem: JointProblem, start: JointState | None, exclude: Seque
 
     # 2. outlier rejection: re-classify every detection against the current robust fit until the set is stable.
     #    The targets are still held, so the test whitens as above (else good detections would be rejected). Each
-    #    pan-tilt capture is first given its own best angles (the chain held, that capture's detections alone,
-    #    robust): its angles are free parameters, so a capture that the joint fit left in a wrong basin is
-    #    re-estimated rather than rejected whole.
+    #    pan-tilt capture is first given its own best angles by a consensus over its detections (the chain held,
+    #    with the angle prior; :mod:`lasercal.solve.consensus`): its angles are free parameters, so a capture that the
+    #    joint fit left in a wrong basin is re-estimated rather than rejected whole, and one that two poses explain
+    #    (or none) is left out and flagged.
+    cam_of = np.array([o.camera for o in obs])
+    cap_of = np.array([o.capture for o in obs])
+    flags: dict = {}                      # (capture, camera) -> CaptureFlag: left out of the solve
+    left_out = np.zeros(n_obs, bool)      # their detections
     if opt.reject_outliers:
         for _ in range(opt.max_outlier_rounds):
-            state = _refit_capture_angles(held, state, usable & ~excluded, None, opt)
-            new = classify(model, state)
+            if opt.consensus:
+                state, flags = _consensus_angles(held, state, usable & ~excluded, opt)
+                left_out = _detections_of(flags, cam_of, cap_of)
+            else:
+                state = _refit_capture_angles(held, state, usable & ~excluded, None, opt)
+            new = classify(model, state) & ~left_out
             if np.array_equal(new, active):
                 break
             active = new
@@ -887,21 +945,37 @@ def _solve_joint(problem: JointProblem, start: JointState | None, exclude: Seque
             state = model.state(x)
     # 3. ordinary least squares over everything on the inliers, whose (J^T J)^-1 is the covariance; one more
     #    classification against it (targets now free), re-solved if that changes the inlier set
-    #    (rejected detections that fit the final solution are re-admitted; the last fit is always on ``active``)
-    for round_ in range(opt.max_final_rounds):
-        model, x, r = _fit(problem, state, active, robust=False, options=opt)
-        n_iter += int(r.njev or 0)
-        state = model.state(x)
-        if not opt.reject_outliers or round_ == opt.max_final_rounds - 1:
+    #    (rejected detections that fit the final solution are re-admitted; the last fit is always on ``active``);
+    # 4. relinearised at the solution (local coordinates, so the covariance blocks are per-axis deviations), each
+    #    capture tested against the calibration of the others (:mod:`lasercal.solve.integrity`): the worst failing
+    #    one is left out and flagged, and 3-4 run again.
+    checks: dict = {}
+    for integrity_round in range(opt.max_integrity_rounds + 1):
+        for round_ in range(opt.max_final_rounds):
+            model, x, r = _fit(problem, state, active, robust=False, options=opt)
+            n_iter += int(r.njev or 0)
+            state = model.state(x)
+            if not opt.reject_outliers or round_ == opt.max_final_rounds - 1:
+                break
+            new = classify(model, state) & ~left_out
+            if np.array_equal(new, active):
+                break
+            active = new
+        model = _Model(problem, state, active)
+        res, J = model._evaluate(model.x0())
+        cov, info, rank, _ = covariance_from_jacobian(J)
+        if not opt.integrity:
             break
-        new = classify(model, state)
-        if np.array_equal(new, active):
+        checks = _capture_checks(model, res, J, cov, cam_of, cap_of, opt)
+        failed = [ch for cams in checks.values() for ch in cams.values() if not ch.passed]
+        if not failed or integrity_round == opt.max_integrity_rounds:
             break
-        active = new
-    # 4. relinearise at the solution: local coordinates, so the covariance blocks are per-axis deviations
-    model = _Model(problem, state, active)
-    res, J = model._evaluate(model.x0())
-    cov, info, rank, _ = covariance_from_jacobian(J)
+        worst = min(failed, key=lambda ch: (ch.p_value, -ch.chi2))
+        mount = problem.mounts[worst.camera]
+        flags[(worst.capture, worst.camera)] = integrity_flag(
+            worst, opt.integrity_false_alarm, None if mount == "body" else float(problem.angle_sigma_rad[mount]))
+        left_out = _detections_of(flags, cam_of, cap_of)
+        active = active & ~left_out
     dof = max(model.n_res - model.n_params, 1)
     chi2 = float(res @ res)
     scale = chi2 / dof if opt.scale_covariance_by_chi2 else 1.0
@@ -912,8 +986,6 @@ def _solve_joint(problem: JointProblem, start: JointState | None, exclude: Seque
     inliers = active.copy()
     _, epi_px = model.epipolar_residuals(state, model.all_pairs) if model.all_pairs else (None, np.zeros(0))
 
-    cam_of = np.array([o.camera for o in obs])
-    cap_of = np.array([o.capture for o in obs])
     per_camera = {c: _stats(res_px, inliers, cam_of == c) for c in problem.mounts}
     per_capture = {k: {c: _stats(res_px, inliers, (cam_of == c) & (cap_of == k)) for c in problem.mounts
                        if np.any((cam_of == c) & (cap_of == k))} for k in problem.captures}
@@ -937,7 +1009,8 @@ def _solve_joint(problem: JointProblem, start: JointState | None, exclude: Seque
             st = per_capture[k][c]
             captures[k][c] = CapturePose(PoseEstimate(T, C, sigma6(C)), own, own_cov_px, own_rms,
                                          None if mount == "body" else state.angles[k][mount],
-                                         st.rms_px, st.worst_px, st.n_points, st.n_outliers)
+                                         st.rms_px, st.worst_px, st.n_points, st.n_outliers, flags.get((k, c)),
+                                         checks.get(k, {}).get(c))
     return JointResult(state=state, poses=poses, chains=dict(state.chains), captures=captures,
                        targets_body=state.targets_body, targets_cov=targets_cov, covariance=pcov,
                        residuals_px=res_px, normalised=norm, inliers=inliers,
@@ -945,7 +1018,71 @@ def _solve_joint(problem: JointProblem, start: JointState | None, exclude: Seque
                        per_camera=per_camera, per_capture=per_capture, cost=0.5 * chi2, chi2_reduced=chi2 / dof,
                        n_iterations=n_iter, n_residuals=model.n_res, n_params=model.n_params,
                        success=bool(r.success), message=str(r.message), time_s=time.perf_counter() - t_start,
-                       options=opt)
+                       options=opt, flags=tuple(flags.values()), capture_checks=checks)
+
+
+def _detections_of(flags, cam_of: np.ndarray, cap_of: np.ndarray) -> np.ndarray:
+    """(n_obs,) bool: the detections of the flagged (capture, camera) pairs."""
+    out = np.zeros(len(cam_of), bool)
+    for k, c in flags:
+        out |= (cap_of == k) & (cam_of == c)
+    return out
+
+
+def _consensus_angles(problem: JointProblem, state: JointState, usable: np.ndarray, opt: JointOptions):
+    """Each pan-tilt capture's angles from the consensus of its ``usable`` detections (the chain and targets held at
+    ``state``, whitening of ``problem``: the held one), :func:`lasercal.solve.consensus.capture_consensus`.
+
+    Returns (the state with those angles, {(capture, camera): CaptureFlag} of the captures that are ambiguous or
+    that no detection supports)."""
+    obs = problem.observations
+    angles = {k: dict(v) for k, v in state.angles.items()}
+    flags = {}
+    for ptu in problem.pan_tilts:
+        cam_name = problem.camera_on(ptu)
+        cam = problem.cameras[cam_name]
+        sigma_a = float(problem.angle_sigma_rad[ptu])
+        area = float(cam.width * cam.height)
+        for k in problem.captures:
+            if ptu not in angles.get(k, {}):
+                continue
+            idx = [i for i, o in enumerate(obs) if o.capture == k and o.camera == cam_name and usable[i]]
+            if not idx:
+                continue
+            covs = np.array([obs[i].cov for i in idx])
+            result = capture_consensus(cam, state.chains[ptu], state.targets_body[[obs[i].target for i in idx]],
+                                       np.array([obs[i].uv for i in idx]), whitener(covs),
+                                       outlier_cost(covs, area, opt.outlier_threshold ** 2),
+                                       problem.angles[k][ptu], sigma_a, angles[k][ptu], gate=opt.outlier_threshold,
+                                       ambiguity_chi2=opt.ambiguity_chi2)
+            angles[k][ptu] = tuple(float(a) for a in result.best.angles_rad)
+            flag = consensus_flag(k, cam_name, result, len(idx), sigma_a, opt.ambiguity_chi2)
+            if flag is not None:
+                flags[(k, cam_name)] = flag
+    return JointState(state.poses, state.chains, angles, state.targets_body), flags
+
+
+def _capture_checks(model: "_Model", res: np.ndarray, J, cov: np.ndarray, cam_of: np.ndarray, cap_of: np.ndarray,
+                    opt: JointOptions) -> dict:
+    """capture -> camera -> CaptureCheck of every capture with active detections in the final model: its
+    reprojection rows and, on a pan-tilt, its angle-prior rows (:func:`lasercal.solve.integrity.check_capture`)."""
+    out: dict = {}
+    J = J.tocsr()
+    for k in model.pb.captures:
+        for c, mount in model.pb.mounts.items():
+            idx = np.flatnonzero(model.active & (cap_of == k) & (cam_of == c))
+            if idx.size == 0:
+                continue
+            rows = np.concatenate([model.rep_row[idx], model.rep_row[idx] + 1])
+            prior_chi2 = None
+            if mount != "body":
+                a = model.angle_index[(k, mount)]
+                prior_rows = model.aprior_start + 2 * a + np.arange(2)
+                rows = np.concatenate([rows, prior_rows])
+                prior_chi2 = float(np.sum(res[prior_rows] ** 2))
+            out.setdefault(k, {})[c] = check_capture(k, c, res[rows], J[rows], cov, idx.size,
+                                                     opt.integrity_false_alarm, prior_chi2)
+    return out
 
 
 def _covs_with_target_prior(problem: JointProblem, state: JointState) -> np.ndarray:
