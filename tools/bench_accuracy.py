@@ -23,7 +23,11 @@ Two tiers:
 Definitions (per axis, pooled over the poses of a kind and the seeds): RMS error; mean reported sigma; CRB sigma
 (``crb(problem, true_state)``, the same Jacobian at the true parameters; for "outliers" at the surviving good
 detections); ``err/CRB`` = RMS(e / sigma_CRB); ``sigma/emp`` = 1 / RMS(e / sigma_reported) (1: the reported sigma
-is the empirical spread). Goals: err/CRB <= 1.1 (clean) and <= 1.2 (outliers); |sigma/emp - 1| <= 0.2. The RMS of
+is the empirical spread). A capture the solve flags and leaves out (``JointResult.flags``: ambiguous, no detection
+supports it, or it fails its leave-one-capture-out test) is not a measurement: its pose is counted, not scored. A
+seed is "broken and unflagged" when a pose that is not flagged is off by more than 5 bound sigmas on an axis (the
+bound: the CRB, at the surviving good detections for "outliers", with the registration term for "registration").
+Goals: err/CRB <= 1.1 (clean) and <= 1.2 (outliers); |sigma/emp - 1| <= 0.2; no seed broken and unflagged. The RMS of
 N samples is known to a relative 1/sqrt(2N) (1 sigma): the tables state the slack 2.5/sqrt(2N) (N seeds; poses of
 one seed are correlated, so N, not N x poses) and a ratio passes within goal + slack.
 
@@ -68,6 +72,11 @@ GOAL_ERR_CRB = {"clean": 1.1, "outliers": 1.2, "registration": 1.1}
 GOAL_SIGMA_EMP = 0.2
 SLACK_Z = 2.5
 OUTLIER_FRACTION = 0.3
+BROKEN_SIGMA = 5.0
+"""A seed is "broken" when a pose that the solve did not flag is off by more than this many bound sigmas on an axis
+(issue 18's acceptance: none over 200 seeds with 30 % outliers)."""
+BROKEN_SIGMA_OLD = 10.0
+"""The looser count of the earlier reports (any pose, flagged or not, off by more than this), kept to compare."""
 START_RAD_M = (0.0087, 0.02)
 """Default start of the statistical solves: the truth moved by 0.5 deg and 2 cm (see :func:`perturbed_start`). The
 pipeline's own start (``--start pipeline``) is the PnP-derived chain with the nominal inner factors, up to 20 mrad
@@ -101,6 +110,9 @@ def parse_args(argv=None):
                    help="folder of the rendered sessions (default out/bench/accuracy)")
     p.add_argument("--no-end-to-end", action="store_true", help="skip tier 1 (the statistical tier still needs "
                                                                 "the first seed's session)")
+    p.add_argument("--stat-first-seed", type=int, default=10_000,
+                   help="first seed of the statistical tier's random inputs (default 10000; another value draws an "
+                        "independent sample)")
     p.add_argument("--jobs", type=int, default=2, help="worker processes of the statistical tier (default 2)")
     p.add_argument("--start", choices=("truth", "pipeline"), default="truth",
                    help="start of the statistical solves: the truth moved by 0.5 deg / 2 cm (default), or the "
@@ -416,8 +428,10 @@ def perturbed_start(problem, truth, rng, angle_rad: float, dist_m: float) -> dic
 
 
 def _stat_poses(result, truth, problem, unseen, registration=None):
-    """{kind: [(error (6,), sigma (6,), key)]} for the fixed cameras, the chain at unseen angles and the per-capture
-    joint poses of the pan-tilt camera; sigma with the registration term when ``registration`` is given."""
+    """{kind: [(error (6,), sigma (6,), key, flagged)]} for the fixed cameras, the chain at unseen angles and the
+    per-capture joint poses of the pan-tilt camera; sigma with the registration term when ``registration`` is given;
+    ``flagged``: the solve left that capture out and said so (``JointResult.flags``), so its pose is not a
+    measurement (always False for the fixed cameras and the chain)."""
     import numpy as np
 
     from lasercal.geometry.pose import deviation
@@ -430,17 +444,18 @@ def _stat_poses(result, truth, problem, unseen, registration=None):
     for c, m in problem.mounts.items():
         if m == "body":
             T, C = result.pose_cov(c)
-            out["visible"].append((deviation(T, truth.poses[c]), sig(T, C), c))
+            out["visible"].append((deviation(T, truth.poses[c]), sig(T, C), c, False))
         else:
             for pan, tilt in unseen:
                 T, C = result.pose_cov(c, pan, tilt)
                 out["chain_unseen"].append((deviation(T, truth.chains[m].T_body_cam(pan, tilt)), sig(T, C),
-                                            f"{pan:.3f},{tilt:.3f}"))
+                                            f"{pan:.3f},{tilt:.3f}", False))
+            flagged = getattr(result, "flagged", set())
             for k, cams in result.captures.items():
                 if c in cams:
                     cp = cams[c].joint
                     out["capture_joint"].append((deviation(cp.T_body_cam, truth.T_body_cam(c, k, problem.mounts)),
-                                                 sig(cp.T_body_cam, cp.cov), k))
+                                                 sig(cp.T_body_cam, cp.cov), k, (k, c) in flagged))
     return out
 
 
@@ -478,20 +493,35 @@ def _stat_seed(task):
     problem, truth, registration, unseen, first_seed, start = ctx
     rng = np.random.default_rng([first_seed, s, VARIANTS.index(variant)])
     reg_used = registration if variant == "registration" else None
-    pb, good, _ = synthesise(problem, truth, rng, outlier_fraction=OUTLIER_FRACTION if variant == "outliers" else 0.0,
-                             registration=reg_used, start_rad_m=start)
+    pb, good, reg_err = synthesise(problem, truth, rng,
+                                   outlier_fraction=OUTLIER_FRACTION if variant == "outliers" else 0.0,
+                                   registration=reg_used, start_rad_m=start)
     try:
         res = solve_joint(pb, options=JointOptions(own_estimates=False))
     except (LasercalError, np.linalg.LinAlgError) as exc:
         return variant, s, None, None, str(exc)
-    found = None
     bound = None
     if variant == "outliers":
         bound = _crb_poses(crb(problem, truth, inliers=good), truth, problem, unseen)
-        rej = ~res.inliers
-        found = {"injected": int((~good).sum()), "rejected_injected": int((rej & ~good).sum()),
-                 "rejected_good": int((rej & good).sum())}
-    return variant, s, _stat_poses(res, truth, problem, unseen, reg_used), (bound, found), None
+    rej = ~res.inliers
+    usable = np.array([o.target >= 0 for o in pb.observations], bool)
+    in_flagged = np.array([(o.capture, o.camera) in res.flagged for o in pb.observations], bool)
+    found = {"injected": int((~good).sum()), "rejected_injected": int((rej & ~good).sum()),
+             "rejected_good": int((rej & good & usable).sum()),
+             "rejected_good_in_flagged": int((rej & good & usable & in_flagged).sum())}
+    flags = []
+    for f in res.flags:
+        sel = np.array([o.capture == f.capture and o.camera == f.camera for o in pb.observations], bool)
+        flags.append({"capture": f.capture, "camera": f.camera, "code": f.code, "n_good": int((sel & good).sum()),
+                      "n_wrong": int((sel & ~good).sum())})
+    # the injected draws that dominate some errors, normalised (RMS 1 over many seeds): the mean of the captures'
+    # angle noise (the chain's pan/tilt zero at unseen angles) and the common registration error
+    noise = np.array([np.subtract(pb.angles[k][p], truth.angles[k][p]) / problem.angle_sigma_rad[p]
+                      for k in problem.captures for p in truth.angles.get(k, {})]).reshape(-1, 2)
+    draws = {"mean_angle_noise": (noise.mean(0) * np.sqrt(len(noise))).tolist() if len(noise) else [0.0, 0.0]}
+    if reg_used is not None:
+        draws["registration"] = (reg_err / np.sqrt(np.diag(reg_used[0]))).tolist()
+    return variant, s, _stat_poses(res, truth, problem, unseen, reg_used), (bound, found, flags, draws), None
 
 
 def statistical(problem, truth, n_seeds: int, *, registration=None, variants=VARIANTS, first_seed: int = 10_000,
@@ -500,8 +530,11 @@ def statistical(problem, truth, n_seeds: int, *, registration=None, variants=VAR
 
     ``registration``: (cov_at_fiducials, centroid_body) of the session (needed by the "registration" variant);
     ``jobs``: worker processes. Returns {variant: {kind: {"rms", "mean_sigma", "crb_sigma", "err_crb",
-    "err_crb_clean", "sigma_emp", "n_seeds", "n_poses", "slack", "pass_err_crb", "pass_sigma_emp", "broken"},
-    "time_s", "failed"}}; "outliers" also has "detections" (how many injected were rejected, good ones lost).
+    "err_crb_clean", "sigma_emp", "n_seeds", "n_poses", "slack", "pass_err_crb", "pass_sigma_emp", "broken" (seeds
+    with any pose > 10 bound sigma), "broken_unflagged" (seeds with an unflagged pose > BROKEN_SIGMA),
+    "n_flagged_poses", "n_flagged_poses_off"}, "detections" (how many injected were rejected, good ones lost),
+    "flags" (every flagged capture: seed, capture, camera, code, its good and wrong detections), "failed"},
+    "time_s"}. The statistics of a kind are over its unflagged poses.
     """
     import numpy as np
 
@@ -533,8 +566,10 @@ def statistical(problem, truth, n_seeds: int, *, registration=None, variants=VAR
                 say_(f"  {i + 1}/{len(tasks)} solves, {(time.perf_counter() - t0) / (i + 1):.2f} s each")
     out = {}
     for variant in variants:
-        acc = {}       # kind -> list of (e, sigma, crb, clean crb)
-        found = {"injected": 0, "rejected_injected": 0, "rejected_good": 0}
+        acc = {}       # kind -> list of (e, sigma, crb, clean crb, seed, flagged)
+        found = {"injected": 0, "rejected_injected": 0, "rejected_good": 0, "rejected_good_in_flagged": 0}
+        flags = []
+        draws = {}     # name -> per seed normalised draw
         failed = []
         for v, s, rows, extra, err in results:
             if v != variant:
@@ -546,20 +581,28 @@ def statistical(problem, truth, n_seeds: int, *, registration=None, variants=VAR
             bound = reg_bound if variant == "registration" else clean_bound
             if variant == "outliers":
                 bound = extra[0]
-                for k in found:
-                    found[k] += extra[1][k]
+            for k in found:
+                found[k] += extra[1][k]
+            flags += [{"seed": s, **f} for f in extra[2]]
+            for k, v in extra[3].items():
+                draws.setdefault(k, []).append(v)
             for kind, poses in rows.items():
-                for e, sig, key in poses:
-                    acc.setdefault(kind, []).append((e, sig, bound[kind][key], clean_bound[kind][key], s))
+                for e, sig, key, flagged in poses:
+                    acc.setdefault(kind, []).append((e, sig, bound[kind][key], clean_bound[kind][key], s, flagged))
         n_ok = n_seeds - len(failed)
         sl = slack(n_ok)
         out[variant] = {}
         for kind, rows in acc.items():
+            z_all = np.array([np.abs(np.asarray(r[0]) / np.asarray(r[2])).max() for r in rows])
+            broken = sorted({r[4] for r, z in zip(rows, z_all) if z > BROKEN_SIGMA_OLD})
+            broken_unflagged = sorted({r[4] for r, z in zip(rows, z_all) if z > BROKEN_SIGMA and not r[5]})
+            flagged_off = sum(1 for r, z in zip(rows, z_all) if r[5] and z > BROKEN_SIGMA)
+            n_flagged = sum(1 for r in rows if r[5])
+            rows = [r for r in rows if not r[5]]   # a flagged pose is not a measurement: counted, not scored
             e = np.array([r[0] for r in rows])
             sig = np.array([r[1] for r in rows])
             cb = np.array([r[2] for r in rows])
             cb0 = np.array([r[3] for r in rows])
-            broken = sorted({r[4] for r, z in zip(rows, np.abs(e / cb).max(axis=1)) if z > 10})
             err_crb = np.sqrt(((e / cb) ** 2).mean(0))
             sigma_emp = 1.0 / np.sqrt(((e / sig) ** 2).mean(0))
             goal = GOAL_ERR_CRB[variant]
@@ -570,15 +613,51 @@ def statistical(problem, truth, n_seeds: int, *, registration=None, variants=VAR
                 "err_crb_clean": np.sqrt(((e / cb0) ** 2).mean(0)).tolist(), "sigma_emp": sigma_emp.tolist(),
                 "goal_err_crb": goal, "pass_err_crb": bool(np.all(err_crb <= goal + sl)),
                 "pass_sigma_emp": bool(np.all(np.abs(sigma_emp - 1) <= max(GOAL_SIGMA_EMP, sl))),
-                "broken": broken}
-        if variant == "outliers":
-            out[variant]["detections"] = found
+                "broken": broken, "broken_unflagged": broken_unflagged, "n_flagged_poses": n_flagged,
+                "n_flagged_poses_off": flagged_off}
+        out[variant]["detections"] = found
+        out[variant]["flags"] = flags
+        out[variant]["draws_rms"] = {k: np.sqrt((np.array(v) ** 2).mean(0)).tolist() for k, v in draws.items()}
         out[variant]["failed"] = failed
     out["time_s"] = time.perf_counter() - t0
     return out
 
 
 # --- tables ---------------------------------------------------------------------------------------------------------
+
+def flag_summary(variant: str, v: dict, n_seeds: int) -> str:
+    """One line per variant: detections rejected and lost, captures flagged (by code, with how many good detections
+    they had), and the seeds with an unflagged pose off by more than BROKEN_SIGMA bound sigmas."""
+    from collections import Counter
+
+    kinds = [s for s in v.values() if isinstance(s, dict) and "broken" in s]
+    unflagged = sorted({b for s in kinds for b in s["broken_unflagged"]})
+    broken = sorted({b for s in kinds for b in s["broken"]})
+    d, flags = v["detections"], v["flags"]
+    codes = Counter(f["code"] for f in flags)
+    good = Counter(f["n_good"] for f in flags)
+    off = sum(s.get("n_flagged_poses_off", 0) for s in kinds)
+    parts = [f"{variant}:"]
+    if d["injected"]:
+        parts.append(f"{d['rejected_injected']} of {d['injected']} injected rejected,")
+    parts.append(f"{d['rejected_good']} good detections rejected ({d['rejected_good_in_flagged']} of them in flagged "
+                 f"captures), {len(v['failed'])} solves failed;")
+    parts.append(f"{len(flags)} captures flagged and left out"
+                 + (f" ({', '.join(f'{n} {c}' for c, n in sorted(codes.items()))}; good detections they had: "
+                    f"{', '.join(f'{n}x{g}' for g, n in sorted(good.items()))}; {off} of their poses > "
+                    f"{BROKEN_SIGMA:g} bound sigma off)" if flags else "") + ";")
+    parts.append(f"**{len(unflagged)}** of {n_seeds} seeds broken and unflagged (a pose not flagged off by > "
+                 f"{BROKEN_SIGMA:g} bound sigma){': ' + str(unflagged) if unflagged else ''}; {len(broken)} with any "
+                 f"pose > {BROKEN_SIGMA_OLD:g} sigma.")
+    dr = v.get("draws_rms", {})
+    if dr:
+        names = {"mean_angle_noise": ("pan", "tilt"), "registration": AXIS_LABELS}
+        parts.append("Injected draws, RMS / sigma over the seeds (1 expected; the chain's yaw and pitch at unseen "
+                     "angles follow the first, every pose with the registration term the second): " + "; ".join(
+                         f"{k.replace('_', ' ')} " + " ".join(f"{lab} {x:.3f}" for lab, x in zip(names[k], vals))
+                         for k, vals in dr.items()))
+    return " ".join(parts)
+
 
 def _fmt(v, axis: int) -> str:
     return f"{v * 1e3:.3f}"  # mm or mrad
@@ -693,6 +772,7 @@ def main(argv=None) -> int:
         f"({len(first['run'].problem.observations)} detections)")
     stat = statistical(first["run"].problem, first["state"], args.stat_seeds,
                        registration=(reg.cov_at_fiducials, reg.centroid_body), jobs=args.jobs,
+                       first_seed=args.stat_first_seed,
                        start_rad_m=None if args.start == "pipeline" else START_RAD_M, progress=say)
     seed_md, seed_verdict = seed_table(summary)
     e2e_md, stat_md = e2e_table(summary), stat_table(stat)
@@ -710,19 +790,18 @@ def main(argv=None) -> int:
     print(f"## Beside the seed (ROAZ II paper, Tables I and II)\n\n{seed_md}\n")
     print(f"## Statistical: {n_stat} seeds on the geometry of seed {seeds[0]} (slack {slack(n_stat):.3f} = "
           f"{SLACK_Z}/sqrt(2N); goals err/CRB <= 1.1 clean, 1.2 outliers; |sigma/emp - 1| <= 0.2)\n\n{stat_md}\n")
-    if "outliers" in stat:
-        d = stat["outliers"]["detections"]
-        broken = sorted({b for s in stat["outliers"].values() if isinstance(s, dict) for b in s.get("broken", [])})
-        print(f"outliers: {d['rejected_injected']} of {d['injected']} injected rejected, {d['rejected_good']} good "
-              f"detections rejected, {len(stat['outliers']['failed'])} solves failed, {len(broken)} of {n_stat} "
-              f"seeds broken (a pose off by > 10 CRB sigma)\n")
+    for variant in VARIANTS:
+        if variant in stat:
+            print(f"- {flag_summary(variant, stat[variant], n_stat)}")
+    print()
     result = {
         "schema_version": SCHEMA_VERSION,
         "generated": {"time": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
                       "lasercal_version": lasercal.__version__,
                       "command": " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv])},
         "settings": {"seeds": seeds, "step_deg": args.step_deg, "captures": args.captures,
-                     "stat_seeds": args.stat_seeds, "outlier_fraction": OUTLIER_FRACTION, "slack_z": SLACK_Z,
+                     "stat_seeds": args.stat_seeds, "stat_first_seed": args.stat_first_seed,
+                     "outlier_fraction": OUTLIER_FRACTION, "slack_z": SLACK_Z, "broken_sigma": BROKEN_SIGMA,
                      "units": "m and rad; axes x y z roll pitch yaw (body, FORMATS.md deviation)"},
         "end_to_end": {"summary": summary, "failures": failures,
                        "runs": [{k: v for k, v in r.items() if k not in ("run", "truth", "state")} for r in runs]},

@@ -10,6 +10,7 @@ the report. Nothing here parses arguments or prints: progress goes to a callback
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -404,6 +405,12 @@ def calibrate(session, progress: Callable[[str], None] | None = None) -> Calibra
         res = solve_joint(problem, start=start)
     res, problem, factors = _variance_factors(problem, res, note)
     note(f"joint: chi2/dof {res.chi2_reduced:.2f}, {len(res.outliers)} outliers, {res.time_s:.2f} s")
+    # captures the joint solve left out (ambiguous, no supporting detection, or failing the leave-one-capture-out
+    # test; issue 18): reported with the reason, kept out of the result's captures
+    for f in res.flags:
+        note(f"{f.capture}/{f.camera}: left out ({f.code})")
+        per_capture_details[f.capture]["cameras"][f.camera].update(status="flagged", reason=f.message)
+    warnings += [f.message for f in res.flags]
     from ..solve.diagnostics import check_degeneracy, leave_one_target_out
 
     degeneracy = check_degeneracy(problem, res.state, res.inliers)
@@ -434,6 +441,8 @@ def calibrate(session, progress: Callable[[str], None] | None = None) -> Calibra
     for cid, cams in res.captures.items():
         out = {}
         for cam, cp in cams.items():
+            if cp.flag is not None:
+                continue
             est = cp.own or cp.joint
             cov = _with_registration(est.T_body_cam, est.cov, reg)
             out[cam] = CaptureResult(est.T_body_cam, _sigma_dict(np.sqrt(np.diag(cov))),
@@ -486,6 +495,7 @@ def calibrate(session, progress: Callable[[str], None] | None = None) -> Calibra
                                       "residual_px": float(np.hypot(*res.residuals_px[i]))} for i in res.outliers],
                         "chi2_reduced": float(res.chi2_reduced),
                         "variance_factors": {c: float(f) for c, f in factors.items()},
+                        "flagged_captures": [dataclasses.asdict(f) for f in res.flags],
                         "loo_px": {ids[p.target]: float(p.rms_px) for p in loo},
                         "degeneracy": [{"code": w.code, "subject": w.subject, "message": w.message}
                                        for w in degeneracy]},

@@ -97,6 +97,8 @@ def repeatability(session, calibration, camera: str, tolerance=None, tolerance_s
         cp = (run.result.captures.get(cap.id) or {}).get(camera)
         if cp is None:
             skipped.append((cap.id, "not matched (see the calibration log)"))
+        elif cp.flag is not None:
+            skipped.append((cap.id, f"left out of the calibration ({cp.flag.code}): {cp.flag.message}"))
         elif cp.own is None or cp.own_cov_pixels is None:
             skipped.append((cap.id, f"{cp.n_points} inlier detections; an own pose needs 4"))
         else:

@@ -191,8 +191,9 @@ def block_conditions(result: JointResult) -> list[BlockCondition]:
 
 
 def leave_one_target_out(problem: JointProblem, result: JointResult, targets=None) -> list[TargetPrediction]:
-    """Re-solve without each target (its detections dropped; outliers of ``result`` stay out; warm start from the
-    result, with its options but no rejection and no own estimates) and predict its detections from its scanned
+    """Re-solve without each target (its detections dropped; outliers of ``result`` and the detections of the
+    captures it left out stay out; warm start from the result, with its options but no rejection, no integrity test
+    and no own estimates) and predict its detections from its scanned
     position ``problem.targets_body[k]``."""
     obs = problem.observations
     tgt = np.array([o.target for o in obs])
@@ -205,7 +206,8 @@ def leave_one_target_out(problem: JointProblem, result: JointResult, targets=Non
             continue
         exclude = np.union1d(mine, np.flatnonzero(~result.inliers))
         r = solve_joint(problem, start=result.state, exclude=exclude,
-                        options=replace(result.options, reject_outliers=False, own_estimates=False))
+                        options=replace(result.options, reject_outliers=False, own_estimates=False,
+                                        integrity=False))
         errs, norm2 = [], []
         for i in mine:
             o = obs[i]
