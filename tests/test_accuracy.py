@@ -79,9 +79,12 @@ def test_sigma_matches_the_spread_and_error_the_bound(statistics, variant):
               f"(slack {slack:.2f})")
         assert np.all(np.abs(sigma_emp - 1) <= slack), f"{variant} {kind}: sigma/empirical {sigma_emp}"
         assert np.all(err_crb <= 1.1 + slack), f"{variant} {kind}: error/CRB {err_crb}"
-        assert not s["broken"], f"{variant} {kind}: seeds {s['broken']} off by > 10 CRB sigma"
+        assert not s["broken_unflagged"], (f"{variant} {kind}: seeds {s['broken_unflagged']} have a pose that "
+                                           f"is not flagged off by > {bench.BROKEN_SIGMA} bound sigma")
         # the reported sigma is the bound (solution within noise of the truth): per axis within 10%
         assert np.allclose(s["mean_sigma"], s["crb_sigma"], rtol=0.1)
+    # clean inputs: a flag is a false alarm of the integrity test (1e-4 per capture; ~500 tests here)
+    assert len(stat["flags"]) <= 1, stat["flags"]
 
 
 def test_synthesised_inputs_follow_their_covariances(demo):

@@ -13,6 +13,11 @@ covariance; the rotation math (exp/log, Jacobians, per-axis deviation, whitening
   refines every camera (pan-tilt chains included) and the targets over all captures, robustly, and returns a
   ``JointResult`` (poses, chains, per-capture estimates, residuals, ``pose_cov`` at any pan-tilt angles); ``crb``
   is the Cramer-Rao bound of the same problem at a known truth;
+- :mod:`~lasercal.solve.consensus`: which detections of one pan-tilt capture the chain explains (an exhaustive
+  consensus over its detections with the angle prior) and whether another pose explains them as well; the joint
+  solve calls it in its outlier rounds;
+- :mod:`~lasercal.solve.integrity`: each capture tested against the calibration of the others (linearised
+  leave-one-capture-out), and the ``CaptureFlag`` records of the captures a joint solve leaves out;
 - :mod:`~lasercal.solve.residuals`: the joint solve's residuals, one unit per kind (reprojection of a fixed and of
   a pan-tilt camera, epipolar pairs, target priors, angle priors): a new residual is a new module there;
 - :mod:`~lasercal.solve.covariance`: the parameter covariance of the joint solve (``ParameterCovariance``), the

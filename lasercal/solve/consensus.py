@@ -7,7 +7,8 @@ repeatability without pose return). One detection of a claimed target fixes both
 minimal sample: the search is exhaustive (a capture has a handful of detections), an MSAC/MLESAC over
 
 - the hypothesis of each detection: the angles that put its target on it, then refitted on the detections within
-  the gate of those angles (and the prior) until that set is stable;
+  the gate of those angles (and the prior) until that set is stable (a detection already in the set of a hypothesis
+  found before is not tried again: it would end in that set);
 - the prior alone (no detection is right) and the current angles of the joint fit.
 
 Cost of a hypothesis (a chi2): ``sum_j min(z_j^2, c_j) + |(a - reported) / sigma|^2``, ``z_j`` the whitened
@@ -144,7 +145,10 @@ def capture_consensus(camera: CameraModel, chain: PanTiltChain, points_body: np.
     seeds = [(-1, prior, np.zeros(n, bool)), (-2, np.asarray(current_rad, float), None)]
     seeds += [(i, prior, np.arange(n) == i) for i in range(n)]
     found: dict[bytes, AngleHypothesis] = {}
+    covered = np.zeros(n, bool)     # detections in the consensus set of a hypothesis already found
     for seed, a0, sel in seeds:
+        if seed >= 0 and covered[seed]:
+            continue                # its own hypothesis starts inside that set's gate and ends in the same set
         if sel is None:   # the current angles: start from the detections within the gate there
             e, _ = whitened_terms(camera, chain, a0, points_body, W, uv)
             sel = np.linalg.norm(e, axis=1) <= gate
@@ -160,6 +164,7 @@ def capture_consensus(camera: CameraModel, chain: PanTiltChain, points_body: np.
         prior_chi2 = float(np.sum(((a - prior) / sigma_rad) ** 2))
         cost = float(np.sum(np.minimum(z2, costs)) + prior_chi2)
         key = inl.tobytes()
+        covered |= inl
         if key not in found or cost < found[key].cost:
             found[key] = AngleHypothesis(a, cov, inl, cost, prior_chi2, seed)
     hyps = sorted(found.values(), key=lambda h: h.cost)

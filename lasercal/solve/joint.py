@@ -31,10 +31,20 @@ target's prior projected into the image):
    each camera's residuals) and narrows 4x or more per stage down to 3 sigma, each pan-tilt capture's angles fitted
    alone first, then each mount (fixed camera, pan-tilt) on its own detections; then one robust fit of everything;
 2. outlier rejection (whitened residual norm of a detection > 4, repeated until the set is stable), each pan-tilt
-   capture classified against its own best angles (re-estimated from all its detections before each round, so a
-   capture left in a wrong basin is re-fitted rather than rejected whole);
+   capture classified against its own best angles: before each round, an exhaustive consensus over its detections
+   with the chain held and the angle prior (:mod:`lasercal.solve.consensus`: every detection is a minimal sample of
+   the two angles), so a capture left with a few good detections among wrong ones keeps the good ones, and a capture
+   that two clearly different poses explain about equally well, or that no detection supports, is left out and
+   flagged rather than solved silently;
 3. an ordinary least-squares fit on the inliers with the targets free, whose ``(J^T J)^-1`` is the covariance;
-   detections re-classified against it (good ones re-admitted) and re-solved until the set is stable.
+   detections re-classified against it (good ones re-admitted) and re-solved until the set is stable;
+4. per-capture integrity (:mod:`lasercal.solve.integrity`): each capture of each camera, its residuals tested
+   against their own covariance, which is the leave-one-capture-out test against the calibration of the others
+   (linearised); the worst capture that fails is left out and flagged with the reason, and 3-4 run again.
+
+The flags (``JointResult.flags``, one :class:`~lasercal.solve.integrity.CaptureFlag` per capture and camera left
+out: "ambiguous", "no_support", "integrity") say which per-capture poses are not measurements; the caller reports
+them.
 
 The numbers of the procedure (loss, scales, thresholds, rounds, iteration limits) are the fields of
 :class:`JointOptions`, with their defaults above. The robust loss is a redescending Cauchy by default: a wrong match
@@ -86,10 +96,11 @@ the quadratic part)."""
 AMBIGUITY_CHI2 = 9.21
 """Default: a capture is ambiguous when a clearly different pose of it costs less than this chi2 more than the best
 (2 ln 100: a likelihood ratio below 100)."""
-INTEGRITY_FALSE_ALARM = 1e-3
-"""Default: a capture fails its integrity test at a p-value below this (one good capture in a thousand is left out:
-24 captures of a session lose one about every 40 calibrations; a wrong match kept in a capture of a few detections
-is hundreds of sigmas off)."""
+INTEGRITY_FALSE_ALARM = 1e-4
+"""Default: a capture fails its integrity test at a p-value below this: one good capture in 10^4 is left out (the
+p-values are uniform on clean synthetic data: 0.67 % below 0.01 over 600 tests), so a session of 24 captures loses a
+good one in about 1 of 400 calibrations; 1e-3 flagged a good capture of the bundled demo (p 8.9e-4), while what the
+test is for is hundreds of sigmas off (a kept wrong match, a knocked camera, wrong angles in the session)."""
 GRADUATED_SHRINK = 4.0
 """Each graduated stage is at least this much narrower than the previous one (8 stages reach 3 sigma from 3 px at
 0.008 px detections)."""
