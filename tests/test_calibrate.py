@@ -143,3 +143,26 @@ def test_nothing_solvable_is_an_error_and_writes_nothing(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith("error: ") and "no capture" in err
     assert not (out / "calibration.yaml").exists()
+
+
+@pytest.mark.slow
+def test_a_capture_at_wrong_angles_is_flagged_and_left_out(tmp_path, capsys):
+    """The session says c003 was taken 15 mrad (7.5 prior sigmas) from where the unit really was: its detections
+    fit the chain only at other angles, so the capture fails its leave-one-capture-out test; it is left out of the
+    chain and of calibration.yaml, and the reason reaches the warnings, the details and the report (issue 18)."""
+    s = copy_session(tmp_path)
+    data = yaml.safe_load((s / "session.yaml").read_text())
+    cap = next(c for c in data["captures"] if c["id"] == "c003")
+    cap["pan_tilt"]["ptu"]["pan_rad"] += 0.015
+    (s / "session.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
+    out = tmp_path / "out"
+    assert main(["calibrate", str(s), "--out", str(out), "--quiet"]) == 0
+    details = json.loads((out / "calibration_details.json").read_text())
+    flagged = {(f["capture"], f["camera"]): f for f in details["diagnostics"]["flagged_captures"]}
+    assert set(flagged) == {("c003", "thermal")}, details["diagnostics"]["flagged_captures"]
+    f = flagged[("c003", "thermal")]
+    assert f["code"] == "integrity" and f["p_value"] < 1e-4 and "left out of the chain" in f["message"]
+    assert f["message"] in details["diagnostics"]["warnings"]
+    assert details["captures"]["c003"]["cameras"]["thermal"]["status"] == "flagged"
+    assert "thermal" not in load_calibration(out / "calibration.yaml").captures.get("c003", {})
+    assert "leave-one-capture-out" in (out / "report.html").read_text()

@@ -237,3 +237,12 @@ def test_outliers_in_captures_with_few_detections(scene):
         assert max(worst.values()) < BROKEN_SIGMA, (seed, {k: v for k, v in worst.items() if v >= BROKEN_SIGMA})
     assert n_rejected >= 0.99 * n_injected
     assert n_lost <= 0.01 * n_good
+
+
+def test_options_of_the_consensus_and_the_integrity_test_are_checked():
+    with pytest.raises(ValueError, match="integrity_false_alarm"):
+        JointOptions(integrity_false_alarm=0.0)
+    with pytest.raises(ValueError, match="ambiguity_chi2"):
+        JointOptions(ambiguity_chi2=-1.0)
+    with pytest.raises(ValueError, match="max_integrity_rounds"):
+        JointOptions(max_integrity_rounds=-1)
