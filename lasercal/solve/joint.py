@@ -71,7 +71,7 @@ from ..geometry.lie import deviation, perturb_rodrigues, right_deviation, whiten
 from ..geometry.pose import invert, inverse_transform_points
 from .consensus import capture_consensus, consensus_flag, outlier_cost
 from .covariance import CHAIN_FREE, ParameterCovariance, chain_from_params, covariance_from_jacobian, sigma6
-from .integrity import CaptureCheck, CaptureFlag, check_capture, integrity_flag
+from .integrity import CaptureCheck, CaptureFlag, check_captures, integrity_flag
 from .residuals import (AnglePrior, Epipolar, FixedCameraReprojection, JacobianTriplets, PanTiltReprojection,
                         ParameterLayout, TargetPrior, fixed_camera_terms)
 from .residuals.reprojection import project_batch  # noqa: F401  (part of this module's API: tests, diagnostics)
@@ -1076,24 +1076,22 @@ def _consensus_angles(problem: JointProblem, state: JointState, usable: np.ndarr
 def _capture_checks(model: "_Model", res: np.ndarray, J, cov: np.ndarray, cam_of: np.ndarray, cap_of: np.ndarray,
                     opt: JointOptions) -> dict:
     """capture -> camera -> CaptureCheck of every capture with active detections in the final model: its
-    reprojection rows and, on a pan-tilt, its angle-prior rows (:func:`lasercal.solve.integrity.check_capture`)."""
-    out: dict = {}
-    J = J.tocsr()
+    reprojection rows and, on a pan-tilt, its angle-prior rows (:func:`lasercal.solve.integrity.check_captures`)."""
+    groups = {}
     for k in model.pb.captures:
         for c, mount in model.pb.mounts.items():
             idx = np.flatnonzero(model.active & (cap_of == k) & (cam_of == c))
             if idx.size == 0:
                 continue
             rows = np.concatenate([model.rep_row[idx], model.rep_row[idx] + 1])
-            prior_chi2 = None
+            prior_at, offset = np.zeros(0, int), None
             if mount != "body":
-                a = model.angle_index[(k, mount)]
-                prior_rows = model.aprior_start + 2 * a + np.arange(2)
+                prior_rows = model.aprior_start + 2 * model.angle_index[(k, mount)] + np.arange(2)
+                prior_at = len(rows) + np.arange(2)
                 rows = np.concatenate([rows, prior_rows])
-                prior_chi2 = float(np.sum(res[prior_rows] ** 2))
-            out.setdefault(k, {})[c] = check_capture(k, c, res[rows], J[rows], cov, idx.size,
-                                                     opt.integrity_false_alarm, prior_chi2)
-    return out
+                offset = float(np.linalg.norm(res[prior_rows]))
+            groups[(k, c)] = (res[rows], rows, prior_at, idx.size, offset)
+    return check_captures(groups, J.tocsr(), cov, opt.integrity_false_alarm)
 
 
 def _covs_with_target_prior(problem: JointProblem, state: JointState) -> np.ndarray:
