@@ -39,16 +39,16 @@ def sigma(rng):
     return dict(zip(("x_m", "y_m", "z_m", "roll_rad", "pitch_rad", "yaw_rad"), rng.uniform(1e-4, 5e-3, 6)))
 
 
-def make_calibration(rng, extra=None) -> Calibration:
+def make_calibration(rng, robot_file=None, cov_visible=None) -> Calibration:
     chain = PanTiltChain(random_T(rng), random_T(rng, 0.1), random_T(rng, 0.05))
     T_vis = random_T(rng)
     return Calibration(
         robot="roaz2", body_frame="base_link", generated={}, T_body_scan=random_T(rng, 1e5), T_body_scan_rms_m=0.002,
-        cameras={"visible": CameraResult("visible_optical", "body", T_vis, sigma(rng), 0.31),
+        cameras={"visible": CameraResult("visible_optical", "body", T_vis, sigma(rng), 0.31, cov_visible),
                  "thermal": CameraResult("thermal_optical", "ptu", None, sigma(rng), 0.42)},
         pan_tilts={"ptu": chain},
         captures={"c001": {"visible": CaptureResult(random_T(rng), sigma(rng), 0.3, 12)}},
-        extra=dict(extra or {}))
+        robot_file=robot_file)
 
 
 @pytest.fixture
@@ -71,7 +71,7 @@ def cal(tmp_path, robot_file, cov_visible):
     """A calibration naming its robot by a relative robot_file, with a full covariance for 'visible'."""
     rng = np.random.default_rng(11)
     out = tmp_path / "out"
-    c = make_calibration(rng, {"robot_file": "../robots/roaz2.yaml", "covariance": {"visible": cov_visible.tolist()}})
+    c = make_calibration(rng, robot_file="../robots/roaz2.yaml", cov_visible=cov_visible)
     path = out / "calibration.yaml"
     write_calibration(path, c, command="test")
     return path, c
@@ -331,14 +331,17 @@ def _T_from_args(a):
 
 
 def _check_tree(edges, c):
-    """Compose the static edges {(parent, child): T} with the joint transforms and compare with the calibration."""
+    """Compose the static edges {(parent, child): T} with the URDF's joint transforms (T_body_pan Rz(pan) and
+    T_pan_tilt Ry(tilt), what robot_state_publisher publishes) and compare with the calibration."""
     def get(parent, child):
         return edges[(parent, child)]
 
     T_vis = get("base_link", "visible_link") @ get("visible_link", "visible_optical")
     assert np.abs(T_vis - c.T_body_cam("visible")).max() < TOL
+    assert not any(child in ("ptu_pan_link", "ptu_tilt_link") for _, child in edges)   # joints: not static
+    chain = c.pan_tilts["ptu"]
     for pan, tilt in ANGLES:
-        T = (get("base_link", "ptu_pan_base") @ rot_z(pan) @ get("ptu_pan_link", "ptu_tilt_base") @ rot_y(tilt)
+        T = (chain.T_body_pan @ rot_z(pan) @ chain.T_pan_tilt @ rot_y(tilt)
              @ get("ptu_tilt_link", "thermal_link") @ get("thermal_link", "thermal_optical"))
         assert np.abs(T - c.T_body_cam("thermal", pan, tilt)).max() < TOL
 
@@ -347,7 +350,7 @@ def _check_tree(edges, c):
 def test_tf2_command_lines_reproduce_transforms(cal, capsys, rotation):
     path, c = cal
     out, _ = run_ok([path, "--format", "tf2", "--rotation", rotation], capsys)
-    assert "robot state publisher" in out.replace("_", " ") or "joint states" in out
+    assert "robot_state_publisher" in out and "joint states" in out
     edges = {}
     for line in out.splitlines():
         if line.startswith("ros2 run"):
@@ -356,7 +359,7 @@ def test_tf2_command_lines_reproduce_transforms(cal, capsys, rotation):
             assert ("--qx" in argv) == (rotation == "quat") and ("--roll" in argv) == (rotation == "rpy")
             a = _stp_parser().parse_args(argv[4:-1])
             edges[(a.frame_id, a.child_frame_id)] = _T_from_args(a)
-    assert len(edges) == 6
+    assert len(edges) == 4
     _check_tree(edges, c)
 
 
@@ -368,24 +371,17 @@ def test_tf2_folder_params_and_launch(cal, tmp_path, capsys):
                                                     "static_transforms.yaml"]
     params = yaml.safe_load((d / "static_transforms.yaml").read_text())
     edges = {}
-    for node, entry in params.items():
+    for entry in params.values():
         p = entry["ros__parameters"]
         t, r = p["translation"], p["rotation"]
         assert all(isinstance(v, float) for v in [*t.values(), *r.values()])
         edges[(p["frame_id"], p["child_frame_id"])] = T_from_xyz_quat([t["x"], t["y"], t["z"]],
                                                                       [r["x"], r["y"], r["z"], r["w"]])
     _check_tree(edges, c)
-    # launch file: valid Python, one launch_ros Node per transform with the flag arguments
+    # launch file: valid Python with generate_launch_description (run through launch's port in tests/test_ros2.py)
     tree = ast.parse((d / "static_transforms.launch.py").read_text())
-    nodes = [n for n in ast.walk(tree) if isinstance(n, ast.Call) and getattr(n.func, "id", "") == "Node"]
-    edges = {}
-    for n in nodes:
-        kw = {k.arg: ast.literal_eval(k.value) for k in n.keywords}
-        assert kw["package"] == "tf2_ros" and kw["executable"] == "static_transform_publisher"
-        a = _stp_parser().parse_args(kw["arguments"])
-        edges[(a.frame_id, a.child_frame_id)] = _T_from_args(a)
     assert "generate_launch_description" in {f.name for f in tree.body if isinstance(f, ast.FunctionDef)}
-    _check_tree(edges, c)
+    assert "tf2_ros::StaticTransformBroadcasterNode" in (d / "static_transforms.launch.py").read_text()
     # one part into one file
     run_ok([path, "--format", "tf2", "--part", "params", "--out", tmp_path / "p.yaml"], capsys)
     assert yaml.safe_load((tmp_path / "p.yaml").read_text()) == params
@@ -398,7 +394,7 @@ def test_camera_info_stdout_and_files(cal, robot_file, tmp_path, capsys):
     robot = load_robot(robot_file)
     out, _ = run_ok([path, "--format", "camera_info"], capsys)
     docs = list(yaml.safe_load_all(out))
-    assert [d["camera_name"] for d in docs] == [robot.cameras[n].intrinsics.name for n in c.cameras]
+    assert [d["camera_name"] for d in docs] == list(c.cameras)      # the calibration's names, as the OpenCV export
     run_ok([path, "--format", "camera_info", "--out", tmp_path / "ci"], capsys)
     for name in c.cameras:
         m = load_camera_info(tmp_path / "ci" / f"{name}.yaml")
@@ -496,7 +492,7 @@ def test_robot_flag_and_absolute_robot_file(bare_cal, robot_file, tmp_path, caps
     path, c = bare_cal
     out, _ = run_ok([path, "--format", "camera_info", "--camera", "visible", "--robot", robot_file], capsys)
     assert yaml.safe_load(out)["image_width"] == 1278
-    c2 = Calibration(**{**c.__dict__, "extra": {"robot_file": str(robot_file)}})
+    c2 = Calibration(**{**c.__dict__, "robot_file": str(robot_file)})
     p2 = tmp_path / "abs" / "calibration.yaml"
     write_calibration(p2, c2, command="test")
     out, _ = run_ok([p2, "--format", "camera_info", "--camera", "thermal"], capsys)
@@ -511,7 +507,8 @@ def test_errors(cal, bare_cal, tmp_path, capsys):
     run_error([bare, "--format", "kalibr", "--robot", tmp_path / "nope.yaml"], capsys, "not found", "--robot")
     run_error([path, "--format", "json", "--out", path], capsys, "calibration file itself")
     run_error([path, "--format", "camera_info", "--out", tmp_path / "x.yaml"], capsys, "one --camera NAME")
-    run_error([path, "--format", "tf2", "--pan-rad", "0.1"], capsys, "does not apply")
+    run_error([path, "--format", "tf2", "--pan-rad", "0.1"], capsys, "both angles")
+    run_error([path, "--format", "urdf", "--pan-rad", "0.1"], capsys, "does not apply")
     run_error([path, "--format", "urdf", "--into", tmp_path / "missing.urdf"], capsys, "missing.urdf", "cannot read")
     hand = tmp_path / "hand.urdf"
     hand.write_text(HAND_URDF)
@@ -572,3 +569,50 @@ def test_merge_joint_override(cal, tmp_path, capsys):
     for pan, tilt in ANGLES[:3]:
         T = urdf_T(tmp_path / "m.urdf", "thermal_optical", {"ptu_pan": pan, "ptu_tilt": tilt})
         assert np.abs(T - c.T_body_cam("thermal", pan, tilt)).max() < TOL
+
+
+# --- the library call behind the command --------------------------------------------------------------------------
+
+def _without_time(data: bytes) -> bytes:
+    """The content with the export time blanked (the two renders may fall in different seconds)."""
+    return re.sub(rb"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ", b"TIME", data)
+
+
+@pytest.mark.parametrize("argv, names", [
+    (["--format", "tf2"], ["static_transforms.launch.py", "static_transforms.sh", "static_transforms.yaml"]),
+    (["--format", "camera_info"], ["thermal.yaml", "visible.yaml"]),
+    (["--format", "json"], None),
+])
+def test_render_export_is_what_the_command_writes(cal, tmp_path, capsys, argv, names):
+    """render_export gives the command's files as bytes, writes nothing, and stamps the command line it is given."""
+    from lasercal.export.render import ExportOptions, render_export
+
+    path, _ = cal
+    out = tmp_path / ("folder" if names else "export.json")
+    run_ok([path, *argv, "--out", out], capsys)
+    before = sorted(p.name for p in tmp_path.rglob("*"))
+    fmt = argv[1]
+    command = f"lasercal export {path} --format {fmt} --out {out}"
+    rendered = render_export(path, ExportOptions(format=fmt), out=out, command=command)
+    assert sorted(p.name for p in tmp_path.rglob("*")) == before           # nothing written
+    assert rendered.folder == bool(names)
+    if names:
+        assert sorted(rendered.files) == names
+        for name, content in rendered.files.items():
+            assert _without_time(content) == _without_time((out / name).read_bytes()), name
+    else:
+        assert list(rendered.files) == [""]
+        assert _without_time(rendered.files[""]) == _without_time(out.read_bytes())
+        assert json.loads(rendered.files[""])["exported"]["command"] == command
+    # the command's own files name the command that ran, with its arguments
+    written = (out / names[0]).read_text() if names else out.read_text()
+    assert f"export {path} --format {fmt} --out {out}" in written
+
+
+def test_render_export_refuses_options_of_another_format(cal):
+    from lasercal.errors import InputError
+    from lasercal.export.render import ExportOptions, render_export
+
+    path, _ = cal
+    with pytest.raises(InputError, match="--part does not apply to --format json"):
+        render_export(path, ExportOptions(format="json", part="cmd"))

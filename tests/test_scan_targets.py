@@ -16,13 +16,15 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from lasercal.geometry.pose import T_from_R_t, invert, rot_z, transform_points
+from lasercal.geometry.pose import T_from_R_t, rot_z, transform_points
 from lasercal.scan.read import Scan, ScanPart
 from lasercal.scan.targets import detect_targets
 from lasercal.sim.layout import (add_checkerboard_target, add_disk_target, add_ground_and_walls, add_sphere_target,
                                  materials)
 from lasercal.sim.scanner import ScannerOptions, simulate_scan
 from lasercal.sim.scene import Scene
+
+pytestmark = pytest.mark.slow   # scans are simulated and searched for the module
 
 SIGMA_M = 0.002
 DIAMETER_M = 0.145

@@ -4,8 +4,9 @@ From 1-3 captures taken after power-up (a session folder: session.yaml with the 
 angles), finds the targets near where CALIBRATION predicts them and estimates, with the calibrated chain held
 fixed, each pan-tilt unit's zero offsets (true = reported + offset) and each camera's deviation from the
 calibration (x, y, z in m along and roll, pitch, yaw in rad about the body axes). Targets come from
-calibration_details.json beside the calibration (the robot stands where it was calibrated); --use-session-scan
-reads and registers the session's own scan instead.
+calibration_details.json beside the calibration (the robot stands where it was calibrated; a missing or
+unreadable details file is an error); --use-session-scan reads and registers the session's own scan instead
+(seconds slower).
 
 Exit 0: within tolerance (default 1 mrad and 2 mm per axis); 1: drifted beyond tolerance; 2: could not check.
 With --update OUT_DIR the check is kept as a history version of OUT_DIR and the corrected calibration (offsets
@@ -26,6 +27,7 @@ def register(sub) -> None:
     p.add_argument("session", help="session folder (or session.yaml) of the power-up captures")
     p.add_argument("--calibration", required=True, help="OUT_DIR/calibration.yaml to check against")
     p.add_argument("--json", action="store_true", help="print the result as JSON (FORMATS.md)")
+    p.add_argument("--robot", metavar="R.yaml", help="robot description to use instead of the one session.yaml names")
     p.add_argument("--tolerance-rad", type=float, default=0.001, help="per-axis angle tolerance (default 0.001)")
     p.add_argument("--tolerance-m", type=float, default=0.002, help="per-axis translation tolerance (default 0.002)")
     p.add_argument("--update", default=None, metavar="OUT_DIR",
@@ -72,12 +74,11 @@ def summary_lines(check) -> list[str]:
 
 def run(args) -> int:
     import json
-    import shlex
-    from pathlib import Path
 
     from ..errors import InputError
     from ..model import load_calibration, load_session
-    from ..pipeline.check import DETAILS_NAME, check_dict, load_details, power_up_check
+    from ..model.details import details_path
+    from ..pipeline.check import check_dict, load_check_details, power_up_check
 
     t0 = time.perf_counter()
 
@@ -89,12 +90,13 @@ def run(args) -> int:
         v = getattr(args, name)
         if not v > 0:
             raise InputError(f"--{name.replace('_', '-')} {v}", fix="give a positive tolerance (m or rad)")
-    session = load_session(args.session)
+    session = load_session(args.session, args.robot)
     cal = load_calibration(args.calibration)
-    details = load_details(args.calibration)
+    det_path = details_path(args.calibration)
+    details = None if args.use_session_scan else load_check_details(args.calibration)
     check = power_up_check(session, cal, details, tolerance_m=args.tolerance_m, tolerance_rad=args.tolerance_rad,
                            use_session_scan=args.use_session_scan, estimate_fixed=not args.no_fixed,
-                           details_path=Path(args.calibration).parent / DETAILS_NAME, progress=progress)
+                           details_path=det_path, progress=progress)
     data = check_dict(check)
     lines = summary_lines(check)
     if args.update:
@@ -113,16 +115,13 @@ def update_history(args, session, cal, check, data, lines) -> int:
     """Add the check and the corrected calibration as versions of ``args.update``; returns the calibration's
     version number."""
     import json
-    import shlex
     from pathlib import Path
 
     from ..model.calibration import calibration_yaml_bytes
     from ..model.history import add_version, input_hashes
     from ..pipeline.check import corrected_calibration
 
-    command = shlex.join(["lasercal", *sys.argv[1:]]) if sys.argv and "lasercal" in sys.argv[0] else \
-        shlex.join(["lasercal", "check", str(args.session), "--calibration", str(args.calibration), "--update",
-                    str(args.update)])
+    command = args.command_line
     inputs = {"session.yaml": session.path, "calibration": Path(args.calibration)}
     for cap in session.captures:
         for cam, p in cap.images.items():

@@ -19,7 +19,6 @@ from ..errors import InputError
 from ..geometry.camera import CameraModel
 from ..geometry.pantilt import PanTiltChain
 from ..geometry.pose import AXES
-from .intrinsics import load_camera_info
 from .targets import TargetSpec, parse_target_spec
 from .yamlio import XYZ, Fields, check_schema_version, identifier, pose_field, read_yaml, resolve
 
@@ -37,9 +36,27 @@ class Fiducial:
     xyz_m: np.ndarray
 
 
+@dataclass(frozen=True)
+class Radiometry:
+    """A thermal camera's count-to-temperature line (FORMATS.md): ``T_K = offset_k + kelvin_per_count * count``.
+
+    kelvin_per_count : K per count (> 0; 0.01 for the common 16-bit centikelvin images)
+    offset_k : K at count 0 (0 for centikelvin)
+    """
+
+    kelvin_per_count: float
+    offset_k: float = 0.0
+
+    def kelvin(self, counts):
+        """Counts (any shape, integer or float) -> kelvin, float64."""
+        return self.offset_k + self.kelvin_per_count * np.asarray(counts, dtype=np.float64)
+
+
 @dataclass(frozen=True, eq=False)
 class CameraSpec:
-    """One camera. ``nominal_T_body_cam`` (4, 4) for mount 'body'; None for a pan-tilt camera (use the chain)."""
+    """One camera. ``nominal_T_body_cam`` (4, 4) for mount 'body'; None for a pan-tilt camera (use the chain).
+    ``radiometry``: the thermal camera's count-to-kelvin line, None when the robot file gives none (images are then
+    used as counts)."""
 
     name: str
     modality: str
@@ -48,6 +65,7 @@ class CameraSpec:
     intrinsics: CameraModel
     mount: str
     nominal_T_body_cam: np.ndarray | None
+    radiometry: Radiometry | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -149,9 +167,10 @@ def _camera(name: str, f: Fields, pan_tilts: dict[str, PanTiltSpec]) -> CameraSp
     if modality not in MODALITIES:
         raise f.error("modality", f"unknown modality {modality!r}", fix=f"use one of: {', '.join(MODALITIES)}")
     frame = f.req("frame", str)
-    intrinsics_path = resolve(f.path, f.req("intrinsics", str))
+    intrinsics_spec = f.req("intrinsics", str)
     mount = f.req("mount", str)
     nominal = f.opt("nominal", dict)
+    radiometry = _radiometry(f.sub("radiometry", required=False), name, modality)
     f.done()
     if mount != "body" and mount not in pan_tilts:
         have = ", ".join(pan_tilts) if pan_tilts else "no entries"
@@ -163,12 +182,40 @@ def _camera(name: str, f: Fields, pan_tilts: dict[str, PanTiltSpec]) -> CameraSp
     if mount != "body" and nominal is not None:
         raise f.error("nominal", f"camera '{name}' is on pan-tilt '{mount}', whose chain gives its nominal pose",
                       fix=f"remove it and put the camera's pose on the tilt in pan_tilts.{mount}.nominal.T_tilt_cam")
-    if not intrinsics_path.is_file():
-        raise f.error("intrinsics", f"camera_info file {intrinsics_path} not found",
-                      fix="the path is relative to the robot file; make one with 'lasercal intrinsics'")
-    intrinsics = load_camera_info(intrinsics_path)
+    intrinsics_path, intrinsics = _intrinsics(f, intrinsics_spec)
     T = pose_field(nominal, f.path, f.key("nominal")) if nominal is not None else None
-    return CameraSpec(name, modality, frame, intrinsics_path, intrinsics, mount, T)
+    return CameraSpec(name, modality, frame, intrinsics_path, intrinsics, mount, T, radiometry)
+
+
+def _radiometry(f: Fields | None, camera: str, modality: str) -> Radiometry | None:
+    """``radiometry: {kelvin_per_count, offset_k}`` of a thermal camera (strict: both keys, finite, slope > 0)."""
+    if f is None:
+        return None
+    if modality != "thermal":
+        raise f.error(None, f"camera '{camera}' is a {modality} camera; radiometry applies to thermal cameras only",
+                      fix="remove the radiometry key, or set modality: thermal")
+    slope = f.req("kelvin_per_count", float)
+    offset = f.req("offset_k", float)
+    f.done()
+    if not slope > 0:
+        raise f.error("kelvin_per_count", f"must be positive, got {slope}",
+                      fix="give kelvin per count (0.01 for centikelvin images: T = 0.01 * count)")
+    return Radiometry(slope, offset)
+
+
+def _intrinsics(f: Fields, spec: str):
+    """``(file, CameraModel)`` of a camera's ``intrinsics:`` entry, relative to the robot file: camera_info, OpenCV
+    FileStorage YAML/XML, Kalibr camchain ``file.yaml#cam0`` or mrcal ``.cameramodel``
+    (:func:`lasercal.model.intrinsics_files.read_intrinsics`)."""
+    from .intrinsics_files import read_intrinsics, split_spec
+
+    path = resolve(f.path, split_spec(spec)[0])
+    if not path.is_file():
+        raise f.error("intrinsics", f"intrinsics file {path} not found",
+                      fix="the path is relative to the robot file; a camera_info YAML (make one with 'lasercal "
+                          "intrinsics'), an OpenCV FileStorage YAML/XML, a Kalibr camchain.yaml#cam0 or an mrcal "
+                          ".cameramodel")
+    return path, read_intrinsics(spec, Path(f.path).parent)[1]
 
 
 def _tolerance(f: Fields) -> dict:

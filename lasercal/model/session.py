@@ -3,14 +3,21 @@
 Paths in the file are relative to session.yaml. Pan-tilt angles are radians as reported (or commanded, for a unit
 without encoders). Image files are not checked at load: a missing image is reported and skipped by the calibration
 (see :meth:`Session.missing_images`).
+
+Picked image points (FORMATS.md): per capture, optional ``picks: {camera: picks/c001_thermal.csv}``; each camera
+with picks must also have an image in that capture. The files are read when used (``lasercal validate`` checks
+them all and lists every problem, :mod:`lasercal.model.picks` reads them), not when the session is loaded.
+``pick_sigma_px`` (optional, top level) is the picking sigma of picks without ``su,sv``.
 """
 
 from __future__ import annotations
 
 import difflib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..errors import InputError
+from .picks import DEFAULT_PICK_SIGMA_PX
 from .robot import Robot, load_robot
 from .targets import TargetSpec, parse_target_spec
 from .yamlio import Fields, check_schema_version, identifier, iso_stamp, read_yaml, resolve, write_yaml_atomic
@@ -22,12 +29,14 @@ SESSION_FILE = "session.yaml"
 @dataclass(frozen=True)
 class Capture:
     """One capture. ``stamp``: UTC ISO 8601 ending in Z, or None. ``pan_tilt``: ``{ptu: (pan_rad, tilt_rad)}``.
-    ``images``: ``{camera: absolute image path}`` (may not exist)."""
+    ``images``: ``{camera: absolute image path}`` (may not exist). ``picks``: ``{camera: absolute picks CSV path}``
+    (FORMATS.md "Picked image points"; where a camera has picks, they are its observations in this capture)."""
 
     id: str
     stamp: str | None
     pan_tilt: dict[str, tuple[float, float]]
     images: dict[str, Path]
+    picks: dict[str, Path] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, eq=False)
@@ -45,6 +54,8 @@ class Session:
     scan_target_specs: tuple[TargetSpec, ...] = ()
     """Every target kind in the scene: ``scan.targets`` may be one spec (FORMATS.md) or a list of specs (a site
     with spheres, quadrant targets and heated disks); ``scan_targets`` is the first."""
+    pick_sigma_px: float = DEFAULT_PICK_SIGMA_PX
+    """Standard deviation (px) of an image pick whose file gives no ``su,sv`` (session.yaml ``pick_sigma_px``)."""
 
     def capture(self, capture_id: str) -> Capture:
         """The capture with this id (KeyError if absent)."""
@@ -65,7 +76,8 @@ def _stamp(f: Fields):
     try:
         return iso_stamp(value)
     except (ValueError, TypeError):
-        raise f.error("stamp", f"{value!r} is not an ISO 8601 date and time", fix="write e.g. 2026-12-12T10:00:00.000Z")
+        raise f.error("stamp", f"{value!r} is not an ISO 8601 date and time",
+                      fix="write e.g. 2026-12-12T10:00:00.000Z") from None
 
 
 def _capture(f: Fields, robot: Robot) -> Capture:
@@ -73,9 +85,10 @@ def _capture(f: Fields, robot: Robot) -> Capture:
     stamp = _stamp(f)
     pf = f.sub("pan_tilt", required=False)
     images_f = f.sub("images")
+    picks_f = f.sub("picks", required=False)
     f.done()
     images = {}
-    for cam, rel in images_f.mapping.items():
+    for cam in images_f.mapping:
         if cam not in robot.cameras:
             close = difflib.get_close_matches(str(cam), list(robot.cameras), n=1)
             hint = f" — did you mean '{close[0]}'?" if close else ""
@@ -102,18 +115,41 @@ def _capture(f: Fields, robot: Robot) -> Capture:
         if mount != "body" and mount not in pan_tilt:
             raise f.error("pan_tilt", f"capture '{cid}' images camera '{cam}' on pan-tilt '{mount}' but gives no "
                           f"angles for it", fix=f"add pan_tilt: {{{mount}: {{pan_rad: P, tilt_rad: T}}}}")
-    return Capture(cid, stamp, pan_tilt, images)
+    picks = {}
+    if picks_f is not None:
+        for cam in picks_f.mapping:
+            if str(cam) not in images:
+                raise picks_f.error(str(cam), f"capture '{cid}' has picks for '{cam}' but no image of it",
+                                    fix=f"add images: {{{cam}: path/to/image.png}} to capture '{cid}' (picks are "
+                                        f"points of that image), or remove the picks entry")
+            picks[str(cam)] = resolve(f.path, picks_f.req(cam, str))
+        picks_f.done()
+    return Capture(cid, stamp, pan_tilt, images, picks)
 
 
-def session_from_dict(data, path) -> Session:
-    """Validate a parsed session.yaml (read from ``path``); loads the robot it names."""
+def session_from_dict(data, path, robot_path=None, *, require_captures: bool = True) -> Session:
+    """Validate a parsed session.yaml (read from ``path``); loads the robot it names, or ``robot_path`` instead
+    (``--robot FILE``: a session copied away from its robot file). ``require_captures=False`` accepts
+    ``captures: []`` (or none): a session planned before any image is taken (``lasercal plan``)."""
     path = Path(path).resolve()
     f = Fields(data, path)
     check_schema_version(f)
     description = f.opt("description", str)
-    robot_path = resolve(path, f.req("robot", str))
+    pick_sigma_px = f.opt("pick_sigma_px", float, DEFAULT_PICK_SIGMA_PX)
+    if not 0.01 <= pick_sigma_px <= 50.0:
+        raise f.error("pick_sigma_px", f"{pick_sigma_px} px is not a plausible picking sigma",
+                      fix="give the standard deviation of a hand-picked image point in px, e.g. 1.0")
+    named = resolve(path, f.req("robot", str))
+    if robot_path is not None:
+        robot_path = Path(robot_path).expanduser().resolve()
+        if not robot_path.is_file():
+            raise InputError(f"robot file {robot_path} not found", path=str(robot_path), key="--robot",
+                             fix="give the robot description (robots/NAME.yaml)")
+    else:
+        robot_path = named
     if not robot_path.is_file():
-        raise f.error("robot", f"robot file {robot_path} not found", fix="the path is relative to session.yaml")
+        raise f.error("robot", f"robot file {robot_path} not found",
+                      fix="the path is relative to session.yaml; for a session copied elsewhere give --robot FILE")
     robot = load_robot(robot_path)
     s = f.sub("scan")
     scan_file = resolve(path, s.req("file", str))
@@ -138,9 +174,9 @@ def session_from_dict(data, path) -> Session:
                       fix=f"export the scan as one of: {' '.join(SCAN_EXTENSIONS)}")
     if not scan_file.is_file():
         raise s.error("file", f"scan file {scan_file} not found", fix="the path is relative to session.yaml")
-    items = f.req("captures", list)
+    items = f.req("captures", list) if require_captures else (f.opt("captures", list) or [])
     f.done()
-    if not items:
+    if not items and require_captures:
         raise f.error("captures", "has no captures", fix="add at least one capture with images")
     captures, seen = [], {}
     for i, item in enumerate(items):
@@ -150,15 +186,18 @@ def session_from_dict(data, path) -> Session:
                           fix="give every capture a unique id")
         seen[c.id] = i
         captures.append(c)
-    return Session(path, path.parent, robot_path, robot, scan_file, targets, tuple(captures), description, specs)
+    return Session(path, path.parent, robot_path, robot, scan_file, targets, tuple(captures), description, specs,
+                   pick_sigma_px)
 
 
-def load_session(path_or_dir) -> Session:
-    """Read and validate a session: ``SESSION_DIR`` (its session.yaml) or the path of the YAML file itself."""
+def load_session(path_or_dir, robot_path=None, *, require_captures: bool = True) -> Session:
+    """Read and validate a session: ``SESSION_DIR`` (its session.yaml) or the path of the YAML file itself;
+    ``robot_path`` replaces the robot file the session names (``--robot FILE``). ``require_captures=False``: a
+    session without captures yet is accepted (for planning)."""
     path = Path(path_or_dir)
     if path.is_dir():
         path = path / SESSION_FILE
-    return session_from_dict(read_yaml(path), path)
+    return session_from_dict(read_yaml(path), path, robot_path, require_captures=require_captures)
 
 
 def write_session(path, session: dict, header_lines=("lasercal calibration session",)) -> Path:
