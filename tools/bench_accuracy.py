@@ -114,6 +114,8 @@ def parse_args(argv=None):
     p.add_argument("--stat-first-seed", type=int, default=10_000,
                    help="first seed of the statistical tier's random inputs (default 10000; another value draws an "
                         "independent sample)")
+    p.add_argument("--variants", default=",".join(VARIANTS),
+                   help=f"comma-separated variants of the statistical tier (default {','.join(VARIANTS)})")
     p.add_argument("--jobs", type=int, default=2, help="worker processes of the statistical tier (default 2)")
     p.add_argument("--start", choices=("truth", "pipeline"), default="truth",
                    help="start of the statistical solves: the truth moved by 0.5 deg / 2 cm (default), or the "
@@ -123,6 +125,10 @@ def parse_args(argv=None):
     a.seeds = a.seeds if a.seeds is not None else (2 if a.quick else 5)
     a.stat_seeds = a.stat_seeds if a.stat_seeds is not None else (50 if a.quick else 200)
     a.step_deg = a.step_deg if a.step_deg is not None else (0.1 if a.quick else 0.036)
+    a.variants = tuple(v.strip() for v in a.variants.split(",") if v.strip())
+    unknown = sorted(set(a.variants) - set(VARIANTS))
+    if unknown or not a.variants:
+        p.error(f"--variants: {', '.join(unknown) or 'none given'}; expected some of {', '.join(VARIANTS)}")
     return a
 
 
@@ -803,7 +809,7 @@ def main(argv=None) -> int:
         f"({len(first['run'].problem.observations)} detections)")
     stat = statistical(first["run"].problem, first["state"], args.stat_seeds,
                        registration=(reg.cov_at_fiducials, reg.centroid_body), jobs=args.jobs,
-                       first_seed=args.stat_first_seed,
+                       first_seed=args.stat_first_seed, variants=args.variants,
                        start_rad_m=None if args.start == "pipeline" else START_RAD_M, progress=say)
     seed_md, seed_verdict = seed_table(summary)
     e2e_md, stat_md = e2e_table(summary), stat_table(stat)
