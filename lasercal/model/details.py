@@ -11,12 +11,14 @@ targets from it. Layout (schema_version 1, keys in this order)::
     targets:     {id: {kind, xyz_body [m], sigma_m [m], n_points}}        refined scene targets, body frame
     cameras:     {name: {modality, mount, width, height, K (9, row-major), dist, distortion_model}}
     captures:    {id: {pan_tilt {unit: [pan_rad, tilt_rad]},
-                       cameras {name: {image, status "ok" | "skipped", reason, detections [{uv, sigma_px, kind,
-                                       target}], reprojected {target: uv}, residuals_px {target: [du, dv]},
-                                       rms_px, T_body_cam {xyz_m, quat_xyzw}}}}}
+                       cameras {name: {image, status "ok" | "skipped" | "flagged", reason,
+                                       detections [{uv, sigma_px, kind, target}], reprojected {target: uv},
+                                       residuals_px {target: [du, dv]}, rms_px, T_body_cam {xyz_m, quat_xyzw}}}}}
     diagnostics: warnings, skipped [{capture, camera, reason}], outliers [{capture, camera, target, residual_px}],
                  chi2_reduced, variance_factors {camera: factor}, loo_px {target: px},
-                 degeneracy [{code, subject, message}]
+                 degeneracy [{code, subject, message}],
+                 flagged_captures [{capture, camera, code, message, n_detections, chi2, dof, p_value,
+                                    margin_chi2}]     (absent in files written before it: read as none)
     joint:       n_observations, n_params, time_s, per_camera {name: {rms_px, worst_px, n_points, n_outliers}}
     command, time, lasercal_version, inputs {label: "sha256:..."}     provenance (added by the command line)
 
@@ -41,8 +43,9 @@ from .yamlio import XYZ, Fields, check_schema_version, identifier, number_list, 
 DETAILS_NAME = "calibration_details.json"
 """File name of the details record, beside ``calibration.yaml`` in the output folder."""
 DETAILS_SCHEMA_VERSION = 1
-STATUSES = ("ok", "skipped")
-"""``status`` of an image: used in the joint solve, or skipped (``reason`` says why)."""
+STATUSES = ("ok", "skipped", "flagged")
+"""``status`` of an image: used in the joint solve, skipped, or flagged: matched but left out of the chain by the
+joint solve's consensus or integrity test (``reason`` says why, :class:`FlaggedCapture`)."""
 _FIX = "re-run lasercal calibrate (this file is written by it, not by hand)"
 UV = vector(2)
 
@@ -117,7 +120,7 @@ class DetectionDetails:
 class ImageDetails:
     """One camera's image of one capture.
 
-    status : "ok" (used in the joint solve) or "skipped" (``reason`` says why)
+    status : "ok" (used in the joint solve), "skipped" or "flagged" (left out by the joint solve; ``reason`` says why)
     detections : every detection kept; reprojected : {target: uv (2,)} of the refined targets inside the image
     residuals_px : {target: (du, dv)} detection minus reprojection; rms_px : RMS over the inliers;
     T_body_cam : (4, 4) the joint estimate at this capture, or None when skipped
@@ -172,9 +175,27 @@ class Degeneracy:
 
 
 @dataclass(frozen=True)
+class FlaggedCapture:
+    """A capture of one camera the joint solve left out (:class:`lasercal.solve.integrity.CaptureFlag`): code
+    ("ambiguous", "unsupported", "integrity"), message, its detections, and the test's chi2 / dof / p-value or the
+    ambiguity's margin chi2 (None when not applicable)."""
+
+    capture: str
+    camera: str
+    code: str
+    message: str
+    n_detections: int
+    chi2: float | None = None
+    dof: int | None = None
+    p_value: float | None = None
+    margin_chi2: float | None = None
+
+
+@dataclass(frozen=True)
 class Diagnostics:
     """warnings; skipped images; outliers; the joint fit's reduced chi-square; per-camera variance factors applied
-    to the detection covariances; leave-one-target-out reprojection error per target (px); degeneracy warnings."""
+    to the detection covariances; leave-one-target-out reprojection error per target (px); degeneracy warnings;
+    the captures the joint solve left out."""
 
     warnings: tuple[str, ...] = ()
     skipped: tuple[SkippedImage, ...] = ()
@@ -183,6 +204,7 @@ class Diagnostics:
     variance_factors: dict[str, float] = field(default_factory=dict)
     loo_px: dict[str, float] = field(default_factory=dict)
     degeneracy: tuple[Degeneracy, ...] = ()
+    flagged_captures: tuple[FlaggedCapture, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -258,6 +280,13 @@ def _image_dict(im: ImageDetails) -> dict:
             "T_body_cam": None if im.T_body_cam is None else pose_dict(im.T_body_cam)}
 
 
+def _flag_dict(f: FlaggedCapture) -> dict:
+    return {"capture": f.capture, "camera": f.camera, "code": f.code, "message": f.message,
+            "n_detections": int(f.n_detections), "chi2": _opt_float(f.chi2),
+            "dof": None if f.dof is None else int(f.dof), "p_value": _opt_float(f.p_value),
+            "margin_chi2": _opt_float(f.margin_chi2)}
+
+
 def details_to_dict(details: CalibrationDetails) -> dict:
     """The JSON layout of the module docstring, in its key order, as plain Python values."""
     s, g, j = details.scan, details.diagnostics, details.joint
@@ -285,7 +314,8 @@ def details_to_dict(details: CalibrationDetails) -> dict:
                         "variance_factors": {c: float(f) for c, f in g.variance_factors.items()},
                         "loo_px": {t: float(v) for t, v in g.loo_px.items()},
                         "degeneracy": [{"code": d.code, "subject": d.subject, "message": d.message}
-                                       for d in g.degeneracy]},
+                                       for d in g.degeneracy],
+                        "flagged_captures": [_flag_dict(f) for f in g.flagged_captures]},
         "joint": {"n_observations": int(j.n_observations), "n_params": int(j.n_params), "time_s": float(j.time_s),
                   "per_camera": {c: {"rms_px": float(s.rms_px), "worst_px": float(s.worst_px),
                                      "n_points": int(s.n_points), "n_outliers": int(s.n_outliers)}
@@ -448,8 +478,21 @@ def _read_diagnostics(f: Fields) -> Diagnostics:
     factors = _mapping_of(g, "variance_factors", float)
     loo = _mapping_of(g, "loo_px", float)
     degeneracy = _read_records(g, "degeneracy", Degeneracy, {"code": str, "subject": str, "message": str})
+    flagged = _read_flags(g) if g.has("flagged_captures") else ()
     g.done()
-    return Diagnostics(warnings, skipped, outliers, chi2, factors, loo, degeneracy)
+    return Diagnostics(warnings, skipped, outliers, chi2, factors, loo, degeneracy, flagged)
+
+
+def _read_flags(g: Fields) -> tuple[FlaggedCapture, ...]:
+    items = _read_list(g, "flagged_captures")
+    out = []
+    for i in range(len(items)):
+        e = _entry(items, i, g, "flagged_captures")
+        out.append(FlaggedCapture(e.req("capture", identifier), e.req("camera", str), e.req("code", str),
+                                  e.req("message", str), e.req("n_detections", int), e.opt("chi2", float),
+                                  e.opt("dof", int), e.opt("p_value", float), e.opt("margin_chi2", float)))
+        e.done()
+    return tuple(out)
 
 
 def _read_joint(f: Fields) -> JointDetails:

@@ -31,8 +31,8 @@ from ..geometry.pantilt import CHAIN_COMPONENTS, PanTiltChain
 from ..geometry.pose import deviation_dict, invert, mean_pose, rot_y, rot_z, transform_points
 from ..model.calibration import REGISTRATION_COMPONENTS, Calibration, CameraResult, CaptureResult, ChainCovariance
 from ..model.details import (CalibrationDetails, CameraDetails, CameraFit, CaptureDetails, Degeneracy,
-                             DetectionDetails, Diagnostics, FiducialFit, ImageDetails, JointDetails, Outlier,
-                             ScanDetails, SkippedImage, TargetDetails)
+                             DetectionDetails, Diagnostics, FiducialFit, FlaggedCapture, ImageDetails, JointDetails,
+                             Outlier, ScanDetails, SkippedImage, TargetDetails)
 from .observe import BodyTargets, CaptureObservation, ObserveOptions, detector_targets, observe, observe_capture
 
 ANGLE_SIGMA_RAD = {True: 0.0005, False: 0.002}
@@ -103,6 +103,7 @@ def calibrate(session, progress: Callable[[str], None] | None = None) -> Calibra
     res, problem = _second_pass(session, images, targets, problem, res, log)
     res, problem, factors = _variance_factors(problem, res, log.note)
     log.note(f"joint: chi2/dof {res.chi2_reduced:.2f}, {len(res.outliers)} outliers, {res.time_s:.2f} s")
+    _report_flags(res, log)
     degeneracy, loo = _diagnose(problem, res, log)
     calibration = calibration_from_solution(session.robot, side.registration, problem, res)
     diagnostics = _diagnostics(log, images, targets, problem, res, factors, degeneracy, loo)
@@ -434,6 +435,15 @@ def _second_pass(session, images: list[_Image], targets: BodyTargets, problem, r
 
 # --- 5. variance factors, 6. diagnostics -------------------------------------------------------------------------
 
+def _report_flags(res, log: _Log) -> None:
+    """Captures the joint solve left out (ambiguous, no supporting detection, or failing the leave-one-capture-out
+    test; issue 18): a log line and a warning each (the details mark their images "flagged", the result omits
+    them)."""
+    for f in res.flags:
+        log.note(f"{f.capture}/{f.camera}: left out ({f.code})")
+        log.warnings.append(f.message)
+
+
 def _variance_factors(problem, res, note):
     """A posteriori variance factor per camera (variance component estimation): when a camera's whitened residuals
     show its detection covariances are optimistic (chi2 per degree of freedom > VARIANCE_FACTOR_MIN), they are
@@ -512,6 +522,8 @@ def calibration_from_solution(robot, reg, problem, res) -> Calibration:
     for cid, cams in res.captures.items():
         out = {}
         for cam, cp in cams.items():
+            if cp.flag is not None:
+                continue
             est = cp.own or cp.joint
             cov = _with_registration(est.T_body_cam, est.cov, reg)
             out[cam] = CaptureResult(est.T_body_cam, _sigma_dict(np.sqrt(np.diag(cov))),
@@ -541,14 +553,18 @@ def _camera_details(robot) -> dict[str, CameraDetails]:
             for n, c in robot.cameras.items()}
 
 
-def _image_details(im: _Image, ids, residuals: dict, fit: dict | None) -> ImageDetails:
-    """One image's entry: its detections (with the targets they were matched to), residuals and joint fit."""
+def _image_details(im: _Image, ids, residuals: dict, fit: dict | None, flag=None) -> ImageDetails:
+    """One image's entry: its detections (with the targets they were matched to), residuals and joint fit;
+    ``flag`` : the joint solve's CaptureFlag when it left the image out (status "flagged", its message the reason)."""
     target_of = {p: ids[t] for p, t in im.pairs} if im.used else {}
     points = im.observation.points if im.observation is not None else ()
     dets = tuple(DetectionDetails(p.uv, p.sigma_px, p.kind, target_of.get(k)) for k, p in enumerate(points))
     fit = fit or {}
-    return ImageDetails(str(im.path), "ok" if im.used else "skipped", im.reason, dets, fit.get("reprojected", {}),
-                        residuals, fit.get("rms_px"), fit.get("T_body_cam"))
+    status, reason = ("ok", None) if im.used else ("skipped", im.reason)
+    if im.used and flag is not None:
+        status, reason = "flagged", flag.message
+    return ImageDetails(str(im.path), status, reason, dets, fit.get("reprojected", {}), residuals,
+                        fit.get("rms_px"), fit.get("T_body_cam"))
 
 
 def _joint_fit(robot, res, ids) -> dict:
@@ -560,7 +576,8 @@ def _joint_fit(robot, res, ids) -> dict:
             camera = robot.cameras[cam].intrinsics
             uv = camera.project(transform_points(invert(T), res.targets_body))
             out[(cid, cam)] = {"reprojected": {ids[i]: uv[i].copy() for i in np.flatnonzero(camera.in_image(uv))},
-                               "rms_px": float(cp.rms_px), "T_body_cam": T}
+                               "rms_px": float(cp.rms_px) if np.isfinite(cp.rms_px) else None,  # None: flagged
+                               "T_body_cam": T}
     return out
 
 
@@ -570,16 +587,18 @@ def _capture_details(session, images: list[_Image], problem, res, ids) -> dict[s
         residuals.setdefault((o.capture, o.camera), {})[ids[o.target]] = res.residuals_px[k].copy()
     fits = _joint_fit(session.robot, res, ids)
     by_key = {(im.capture, im.camera): im for im in images}
+    flags = {(f.capture, f.camera): f for f in res.flags}
     return {cap.id: CaptureDetails(
         pan_tilt={p: (float(a[0]), float(a[1])) for p, a in cap.pan_tilt.items()},
         cameras={cam: _image_details(by_key[(cap.id, cam)], ids, residuals.get((cap.id, cam), {}),
-                                     fits.get((cap.id, cam))) for cam in cap.images})
+                                     fits.get((cap.id, cam)), flags.get((cap.id, cam))) for cam in cap.images})
         for cap in session.captures}
 
 
 def _diagnostics(log: _Log, images: list[_Image], targets: BodyTargets, problem, res, factors, degeneracy, loo
                  ) -> Diagnostics:
-    """Warnings, skipped images, outliers, the fit's chi2, variance factors, leave-one-out errors, degeneracy."""
+    """Warnings, skipped images, outliers, the fit's chi2, variance factors, leave-one-out errors, degeneracy, the
+    captures the joint solve left out."""
     obs = problem.observations
     return Diagnostics(
         warnings=tuple(log.warnings),
@@ -588,7 +607,9 @@ def _diagnostics(log: _Log, images: list[_Image], targets: BodyTargets, problem,
                                float(np.hypot(*res.residuals_px[i]))) for i in res.outliers),
         chi2_reduced=float(res.chi2_reduced), variance_factors={c: float(f) for c, f in factors.items()},
         loo_px={targets.ids[p.target]: float(p.rms_px) for p in loo},
-        degeneracy=tuple(Degeneracy(w.code, w.subject, w.message) for w in degeneracy))
+        degeneracy=tuple(Degeneracy(w.code, w.subject, w.message) for w in degeneracy),
+        flagged_captures=tuple(FlaggedCapture(f.capture, f.camera, f.code, f.message, int(f.n_detections), f.chi2,
+                                              f.dof, f.p_value, f.margin_chi2) for f in res.flags))
 
 
 def _details(session, side, targets: BodyTargets, images, problem, res, diagnostics: Diagnostics
