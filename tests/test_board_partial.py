@@ -121,3 +121,15 @@ def test_cli_on_8bit_agc_thermal_frames(tmp_path, capsys):
     print(text)
     assert rc == 0 and "plausibility: passed" in text and out.exists()
     assert "views used, 0 rejected" in text
+
+
+def test_saddle_fit_with_windows_wider_than_remap_takes():
+    # a corner far from every other one asks for a disc wider than cv2.remap's 32767-column maps: sampled in slices
+    from lasercal.image.corner_refine import saddle_quadratic
+    img = np.zeros((400, 400), np.float32)
+    img[:200, :200] = img[200:, 200:] = 255.0
+    uv = np.array([[200.3, 199.6]])
+    near = saddle_quadratic(cv2.GaussianBlur(img, (0, 0), 1.0), uv, 20.0)
+    wide = saddle_quadratic(cv2.GaussianBlur(img, (0, 0), 1.0), uv, 95.0)   # (2*95+1)^2 = 36481 samples
+    assert np.all(np.isfinite(near)) and np.all(np.isfinite(wide))
+    assert np.allclose(near, [[199.5, 199.5]], atol=0.05) and np.allclose(wide, near, atol=0.05)

@@ -160,6 +160,48 @@ def test_boofcv_stereo_against_reference(tmp_path, realdata):
     fs.release()
 
 
+def _exit_2_or_right(rc, res, err, out, ref, label):
+    """The acceptance rule for a wrong board spec: one ``error:`` line, exit 2 and nothing written, or a calibration
+    that is right (within the reference's tolerances); never a traceback, never a wrong calibration with exit 0."""
+    print(f"{label}: exit {rc}; {err.strip()[-300:]}")
+    if rc == 0:
+        _within_reference(_camera_values(res["camera_info"]), ref, label)
+        return
+    assert rc == 2 and err.startswith("error: ") and len(err.strip().splitlines()) == 1, err
+    assert not out.exists()
+
+
+def test_scrambled_sb_grid_of_a_smaller_spec_is_rejected_not_a_crash(tmp_path, realdata):
+    # findChessboardCornersSB returns 3x6 "corners" on this 4x6 board with one at x = 964 px in a 640 px image;
+    # its saddle-fit window (a quarter of the 585 px to its nearest neighbour) once crashed cv2.remap
+    image = realdata("visible_mono_boofcv") / "chess" / "frame07.jpg"
+    out = tmp_path / "x.yaml"
+    rc, _, err = _cli_json(["intrinsics", str(image), "--board", "chessboard:3x6:0.03", "--out", str(out),
+                            "--quiet"])
+    print(err)
+    assert rc == 2 and err.startswith("error: ") and len(err.strip().splitlines()) == 1
+    assert "outside the 640x480 image" in err and "scrambled grid" in err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("spec, frames", [
+    ("3x6", "all"),            # fewer corners than the board: every view rejected
+    ("4x5", "all"),            # one row fewer: the board continues past the grid
+    ("6x4", "all"),            # columns and rows swapped: the same board turned, the same intrinsics
+    ("5x6", "frame0[1-7]"),    # a column more than the board has: partial grids, too few views to trust
+])
+def test_wrong_board_specs_on_real_views(tmp_path, realdata, spec, frames):
+    folder = realdata("visible_mono_boofcv") / "chess"
+    ref = _boofcv_pinhole(yaml.safe_load((folder / "intrinsic.yaml").read_text()))
+    images = sorted(folder.glob("frame*.jpg" if frames == "all" else f"{frames}.jpg"))
+    out = tmp_path / "c.yaml"
+    rc, res, err = _cli_json(["intrinsics", *map(str, images), "--board", f"chessboard:{spec}:0.03", "--out",
+                              str(out), "--zero-tangent", "--fix-k3", "--json", "--quiet"])
+    _exit_2_or_right(rc, res, err, out, ref, f"{spec} on {len(images)} views")
+    if spec == "6x4":
+        assert rc == 0 and res["n_views"] == 13
+
+
 # --- OpenCV's sample views -------------------------------------------------------------------------------------------
 
 def test_opencv_sample_views(tmp_path):

@@ -95,7 +95,10 @@ def find_chessboard(gray: np.ndarray, board, refine_gray: np.ndarray | None = No
     reasons = []
     if use_opencv:
         whole = find_whole_board(img, board, use_sb=use_sb)
-        if whole is not None:
+        outside = _corners_outside(whole[0], img.shape) if whole is not None else ""
+        if outside:
+            reasons.append(f"{whole[1]}: {outside}")
+        elif whole is not None:
             uv, method = whole
             ij = grid_positions(board)
             found = _refined_and_checked(refine, uv, ij, True, method, board, prune=False)
@@ -112,6 +115,19 @@ def find_chessboard(gray: np.ndarray, board, refine_gray: np.ndarray | None = No
         if found.reason:
             reasons.append(found.reason)
     return ChessboardFind(None, None, reason="; ".join(r for r in reasons if r) or "board not found")
+
+
+def _corners_outside(uv: np.ndarray, shape) -> str:
+    """Why a detector's corners ``uv`` (N, 2) px cannot be the board's image in an image of ``shape`` (H, W): some lie
+    outside the image (findChessboardCornersSB returns such scrambled grids on a wrong spec); "" when all are in."""
+    h, w = shape[:2]
+    out = ~(np.all(np.isfinite(uv), axis=1) & (uv[:, 0] >= -0.5) & (uv[:, 0] <= w - 0.5) & (uv[:, 1] >= -0.5)
+            & (uv[:, 1] <= h - 0.5))
+    if not out.any():
+        return ""
+    k = int(np.argmax(out))
+    return (f"{int(out.sum())} of {len(uv)} corners outside the {w}x{h} image (e.g. at ({uv[k, 0]:.0f}, "
+            f"{uv[k, 1]:.0f}) px): a scrambled grid")
 
 
 def find_whole_board(img: np.ndarray, board, use_sb: bool = True):

@@ -41,6 +41,13 @@ SADDLE_RADIUS_FRACTION = 0.25
 MIN_WINDOW_PX = 2
 MAX_WINDOW_PX = 15
 
+MAX_SADDLE_RADIUS_PX = 60.0
+"""Largest saddle-fit radius, px (squares of 240 px and more): a wider disc adds nothing to a corner's position, and
+a corner far from every other one (a scrambled grid) would otherwise ask for a disc wider than the image."""
+
+REMAP_MAX_COLUMNS = 16384
+"""Samples per cv2.remap call along one row of the sample map (OpenCV asserts its maps are under 32767 wide)."""
+
 
 @dataclass(frozen=True)
 class Refined:
@@ -68,7 +75,8 @@ def refine_corners(gray: np.ndarray, uv: np.ndarray, ij: np.ndarray, detector_la
         cands[f"cornerSubPix {frac:g}"] = subpix(img8, uv, np.clip(np.round(frac * spacing), MIN_WINDOW_PX,
                                                                      MAX_WINDOW_PX))
     f = img8.astype(np.float32)
-    cands["saddle fit"] = saddle_quadratic(f, uv, np.maximum(SADDLE_RADIUS_FRACTION * spacing, 2.0))
+    cands["saddle fit"] = saddle_quadratic(f, uv, np.clip(SADDLE_RADIUS_FRACTION * spacing, 2.0,
+                                                          MAX_SADDLE_RADIUS_PX))
     scores = {}
     for name, c in cands.items():
         ok = np.all(np.isfinite(c), axis=1) & (np.linalg.norm(c - uv, axis=1) < 0.5 * spacing)
@@ -134,7 +142,7 @@ def saddle_quadratic(f: np.ndarray, uv: np.ndarray, radii, iterations: int = 3) 
             mx = (q[:, 0:1] + dx[None, :]).astype(np.float32)
             my = (q[:, 1:2] + dy[None, :]).astype(np.float32)
             alive &= (q[:, 0] - R >= 0) & (q[:, 1] - R >= 0) & (q[:, 0] + R <= w - 1) & (q[:, 1] + R <= h - 1)
-            vals = cv2.remap(g, mx, my, cv2.INTER_LINEAR).astype(np.float64)          # (K, P)
+            vals = _remap_rows(g, mx, my)                                              # (K, P)
             AtWb = (wgt * vals) @ A                                                    # (K, 6)
             try:
                 coef = np.linalg.solve(AtWA, AtWb[..., None])[..., 0]
@@ -153,6 +161,18 @@ def saddle_quadratic(f: np.ndarray, uv: np.ndarray, radii, iterations: int = 3) 
         q = q + [x0, y0]
         alive &= np.hypot(*(q - uv[sel]).T) <= r
         out[sel[alive]] = q[alive]
+    return out
+
+
+def _remap_rows(g: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray:
+    """Bilinear samples of ``g`` at (mx, my) (K, P) float32 px, as float64, in slices of REMAP_MAX_COLUMNS columns
+    and rows (OpenCV's remap takes maps under 32767 on a side)."""
+    out = np.empty(mx.shape, np.float64)
+    step = REMAP_MAX_COLUMNS
+    for r0 in range(0, mx.shape[0], step):
+        for c0 in range(0, mx.shape[1], step):
+            sl = np.s_[r0:r0 + step, c0:c0 + step]
+            out[sl] = cv2.remap(g, np.ascontiguousarray(mx[sl]), np.ascontiguousarray(my[sl]), cv2.INTER_LINEAR)
     return out
 
 
