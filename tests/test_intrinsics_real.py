@@ -204,7 +204,25 @@ def test_wrong_board_specs_on_real_views(tmp_path, realdata, spec, frames):
 
 # --- OpenCV's sample views -------------------------------------------------------------------------------------------
 
+def _opencv_order(view, reference):
+    """(54, 2) lasercal corners of one view in OpenCV's order (row-major over the 9x6 grid), of the board's two
+    symmetric labellings the one nearer ``reference`` (54, 2)."""
+    uv, ob = view.image_points.reshape(-1, 2), view.object_points.reshape(-1, 3)
+    order = np.lexsort((np.round(ob[:, 0] / 0.025), np.round(ob[:, 1] / 0.025)))
+    return min((uv[order], uv[order][::-1]), key=lambda a: np.abs(a - reference).mean())
+
+
 def test_opencv_sample_views(tmp_path):
+    """The tutorial's published values (fx 535.9, cx 342.3, cy 235.6) are reproduced by its own procedure
+    (findChessboardCorners, cornerSubPix with an (11, 11) window, calibrateCamera with default flags). lasercal
+    lands ~3 px lower in fx and ~1.3 px lower in cy because the tutorial's window moves 12 of its 702 corners by
+    more than 1 px (up to 6.3 px in left02, 3.4 px in left13: the 23 px window reaches a neighbouring corner);
+    with those corners replaced by lasercal's the tutorial's calibration lands within 1 px of lasercal's and its
+    RMS halves. So the test checks that explanation, and lasercal against the same OpenCV pipeline at a window
+    that stays inside the corner's four squares (5 px), rather than against the published numbers."""
+    from lasercal.image.board_views import DetectionAids, find_views
+    from lasercal.image.boards import parse_board
+
     try:
         folder = opencv_samples.ensure_opencv_samples()
     except opencv_samples.SamplesUnavailable as exc:
@@ -216,7 +234,10 @@ def test_opencv_sample_views(tmp_path):
     assert res["n_views"] == 13 and not res["rejected"]
     ours = _camera_values(res["camera_info"])
 
-    def opencv(half_window):
+    def values(K):
+        return {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]}
+
+    def opencv_corners(half_window):
         corners = []
         for f in files:
             g = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
@@ -224,19 +245,37 @@ def test_opencv_sample_views(tmp_path):
             assert ok, f
             criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 0.001)
             corners.append(cv2.cornerSubPix(g, c, (half_window, half_window), (-1, -1), criteria).reshape(-1, 2))
-        rms, K, _, per_view = _opencv_calibration(corners, (9, 6), 0.025, (640, 480))
-        return rms, {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]}, per_view
+        return np.array(corners, np.float64)
 
-    rms_t, tutorial, per_view_t = opencv(11)
-    rms_5, fitted, _ = opencv(5)
+    tut_corners = opencv_corners(11)
+    rms_t, K_t, _, per_view_t = _opencv_calibration(tut_corners, (9, 6), 0.025, (640, 480))
+    rms_5, K_5, _, _ = _opencv_calibration(opencv_corners(5), (9, 6), 0.025, (640, 480))
+    tutorial, fitted = values(K_t), values(K_5)
+    finds = find_views(files, parse_board("chessboard:9x6:0.025"), DetectionAids(), jobs=1)
+    ours_corners = np.array([_opencv_order(fd.view, t) for fd, t in zip(finds, tut_corners)])
+    offset = np.linalg.norm(tut_corners - ours_corners, axis=2)                     # (13, 54) px
+    misplaced = offset > 1.0
+    repaired = np.where(misplaced[..., None], ours_corners, tut_corners)
+    rms_r, K_r, _, _ = _opencv_calibration(repaired, (9, 6), 0.025, (640, 480))
+    rms_o, K_o, _, _ = _opencv_calibration(ours_corners, (9, 6), 0.025, (640, 480))
     print(f"lasercal: RMS {res['rms_px']:.3f} px, " + ", ".join(f"{k} {v:.2f}" for k, v in ours.items()))
     print(f"tutorial procedure (11 px window): RMS {rms_t:.3f} px, worst view {per_view_t.max():.2f} px, "
           + ", ".join(f"{k} {v:.2f}" for k, v in tutorial.items()))
-    print(f"same with a 5 px window: RMS {rms_5:.3f} px, " + ", ".join(f"{k} {v:.2f}" for k, v in fitted.items()))
     print("lasercal - published tutorial values: " + ", ".join(
         f"{k} {ours[k] - v:+.2f}" for k, v in opencv_samples.TUTORIAL_CAMERA.items()))
+    print("per view |11 px window - lasercal| mean / max px: " + ", ".join(
+        f"{n[:-4]} {o.mean():.2f}/{o.max():.2f}" for n, o in zip(opencv_samples.NAMES, offset)))
+    print(f"tutorial with its {int(misplaced.sum())} corners > 1 px off replaced: RMS {rms_r:.3f} px, "
+          + ", ".join(f"{k} {v:.2f}" for k, v in values(K_r).items()))
+    print(f"same with a 5 px window: RMS {rms_5:.3f} px, " + ", ".join(f"{k} {v:.2f}" for k, v in fitted.items()))
     for k, v in opencv_samples.TUTORIAL_CAMERA.items():     # the published reference, reproduced
         assert abs(tutorial[k] - v) <= 0.5, k
-    assert per_view_t.max() > 1.0 > 0.3 > res["rms_px"]      # its corners: a view above 1 px; ours all below
+    # the difference is a few misplaced tutorial corners: replacing them moves the tutorial's result onto ours
+    assert 0 < misplaced.sum() <= 20 and np.median(offset) < 0.15
+    assert rms_r < 0.5 * rms_t
+    for k, v in values(K_r).items():
+        assert abs(v - ours[k]) <= 1.0, k
+    # lasercal's corners fit better with the same model and flags, and agree with a window inside the squares
+    assert rms_o < 0.5 * rms_t and res["rms_px"] < 0.3
     for k in ours:
         assert abs(ours[k] - fitted[k]) <= 1.0, k
