@@ -19,6 +19,7 @@ from lasercal.model import load_robot
 from lasercal.sim.pantilt import PanTiltOptions
 from lasercal.sim.session import SimOptions, simulate_session
 from simhelpers import thermal_robot
+from test_thermal_8bit import PLANTED, agc_8bit, plant_overconfident
 
 pytestmark = pytest.mark.slow   # a calibration session and power-up sessions are simulated and calibrated
 
@@ -138,3 +139,24 @@ def test_use_session_scan_says_so_and_checks(data, capsys, tmp_path):
     captured = capsys.readouterr()
     assert rc == 1 and "DRIFT" in captured.out and "targets from the session scan" in captured.out
     assert "--use-session-scan; slower" in captured.err
+
+
+def test_8bit_thermal_frames_and_an_implausible_detection(data, capsys, tmp_path, monkeypatch):
+    """The power-up check on 8-bit AGC thermal frames finds the same 4 mrad shift as on 16-bit counts, and an
+    implausible detection planted in every image is dropped with its reason (in the per-image status), not used."""
+    import cv2
+    s = tmp_path / "pu8"
+    shutil.copytree(data["shifted"], s)
+    for p in sorted((s / "images" / "thermal").glob("*.png")):
+        img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+        assert img.dtype == np.uint16 and cv2.imwrite(str(p), agc_8bit(img))
+    assert cv2.imread(str(p), cv2.IMREAD_UNCHANGED).dtype == np.uint8
+    rc16, counts = run_json(capsys, data["shifted"], "--calibration", data["cal"])
+    plant_overconfident(monkeypatch)
+    rc, agc = run_json(capsys, s, "--calibration", data["cal"])
+    pan, pan16 = agc["pan_tilts"]["ptu"]["pan_offset_rad"], counts["pan_tilts"]["ptu"]["pan_offset_rad"]
+    statuses = [t for cams in agc["captures"].values() for t in cams.values()]
+    print(f"8-bit: pan offset {pan * 1e3:.4f} mrad (16-bit {pan16 * 1e3:.4f}); {statuses[0]}")
+    assert rc == rc16 == 1 and agc["status"] == "drift"
+    assert abs(pan - SHIFT_RAD) < 0.0003 and abs(pan - pan16) < 0.0002
+    assert statuses and all("dropped:" in t and PLANTED in t for t in statuses)

@@ -92,3 +92,25 @@ def test_detector_targets_from_the_session(demo):
     session, _, _ = demo
     d = detector_targets(session)
     assert d.kinds == tuple(d.sizes_m) and all(v > 0 for v in d.sizes_m.values())
+
+
+def test_detection_problem_names_why_a_detection_is_dropped():
+    from lasercal.geometry.camera import CameraModel
+    from lasercal.image.detect import Detection
+    from lasercal.pipeline.observe import detection_problem
+
+    cam = CameraModel(320, 240, np.array([[500.0, 0, 160], [0, 500, 120], [0, 0, 1]]), np.zeros(5))
+    good = Detection(np.array([100.0, 80.0]), np.eye(2) * 0.02 ** 2, "circle", 6.0, 10.0, target_id="T1")
+    assert detection_problem(good, cam, 6.5) == ""
+    cases = {
+        "rejected by the detector (saturated)": dict(flags=("saturated",)),
+        "degenerate fit": dict(cov=np.array([[1e-4, 2e-4], [2e-4, 1e-4]])),
+        "outside the 320x240 image": dict(uv=np.array([330.0, 80.0])),
+        "over-confident": dict(cov=np.eye(2) * 1e-10),
+        "centre not located": dict(cov=np.eye(2) * 16.0),
+        "not that target": dict(radius_px=20.0),
+    }
+    from dataclasses import replace
+    for why, change in cases.items():
+        assert why in detection_problem(replace(good, **change), cam, 6.5), why
+    assert detection_problem(replace(good, radius_px=20.0), cam, None) == ""     # no prediction: no size check

@@ -32,6 +32,29 @@ def agc_8bit(counts: np.ndarray, percentiles=(0.5, 99.5)) -> np.ndarray:
     return np.clip(np.round((counts.astype(np.float64) - lo) * (255.0 / (hi - lo))), 0, 255).astype(np.uint8)
 
 
+PLANTED = "over-confident"
+"""The reason :func:`lasercal.pipeline.observe.detection_problem` gives a planted detection (see below)."""
+
+
+def plant_overconfident(monkeypatch):
+    """Make the detector also return, beside each image's first target, a copy 2 px away claiming a 1e-5 px sigma
+    (a fit no real target gives): calibrate and check must drop it with its reason and be unchanged otherwise."""
+    from dataclasses import replace
+
+    import lasercal.image.detect as detect
+
+    real = detect.detect_targets
+
+    def planted(*args, **kwargs):
+        found = real(*args, **kwargs)
+        first = next((d for d in found if d.usable and d.target_id is not None), None)
+        if first is not None:
+            found = found + [replace(first, uv=first.uv + [2.0, 0.0], cov=np.eye(2) * 1e-10, score=-1.0)]
+        return found
+
+    monkeypatch.setattr(detect, "detect_targets", planted)
+
+
 def _detections(depth: int):
     from tests.test_image_detect import _expected
 
@@ -70,9 +93,10 @@ def test_8bit_agc_thermal_targets_detected_like_16bit():
 
 
 @pytest.mark.slow
-def test_calibrate_with_8bit_thermal_frames(tmp_path):
+def test_calibrate_with_8bit_thermal_frames(tmp_path, monkeypatch):
     """``lasercal calibrate`` on the demo with its thermal frames as 8-bit AGC video: each thermal capture's pose
-    within 4 of its sigmas of the truth, as with the 16-bit frames (tests/test_calibrate.py)."""
+    within 4 of its sigmas of the truth, as with the 16-bit frames (tests/test_calibrate.py); an implausible
+    detection planted in every image is dropped with its reason (in calibration.log), never used."""
     from lasercal.cli import main
     from lasercal.model import load_calibration
 
@@ -84,7 +108,12 @@ def test_calibrate_with_8bit_thermal_frames(tmp_path):
     for p in sorted((session / "images" / "thermal").glob("*.png")):
         img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
         assert cv2.imwrite(str(p), agc_8bit(img))
+    plant_overconfident(monkeypatch)
     assert main(["calibrate", str(session), "--out", str(tmp_path / "out"), "--quiet", "--no-report"]) == 0
+    log = (tmp_path / "out" / "calibration.log").read_text()
+    dropped = [line for line in log.splitlines() if "dropped:" in line]
+    print("\n".join(dropped[:3]))
+    assert dropped and all(PLANTED in line for line in dropped)
     cal = load_calibration(tmp_path / "out" / "calibration.yaml")
     truth = yaml.safe_load((DEMO / "truth.yaml").read_text())
     worst, n = 0.0, 0

@@ -421,6 +421,8 @@ def _second_pass(session, images: list[_Image], targets: BodyTargets, problem, r
         pairs = obs.predicted_pairs()
         if not _distinct_enough(pairs):
             continue
+        for d in obs.dropped:
+            log.note(f"{im.capture}/{im.camera}: second pass: {d}")
         im.observation, im.pairs, im.reason, im.few_points = obs, pairs, None, False
         added += im.observations()
         log.note(f"{im.capture}/{im.camera}: second pass from the solved chain: {len(pairs)} matched")

@@ -176,8 +176,12 @@ def _observe(session, calibration, targets: BodyTargets, say):
                              for p, t in pairs]
             captures[cap.id][cam] = (f"{len(pairs)} picked targets" if cam in cap.picks
                                      else f"{len(pairs)} targets of {obs.n_predicted} predicted")
+            if obs.dropped:
+                captures[cap.id][cam] += "; " + "; ".join(obs.dropped)
             for w in obs.warnings:
                 say(w)
+            for d in obs.dropped:
+                say(f"{cap.id}/{cam}: {d}")
             mounts[cam] = mount
             if mount != "body":
                 angles.setdefault(cap.id, {})[mount] = tuple(pan_tilt)

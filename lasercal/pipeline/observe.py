@@ -5,8 +5,10 @@
 1. predict the targets in the image from a given camera pose ``T_body_cam`` (:func:`expected_targets`);
 2. read the image and check its size against the intrinsics;
 3. detect the targets near their predictions (and, when asked and too few are found there, in the whole image);
-4. keep the valid detections (:func:`valid_detection`, the one definition: a finite centre and a symmetric
-   positive-definite covariance);
+4. keep the plausible detections (:func:`detection_problem`: the detector's own rejections, a finite centre
+   inside the image with a symmetric positive-definite covariance (:func:`valid_detection`), a sigma neither
+   below :data:`MIN_DETECTION_SIGMA_PX` nor beyond a fraction of the target's image, and an image size near the
+   prediction's); the others are dropped with their reason (``CaptureObservation.dropped``), never trusted;
 5. associate them with target indices: the detector's association with the predictions (its ``target_id``), and,
    when there are enough detections, the PnP match against the scan targets
    (:func:`lasercal.solve.correspond.match_detections`, called only here).
@@ -42,6 +44,14 @@ PREDICTION_MARGIN = 0.1
 only good to a few degrees, so a target predicted just outside may be inside)."""
 MIN_RANGE_M = 0.5
 """Targets nearer than this in front of the camera are not predicted (behind it or at the lens: no image)."""
+MIN_DETECTION_SIGMA_PX = 1e-3
+"""A detection claiming a smaller centre sigma is over-confident (8-bit quantisation alone gives ~0.005 px on a
+target of a few pixels' radius): it would outweigh every other point in the joint fit."""
+MAX_DETECTION_SIGMA_FRACTION = 0.5
+"""A centre sigma above this fraction of the target's image radius means the fit did not locate the centre."""
+MAX_SIZE_RATIO = 2.0
+"""A detection associated with a prediction whose image radius differs from the predicted one by more than this
+factor is not that target (the nominal pose is good to a few cm at metres: a few percent in size)."""
 
 
 # --- inputs ----------------------------------------------------------------------------------------------------------
@@ -136,7 +146,8 @@ class CaptureObservation:
     n_predicted : targets predicted in view; points : the valid image points, in order;
     match : the PnP match of ``points`` to the targets (MatchResult; for picks, their PnP with method "picked"), or
     None (too few points, or it failed);
-    notes : what happened on the way (whole-image fallback, a failed match), for the log
+    notes : what happened on the way (whole-image fallback, a failed match, dropped detections), for the log
+    dropped : the detections dropped as implausible, "kind id at (u, v) px dropped: reason"
     """
 
     capture: str
@@ -149,6 +160,8 @@ class CaptureObservation:
     notes: tuple[str, ...] = ()
     warnings: tuple[str, ...] = ()
     """things the user should fix that did not stop the observation (a pick with an unknown id, say)"""
+    dropped: tuple[str, ...] = ()
+    """detections that failed :func:`detection_problem`, each with its reason (also in ``notes``)"""
 
     @property
     def verified(self) -> bool:
@@ -175,6 +188,31 @@ def valid_detection(uv, cov) -> bool:
     except np.linalg.LinAlgError:
         return False
     return True
+
+
+def detection_problem(d, camera, expected_radius_px: float | None = None) -> str:
+    """Why detection ``d`` (:class:`lasercal.image.detect.Detection`) must not be trusted, or "" when it is
+    plausible (module docstring, step 4). ``expected_radius_px``: the predicted image radius of the target the
+    detector associated it with (None: not associated)."""
+    if not d.usable:
+        return "rejected by the detector (" + ", ".join(f for f in d.flags if f in d.REJECT) + ")"
+    if not valid_detection(d.uv, d.cov):
+        return "degenerate fit (non-finite centre or covariance not positive definite)"
+    u, v = np.asarray(d.uv, float)
+    if not (-0.5 <= u <= camera.width - 0.5 and -0.5 <= v <= camera.height - 0.5):
+        return f"centre ({u:.1f}, {v:.1f}) px outside the {camera.width}x{camera.height} image"
+    sigma = float(np.sqrt(np.linalg.eigvalsh(np.asarray(d.cov, float)).max()))
+    if sigma < MIN_DETECTION_SIGMA_PX:
+        return f"sigma {sigma:.1e} px below {MIN_DETECTION_SIGMA_PX:g} px (an over-confident fit)"
+    if np.isfinite(d.radius_px) and d.radius_px > 0 and sigma > MAX_DETECTION_SIGMA_FRACTION * d.radius_px:
+        return (f"sigma {sigma:.2f} px above {MAX_DETECTION_SIGMA_FRACTION:g} of its {d.radius_px:.1f} px radius "
+                "(centre not located)")
+    if expected_radius_px and np.isfinite(d.radius_px) and d.radius_px > 0:
+        ratio = d.radius_px / expected_radius_px
+        if not 1 / MAX_SIZE_RATIO <= ratio <= MAX_SIZE_RATIO:
+            return (f"radius {d.radius_px:.1f} px against {expected_radius_px:.1f} px predicted for target "
+                    f"{d.target_id} (not that target)")
+    return ""
 
 
 def expected_targets(camera, T_body_cam, targets: BodyTargets, sizes_m: dict) -> list:
@@ -206,12 +244,26 @@ def _read_checked(path, spec) -> np.ndarray:
     return img
 
 
-def _detect(img, spec, detector: DetectorTargets, expected=None, gate_px=None) -> list:
+def _detect(img, spec, detector: DetectorTargets, expected=None, gate_px=None) -> tuple[list, list]:
+    """(plausible detections, reasons of the dropped ones: "kind at (u, v): why"). Candidates the detector matched
+    to no prediction ("unexpected": other blobs in the scene) are not targets and are not listed."""
     from ..image.detect import detect_targets
 
     found = detect_targets(img, spec.intrinsics, spec.modality, detector.kinds, detector.sizes_m, expected=expected,
-                           search_radius_px=gate_px)
-    return [d for d in found if d.usable and valid_detection(d.uv, d.cov)]
+                           search_radius_px=gate_px, keep_rejected=True)
+    radius = {e.target_id: e.radius_px for e in (expected or ())}
+    kept, dropped = [], []
+    for d in found:
+        if "unexpected" in d.flags:
+            continue
+        why = detection_problem(d, spec.intrinsics, radius.get(d.target_id))
+        if not why:
+            kept.append(d)
+        elif d.usable or d.target_id is not None:      # the detector's own rejections of strays stay unlisted
+            where = np.asarray(d.uv, float)
+            dropped.append(f"{d.kind} {d.target_id or ''} at ({where[0]:.1f}, {where[1]:.1f}) px dropped: {why}"
+                           .replace("  ", " "))
+    return kept, dropped
 
 
 def _match(points, targets: BodyTargets, spec, T_body_cam, min_matches: int):
@@ -245,13 +297,13 @@ def observe_capture(capture: str, spec, image_path, T_body_cam: np.ndarray, targ
     img = _read_checked(image_path, spec)
     expected = expected_targets(camera, T_body_cam, targets, detector.sizes_m)
     gate_px = 0.5 * (camera.fx + camera.fy) * options.search_rad
-    dets = _detect(img, spec, detector, expected, gate_px)
+    dets, dropped = _detect(img, spec, detector, expected, gate_px)
     notes = []
     if options.whole_image_fallback and options.min_matches is not None and len(dets) < options.min_matches:
-        blind = _detect(img, spec, detector)
+        blind, blind_dropped = _detect(img, spec, detector)
         if len(blind) > len(dets):
             notes.append(f"{len(dets)} found near the predictions, {len(blind)} in the whole image: matching those")
-            dets = blind
+            dets, dropped = blind, blind_dropped
     index = targets.index()
     points = tuple(ImagePoint(np.asarray(d.uv, float), np.asarray(d.cov, float), d.kind, "detected",
                               index.get(d.target_id)) for d in dets)
@@ -262,7 +314,7 @@ def observe_capture(capture: str, spec, image_path, T_body_cam: np.ndarray, targ
         except DegenerateError as exc:
             notes.append(f"PnP matching failed ({exc}); using the predictions")
     return CaptureObservation(capture, spec.name, Path(image_path), np.asarray(T_body_cam, float), len(expected),
-                              points, match, tuple(notes))
+                              points, match, tuple(notes) + tuple(dropped), dropped=tuple(dropped))
 
 
 # --- picked image points -------------------------------------------------------------------------------------------
