@@ -288,3 +288,57 @@ def test_std_matches_own_jacobian_and_equidistant_runs():
     rf = calibrate(_synthetic_views(20, rng, camera=fish), BOARD, (320, 240),
                    IntrinsicsOptions(model="equidistant", bootstrap=0))
     _check_within_sigma(rf, fish, "equidistant")
+
+
+@pytest.mark.slow
+def test_rendered_tutorial_like_views_corners_against_truth(tmp_path):
+    """13 rendered views like OpenCV's samples (640x480, 9x6 board of 25 mm, f 533 px, the samples' strong barrel
+    distortion, blur, noise, JPEG): lasercal's corners are within a few hundredths of a pixel of the truth and its
+    calibration within 0.3 px of the true fx, fy, cx, cy; the tutorial's cornerSubPix (11, 11) window misplaces
+    corners by pixels on the same images (why tests/test_intrinsics_real.py does not hold lasercal to the
+    tutorial's published numbers)."""
+    import cv2
+
+    from lasercal.image.board_views import DetectionAids, find_views
+    from lasercal.sim.boards import BoardImaging, random_board_pose, render_board
+
+    cam = CameraModel(640, 480, np.array([[533.0, 0, 342.0], [0, 533.0, 234.0], [0, 0, 1]]),
+                      np.array([-0.28, 0.03, 0.001, 0.0, 0.16]))
+    board = parse_board("chessboard:9x6:0.025")
+    obj = np.zeros((54, 3), np.float32)
+    obj[:, :2] = np.mgrid[0:9, 0:6].T.reshape(-1, 2) * 0.025
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 0.001)
+    rng = np.random.default_rng(100)
+    paths, truth, tutorial = [], [], []
+    while len(paths) < 13:
+        T = random_board_pose(cam, board, rng, tilt_deg=45)
+        r = render_board(cam, T, board, BoardImaging(blur_sigma_px=0.9, noise=2.0, jpeg_quality=90), rng)
+        ok, c = cv2.findChessboardCorners(r.image, (9, 6))
+        if not (r.visible.all() and ok):
+            continue
+        t = cv2.cornerSubPix(r.image, c, (11, 11), (-1, -1), criteria).reshape(-1, 2).astype(float)
+        true_uv = r.corners_uv.reshape(-1, 2)
+        truth.append(min((true_uv, true_uv[::-1]), key=lambda a: np.abs(a - t).mean()))
+        tutorial.append(t)
+        paths.append(tmp_path / f"v{len(paths):02d}.png")
+        cv2.imwrite(str(paths[-1]), r.image)
+    ours = []
+    for fd, true_uv in zip(find_views(paths, board, DetectionAids(), jobs=1), truth):
+        uv, ob = fd.view.image_points.reshape(-1, 2), fd.view.object_points.reshape(-1, 3)
+        order = np.lexsort((np.round(ob[:, 0] / 0.025), np.round(ob[:, 1] / 0.025)))
+        ours.append(min((uv[order], uv[order][::-1]), key=lambda a: np.abs(a - true_uv).mean()))
+
+    def calibrated(corners):
+        _, K, *_ = cv2.calibrateCamera([obj] * 13, [c.astype(np.float32).reshape(-1, 1, 2) for c in corners],
+                                       (640, 480), None, None)
+        return np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]]) - [533.0, 533.0, 342.0, 234.0]
+
+    err_ours = np.linalg.norm(np.array(ours) - np.array(truth), axis=2)
+    err_tut = np.linalg.norm(np.array(tutorial) - np.array(truth), axis=2)
+    d_ours, d_tut = calibrated(ours), calibrated(tutorial)
+    print(f"corner error mean / max: lasercal {err_ours.mean():.3f} / {err_ours.max():.2f} px, 11 px window "
+          f"{err_tut.mean():.3f} / {err_tut.max():.2f} px; fx fy cx cy - truth: lasercal {np.round(d_ours, 2)}, "
+          f"11 px window {np.round(d_tut, 2)}")
+    assert err_ours.mean() < 0.05 and err_ours.max() < 0.3
+    assert np.abs(d_ours).max() < 0.3
+    assert err_tut.max() > 1.0 and np.abs(d_tut).max() > np.abs(d_ours).max()

@@ -5,8 +5,11 @@ of ../shared/realdata, RMS reprojection error after calibration):
 
 - ``cornerSubPix`` (gradients orthogonal to the corner direction over a window) is the most precise on sharp
   visible boards, but a window that reaches a third edge (a neighbouring corner: skewed views, small squares) pulls
-  the corner by pixels -- OpenCV's tutorial window of 11 px does this on two of its 13 sample views (1.2 and 0.46 px
-  RMS views) -- and a window inside a blurred core (4x upscaled thermal video) sees no edges at all;
+  the corner by pixels -- OpenCV's tutorial window of 11 px moves 12 of the 702 corners of its 13 sample views by
+  more than 1 px from these (up to 6.3 px in left02, 3.4 px in left13), which alone lifts the tutorial's fx by
+  2.7 px (536.07 against 533.41 with those corners replaced; RMS 0.41 against 0.19 px), and on rendered views like
+  the samples it misplaces corners by up to 5 px against lasercal's 0.1 px (tests/test_intrinsics.py) -- and a
+  window inside a blurred core (4x upscaled thermal video) sees no edges at all;
 - the quadratic saddle fit on a smoothed image (ROCHADE, Placht et al. 2014) is the most precise on blurred
   corners, but finds the *intensity* saddle, which moves off the geometric corner when opposite squares differ in
   level (a sun-heated board: thermal_board_czha626);
