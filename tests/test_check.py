@@ -141,11 +141,11 @@ def test_use_session_scan_says_so_and_checks(data, capsys, tmp_path):
     assert "--use-session-scan; slower" in captured.err
 
 
-def test_8bit_thermal_frames_and_an_implausible_detection(data, capsys, tmp_path, monkeypatch):
+def test_8bit_thermal_frames_and_an_implausible_detection(data, capsys, monkeypatch):
     """The power-up check on 8-bit AGC thermal frames finds the same 4 mrad shift as on 16-bit counts, and an
     implausible detection planted in every image is dropped with its reason (in the per-image status), not used."""
     import cv2
-    s = tmp_path / "pu8"
+    s = data["root"] / "pu8"                # beside the others: the session names its robot by a relative path
     shutil.copytree(data["shifted"], s)
     for p in sorted((s / "images" / "thermal").glob("*.png")):
         img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
@@ -153,7 +153,10 @@ def test_8bit_thermal_frames_and_an_implausible_detection(data, capsys, tmp_path
     assert cv2.imread(str(p), cv2.IMREAD_UNCHANGED).dtype == np.uint8
     rc16, counts = run_json(capsys, data["shifted"], "--calibration", data["cal"])
     plant_overconfident(monkeypatch)
-    rc, agc = run_json(capsys, s, "--calibration", data["cal"])
+    rc = main(["check", str(s), "--calibration", str(data["cal"]), "--json", "--quiet"])
+    captured = capsys.readouterr()
+    assert captured.out.startswith("{"), captured.err
+    agc = json.loads(captured.out)
     pan, pan16 = agc["pan_tilts"]["ptu"]["pan_offset_rad"], counts["pan_tilts"]["ptu"]["pan_offset_rad"]
     statuses = [t for cams in agc["captures"].values() for t in cams.values()]
     print(f"8-bit: pan offset {pan * 1e3:.4f} mrad (16-bit {pan16 * 1e3:.4f}); {statuses[0]}")

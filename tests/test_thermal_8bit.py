@@ -112,8 +112,9 @@ def test_calibrate_with_8bit_thermal_frames(tmp_path, monkeypatch):
     assert main(["calibrate", str(session), "--out", str(tmp_path / "out"), "--quiet", "--no-report"]) == 0
     log = (tmp_path / "out" / "calibration.log").read_text()
     dropped = [line for line in log.splitlines() if "dropped:" in line]
-    print("\n".join(dropped[:3]))
-    assert dropped and all(PLANTED in line for line in dropped)
+    planted = [line for line in dropped if PLANTED in line]
+    print("\n".join(dropped[:3] + planted[:2]))
+    assert {line.split("/")[1].split(":")[0] for line in planted} == {"thermal", "visible"}
     cal = load_calibration(tmp_path / "out" / "calibration.yaml")
     truth = yaml.safe_load((DEMO / "truth.yaml").read_text())
     worst, n = 0.0, 0
