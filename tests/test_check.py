@@ -103,8 +103,8 @@ def test_update_folds_offsets_exactly(data, capsys):
                                    atol=1e-12)
 
 
-def test_nothing_to_see_is_exit_2(data, capsys, tmp_path):
-    s = tmp_path / "dark"
+def test_nothing_to_see_is_exit_2(data, capsys):
+    s = data["root"] / "dark"               # beside the others: the session names its robot by a relative path
     shutil.copytree(data["clean"], s)
     import cv2
     for p in (s / "images" / "thermal").glob("*.png"):
@@ -112,7 +112,9 @@ def test_nothing_to_see_is_exit_2(data, capsys, tmp_path):
         cv2.imwrite(str(p), np.full_like(img, int(np.median(img))))
     rc = main(["check", str(s), "--calibration", str(data["cal"]), "--quiet"])
     err = capsys.readouterr().err.strip().splitlines()
+    print(err[-1:])
     assert rc == 2 and err and err[-1].startswith("error:")
+    assert "roaz2t.yaml" not in err[-1]     # the images, not a robot file the copy could not find
 
 
 def test_missing_or_corrupt_details_is_an_error(data, capsys, tmp_path):
