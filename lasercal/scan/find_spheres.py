@@ -305,13 +305,13 @@ def _failed_test(ctx, fit, pts, nbhd, radius, opt: DetectOptions, grid: bool) ->
         return "cap", (f"the points lie along a curve, not over a cap (normal spread {np.degrees(spread[0]):.1f} x "
                        f"{np.degrees(spread[1]):.1f} deg; need >= {np.degrees(CAP_MIN_SPREAD_RAD):.0f} deg and "
                        f">= {CAP_MIN_ASPECT:g} of the wider): a scan line's arc is not a sphere")
-    if not grid:
-        # in 3D, whatever the station: the direction-space test below counts only returns at the front's range, and
-        # a face seen obliquely recedes past R / 2 within the ring (a box's edge, a pipe along its axis)
-        shell = _shell_fraction(nbhd, fit.center, radius, max(fit.sigma0_m, opt.range_sigma_m), len(inl))
-        if shell > MAX_ATTACHED_FRACTION:
-            return "isolation", (f"{shell:.0%} as many points as the sphere holds lie just outside it (allowed "
-                                 f"{MAX_ATTACHED_FRACTION:.0%}): a sphere stands free, this surface goes on")
+    # isolation in 3D, on every path: the direction-space test below counts only returns at the front's range, and
+    # a face seen obliquely recedes past R / 2 within its ring (a box's edge); a pipe goes on along its axis
+    shell = _shell_fraction(nbhd, fit.center, radius, max(fit.sigma0_m, opt.range_sigma_m), len(inl))
+    if shell > MAX_ATTACHED_FRACTION:
+        return "isolation", (f"{shell:.0%} as many points as the sphere holds lie just outside it (allowed "
+                             f"{MAX_ATTACHED_FRACTION:.0%}): a sphere stands free, this surface goes on (an edge, "
+                             f"a pipe)")
     if ctx.origin is None:
         return None
     sup = sphere.sphere_support(nbhd, fit.center, radius, ctx.origin, fit.sigma0_m)
