@@ -85,3 +85,17 @@ def test_scan_info_json_on_the_pump_scan(capsys):
     doc = json.loads(out.out)
     assert doc["points"] == 155_201 and doc["scans"][0]["grid"] == [1074, 345]
     assert out.err == ""  # no progress bar with --json
+
+
+def test_pump_scan_pipes_give_no_sphere():
+    """The pump's pipes are not spheres: before the 3D isolation test ran on organised scans, three 145 mm spheres
+    were found on them (rms 6-7 mm, two 13 cm apart on one vertical pipe, closer than a diameter). Every fit that
+    passes the residual test is turned down as a surface that goes on past it."""
+    from lasercal.scan.targets import DetectReport, detect_targets
+
+    scan = read_scan(realdata("e57_pump") / "pumpAVisualReferenceImage.e57")
+    report = DetectReport()
+    found = detect_targets(scan, {"kind": "sphere", "diameter_m": 0.145}, report=report)
+    assert found == [], [(f.center, f.n_points, f.rms_m) for f in found]
+    isolated = [r for r in report.rejections if r.test == "isolation"]
+    assert len(isolated) >= 3, [r.line() for r in report.rejections]
