@@ -90,8 +90,9 @@ MAX_VIOLATION_FRACTION = 0.05
 MIN_SUPPORT_FRACTION = 0.5
 """At least this fraction of the beams through the silhouette must end on the sphere."""
 SHELL_OUTER = 1.5
-"""Station unknown: the shell just outside a fitted sphere where a free sphere has no points reaches this many radii
-from its centre."""
+"""The 3D isolation test's shell just outside a fitted sphere, where a free sphere has no points but its stand's,
+reaches this many radii from its centre (measured: true spheres 0-7 % of their own points there, on LiDAR clouds and
+TLS scans; box edges and pipes 74-250 %)."""
 MIN_SCAN_LINES = 3
 """Unorganised clouds: a sphere's points must lie on at least this many scan lines (rings)."""
 EXPECT_RING = (1.3, 2.5)
@@ -462,8 +463,9 @@ def _attached_fraction(ctx, center, radius: float, alpha: float) -> float:
 
 
 def _shell_fraction(points, center, radius: float, sigma: float, n_on: int) -> float:
-    """Points between R + 3 sigma and 1.5 R from the centre (3D: the station unknown), over the points on the
-    sphere: a free sphere has none there but its stand's; a surface that goes on past it (an edge of a box) has."""
+    """Points between R + 3 sigma and 1.5 R from the centre (3D, independent of the station and of the viewing
+    angle), over the points on the sphere: a free sphere has none there but its stand's; a surface that goes on past
+    it (an edge of a box, a pipe along its axis) has."""
     d = np.linalg.norm(points - center, axis=1)
     n_shell = int(np.count_nonzero((d > radius + 3 * sigma) & (d < SHELL_OUTER * radius)))
     return n_shell / max(n_on, 1)
