@@ -91,8 +91,9 @@ MIN_SUPPORT_FRACTION = 0.5
 """At least this fraction of the beams through the silhouette must end on the sphere."""
 SHELL_OUTER = 1.5
 """The 3D isolation test's shell just outside a fitted sphere, where a free sphere has no points but its stand's,
-reaches this many radii from its centre (measured: true spheres 0-7 % of their own points there, on LiDAR clouds and
-TLS scans; box edges and pipes 74-250 %)."""
+reaches this many radii from its centre (measured: true spheres 0-7 % of their own points there on simulated LiDAR
+clouds and TLS scans; box edges on LiDAR 74-250 %, simulated pipes at 4 mm noise 32-48 %, the real pump's 89-102 %;
+the limit is MAX_ATTACHED_FRACTION)."""
 MIN_SCAN_LINES = 3
 """Unorganised clouds: a sphere's points must lie on at least this many scan lines (rings)."""
 EXPECT_RING = (1.3, 2.5)
