@@ -90,8 +90,10 @@ MAX_VIOLATION_FRACTION = 0.05
 MIN_SUPPORT_FRACTION = 0.5
 """At least this fraction of the beams through the silhouette must end on the sphere."""
 SHELL_OUTER = 1.5
-"""Station unknown: the shell just outside a fitted sphere where a free sphere has no points reaches this many radii
-from its centre."""
+"""The 3D isolation test's shell just outside a fitted sphere, where a free sphere has no points but its stand's,
+reaches this many radii from its centre (measured: true spheres 0-7 % of their own points there on simulated LiDAR
+clouds and TLS scans; box edges on LiDAR 74-250 %, simulated pipes at 4 mm noise 32-48 %, the real pump's 89-102 %;
+the limit is MAX_ATTACHED_FRACTION)."""
 MIN_SCAN_LINES = 3
 """Unorganised clouds: a sphere's points must lie on at least this many scan lines (rings)."""
 EXPECT_RING = (1.3, 2.5)
@@ -305,11 +307,14 @@ def _failed_test(ctx, fit, pts, nbhd, radius, opt: DetectOptions, grid: bool) ->
         return "cap", (f"the points lie along a curve, not over a cap (normal spread {np.degrees(spread[0]):.1f} x "
                        f"{np.degrees(spread[1]):.1f} deg; need >= {np.degrees(CAP_MIN_SPREAD_RAD):.0f} deg and "
                        f">= {CAP_MIN_ASPECT:g} of the wider): a scan line's arc is not a sphere")
+    # isolation in 3D, on every path: the direction-space test below counts only returns at the front's range, and
+    # a face seen obliquely recedes past R / 2 within its ring (a box's edge); a pipe goes on along its axis
+    shell = _shell_fraction(nbhd, fit.center, radius, max(fit.sigma0_m, opt.range_sigma_m), len(inl))
+    if shell > MAX_ATTACHED_FRACTION:
+        return "isolation", (f"{shell:.0%} as many points as the sphere holds lie just outside it (allowed "
+                             f"{MAX_ATTACHED_FRACTION:.0%}): a sphere stands free, this surface goes on (an edge, "
+                             f"a pipe)")
     if ctx.origin is None:
-        shell = _shell_fraction(nbhd, fit.center, radius, max(fit.sigma0_m, opt.range_sigma_m), len(inl))
-        if shell > MAX_ATTACHED_FRACTION:
-            return "isolation", (f"{shell:.0%} as many points as the sphere holds lie just outside it (allowed "
-                                 f"{MAX_ATTACHED_FRACTION:.0%}): a sphere stands free, this surface goes on")
         return None
     sup = sphere.sphere_support(nbhd, fit.center, radius, ctx.origin, fit.sigma0_m)
     if sup["violations"] > max(2, MAX_VIOLATION_FRACTION * sup["support"]):
@@ -459,8 +464,9 @@ def _attached_fraction(ctx, center, radius: float, alpha: float) -> float:
 
 
 def _shell_fraction(points, center, radius: float, sigma: float, n_on: int) -> float:
-    """Points between R + 3 sigma and 1.5 R from the centre (3D: the station unknown), over the points on the
-    sphere: a free sphere has none there but its stand's; a surface that goes on past it (an edge of a box) has."""
+    """Points between R + 3 sigma and 1.5 R from the centre (3D, independent of the station and of the viewing
+    angle), over the points on the sphere: a free sphere has none there but its stand's; a surface that goes on past
+    it (an edge of a box, a pipe along its axis) has."""
     d = np.linalg.norm(points - center, axis=1)
     n_shell = int(np.count_nonzero((d > radius + 3 * sigma) & (d < SHELL_OUTER * radius)))
     return n_shell / max(n_on, 1)
