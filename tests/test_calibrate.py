@@ -131,7 +131,7 @@ def test_missing_image_is_skipped_and_counted(tmp_path, capsys):
 def test_a_second_run_keeps_the_first(tmp_path, out):
     """Calibrating into the same folder adds a version; the first one stays as it was."""
     out2 = tmp_path / "out"
-    shutil.copytree(out, out2)
+    shutil.copytree(out, out2, symlinks=True)   # as cp -r does: OUT/current stays a link
     first = (out2 / "calibration.yaml").read_bytes()
     assert main(["calibrate", str(DEMO), "--out", str(out2), "--quiet", "--no-report"]) == 0
     vs = versions(out2)

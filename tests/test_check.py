@@ -84,7 +84,7 @@ def test_tolerance_flag_and_summary(data, capsys):
 
 def test_update_folds_offsets_exactly(data, capsys):
     out = data["root"] / "upd"
-    shutil.copytree(data["cal"].parent, out)
+    shutil.copytree(data["cal"].parent, out, symlinks=True)
     rc = main(["check", str(data["shifted"]), "--calibration", str(out / "calibration.yaml"), "--update", str(out),
                "--quiet"])
     assert rc == 1
