@@ -336,7 +336,8 @@ def summary_lines(run_) -> list[str]:
         sel = result.selection
         lines.append(f"  frame selection ({sel.method} D-optimal): {sel.n_selected} of {sel.n_candidates} views in "
                      f"{sel.seconds:.2f} s, log det of the information {sel.logdet_ratio:+.2f} relative to all views")
-    lines.append(f"  detection {run_.detect_seconds:.2f} s ({run_.jobs} thread{'s' if run_.jobs != 1 else ''}), calibration {result.seconds:.2f} s")
+    threads = f"{run_.jobs} thread{'s' if run_.jobs != 1 else ''}"
+    lines.append(f"  detection {run_.detect_seconds:.2f} s ({threads}), calibration {result.seconds:.2f} s")
     return lines
 
 
