@@ -4,8 +4,7 @@
   (``observing images [#####.....]  52 %  3.1 s``) at most ten times a second; elsewhere (a log file, CI) it stays
   silent for the first ``quiet_seconds`` and then writes a plain line every ``line_seconds``, so short steps print
   nothing and long ones show they are alive. :meth:`Progress.close` ends the line (or says how long a long step took).
-  The same interface as the scan commands' bar (branch i12's ``lasercal/commands/progress.py``): one of the two can
-  import the other.
+  The scan commands import it through ``lasercal/commands/progress.py``.
 - :class:`Reporter` is what a command hands to a pipeline as its ``progress`` callback: ``reporter(msg)`` prints
   ``[  12.3 s] msg`` (clearing a bar that is being drawn), ``reporter.bar(label)`` makes a :class:`Progress`.
   Pipelines call :func:`bar_of` on whatever callback they got, which gives a silent bar for a plain callable.

@@ -33,7 +33,7 @@ def test_plain_lines_only_when_long():
     bar = Progress("finding targets", stream=out, quiet_seconds=0.0, line_seconds=0.0)
     bar(50, 100)
     bar.close()
-    assert out.getvalue().splitlines()[0] == "finding targets:  50 % after 0 s"
+    assert out.getvalue().splitlines()[0] == "finding targets: 50/100 (50 %) after 0 s"
     assert "done in" in out.getvalue()
 
 
