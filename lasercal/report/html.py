@@ -652,17 +652,18 @@ def _shot(page: Page, cid: str, name: str) -> str:
                f"{esc(str(c.reason or 'no reason given'))}")
         marks = figures.Marks()
     own = bool(image) and str(Path(image).resolve()) in page.inputs.own_images
-    if image and not own:
+    if not image:
+        body = f'<div class="placeholder">{_na("no image")}</div>'
+    elif not Path(image).is_file():
+        body = f'<div class="placeholder">{esc("image not found: " + str(image))}</div>'
+    elif not own:
         body = (f'<div class="placeholder">{esc("not shown: " + str(image)[:200] + " is not an image of the session")}'
                 '</div>')
-    elif image and Path(image).is_file():
+    else:
         try:
             body = _img(figures.annotated_image_png(image, marks), f"{cid} {name}", "shot")
         except Exception as exc:  # unreadable image: say so, keep the report
             body = f'<div class="placeholder">{esc(f"cannot draw {image}: {str(exc)[:200]}")}</div>'
-    else:
-        what = esc("image not found: " + str(image)) if image else _na("no image")
-        body = f'<div class="placeholder">{what}</div>'
     return (f'<figure class="shot{" skipped" if not c.used else ""}" data-capture="{esc(cid)}" '
             f'data-camera="{esc(name)}">{body}<figcaption>{cap}</figcaption></figure>')
 
