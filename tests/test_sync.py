@@ -237,7 +237,7 @@ def test_bad_inputs(tmp_path):
     p.write_text("frame,stamp\n0,1.0\n1,yesterday\n")
     _error(p, "line 3: stamp 'yesterday' is neither a number nor an ISO 8601")
     p.write_text("frame,time\n0,1.0\n1,1.1\n")
-    _error(p, "line 1: header.*lacks a 'stamp' column")
+    _error(p, "line 1: the header lacks a 'stamp' column")
     p.write_text("frame,stamp\n" + "".join(f"{k},{1702371600123 + 100 * k}\n" for k in range(5)))
     assert read_stamps(p).unit == "ms"
     _error(p, "implausible.*read in s", unit="s")

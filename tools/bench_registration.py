@@ -20,11 +20,13 @@ Per axis: RMS error, RMS reported sigma, sigma/emp = 1 / RMS(e / sigma) (1: hone
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # this checkout's lasercal, not the one the venv's editable install points at
 LABELS = ("x (mm)", "y (mm)", "z (mm)", "roll (mrad)", "pitch (mrad)", "yaw (mrad)")
 SIGMA_ALONG_RAY_M = 0.00012
 SIGMA_ACROSS_RAY_M = 0.00007
