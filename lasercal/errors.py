@@ -111,6 +111,15 @@ class DegenerateError(LasercalError):
     """The data cannot determine the quantity asked for (too few points, collinear, symmetric)."""
 
 
+class UndeterminedError(DegenerateError):
+    """A result was computed but the data do not determine part of it (a pan-tilt chain seen at one pan): refused
+    rather than written with a sigma that reads too small. ``subjects`` names what is undetermined."""
+
+    def __init__(self, message: str, *, subjects: tuple = (), **kw):
+        super().__init__(message, **kw)
+        self.subjects = tuple(subjects)
+
+
 class OutputError(LasercalError):
     """An output place cannot be written (a file where a folder is needed, read-only, full); nothing was written."""
 

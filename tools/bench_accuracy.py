@@ -784,12 +784,18 @@ def main(argv=None) -> int:
     seeds = list(range(args.first_seed, args.first_seed + max(args.seeds, 1)))
     if args.no_end_to_end:
         seeds = seeds[:1]
-    runs, failures = [], []
+    from lasercal.errors import UndeterminedError
+
+    runs, failures, refused = [], [], []
     for seed in seeds:
         path = ensure_session(cache, seed, args.step_deg, args.captures)
         say(f"seed {seed}: calibrate {path}")
         try:
             r = end_to_end(path)
+        except UndeterminedError as exc:  # calibrate refuses a chain the data do not determine: counted, not a crash
+            refused.append({"seed": seed, "session": str(path), "error": str(exc), "subjects": list(exc.subjects)})
+            say(f"  REFUSED: {exc}")
+            continue
         except Exception as exc:  # a crash of calibrate is a finding: reported and counted, the others go on
             import traceback
 
@@ -802,7 +808,8 @@ def main(argv=None) -> int:
             f"chi2/dof {i['chi2_reduced']:.2f}")
         runs.append(r)
     if not runs:
-        say(f"error: calibrate failed on every seed: {failures}")
+        say(f"error: no seed calibrated: {len(refused)} refused (chain not determined), {len(failures)} failed: "
+            f"{refused + failures}")
         return 1
     summary = e2e_summary(runs)
     first = runs[0]
@@ -817,10 +824,13 @@ def main(argv=None) -> int:
     e2e_md, stat_md = e2e_table(summary), stat_table(stat)
     n_stat = min((s["n_seeds"] for v in stat.values() if isinstance(v, dict) for s in v.values()
                   if isinstance(s, dict) and "n_seeds" in s), default=0)
-    print(f"## End to end: {len(runs)} of {len(seeds)} seeds, {args.step_deg} deg scan, {args.captures} captures "
+    print(f"## End to end: {len(runs)} of {len(seeds)} seeds ({len(refused)} refused, {len(failures)} failed), "
+          f"{args.step_deg} deg scan, {args.captures} captures "
           f"(errors against truth; mm and mrad)\n\n{e2e_md}\n")
     for f in failures:
         print(f"- seed {f['seed']}: calibrate FAILED: {f['error']} ({f['where']})")
+    for f in refused:
+        print(f"- seed {f['seed']}: calibrate REFUSED (not determined: {', '.join(f['subjects'])}): {f['error']}")
     for r in runs:
         i = r["info"]
         print(f"- seed {i['seed']}: {i['n_observations']} detections, {i['n_outliers']} rejected, chi2/dof "
@@ -843,7 +853,7 @@ def main(argv=None) -> int:
                      "stat_seeds": args.stat_seeds, "stat_first_seed": args.stat_first_seed,
                      "outlier_fraction": OUTLIER_FRACTION, "slack_z": SLACK_Z, "broken_sigma": BROKEN_SIGMA,
                      "units": "m and rad; axes x y z roll pitch yaw (body, FORMATS.md deviation)"},
-        "end_to_end": {"summary": summary, "failures": failures,
+        "end_to_end": {"summary": summary, "failures": failures, "refused": refused,
                        "runs": [{k: v for k, v in r.items() if k not in ("run", "truth", "state")} for r in runs]},
         "seed_tables": seed_verdict,
         "statistical": stat,

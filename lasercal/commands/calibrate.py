@@ -8,9 +8,11 @@ OUT/calibration.log and OUT/report.html; every run is kept as a version in OUT/h
 overwritten: a calibration.yaml found in OUT that lasercal did not write is kept in the history first.
 
 The output folder is checked before the work starts (not a file, writable, space). Exit status: 0 every camera
-calibrated; 3 a partial result, written and published but with a camera left out (the first line says which and
-why); 2 bad input or an output folder that cannot be written (nothing published); 130 interrupted (nothing
-published).
+calibrated; 3 a partial result, written and published but with a camera left out, or a pan-tilt chain the data
+do not determine written because of --force (the first line says which and why); 2 bad input, an output folder that
+cannot be written, or a pan-tilt chain the data do not determine (captures at one pan or tilt only, a span too small,
+its sigma at the edges of the commanded range too large: the error line gives the positions, spans and what to add;
+nothing published); 130 interrupted (nothing published).
 """
 
 from __future__ import annotations
@@ -27,6 +29,9 @@ def register(sub) -> None:
     p.add_argument("--out", required=True, help="output folder (created; earlier results are kept in history/)")
     p.add_argument("--robot", metavar="R.yaml", help="robot description to use instead of the one session.yaml names "
                    "(a session copied away from its robot file)")
+    p.add_argument("--force", action="store_true", help="write the result even when a pan-tilt chain is not "
+                   "determined by the data (marked 'undetermined' in the details and warnings, exit status 3): the "
+                   "fixed cameras are good, the chain's poses away from the captured angles are not")
     p.add_argument("--no-report", action="store_true", help="do not write report.html")
     p.add_argument("--quiet", action="store_true", help="no progress messages")
     p.set_defaults(func=run)
@@ -79,7 +84,7 @@ def run(args) -> int:
     session = load_session(args.session, args.robot)
     image_bytes = sum(p.stat().st_size for c in session.captures for p in c.images.values() if p.is_file())
     check_out_dir(out, need_bytes=0 if args.no_report else 2 * image_bytes)
-    result = calibrate(session, progress)
+    result = calibrate(session, progress, force=args.force)
     command = args.command_line
     inputs = {"session.yaml": session.path, "robot": session.robot.path, "scan": session.scan_file}
     for name, cam in session.robot.cameras.items():
@@ -94,17 +99,20 @@ def run(args) -> int:
              DETAILS_NAME: details_bytes(details),
              "calibration.log": ("\n".join(result.log + [f"warning: {w}" for w in result.warnings]) + "\n").encode()}
     left_out = left_out_cameras(session.robot, result.calibration, result.details)
+    undetermined = {c.camera: f"pan-tilt '{c.pan_tilt}' undetermined ({'; '.join(c.reasons)}), written because of "
+                    f"--force" for c in result.chains if not c.determined}
     meta = {"command": command, "inputs": hashes,
             "summary": {c: {"rms_px": r.rms_px} for c, r in result.calibration.cameras.items()}}
-    if left_out:
-        meta["partial"] = {c: why for c, why in left_out.items()}
+    if left_out or undetermined:
+        meta["partial"] = {**left_out, **undetermined}
     make, report_names = None, []
     if not args.no_report:
         make, report_names = report_maker(out)
     version = add_version(out, "calibrate", files, meta, publish=list(files) + report_names, make=make)
     lines = summary_lines(result)
-    if left_out:
-        lines.insert(0, "PARTIAL RESULT: " + "; ".join(f"camera '{c}' left out ({why})" for c, why in left_out.items())
+    if left_out or undetermined:
+        lines.insert(0, "PARTIAL RESULT: " + "; ".join([f"camera '{c}' left out ({why})" for c, why in left_out.items()]
+                                                       + [f"camera '{c}' on {why}" for c, why in undetermined.items()])
                      + f" (exit status {EXIT_PARTIAL})")
     print("\n".join(lines))
     for line in warning_lines(result.warnings):
@@ -113,7 +121,7 @@ def run(args) -> int:
     print(f"wrote {out / 'calibration.yaml'} (version {version.number}); {len(diagnostics.skipped)} images skipped, "
           f"{len(diagnostics.outliers)} outliers, {len(result.warnings)} warnings, "
           f"{time.perf_counter() - t0:.1f} s")
-    return EXIT_PARTIAL if left_out else 0
+    return EXIT_PARTIAL if left_out or undetermined else 0
 
 
 def report_maker(out):

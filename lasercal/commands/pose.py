@@ -57,6 +57,10 @@ def run(args) -> int:
     T, cov = cal.pose_cov(args.camera, pan, tilt)
     d = pose_dict(T)
     sigma = deviation_dict(np.sqrt(np.clip(np.diag(cov), 0.0, None))) if cov is not None else None
+    if mount != "body" and _undetermined(args.calibration, mount):
+        print(f"warning: pan-tilt '{mount}' was written undetermined (calibrate --force; see "
+              f"calibration_details.json): this pose and its sigma are not trustworthy away from the captured angles",
+              file=sys.stderr)
     if cov is None:
         print(f"warning: {args.calibration} has no covariance for camera '{args.camera}' (written by an older "
               f"lasercal): no sigma; re-run lasercal calibrate to get it", file=sys.stderr)
@@ -75,3 +79,19 @@ def run(args) -> int:
             print("  sigma:     x y z " + " ".join(f"{sigma[k] * 1e3:.3f}" for k in AXES[:3]) + " mm, roll pitch yaw "
                   + " ".join(f"{sigma[k] * 1e3:.3f}" for k in AXES[3:]) + " mrad (body axes, registration included)")
     return 0
+
+
+def _undetermined(calibration_path, pan_tilt: str) -> bool:
+    """Whether the calibration_details.json beside ``calibration_path`` marks ``pan_tilt`` undetermined (written by
+    ``calibrate --force``); False when there are no readable details."""
+    import json
+    from pathlib import Path
+
+    from ..model.details import DETAILS_NAME
+
+    try:
+        details = json.loads((Path(calibration_path).parent / DETAILS_NAME).read_text())
+        marks = details["diagnostics"]["degeneracy"]
+        return any(d.get("code") == "undetermined" and d.get("subject") == pan_tilt for d in marks)
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return False

@@ -10,7 +10,9 @@ The flow (ARCHITECTURE.md), one named step each in :func:`calibrate`:
    scan priors, thermal-visible pairs) and solve it in stages (PnP-verified images first);
 4. second pass: pan-tilt images skipped on the drawings' predictions, observed again from the solved chain;
 5. variance factors per camera (detection covariances scaled up when the residuals say they are optimistic);
-6. diagnostics (degeneracy, leave-one-target-out);
+6. diagnostics (degeneracy, leave-one-target-out) and the determination test of each pan-tilt chain
+   (:func:`lasercal.solve.diagnostics.check_chains`): a chain the data do not determine refuses the calibration
+   (:class:`lasercal.errors.UndeterminedError`) unless ``force``, which keeps it marked "undetermined";
 7. the result: a :class:`lasercal.model.Calibration` with covariances (pixel noise, scan noise and the
    registration's own uncertainty), and a :class:`lasercal.model.details.CalibrationDetails` for the report.
 
@@ -25,7 +27,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..errors import DegenerateError, LasercalError
+from ..errors import DegenerateError, LasercalError, UndeterminedError
 from ..geometry.lie import pivot_motion_jacobian
 from ..geometry.pantilt import CHAIN_COMPONENTS, PanTiltChain
 from ..geometry.pose import deviation_dict, invert, mean_pose, rot_y, rot_z, transform_points
@@ -76,6 +78,8 @@ class CalibrationRun:
     """its JointResult"""
     side: object = None
     """the ScanSide (targets, registration)"""
+    chains: list = field(default_factory=list)
+    """:class:`lasercal.solve.diagnostics.ChainDetermination` of each pan-tilt chain"""
 
     def pose_sigma(self, camera: str, pan_rad: float = 0.0, tilt_rad: float = 0.0):
         """``(T_body_cam, sigma (6,))`` of a camera, a pan-tilt camera at the given angles, with the registration's
@@ -85,12 +89,14 @@ class CalibrationRun:
         return T, np.sqrt(np.clip(np.diag(cov), 0.0, None))
 
 
-def calibrate(session, progress: Callable[[str], None] | None = None) -> CalibrationRun:
+def calibrate(session, progress: Callable[[str], None] | None = None, *, force: bool = False) -> CalibrationRun:
     """Calibrate every camera of ``session`` (a loaded :class:`lasercal.model.Session`).
 
     Raises InputError / DegenerateError when nothing can be solved; captures or cameras that fail are skipped and
-    listed in the details.
+    listed in the details. Raises UndeterminedError when a pan-tilt chain is not determined by the data, unless
+    ``force``: the result then keeps the chain, marked "undetermined" in the details' degeneracy and the warnings.
     """
+    from ..solve.diagnostics import DegeneracyWarning
     from .picks import read_session_picks
 
     log = _Log(progress)
@@ -104,11 +110,13 @@ def calibrate(session, progress: Callable[[str], None] | None = None) -> Calibra
     res, problem, factors = _variance_factors(problem, res, log.note)
     log.note(f"joint: chi2/dof {res.chi2_reduced:.2f}, {len(res.outliers)} outliers, {res.time_s:.2f} s")
     _report_flags(res, log)
+    chains = _determination(session, problem, res, log, force)   # before the slow diagnostics: a refusal is quick
     degeneracy, loo = _diagnose(problem, res, log)
+    degeneracy += [DegeneracyWarning("undetermined", c.pan_tilt, c.message()) for c in chains if not c.determined]
     calibration = calibration_from_solution(session.robot, side.registration, problem, res)
     diagnostics = _diagnostics(log, images, targets, problem, res, factors, degeneracy, loo)
     details = _details(session, side, targets, images, problem, res, diagnostics)
-    return CalibrationRun(calibration, details, log.lines, log.warnings, problem, res, side)
+    return CalibrationRun(calibration, details, log.lines, log.warnings, problem, res, side, chains)
 
 
 # --- bookkeeping -----------------------------------------------------------------------------------------------------
@@ -482,6 +490,28 @@ def _diagnose(problem, res, log: _Log):
         loo = []
         log.warnings.append(f"leave-one-target-out cross-validation not possible: {exc}")
     return degeneracy, loo
+
+
+def _determination(session, problem, res, log: _Log, force: bool) -> list:
+    """The determination test of each pan-tilt chain against the session's commanded range; an undetermined one
+    raises UndeterminedError (nothing is written), or with ``force`` becomes a warning and a degeneracy record."""
+    from ..solve.diagnostics import check_chains
+
+    commanded = {p: [c.pan_tilt[p] for c in session.captures if p in c.pan_tilt] for p in problem.pan_tilts}
+    chains = check_chains(problem, res, commanded)
+    for c in chains:
+        log.note(f"pan-tilt {c.pan_tilt}: {len(c.positions)} positions, pan span {c.pan_span_rad:.3f} rad, tilt span "
+                 f"{c.tilt_span_rad:.3f} rad, 1-sigma at the corners of the range {1e3 * c.edge_sigma_m:.2f} mm "
+                 f"{1e3 * c.edge_sigma_rad:.2f} mrad: " + ("determined" if c.determined else "NOT determined"))
+    bad = [c for c in chains if not c.determined]
+    if bad and not force:
+        raise UndeterminedError("; ".join(c.message() for c in bad), path=str(session.path), key="captures",
+                                fix=bad[0].what_to_add() + "; or --force (written, marked undetermined)",
+                                subjects=tuple(c.pan_tilt for c in bad))
+    for c in bad:
+        log.warnings.append(f"UNDETERMINED (written because of --force, do not use its poses away from the captured "
+                            f"angles): {c.message()}")
+    return chains
 
 
 # --- 7. result and details -----------------------------------------------------------------------------------------

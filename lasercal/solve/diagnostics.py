@@ -233,3 +233,165 @@ def diagnose(problem: JointProblem, result: JointResult, *, cross_validate: bool
     """All diagnostics of a solved problem."""
     return Diagnostics(check_degeneracy(problem, result.state, result.inliers), block_conditions(result),
                        leave_one_target_out(problem, result) if cross_validate else [])
+
+
+# --- is each pan-tilt chain determined by the data? ------------------------------------------------------------------
+
+MIN_CHAIN_POSITIONS = 3
+"""Distinct (pan, tilt) positions with matches a chain needs at least: it has 14 free parameters and a position's
+camera pose gives 6 equations (2 positions give 12: some direction of the chain is always left free)."""
+MIN_AXIS_POSITIONS = 2
+"""Distinct pan and distinct tilt angles with matches: an axis seen at one angle has no direction or position."""
+MIN_DETERMINED_SPAN_RAD = 0.05
+"""Pan and tilt span (rad, about 3 deg) below which a chain is refused: half :data:`MIN_SPAN_RAD`; the axis then
+comes from pose differences a few times their own noise (0.3-1 mrad a thermal capture over 50 mrad of travel gives
+an axis direction good to only 1-2 deg), and the linear covariance is no longer a fair account of it."""
+CHAIN_MARGINAL_RCOND = 1e-10
+"""A chain direction whose marginal information (the Schur complement over every other parameter, scaled to unit
+conditional diagonal) is below this fraction of its conditional information is not determined by the data: the
+covariance's pseudo-inverse (rcond 1e-12) drops it, so its sigma reads too small. Measured: a chain seen at one pan
+(2 positions) has 4 such directions at 1e-16; the bundled demo's weakest direction (8 positions, tilt span 0.1 rad)
+is at 1.5e-7, its sigma honest."""
+EDGE_SIGMA_MAX_M = 0.010
+"""Largest 1-sigma (m, any of x y z) of the chain's camera pose at the corners of the commanded pan-tilt range:
+twice the default repeatability tolerance (5 mm), beyond which a drift cannot be told from the calibration's own
+uncertainty."""
+MESSAGE_POSITIONS = 6
+"""Positions and captures a message lists (an error line stays short)."""
+EDGE_SIGMA_MAX_RAD = 0.004
+"""The same for roll, pitch, yaw (rad): twice the default repeatability tolerance of 2 mrad (about two thermal
+pixels of 1.5-2 mrad)."""
+
+
+@dataclass(frozen=True)
+class ChainDetermination:
+    """Whether one pan-tilt chain is determined by the matched data.
+
+    positions : distinct (pan, tilt) positions (rad, reported scale) of captures in which the camera on the unit has
+        matches; captures : those captures' ids; capture_angles : their (pan, tilt) each
+    pan_values, tilt_values : the distinct pan and tilt angles among them (rad)
+    pan_span_rad, tilt_span_rad : their spans
+    weak_directions : chain directions not determined (marginal information below CHAIN_MARGINAL_RCOND)
+    commanded_corners : (pan, tilt) corners of the commanded range where the sigma was evaluated
+    edge_sigma_m, edge_sigma_rad : the largest 1-sigma of the camera pose over those corners (translation m,
+        rotation rad; chain covariance only, as solved)
+    reasons : why the chain is not determined (empty: it is)
+    """
+
+    pan_tilt: str
+    camera: str
+    positions: tuple
+    captures: tuple
+    capture_angles: tuple
+    pan_values: tuple
+    tilt_values: tuple
+    pan_span_rad: float
+    tilt_span_rad: float
+    weak_directions: int
+    commanded_corners: tuple
+    edge_sigma_m: float
+    edge_sigma_rad: float
+    reasons: tuple = ()
+
+    @property
+    def determined(self) -> bool:
+        return not self.reasons
+
+    def message(self) -> str:
+        """One line: which captures (at which angles) were usable, the spans, what is wrong (the fix:
+        :meth:`what_to_add`)."""
+        shown = [f"{k} ({p:.3f}, {t:.3f})" for k, (p, t) in zip(self.captures, self.capture_angles)]
+        more = " ..." if len(shown) > MESSAGE_POSITIONS else ""
+        return (f"pan-tilt {self.pan_tilt!r} not determined: {self.camera!r} matched in {len(self.captures)} "
+                f"capture(s) at {len(self.positions)} position(s) (pan, tilt rad): "
+                f"{', '.join(shown[:MESSAGE_POSITIONS]) or 'none'}{more}; pan span {self.pan_span_rad:.3f} rad "
+                f"({len(self.pan_values)} angles), tilt span {self.tilt_span_rad:.3f} rad ({len(self.tilt_values)}); "
+                + "; ".join(self.reasons))
+
+    def what_to_add(self) -> str:
+        """The fix: captures at which angles."""
+        def where(name, vals):
+            if not vals:
+                return f"{name} over >= {MIN_SPAN_RAD} rad"
+            if len(vals) == 1 or vals[-1] - vals[0] < MIN_SPAN_RAD:
+                return f"{name} >= {vals[0] + MIN_SPAN_RAD:.3f} or <= {vals[-1] - MIN_SPAN_RAD:.3f} rad"
+            return f"{name} outside [{vals[0]:.3f}, {vals[-1]:.3f}] rad"
+        return (f"add captures where {self.camera!r} sees >= 4 targets at {where('pan', self.pan_values)}, "
+                f"{where('tilt', self.tilt_values)} (>= {MIN_CHAIN_POSITIONS} positions, spans >= {MIN_SPAN_RAD} rad)")
+
+
+def _chain_marginal_weak(cov, ptu: str, rcond: float = CHAIN_MARGINAL_RCOND) -> tuple[int, float]:
+    """(number of weak directions, smallest relative eigenvalue) of the chain's marginal information."""
+    info = np.asarray(cov.information, float)
+    n = info.shape[0]
+    c = np.arange(n)[cov.blocks[f"chain/{ptu}"]]
+    o = np.setdiff1d(np.arange(n), c)
+    I_cc = info[np.ix_(c, c)]
+    if o.size:
+        I_oo = info[np.ix_(o, o)]
+        d = np.sqrt(np.where(np.diag(I_oo) > 0, np.diag(I_oo), 1.0))
+        inv_oo = np.linalg.pinv(I_oo / np.outer(d, d), rcond=1e-12, hermitian=True) / np.outer(d, d)
+        I_co = info[np.ix_(c, o)]
+        marginal = I_cc - I_co @ inv_oo @ I_co.T
+    else:
+        marginal = I_cc
+    d = np.sqrt(np.where(np.diag(I_cc) > 0, np.diag(I_cc), 1.0))
+    lam = np.linalg.eigvalsh(0.5 * (marginal + marginal.T) / np.outer(d, d))
+    return int(np.sum(lam < rcond)), float(lam.min(initial=np.inf))
+
+
+def _corners(values: np.ndarray) -> list[tuple[float, float]]:
+    lo, hi = values.min(axis=0), values.max(axis=0)
+    return sorted({(float(p), float(t)) for p in (lo[0], hi[0]) for t in (lo[1], hi[1])})
+
+
+def check_chains(problem: JointProblem, result: JointResult, commanded: dict | None = None
+                 ) -> list[ChainDetermination]:
+    """Is each pan-tilt chain of ``problem`` determined by the data ``result`` kept (its inliers, captures not
+    flagged)? The rules (constants above): at least :data:`MIN_CHAIN_POSITIONS` distinct positions and
+    :data:`MIN_AXIS_POSITIONS` distinct pans and tilts with matches, pan and tilt spans >=
+    :data:`MIN_DETERMINED_SPAN_RAD`, no chain direction with marginal information below
+    :data:`CHAIN_MARGINAL_RCOND`, and the pose's 1-sigma at the corners of the commanded range (``commanded``:
+    pan-tilt -> (K, 2) pan, tilt in rad; default the problem's captures) below :data:`EDGE_SIGMA_MAX_M` /
+    :data:`EDGE_SIGMA_MAX_RAD`.
+    """
+    obs = problem.observations
+    flagged = set(result.flagged) if getattr(result, "flagged", None) is not None else set()
+    out = []
+    for ptu in problem.pan_tilts:
+        cam = problem.camera_on(ptu)
+        seen = {o.capture for i, o in enumerate(obs)
+                if o.camera == cam and result.inliers[i] and (o.capture, o.camera) not in flagged}
+        caps = tuple(k for k in problem.captures if k in seen and ptu in problem.angles.get(k, {}))
+        ang = np.array([problem.angles[k][ptu] for k in caps], float).reshape(-1, 2)
+        positions = tuple(sorted({(round(float(p) / ANGLE_TOL_RAD) * ANGLE_TOL_RAD,
+                                   round(float(t) / ANGLE_TOL_RAD) * ANGLE_TOL_RAD) for p, t in ang}))
+        pans, tilts = tuple(_distinct(ang[:, 0])), tuple(_distinct(ang[:, 1]))
+        pan_span = pans[-1] - pans[0] if pans else 0.0
+        tilt_span = tilts[-1] - tilts[0] if tilts else 0.0
+        n_weak, _ = _chain_marginal_weak(result.covariance, ptu)
+        cmd = commanded.get(ptu) if commanded else None
+        if cmd is None or len(cmd) == 0:
+            cmd = [problem.angles[k][ptu] for k in problem.captures if ptu in problem.angles.get(k, {})]
+        cmd = np.asarray(cmd, float).reshape(-1, 2)
+        corners = _corners(cmd) if len(cmd) else [(0.0, 0.0)]
+        sig = np.array([np.sqrt(np.clip(np.diag(result.covariance.pose_cov(cam, p, t)[1]), 0.0, None))
+                        for p, t in corners])
+        sig_m, sig_rad = float(sig[:, :3].max()), float(sig[:, 3:].max())
+        reasons = []
+        if len(positions) < MIN_CHAIN_POSITIONS:
+            reasons.append(f"{len(positions)} position(s) < {MIN_CHAIN_POSITIONS}")
+        for name, vals, span in (("pan", pans, pan_span), ("tilt", tilts, tilt_span)):
+            if len(vals) < MIN_AXIS_POSITIONS:
+                reasons.append(f"one {name} angle ({name} axis free)")
+            elif span < MIN_DETERMINED_SPAN_RAD:
+                reasons.append(f"{name} span {span:.3f} rad < {MIN_DETERMINED_SPAN_RAD} rad")
+        if n_weak:
+            reasons.append(f"{n_weak} of 14 chain directions free (their sigma reads too small)")
+        if sig_m > EDGE_SIGMA_MAX_M or sig_rad > EDGE_SIGMA_MAX_RAD:
+            reasons.append(f"1-sigma at the corners of the commanded range {1e3 * sig_m:.1f} mm, {1e3 * sig_rad:.1f} "
+                           f"mrad (limits {1e3 * EDGE_SIGMA_MAX_M:.0f} mm, {1e3 * EDGE_SIGMA_MAX_RAD:.0f} mrad)")
+        out.append(ChainDetermination(ptu, cam, positions, caps, tuple(map(tuple, ang.tolist())), pans, tilts,
+                                      float(pan_span), float(tilt_span), n_weak, tuple(corners), sig_m, sig_rad,
+                                      tuple(reasons)))
+    return out
