@@ -54,7 +54,7 @@ def test_a_chain_captured_over_pan_and_tilt_is_determined():
 
 def test_one_pan_is_refused_and_its_sigma_was_too_small():
     """All captures at pan 0.225 (three tilts): the pan axis is free; the covariance's pseudo-inverse drops the
-    free directions, so the reported sigma away from pan 0.225 is far below the error: the rule must refuse it."""
+    free directions, so the reported sigma away from pan 0.225 is below the error: the rule must refuse it."""
     problem, truth, result = _solved(31, [(0.225, t) for t in (-0.1, 0.0, 0.06)])
     (c,) = diagnostics.check_chains(problem, result, COMMANDED)
     assert not c.determined
