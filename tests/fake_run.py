@@ -71,7 +71,7 @@ def patch_calibrate(monkeypatch, left_out=(), tag: str = "fake") -> list:
 
     calls = []
 
-    def calibrate(session, progress=None):
+    def calibrate(session, progress=None, *, force=False):
         calls.append(session)
         return fake_run(session, left_out, tag)
 
