@@ -50,7 +50,7 @@ def main() -> int:
         times.append(time.perf_counter() - t)
     t_check = min(times)
     t = time.perf_counter()
-    calibrate(load_session(out / "pu4"))
+    calibrate(load_session(out / "pu4"), force=True)   # a timing baseline: a chain it leaves undetermined is fine
     t_full = time.perf_counter() - t
     err = (check.result.offsets["ptu"][0] - 0.004) * 1e3
     print(f"imports (first lasercal + numpy/scipy/cv2): {t_import:.2f} s")

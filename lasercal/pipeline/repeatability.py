@@ -92,7 +92,9 @@ def repeatability(session, calibration, camera: str, tolerance=None, tolerance_s
                          fix="choose a camera the session has images of")
     _require_a_repeated_position(session, caps, camera, mount)
     if run is None:
-        run = calibrate(session, progress)
+        # only each capture's own pose is used, never the chain: a session repeated at one or two positions does
+        # not determine the chain and must not be refused for it
+        run = calibrate(session, progress, force=True)
     skipped, own = [], {}
     for cap in caps:
         cp = (run.result.captures.get(cap.id) or {}).get(camera)
