@@ -305,7 +305,8 @@ class ChainDetermination:
         return (f"pan-tilt {self.pan_tilt!r} not determined: {self.camera!r} matched in {len(self.captures)} "
                 f"capture(s) at {len(self.positions)} position(s) (pan, tilt rad): "
                 f"{', '.join(shown[:MESSAGE_POSITIONS]) or 'none'}{more}; pan span {self.pan_span_rad:.3f} rad "
-                f"({len(self.pan_values)} angles), tilt span {self.tilt_span_rad:.3f} rad ({len(self.tilt_values)}); "
+                f"({_angles(len(self.pan_values))}), tilt span {self.tilt_span_rad:.3f} rad "
+                f"({_angles(len(self.tilt_values))}); "
                 + "; ".join(self.reasons))
 
     def what_to_add(self) -> str:
@@ -318,6 +319,10 @@ class ChainDetermination:
             return f"{name} outside [{vals[0]:.3f}, {vals[-1]:.3f}] rad"
         return (f"add captures where {self.camera!r} sees >= 4 targets at {where('pan', self.pan_values)}, "
                 f"{where('tilt', self.tilt_values)} (>= {MIN_CHAIN_POSITIONS} positions, spans >= {MIN_SPAN_RAD} rad)")
+
+
+def _angles(n: int) -> str:
+    return f"{n} angle" + ("" if n == 1 else "s")
 
 
 def _chain_marginal_weak(cov, ptu: str, rcond: float = CHAIN_MARGINAL_RCOND) -> tuple[int, float]:
