@@ -258,6 +258,8 @@ twice the default repeatability tolerance (5 mm), beyond which a drift cannot be
 uncertainty."""
 MESSAGE_POSITIONS = 6
 """Positions and captures a message lists (an error line stays short)."""
+MESSAGE_REASONS = 3
+"""Reasons a message gives (all are in ``reasons``): the error line keeps room for the fix."""
 EDGE_SIGMA_MAX_RAD = 0.004
 """The same for roll, pitch, yaw (rad): twice the default repeatability tolerance of 2 mrad (about two thermal
 pixels of 1.5-2 mrad)."""
@@ -306,8 +308,8 @@ class ChainDetermination:
                 f"capture(s) at {len(self.positions)} position(s) (pan, tilt rad): "
                 f"{', '.join(shown[:MESSAGE_POSITIONS]) or 'none'}{more}; pan span {self.pan_span_rad:.3f} rad "
                 f"({_angles(len(self.pan_values))}), tilt span {self.tilt_span_rad:.3f} rad "
-                f"({_angles(len(self.tilt_values))}); "
-                + "; ".join(self.reasons))
+                f"({_angles(len(self.tilt_values))}); " + "; ".join(self.reasons[:MESSAGE_REASONS])
+                + (" ..." if len(self.reasons) > MESSAGE_REASONS else ""))
 
     def what_to_add(self) -> str:
         """The fix: captures at which angles."""
@@ -392,10 +394,10 @@ def check_chains(problem: JointProblem, result: JointResult, commanded: dict | N
             elif span < MIN_DETERMINED_SPAN_RAD:
                 reasons.append(f"{name} span {span:.3f} rad < {MIN_DETERMINED_SPAN_RAD} rad")
         if n_weak:
-            reasons.append(f"{n_weak} of 14 chain directions free (their sigma reads too small)")
+            reasons.append(f"{n_weak} of 14 chain directions free (sigma too small)")
         if sig_m > EDGE_SIGMA_MAX_M or sig_rad > EDGE_SIGMA_MAX_RAD:
             reasons.append(f"1-sigma at the corners of the commanded range {1e3 * sig_m:.1f} mm, {1e3 * sig_rad:.1f} "
-                           f"mrad (limits {1e3 * EDGE_SIGMA_MAX_M:.0f} mm, {1e3 * EDGE_SIGMA_MAX_RAD:.0f} mrad)")
+                           f"mrad > {1e3 * EDGE_SIGMA_MAX_M:.0f} mm or {1e3 * EDGE_SIGMA_MAX_RAD:.0f} mrad")
         out.append(ChainDetermination(ptu, cam, positions, caps, tuple(map(tuple, ang.tolist())), pans, tilts,
                                       float(pan_span), float(tilt_span), n_weak, tuple(corners), sig_m, sig_rad,
                                       tuple(reasons)))
