@@ -75,16 +75,16 @@ def test_a_small_pan_span_is_refused():
     assert any(f"pan span 0.030 rad < {diagnostics.MIN_DETERMINED_SPAN_RAD}" in r for r in c.reasons)
 
 
-def test_a_weak_chain_has_an_honest_sigma_and_is_refused_by_it():
+def test_a_weak_chain_has_an_honest_sigma_and_is_kept_with_a_warning():
     """Pan span 0.06 rad (above the span rule), judged over +-0.32 rad: truly determined, so the linear sigma at
-    unseen angles is honest (errors within a few sigma over seeds), and that sigma at the corners of the commanded
-    range is above the limit, so the rule refuses it on its sigma."""
+    unseen angles is honest (errors within a few sigma over seeds); that sigma at the corners of the commanded
+    range is above the warning limit, so it is kept, marked imprecise."""
     z = []
     for seed in (41, 42, 43, 44):
         problem, truth, result = _solved(seed, [(p, t) for p in (0.0, 0.06) for t in (-0.1, 0.06)])
         (c,) = diagnostics.check_chains(problem, result, COMMANDED)
         assert c.weak_directions == 0 and c.pan_span_rad >= diagnostics.MIN_DETERMINED_SPAN_RAD
-        assert not c.determined and any("1-sigma at the corners" in r for r in c.reasons), c.reasons
+        assert c.determined and c.imprecise, c.reasons
         assert c.edge_sigma_m > diagnostics.EDGE_SIGMA_MAX_M
         z.append(_normalised_errors(result, truth))
     z = np.concatenate(z)

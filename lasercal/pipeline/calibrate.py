@@ -497,7 +497,7 @@ def _diagnose(problem, res, log: _Log):
 def _determination(session, problem, res, log: _Log, force: bool) -> list:
     """The determination test of each pan-tilt chain against the session's commanded range; an undetermined one
     raises UndeterminedError (nothing is written), or with ``force`` becomes a warning and a degeneracy record."""
-    from ..solve.diagnostics import check_chains
+    from ..solve.diagnostics import EDGE_SIGMA_MAX_M, EDGE_SIGMA_MAX_RAD, check_chains
 
     commanded = {p: [c.pan_tilt[p] for c in session.captures if p in c.pan_tilt] for p in problem.pan_tilts}
     chains = check_chains(problem, res, commanded)
@@ -510,6 +510,12 @@ def _determination(session, problem, res, log: _Log, force: bool) -> list:
         raise UndeterminedError("; ".join(c.message() for c in bad), path=str(session.path), key="captures",
                                 fix=bad[0].what_to_add() + "; or --force (written, marked undetermined)",
                                 subjects=tuple(c.pan_tilt for c in bad))
+    for c in chains:
+        if c.determined and c.imprecise:
+            log.warnings.append(f"pan-tilt '{c.pan_tilt}': 1-sigma at the corners of the commanded range "
+                                f"{1e3 * c.edge_sigma_m:.1f} mm, {1e3 * c.edge_sigma_rad:.1f} mrad (above "
+                                f"{1e3 * EDGE_SIGMA_MAX_M:.0f} mm / {1e3 * EDGE_SIGMA_MAX_RAD:.0f} mrad): captures "
+                                f"at wider pan/tilt angles would tighten it")
     for c in bad:
         log.warnings.append(f"UNDETERMINED (written because of --force, do not use its poses away from the captured "
                             f"angles): {c.message()}")

@@ -253,9 +253,9 @@ covariance's pseudo-inverse (rcond 1e-12) drops it, so its sigma reads too small
 (2 positions) has 4 such directions at 1e-16; the bundled demo's weakest direction (8 positions, tilt span 0.1 rad)
 is at 1.5e-7, its sigma honest."""
 EDGE_SIGMA_MAX_M = 0.010
-"""Largest 1-sigma (m, any of x y z) of the chain's camera pose at the corners of the commanded pan-tilt range:
-twice the default repeatability tolerance (5 mm), beyond which a drift cannot be told from the calibration's own
-uncertainty."""
+"""1-sigma (m, any of x y z) of the chain's camera pose at the corners of the commanded pan-tilt range above which
+calibrate warns: twice the default repeatability tolerance (5 mm), beyond which a drift cannot be told from the
+calibration's own uncertainty."""
 MESSAGE_POSITIONS = 6
 """Positions and captures a message lists (an error line stays short)."""
 MESSAGE_REASONS = 3
@@ -298,6 +298,12 @@ class ChainDetermination:
     @property
     def determined(self) -> bool:
         return not self.reasons
+
+    @property
+    def imprecise(self) -> bool:
+        """Determined, but its 1-sigma at the corners of the commanded range is above :data:`EDGE_SIGMA_MAX_M` or
+        :data:`EDGE_SIGMA_MAX_RAD` (a warning)."""
+        return self.edge_sigma_m > EDGE_SIGMA_MAX_M or self.edge_sigma_rad > EDGE_SIGMA_MAX_RAD
 
     def message(self) -> str:
         """One line: which captures (at which angles) were usable, the spans, what is wrong (the fix:
@@ -358,9 +364,11 @@ def check_chains(problem: JointProblem, result: JointResult, commanded: dict | N
     flagged)? The rules (constants above): at least :data:`MIN_CHAIN_POSITIONS` distinct positions and
     :data:`MIN_AXIS_POSITIONS` distinct pans and tilts with matches, pan and tilt spans >=
     :data:`MIN_DETERMINED_SPAN_RAD`, no chain direction with marginal information below
-    :data:`CHAIN_MARGINAL_RCOND`, and the pose's 1-sigma at the corners of the commanded range (``commanded``:
-    pan-tilt -> (K, 2) pan, tilt in rad; default the problem's captures) below :data:`EDGE_SIGMA_MAX_M` /
-    :data:`EDGE_SIGMA_MAX_RAD`.
+    :data:`CHAIN_MARGINAL_RCOND`. The pose's 1-sigma at the corners of the commanded range (``commanded``:
+    pan-tilt -> (K, 2) pan, tilt in rad; default the problem's captures) is measured too; above
+    :data:`EDGE_SIGMA_MAX_M` / :data:`EDGE_SIGMA_MAX_RAD` the chain is determined but imprecise (``imprecise``): an
+    honest sigma (measured on weak chains of span 0.03-0.06 rad: RMS error / sigma 0.54-1.07), so a warning, not a
+    refusal (a picks-only calibration with 3 mm scan picks has 14 mm there, honestly).
     """
     obs = problem.observations
     flagged = set(result.flagged) if getattr(result, "flagged", None) is not None else set()
@@ -395,9 +403,6 @@ def check_chains(problem: JointProblem, result: JointResult, commanded: dict | N
                 reasons.append(f"{name} span {span:.3f} rad < {MIN_DETERMINED_SPAN_RAD} rad")
         if n_weak:
             reasons.append(f"{n_weak} of 14 chain directions free (sigma too small)")
-        if sig_m > EDGE_SIGMA_MAX_M or sig_rad > EDGE_SIGMA_MAX_RAD:
-            reasons.append(f"1-sigma at the corners of the commanded range {1e3 * sig_m:.1f} mm, {1e3 * sig_rad:.1f} "
-                           f"mrad > {1e3 * EDGE_SIGMA_MAX_M:.0f} mm or {1e3 * EDGE_SIGMA_MAX_RAD:.0f} mrad")
         out.append(ChainDetermination(ptu, cam, positions, caps, tuple(map(tuple, ang.tolist())), pans, tilts,
                                       float(pan_span), float(tilt_span), n_weak, tuple(corners), sig_m, sig_rad,
                                       tuple(reasons)))
