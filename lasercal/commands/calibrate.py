@@ -10,9 +10,10 @@ overwritten: a calibration.yaml found in OUT that lasercal did not write is kept
 The output folder is checked before the work starts (not a file, writable, space). Exit status: 0 every camera
 calibrated; 3 a partial result, written and published but with a camera left out, or a pan-tilt chain the data
 do not determine written because of --force (the first line says which and why); 2 bad input, an output folder that
-cannot be written, or a pan-tilt chain the data do not determine (captures at one pan or tilt only, a span too small,
-its sigma at the edges of the commanded range too large: the error line gives the positions, spans and what to add;
-nothing published); 130 interrupted (nothing published).
+cannot be written, or a pan-tilt chain the data do not determine (fewer than 3 positions, captures at one pan or
+tilt only, a span too small, a direction of the chain the data leave free: the error line gives the positions, spans
+and what to add; nothing published); 130 interrupted (nothing published). A determined chain whose sigma at the edges
+of the commanded range is large is written, with a warning.
 """
 
 from __future__ import annotations
