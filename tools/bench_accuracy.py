@@ -456,13 +456,14 @@ def stored_calibration(result, problem, registration):
     return calibration_from_dict(yaml.safe_load(content), "bench calibration.yaml")
 
 
-def _stat_poses(result, truth, problem, unseen, registration=None):
+def _stat_poses(result, truth, problem, unseen, registration=None, undetermined=()):
     """{kind: [(error (6,), sigma (6,), key, flagged)]} for the fixed cameras, the chain at unseen angles and the
     per-capture joint poses of the pan-tilt camera. With ``registration`` the sigma includes the registration term,
     and the fixed cameras and the chain take pose and sigma from the calibration.yaml round trip
     (:func:`stored_calibration`): exactly what ``lasercal pose`` reports. ``flagged``: the solve left that capture
-    out and said so (``JointResult.flags``), so its pose is not a measurement (always False for the fixed cameras
-    and the chain)."""
+    out and said so (``JointResult.flags``), so its pose is not a measurement (always False for the fixed cameras);
+    the chain's poses at unseen angles are flagged when its pan-tilt is in ``undetermined`` (calibrate's
+    determination test, :func:`lasercal.solve.diagnostics.check_chains`, would refuse to publish it)."""
 
     from lasercal.geometry.pose import deviation
     from lasercal.solve.covariance import sigma6
@@ -488,7 +489,7 @@ def _stat_poses(result, truth, problem, unseen, registration=None):
             for pan, tilt in unseen:
                 T, s = pose(c, pan, tilt)
                 out["chain_unseen"].append((deviation(T, truth.chains[m].T_body_cam(pan, tilt)), s,
-                                            f"{pan:.3f},{tilt:.3f}", False))
+                                            f"{pan:.3f},{tilt:.3f}", m in undetermined))
             flagged = getattr(result, "flagged", set())
             for k, cams in result.captures.items():
                 if c in cams:
@@ -526,6 +527,7 @@ def _stat_seed(task):
     import numpy as np
 
     from lasercal.errors import LasercalError
+    from lasercal.solve.diagnostics import check_chains
     from lasercal.solve.joint import JointOptions, crb, solve_joint
 
     variant, s, ctx = task
@@ -560,7 +562,12 @@ def _stat_seed(task):
     draws = {"mean_angle_noise": (noise.mean(0) * np.sqrt(len(noise))).tolist() if len(noise) else [0.0, 0.0]}
     if reg_used is not None:
         draws["registration"] = (reg_err / np.sqrt(np.diag(reg_used[0]))).tolist()
-    return variant, s, _stat_poses(res, truth, problem, unseen, reg_used), (bound, found, flags, draws), None
+    # calibrate's determination test: a chain the solve's inliers leave undetermined is refused there, not published
+    commanded = {p: [a[p] for a in truth.angles.values() if p in a] for p in problem.pan_tilts}
+    undetermined = {c.pan_tilt for c in check_chains(pb, res, commanded) if not c.determined}
+    found["undetermined_chains"] = len(undetermined)
+    return (variant, s, _stat_poses(res, truth, problem, unseen, reg_used, undetermined),
+            (bound, found, flags, draws), None)
 
 
 def statistical(problem, truth, n_seeds: int, *, registration=None, variants=VARIANTS, first_seed: int = 10_000,
@@ -606,7 +613,8 @@ def statistical(problem, truth, n_seeds: int, *, registration=None, variants=VAR
     out = {}
     for variant in variants:
         acc = {}       # kind -> list of (e, sigma, crb, clean crb, seed, flagged)
-        found = {"injected": 0, "rejected_injected": 0, "rejected_good": 0, "rejected_good_in_flagged": 0}
+        found = {"injected": 0, "rejected_injected": 0, "rejected_good": 0, "rejected_good_in_flagged": 0,
+                 "undetermined_chains": 0}
         flags = []
         draws = {}     # name -> per seed normalised draw
         failed = []
@@ -681,6 +689,9 @@ def flag_summary(variant: str, v: dict, n_seeds: int) -> str:
         parts.append(f"{d['rejected_injected']} of {d['injected']} injected rejected,")
     parts.append(f"{d['rejected_good']} good detections rejected ({d['rejected_good_in_flagged']} of them in flagged "
                  f"captures), {len(v['failed'])} solves failed;")
+    if d.get("undetermined_chains"):
+        parts.append(f"{d['undetermined_chains']} chains undetermined after the flags (calibrate would refuse them: "
+                     f"their poses at unseen angles are counted as flagged);")
     parts.append(f"{len(flags)} captures flagged and left out"
                  + (f" ({', '.join(f'{n} {c}' for c, n in sorted(codes.items()))}; good detections they had: "
                     f"{', '.join(f'{n}x{g}' for g, n in sorted(good.items()))}; {off} of their poses > "
