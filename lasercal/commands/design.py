@@ -17,6 +17,8 @@ import argparse
 import sys
 import time
 
+from .plan import range_rad
+
 
 def _range_m(text: str) -> tuple[float, float]:
     try:
@@ -25,16 +27,6 @@ def _range_m(text: str) -> tuple[float, float]:
         raise argparse.ArgumentTypeError(f"{text!r} is not a range NEAR..FAR in metres, e.g. 5..10") from None
     if not 0 < a < b:
         raise argparse.ArgumentTypeError(f"{text!r}: give 0 < NEAR < FAR")
-    return a, b
-
-
-def _range_rad(text: str) -> tuple[float, float]:
-    try:
-        a, b = (float(v) for v in text.split(".."))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a range A..B in radians") from None
-    if not a < b:
-        raise argparse.ArgumentTypeError(f"{text!r}: the first value must be below the second")
     return a, b
 
 
@@ -47,9 +39,9 @@ def register(sub) -> None:
     p.add_argument("--min-px", type=float, default=None, help="pixels across at the far distance (default 10)")
     p.add_argument("--netd-k", type=float, default=None, help="thermal camera noise, kelvin (default 0.05)")
     p.add_argument("--captures", type=int, default=8, help="captures of the check plan (default 8)")
-    p.add_argument("--pan-range", type=_range_rad, default=None, metavar="A..B",
+    p.add_argument("--pan-range", type=range_rad, default=None, metavar="A..B",
                    help="pan-tilt working range, radians (default -0.45..0.45; write --pan-range=-0.5..0.5)")
-    p.add_argument("--tilt-range", type=_range_rad, default=None, metavar="A..B",
+    p.add_argument("--tilt-range", type=range_rad, default=None, metavar="A..B",
                    help="tilt working range, radians (default -0.2..0.1)")
     p.add_argument("--no-check-plan", action="store_true", help="skip the planner on the suggested layout")
     p.add_argument("--json", action="store_true", help="print the design as JSON")

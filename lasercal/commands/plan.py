@@ -20,7 +20,7 @@ import sys
 import time
 
 
-def _range(text: str) -> tuple[float, float]:
+def range_rad(text: str) -> tuple[float, float]:
     """'A..B' (radians) -> (A, B)."""
     try:
         a, b = (float(v) for v in text.split(".."))
@@ -41,10 +41,10 @@ def register(sub) -> None:
     p.add_argument("--criterion", choices=["A", "D"], default="A",
                    help="A: least sum of squared per-axis sigmas (default, seconds); D: largest determinant of the "
                         "cameras' information (minutes)")
-    p.add_argument("--pan-range", type=_range, default=None, metavar="A..B",
+    p.add_argument("--pan-range", type=range_rad, default=None, metavar="A..B",
                    help="candidate pan angles, radians as the unit reports them (default the whole circle); "
                         "write --pan-range=-0.6..0.6 (with =) when it starts below zero")
-    p.add_argument("--tilt-range", type=_range, default=None, metavar="A..B",
+    p.add_argument("--tilt-range", type=range_rad, default=None, metavar="A..B",
                    help="candidate tilt angles, radians (default -0.5..0.5)")
     p.add_argument("--step-rad", type=float, default=0.05, help="candidate grid step, radians (default 0.05)")
     p.add_argument("--calibration", default=None, metavar="CAL",
