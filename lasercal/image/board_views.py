@@ -33,8 +33,9 @@ from .plausibility import Plausibility, check_plausibility
 class DetectionAids:
     """How images are prepared for detection (none of it moves a pixel).
 
-    thermal : thermal frames (8-bit AGC video or 16-bit counts): stretch every frame, and retry OpenCV's finders on
-        the inverted and CLAHE images when the plain one fails
+    thermal : thermal frames (8-bit AGC video or 16-bit counts): stretch every frame, try OpenCV's sector-based
+        finder before the classic one, and retry OpenCV's finders on the inverted and CLAHE images when the plain one
+        fails
     invert : invert the detection image (hot features -> dark)
     clahe : local contrast equalisation before OpenCV's finders (corners are refined on the plain stretch)
     percentiles : (low, high) of the detection stretch for 16-bit and thermal frames
@@ -110,8 +111,8 @@ def find_views(paths: Sequence, board: BoardSpec, aids: DetectionAids | None = N
     """Read and search every image (``jobs`` threads, 0: one per CPU), in input order. Raises the first read error
     (in input order, so the file reported is the first bad one)."""
     aids = aids or DetectionAids()
-    options = DetectOptions(blob_color=aids.blob_color,
-                            chessboard_method="auto" if aids.partial else "opencv")
+    options = DetectOptions(blob_color=aids.blob_color, chessboard_method="auto" if aids.partial else "opencv",
+                            sector_first=aids.thermal)
     paths = [Path(p) for p in paths]
 
     def one(path: Path) -> ViewFind:

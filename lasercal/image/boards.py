@@ -204,12 +204,16 @@ class DetectOptions:
     blob_color : circles: 0 dark circles on light, 255 light (hot) circles on dark, None tries both
     min_blob_area_px : smallest circle area accepted, pixels (low for 320 x 240 thermal)
     upscale_below_px : circle grids and ChArUco in images narrower than this are also searched at 2x and 3x
+    sector_first : chessboards: try ``findChessboardCornersSB`` before the classic ``findChessboardCorners`` (thermal
+        frames: on the 47 real LWIR views of thermal_board_czha626 the classic detector finds 3 and takes ~1.5x the
+        sector detector's time to fail on the others)
     """
 
     chessboard_method: str = "auto"
     blob_color: int | None = None
     min_blob_area_px: float = 8.0
     upscale_below_px: int = 800
+    sector_first: bool = False
 
 
 def detect_board(gray_u8: np.ndarray, board: BoardSpec, options: DetectOptions | None = None,
@@ -238,7 +242,7 @@ def detect_board(gray_u8: np.ndarray, board: BoardSpec, options: DetectOptions |
         if method not in ("auto", "opencv", "xcorners"):
             raise ValueError(f"chessboard_method={method!r} but expected 'auto', 'opencv' or 'xcorners'")
         found = find_chessboard(img, board, refine, use_opencv=method != "xcorners", use_sb=use_sb,
-                                use_xcorners=partial and method != "opencv")
+                                use_xcorners=partial and method != "opencv", sector_first=options.sector_first)
         if not found.found:
             return BoardSearch(None, found.reason)
         obj = np.column_stack([found.ij * board.pitch_m, np.zeros(len(found.ij))]).astype(np.float64)
@@ -371,7 +375,7 @@ def search_board(image: np.ndarray, board: BoardSpec, *, percentiles=(1.0, 99.0)
         if (inv, cl) in tried:
             continue
         tried.append((inv, cl))
-        gray = to_detection_u8(img, percentiles=percentiles, clahe=cl, invert=inv)
+        gray = refine if not (cl or inv) else to_detection_u8(refine, percentiles=None, clahe=cl, invert=inv)
         opts = replace(options, chessboard_method="opencv") if chessboard and options.chessboard_method == "auto" \
             else options
         if chessboard and options.chessboard_method == "xcorners":

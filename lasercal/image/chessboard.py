@@ -4,7 +4,9 @@
 
 1. ``cv2.findChessboardCorners`` (the classic detector: fast when it succeeds, on sharp visible boards),
 2. ``cv2.findChessboardCornersSB`` (the sector-based detector: blurred and low-contrast thermal boards; no
-   ``CALIB_CB_NORMALIZE_IMAGE``, which lost 34 of the 47 real LWIR views of thermal_board_czha626),
+   ``CALIB_CB_NORMALIZE_IMAGE``, which lost 34 of the 47 real LWIR views of thermal_board_czha626) -- first, before
+   the classic one, with ``sector_first`` (thermal frames, where the classic detector fails and its failure costs
+   more than the sector detector's success),
 3. X-junctions and a grid grown from them (:mod:`lasercal.image.xcorners`): boards cut by the border, under a
    marker or an occluder, steeply inclined -- the corners the view has, labelled consistently within the view,
    or, when the board carries an ArUco marker over its centre (``chessboard:COLSxROWS:SQUARE_M:DICT``), labelled
@@ -33,7 +35,10 @@ import numpy as np
 from . import xcorners
 from .corner_refine import refine_corners, smooth_fit_residuals
 
-CLASSIC_FLAGS = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
+CLASSIC_FLAGS = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+"""OpenCV's default flags. CALIB_CB_FAST_CHECK was measured slower (its pre-check runs on every view; on the 13
+OpenCV samples 0.33 s against 0.17 s, all found) and lost one of the two rendered partial views the classic detector
+finds; on views without a board it saved under 10 %."""
 SB_FLAGS = 0
 """Measured on thermal_board_czha626 (47 real LWIR views): SB without flags 47/47, with NORMALIZE_IMAGE 13/47, with
 NORMALIZE_IMAGE | EXHAUSTIVE 34/47; ACCURACY changed the calibration by 0.3 px in fx at 3x the time."""
@@ -84,7 +89,7 @@ class ChessboardFind:
 
 
 def find_chessboard(gray: np.ndarray, board, refine_gray: np.ndarray | None = None, *, use_opencv: bool = True,
-                    use_sb: bool = True, use_xcorners: bool = True) -> ChessboardFind:
+                    use_sb: bool = True, use_xcorners: bool = True, sector_first: bool = False) -> ChessboardFind:
     """Find ``board`` (a chessboard :class:`~lasercal.image.boards.BoardSpec`) in ``gray`` ((H, W) uint8); corners
     are refined on ``refine_gray`` (default ``gray``; a plain stretch when ``gray`` is CLAHE-equalised). See the
     module docstring."""
@@ -94,7 +99,7 @@ def find_chessboard(gray: np.ndarray, board, refine_gray: np.ndarray | None = No
     refine = img if refine_gray is None else np.asarray(refine_gray)
     reasons = []
     if use_opencv:
-        whole = find_whole_board(img, board, use_sb=use_sb)
+        whole = find_whole_board(img, board, use_sb=use_sb, sector_first=sector_first)
         outside = _corners_outside(whole[0], img.shape) if whole is not None else ""
         if outside:
             reasons.append(f"{whole[1]}: {outside}")
@@ -130,16 +135,19 @@ def _corners_outside(uv: np.ndarray, shape) -> str:
             f"{uv[k, 1]:.0f}) px): a scrambled grid")
 
 
-def find_whole_board(img: np.ndarray, board, use_sb: bool = True):
-    """(uv (N, 2), detector name) from OpenCV's finders, or None."""
-    n = board.n_points
-    ok, c = cv2.findChessboardCorners(img, board.pattern_size, flags=CLASSIC_FLAGS)
-    if ok and c is not None and len(c) == n:
-        return c.reshape(-1, 2).astype(np.float64), "findChessboardCorners"
+def find_whole_board(img: np.ndarray, board, use_sb: bool = True, sector_first: bool = False):
+    """(uv (N, 2), detector name) from OpenCV's finders (the classic one first, or the sector-based one first with
+    ``sector_first``; ``use_sb`` False skips the sector-based one), or None."""
+    finders = [("findChessboardCorners", lambda: cv2.findChessboardCorners(img, board.pattern_size,
+                                                                            flags=CLASSIC_FLAGS))]
     if use_sb:
-        ok, c = cv2.findChessboardCornersSB(img, board.pattern_size, flags=SB_FLAGS)
-        if ok and c is not None and len(c) == n:
-            return c.reshape(-1, 2).astype(np.float64), "findChessboardCornersSB"
+        sector = ("findChessboardCornersSB", lambda: cv2.findChessboardCornersSB(img, board.pattern_size,
+                                                                                  flags=SB_FLAGS))
+        finders.insert(0 if sector_first else 1, sector)
+    for name, finder in finders:
+        ok, c = finder()
+        if ok and c is not None and len(c) == board.n_points:
+            return c.reshape(-1, 2).astype(np.float64), name
     return None
 
 
