@@ -3,14 +3,16 @@
 :func:`find_chessboard` tries, in order of cost,
 
 1. ``cv2.findChessboardCorners`` (the classic detector: fast when it succeeds, on sharp visible boards),
-2. ``cv2.findChessboardCornersSB`` (the sector-based detector: blurred and low-contrast thermal boards; no
-   ``CALIB_CB_NORMALIZE_IMAGE``, which lost 34 of the 47 real LWIR views of thermal_board_czha626) -- first, before
-   the classic one, with ``sector_first`` (thermal frames, where the classic detector fails and its failure costs
-   more than the sector detector's success),
-3. X-junctions and a grid grown from them (:mod:`lasercal.image.xcorners`): boards cut by the border, under a
+2. X-junctions and a grid grown from them (:mod:`lasercal.image.xcorners`): boards cut by the border, under a
    marker or an occluder, steeply inclined -- the corners the view has, labelled consistently within the view,
    or, when the board carries an ArUco marker over its centre (``chessboard:COLSxROWS:SQUARE_M:DICT``), labelled
-   on the board from the marker's position and orientation.
+   on the board from the marker's position and orientation,
+3. ``cv2.findChessboardCornersSB`` (the sector-based detector: blurred and low-contrast boards; no
+   ``CALIB_CB_NORMALIZE_IMAGE``, which lost 34 of the 47 real LWIR views of thermal_board_czha626), preferred to the
+   X-junction grid when it finds the whole board, and not tried when that grid shows rows or columns of the board
+   out of view or hidden (it cannot find such a board; on rendered partial views it took as long as the classic
+   detector to fail). With ``sector_first`` (thermal frames) it is tried first, before the classic detector: that
+   one finds 3 of the 47 real LWIR views and takes ~1.5x the sector detector's time to fail on the others.
 
 The corners are then refined (:mod:`lasercal.image.corner_refine`: several refinements, the best-fitting kept) and
 checked (:func:`grid_problem`): every cell of the grid must be a convex quadrilateral of the same orientation as the
@@ -98,28 +100,48 @@ def find_chessboard(gray: np.ndarray, board, refine_gray: np.ndarray | None = No
         raise ValueError(f"{img.dtype=}, {img.shape=} but expected (H, W) uint8")
     refine = img if refine_gray is None else np.asarray(refine_gray)
     reasons = []
+    defer_sb = use_opencv and use_sb and use_xcorners and not sector_first
     if use_opencv:
-        whole = find_whole_board(img, board, use_sb=use_sb, sector_first=sector_first)
-        outside = _corners_outside(whole[0], img.shape) if whole is not None else ""
-        if outside:
-            reasons.append(f"{whole[1]}: {outside}")
-        elif whole is not None:
-            uv, method = whole
-            ij = grid_positions(board)
-            found = _refined_and_checked(refine, uv, ij, True, method, board, prune=False)
-            if found.found:
-                larger = _part_of_larger_board(refine, found.uv, found.ij, board)
-                if larger:
-                    return ChessboardFind(None, None, reason=larger)
-                return found
-            reasons.append(found.reason)
-    if use_xcorners:
-        found = find_partial_board(img, board, refine)
-        if found.found:
-            return found
-        if found.reason:
-            reasons.append(found.reason)
+        final, why = _whole_board(img, refine, board, use_sb=use_sb and not defer_sb, sector_first=sector_first)
+        if final is not None:
+            return final
+        reasons.append(why)
+    partial = find_partial_board(img, board, refine) if use_xcorners else None
+    if partial is not None and partial.found and not _spans_board(partial.ij, board):
+        return partial              # rows or columns out of view or hidden: no finder sees the whole board
+    if defer_sb:
+        final, why = _whole_board(img, refine, board, use_classic=False)
+        if final is not None:
+            return final
+        reasons.append(why)
+    if partial is not None:
+        if partial.found:
+            return partial
+        reasons.append(partial.reason)
     return ChessboardFind(None, None, reason="; ".join(r for r in reasons if r) or "board not found")
+
+
+def _whole_board(img, refine, board, **finders) -> tuple[ChessboardFind | None, str]:
+    """OpenCV's whole-board detection (:func:`find_whole_board` with ``finders``), refined and checked: the find (or
+    its rejection as part of a larger board, which ends the search), else None and why ("" when none was found)."""
+    whole = find_whole_board(img, board, **finders)
+    if whole is None:
+        return None, ""
+    uv, method = whole
+    outside = _corners_outside(uv, img.shape)
+    if outside:
+        return None, f"{method}: {outside}"
+    found = _refined_and_checked(refine, uv, grid_positions(board), True, method, board, prune=False)
+    if not found.found:
+        return None, found.reason
+    larger = _part_of_larger_board(refine, found.uv, found.ij, board)
+    return (ChessboardFind(None, None, reason=larger) if larger else found), ""
+
+
+def _spans_board(ij: np.ndarray, board) -> bool:
+    """The grid positions ``ij`` (N, 2) reach across the board's whole extent (cols x rows, either way round)."""
+    span = np.ptp(np.asarray(ij), axis=0) + 1
+    return sorted(int(x) for x in span) == sorted((board.cols, board.rows))
 
 
 def _corners_outside(uv: np.ndarray, shape) -> str:
@@ -135,11 +157,14 @@ def _corners_outside(uv: np.ndarray, shape) -> str:
             f"{uv[k, 1]:.0f}) px): a scrambled grid")
 
 
-def find_whole_board(img: np.ndarray, board, use_sb: bool = True, sector_first: bool = False):
+def find_whole_board(img: np.ndarray, board, use_sb: bool = True, sector_first: bool = False,
+                     use_classic: bool = True):
     """(uv (N, 2), detector name) from OpenCV's finders (the classic one first, or the sector-based one first with
-    ``sector_first``; ``use_sb`` False skips the sector-based one), or None."""
-    finders = [("findChessboardCorners", lambda: cv2.findChessboardCorners(img, board.pattern_size,
-                                                                            flags=CLASSIC_FLAGS))]
+    ``sector_first``; ``use_sb`` / ``use_classic`` False skip one), or None."""
+    finders = []
+    if use_classic:
+        finders.append(("findChessboardCorners", lambda: cv2.findChessboardCorners(img, board.pattern_size,
+                                                                                    flags=CLASSIC_FLAGS)))
     if use_sb:
         sector = ("findChessboardCornersSB", lambda: cv2.findChessboardCornersSB(img, board.pattern_size,
                                                                                   flags=SB_FLAGS))
