@@ -219,3 +219,22 @@ def test_bootstrap_flags_optimistic_analytic_sigmas():
     assert any(sc.reported_from[k] == "bootstrap" for k in ("fx", "fy", "cx", "cy"))
     assert "optimistic" in sc.note
     assert all(r.std[k] >= sc.std_analytic[k] for k in ("fx", "fy", "cx", "cy"))
+
+
+@pytest.mark.parametrize("fix, model, hint", [
+    ((), "plumb_bob", "--fix-k3"),
+    (("k3",), "plumb_bob", "--zero-tangent"),
+    (("k3", "tangent"), "plumb_bob", None),
+    (("k6",), "rational", "--fix-k5"),
+])
+def test_sigma_hint_suggests_only_flags_not_given(fix, model, hint):
+    """Issue 11: the sigmas check told users to add --fix-k3 when they had given it."""
+    from dataclasses import replace
+
+    rng = np.random.default_rng(11)
+    result = calibrate(_views(10, rng), BOARD, (320, 240), IntrinsicsOptions(bootstrap=0, fix=fix, model=model))
+    vague = replace(result, std={**result.std, "fx": 0.2 * result.camera.fx})      # sigmas too large to trust
+    check = next(c for c in check_plausibility(vague).failed if c.name == "sigmas")
+    print(fix, model, check.cause)
+    flags = [w for w in check.cause.replace("(", " ").replace(")", " ").split() if w.startswith("--")]
+    assert flags == ([hint] if hint else [])

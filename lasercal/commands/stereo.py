@@ -120,7 +120,7 @@ def summary_lines(run_) -> list[str]:
         lines += [f"  {line}" for line in p.lines() if not line.endswith(" ok")]
     lines.append("pair plausibility: " + ("passed" if run_.plausibility_pair.passed else "FAILED"))
     lines += [f"  {line}" for line in run_.plausibility_pair.lines()]
-    lines.append(f"  detection {run_.detect_seconds:.2f} s ({run_.jobs} threads)")
+    lines.append(f"  detection {run_.detect_seconds:.2f} s ({run_.jobs} thread{'s' if run_.jobs != 1 else ''})")
     return lines
 
 

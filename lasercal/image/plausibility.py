@@ -126,9 +126,23 @@ def check_plausibility(result, modality: str = "visible", nominal=None, nominal_
     checks.append(Check("sigmas", f"fx +-{s['fx']:.2f}, fy +-{s['fy']:.2f}, cx +-{s['cx']:.2f}, cy +-{s['cy']:.2f} px",
                         f"{100 * MAX_FOCAL_SIGMA_FRACTION:g} % of f, {100 * MAX_PRINCIPAL_SIGMA_FRACTION:g} % of the "
                         "image size", ok,
-                        "too few views, or views that do not cover the image (see the coverage picture); fix the "
-                        "distortion terms the data cannot determine (--fix-k3)"))
+                        "too few views, or views that do not cover the image (see the coverage picture)"
+                        + _free_terms_hint(result)))
     return Plausibility(tuple(checks))
+
+
+def _free_terms_hint(result) -> str:
+    """The fix flag to suggest for undetermined distortion: the highest radial term from k3 up that the run leaves
+    free, else the tangential pair; nothing when the run holds those fixed already (a flag given is not suggested)."""
+    options = getattr(result, "options", None)
+    fixed = set(options.fix) if options is not None else set()
+    names = set(result.param_names)
+    for k in ("k6", "k5", "k4", "k3"):
+        if k in names and k not in fixed:
+            return f"; fix the distortion terms the data cannot determine (--fix-{k})"
+    if "p1" in names and "tangent" not in fixed:
+        return "; fix the distortion terms the data cannot determine (--zero-tangent)"
+    return ""
 
 
 def _hfov_deg(camera) -> float:
