@@ -356,7 +356,9 @@ def search_board(image: np.ndarray, board: BoardSpec, *, percentiles=(1.0, 99.0)
     given ``invert`` / ``clahe`` is searched again with CLAHE
     and with the opposite polarity: a heated board with cold (low-emissivity) squares on a cold border needs the
     inversion that gives OpenCV's detectors their light border, and a low-contrast board under vignetting needs
-    CLAHE. Partial views (X-junctions, which see either polarity) are searched last, once, on the plain stretch.
+    CLAHE. Partial views (X-junctions, which see either polarity) are then searched once, on the plain stretch.
+    Without variants, on the plain stretch, the search is :func:`lasercal.image.chessboard.find_chessboard`'s in one
+    pass (classic finder, X-junctions, the sector finder only when the X-junction grid may be the whole board).
     Corners are always refined on the plain stretch (no CLAHE). Returns a :class:`BoardSearch` (``method`` names
     the variant).
     """
@@ -376,16 +378,21 @@ def search_board(image: np.ndarray, board: BoardSpec, *, percentiles=(1.0, 99.0)
             continue
         tried.append((inv, cl))
         gray = refine if not (cl or inv) else to_detection_u8(refine, percentiles=None, clahe=cl, invert=inv)
-        opts = replace(options, chessboard_method="opencv") if chessboard and options.chessboard_method == "auto" \
-            else options
         if chessboard and options.chessboard_method == "xcorners":
             break
+        # one variant, the plain stretch: the chessboard search in its own order (X-junctions before the sector
+        # finder, which they can spare); otherwise OpenCV's finders over the variants, X-junctions last
+        single = chessboard and options.chessboard_method == "auto" and not try_variants and gray is refine
+        opts = replace(options, chessboard_method="opencv") if chessboard and options.chessboard_method == "auto" \
+            and not single else options
         found = detect_board(gray, board, opts, refine_u8=refine, use_sb=len(tried) == 1)   # SB: first variant
         if found.detection is not None:
             tags = [t for t, on in (("inverted", inv), ("CLAHE", cl)) if on]
             det = found.detection
             method = det.method + (f" ({', '.join(tags)})" if tags else "")
             return BoardSearch(replace(det, method=method))
+        if single:
+            return BoardSearch(None, found.reason or "board not found")
         if found.reason != "board not found":
             reason = reason or found.reason
     if chessboard and options.chessboard_method in ("auto", "xcorners"):

@@ -10,9 +10,10 @@
 3. ``cv2.findChessboardCornersSB`` (the sector-based detector: blurred and low-contrast boards; no
    ``CALIB_CB_NORMALIZE_IMAGE``, which lost 34 of the 47 real LWIR views of thermal_board_czha626), preferred to the
    X-junction grid when it finds the whole board, and not tried when that grid shows rows or columns of the board
-   out of view or hidden (it cannot find such a board; on rendered partial views it took as long as the classic
-   detector to fail). With ``sector_first`` (thermal frames) it is tried first, before the classic detector: that
-   one finds 3 of the 47 real LWIR views and takes ~1.5x the sector detector's time to fail on the others.
+   out of view, or a block of 2 x 2 corners hidden (it cannot find such a board; on rendered partial views it took
+   as long as the classic detector to fail). With ``sector_first`` (thermal frames) it is tried first, before the
+   classic detector: that one finds 3 of the 47 real LWIR views and takes ~1.5x the sector detector's time to fail
+   on the others.
 
 The corners are then refined (:mod:`lasercal.image.corner_refine`: several refinements, the best-fitting kept) and
 checked (:func:`grid_problem`): every cell of the grid must be a convex quadrilateral of the same orientation as the
@@ -107,8 +108,8 @@ def find_chessboard(gray: np.ndarray, board, refine_gray: np.ndarray | None = No
             return final
         reasons.append(why)
     partial = find_partial_board(img, board, refine) if use_xcorners else None
-    if partial is not None and partial.found and not _spans_board(partial.ij, board):
-        return partial              # rows or columns out of view or hidden: no finder sees the whole board
+    if partial is not None and partial.found and (not _spans_board(partial.ij, board) or _hidden_block(partial.ij)):
+        return partial              # rows, columns or a block of corners out of view or hidden: no finder sees them
     if defer_sb:
         final, why = _whole_board(img, refine, board, use_classic=False)
         if final is not None:
@@ -136,6 +137,15 @@ def _whole_board(img, refine, board, **finders) -> tuple[ChessboardFind | None, 
         return None, found.reason
     larger = _part_of_larger_board(refine, found.uv, found.ij, board)
     return (ChessboardFind(None, None, reason=larger) if larger else found), ""
+
+
+def _hidden_block(ij: np.ndarray) -> bool:
+    """A 2 x 2 block of grid positions inside the extent of ``ij`` (N, 2) has no corner (a marker or an occluder over
+    them: the X-junction detector misses single blurred corners, not blocks of four neighbours)."""
+    ij = np.asarray(ij) - np.asarray(ij).min(axis=0)
+    empty = np.ones(ij.max(axis=0) + 1, bool)
+    empty[ij[:, 0], ij[:, 1]] = False
+    return bool((empty[:-1, :-1] & empty[1:, :-1] & empty[:-1, 1:] & empty[1:, 1:]).any())
 
 
 def _spans_board(ij: np.ndarray, board) -> bool:
