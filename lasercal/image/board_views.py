@@ -131,34 +131,53 @@ def find_views(paths: Sequence, board: BoardSpec, aids: DetectionAids | None = N
         return ViewFind(path, (img.shape[1], img.shape[0]), view, det, found.reason, time.perf_counter() - t0)
 
     jobs = jobs or default_jobs()
-    done = 0
-    results: list[ViewFind | None] = [None] * len(paths)
     previous = cv2.getNumThreads()
     cv2.setNumThreads(1 if jobs > 1 else previous)   # one OpenCV thread per worker: the workers fill the cores
     try:
-        if jobs <= 1 or len(paths) < 2:
-            for k, p in enumerate(paths):
-                results[k] = one(p)
-                done += 1
-                if progress:
-                    progress(done, len(paths), p.name)
-        else:
-            with ThreadPoolExecutor(max_workers=jobs) as pool:
-                futures = {pool.submit(one, p): k for k, p in enumerate(paths)}
-                errors = {}
-                for fut in _as_completed(futures):
-                    k = futures[fut]
-                    try:
-                        results[k] = fut.result()
-                    except Exception as exc:          # re-raised below in input order
-                        errors[k] = exc
-                    done += 1
-                    if progress:
-                        progress(done, len(paths), paths[k].name)
-                if errors:
-                    raise errors[min(errors)]
+        with _single_thread_blas():
+            return _each_image(one, paths, jobs, progress)
     finally:
         cv2.setNumThreads(previous)
+
+
+def _single_thread_blas():
+    """One BLAS thread during detection: its products are of a few thousand ring samples, where threads only add
+    synchronisation; on the loaded 2-core machine, BLAS threads made the X-junction ring test 5x slower (1.04 s
+    against 0.18 s on the rendered partial views of tools/bench_intrinsics.py, measured with cProfile)."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover  (a dependency; without it detection is right, only slower)
+        import contextlib
+
+        return contextlib.nullcontext()
+    return threadpool_limits(1, user_api="blas")
+
+
+def _each_image(one, paths: list, jobs: int, progress: Progress | None) -> list:
+    """``one(path)`` for every path, on ``jobs`` threads, in input order; the first error in input order is raised."""
+    done = 0
+    results: list = [None] * len(paths)
+    if jobs <= 1 or len(paths) < 2:
+        for k, p in enumerate(paths):
+            results[k] = one(p)
+            done += 1
+            if progress:
+                progress(done, len(paths), p.name)
+    else:
+        with ThreadPoolExecutor(max_workers=jobs) as pool:
+            futures = {pool.submit(one, p): k for k, p in enumerate(paths)}
+            errors = {}
+            for fut in _as_completed(futures):
+                k = futures[fut]
+                try:
+                    results[k] = fut.result()
+                except Exception as exc:          # re-raised below in input order
+                    errors[k] = exc
+                done += 1
+                if progress:
+                    progress(done, len(paths), paths[k].name)
+            if errors:
+                raise errors[min(errors)]
     return [r for r in results if r is not None]
 
 
