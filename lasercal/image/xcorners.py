@@ -455,7 +455,7 @@ def _predict(q, labels: dict, uv, radius: int = 2, min_points: int = 6):
     else:
         return None
     ij = np.array([n[0] for n in near], float)
-    if len(np.unique(ij[:, 0])) < 2 or len(np.unique(ij[:, 1])) < 2:
+    if np.ptp(ij[:, 0]) == 0 or np.ptp(ij[:, 1]) == 0:          # one row or one column: no homography
         return None
     H = _fit_h(ij, uv[[n[1] for n in near]])
     if H is None:
@@ -516,13 +516,28 @@ def _homography(labels: dict, uv):
     return _fit_h(ij, uv[list(labels.values())])
 
 
+_HOMOGRAPHIES: dict = {}
+HOMOGRAPHY_CACHE_SIZE = 4096
+"""Local homographies remembered: growing a grid fits the same neighbourhood again whenever a position near it is
+retried (half of the ~3400 fits of the rendered partial views of tools/bench_intrinsics.py were repeats)."""
+
+
 def _fit_h(ij: np.ndarray, pts: np.ndarray):
     """Homography grid -> pixels by normalised DLT (least squares); None when degenerate."""
     if len(ij) < 4:
         return None
-    H, _ = cv2.findHomography(ij.astype(np.float64), pts.astype(np.float64), 0)
+    ij, pts = np.asarray(ij, np.float64), np.asarray(pts, np.float64)
+    key = (ij.tobytes(), pts.tobytes())
+    if key in _HOMOGRAPHIES:
+        return _HOMOGRAPHIES[key]
+    H, _ = cv2.findHomography(ij, pts, 0)
     if H is None or not np.all(np.isfinite(H)):
-        return None
+        H = None
+    else:
+        H.setflags(write=False)                      # shared through the cache
+    if len(_HOMOGRAPHIES) >= HOMOGRAPHY_CACHE_SIZE:
+        _HOMOGRAPHIES.clear()
+    _HOMOGRAPHIES[key] = H
     return H
 
 
