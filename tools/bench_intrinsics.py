@@ -6,8 +6,9 @@ Baseline: the loop every OpenCV tutorial writes -- ``cv2.findChessboardCorners``
 succeeds, ``cv2.cornerSubPix`` with the tutorial's (11, 11) window -- on one thread. lasercal: ``find_views`` (read,
 OpenCV's finders, X-junctions for partial views, refinement choice, checks) on one worker and on one per CPU.
 Both read the files themselves. Printed per set: seconds, views found by each (lasercal's extra views counted),
-and the ratio lasercal / baseline (goal: at most 2 with one worker). Read the ratios, not the seconds: the
-machine may be shared.
+the ratio lasercal / baseline (goal: at most 2 with one worker over all sets), and the ratio of seconds per view
+found (the extra views counted). Read the ratios, not the seconds: the machine may be shared; ``--repeat 3``
+keeps each timing's fastest run.
 
 Sets: OpenCV's 13 sample views (tools/opencv_samples.py), the real sets of ../shared/realdata (thermal_board_czha626,
 visible_mono_boofcv, visible_stereo_boofcv left / right), and a rendered set of 12 partial views (marker, border,
@@ -131,14 +132,22 @@ def main(argv=None) -> int:
             tj, nj = min(ours(files, board, thermal, jobs) for _ in range(args.repeat))
             rows.append((name, len(files), tb, nb, t1, n1, tj, jobs))
             print(f"{name:9s} {len(files):3d} images: OpenCV {tb:6.2f} s ({nb} found); lasercal 1 worker {t1:6.2f} s "
-                  f"({n1} found, {n1 - nb:+d}), ratio {t1 / tb:.2f}; {jobs} workers {tj:6.2f} s, ratio {tj / tb:.2f}",
-                  flush=True)
-    tot_b = sum(r[2] for r in rows)
-    tot_1 = sum(r[4] for r in rows)
+                  f"({n1} found, {n1 - nb:+d}), ratio {t1 / tb:.2f}{_per_view(tb, nb, t1, n1)}; {jobs} "
+                  f"worker{'s' if jobs != 1 else ''} {tj:6.2f} s, ratio {tj / tb:.2f}", flush=True)
+    tot_b, views_b = sum(r[2] for r in rows), sum(r[3] for r in rows)
+    tot_1, views_1 = sum(r[4] for r in rows), sum(r[5] for r in rows)
     tot_j = sum(r[6] for r in rows)
-    print(f"all sets: OpenCV {tot_b:.2f} s ({sum(r[3] for r in rows)} views), lasercal 1 worker {tot_1:.2f} s "
-          f"({sum(r[5] for r in rows)} views) ratio {tot_1 / tot_b:.2f}; {jobs} workers ratio {tot_j / tot_b:.2f}")
+    print(f"all sets: OpenCV {tot_b:.2f} s ({views_b} views), lasercal 1 worker {tot_1:.2f} s ({views_1} views) "
+          f"ratio {tot_1 / tot_b:.2f}{_per_view(tot_b, views_b, tot_1, views_1)}; {jobs} "
+          f"worker{'s' if jobs != 1 else ''} ratio {tot_j / tot_b:.2f}")
     return 0
+
+
+def _per_view(t_base: float, n_base: int, t_ours: float, n_ours: int) -> str:
+    """The ratio of seconds per view found (the extra views counted), when both found some."""
+    if n_base == 0 or n_ours == 0:
+        return ""
+    return f" (per view found {(t_ours / n_ours) / (t_base / n_base):.2f})"
 
 
 if __name__ == "__main__":
