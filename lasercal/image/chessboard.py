@@ -307,10 +307,11 @@ def grid_problem(uv: np.ndarray, ij: np.ndarray) -> str:
 def _part_of_larger_board(img, uv, ij, board) -> str:
     """A reason when X-junctions continue the grid beyond one of its sides (the spec counts fewer corners than the
     board has), else "". Each side's positions one step outside are predicted by a homography of the side's two
-    outer rows (or columns) and tested as X-junctions of the grid's squares."""
+    outer rows (or columns) and tested as X-junctions of the grid's squares (all sides in one batch)."""
     cols, rows = board.cols, board.rows
     h, w = img.shape
     sides = {"left": (0, 0, -1), "right": (0, cols - 1, cols), "top": (1, 0, -1), "bottom": (1, rows - 1, rows)}
+    tests = []                                                  # (side, grid positions, pixels, homography)
     for name, (axis, edge, outside) in sides.items():
         inner = np.abs(ij[:, axis] - edge) <= 1               # the side's two outer rows / columns
         if inner.sum() < 4:
@@ -324,12 +325,20 @@ def _part_of_larger_board(img, uv, ij, board) -> str:
         p = xcorners._apply_h(H, q.astype(float))
         inside = np.all(np.isfinite(p), axis=1) & (p[:, 0] >= 0) & (p[:, 0] <= w - 1) & (p[:, 1] >= 0) & \
             (p[:, 1] <= h - 1)
-        tested = int(inside.sum())
-        hits = int(xcorners.x_at_grid_scale_batch(img, p[inside], q[inside].astype(float), H).sum()) \
-            if tested else 0
-        if tested >= 2 and hits >= OUTSIDE_X_FRACTION * tested:
-            return (f"the board continues beyond the {cols}x{rows} corners found ({hits} of {tested} positions past "
-                    f"its {name} side are corners too): the spec counts fewer inner corners than the board has")
+        tests.append((name, q[inside].astype(float), p[inside], H))
+    if not any(len(q) for _, q, _, _ in tests):
+        return ""
+    hits = xcorners.x_at_grid_scale_batch(img, np.concatenate([p for _, _, p, _ in tests]),
+                                          np.concatenate([q for _, q, _, _ in tests]),
+                                          np.concatenate([np.repeat(H[None], len(q), axis=0)
+                                                          for _, q, _, H in tests]))
+    start = 0
+    for name, q, _, _ in tests:
+        tested, n_hits = len(q), int(hits[start:start + len(q)].sum())
+        start += len(q)
+        if tested >= 2 and n_hits >= OUTSIDE_X_FRACTION * tested:
+            return (f"the board continues beyond the {cols}x{rows} corners found ({n_hits} of {tested} positions "
+                    f"past its {name} side are corners too): the spec counts fewer inner corners than the board has")
     return ""
 
 

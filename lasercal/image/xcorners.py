@@ -390,13 +390,20 @@ def _x_at_grid_scale(img, p, q, H, offset=None) -> bool:
 
 
 def x_at_grid_scale_batch(img, P: np.ndarray, Q: np.ndarray, H) -> np.ndarray:
-    """:func:`_x_at_grid_scale` for points P (n, 2) at grid positions Q (n, 2) under one homography H: (n,) bool."""
+    """:func:`_x_at_grid_scale` for points P (n, 2) at grid positions Q (n, 2) under one homography H (3, 3), or one
+    per point (n, 3, 3): (n,) bool."""
     t = np.arange(RING_SAMPLES) * (2 * np.pi / RING_SAMPLES) + np.pi / RING_SAMPLES
     circle = GRID_RING_SQUARES * np.column_stack([np.cos(t), np.sin(t)])
     n = len(P)
-    ring_ij = (Q[:, None, :] + circle[None, :, :]).reshape(-1, 2)
-    centre = _apply_h(H, Q)
-    pts = (_apply_h(H, ring_ij).reshape(n, RING_SAMPLES, 2) - centre[:, None, :] + P[:, None, :])
+    ring_ij = Q[:, None, :] + circle[None, :, :]                                  # (n, RING_SAMPLES, 2)
+    H = np.asarray(H, float)
+    if H.ndim == 2:
+        centre = _apply_h(H, Q)
+        ring = _apply_h(H, ring_ij.reshape(-1, 2)).reshape(n, RING_SAMPLES, 2)
+    else:
+        centre = _apply_h_each(H, Q[:, None, :])[:, 0]
+        ring = _apply_h_each(H, ring_ij)
+    pts = ring - centre[:, None, :] + P[:, None, :]
     h, w = img.shape
     ok = np.all(np.isfinite(pts), axis=(1, 2))
     ok &= (pts[..., 0].min(axis=1) >= 0) & (pts[..., 0].max(axis=1) <= w - 1)
@@ -545,6 +552,13 @@ def _apply_h(H, pts: np.ndarray) -> np.ndarray:
     p = np.column_stack([pts, np.ones(len(pts))]) @ H.T
     with np.errstate(divide="ignore", invalid="ignore"):
         return p[:, :2] / p[:, 2:3]
+
+
+def _apply_h_each(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Homographies H (n, 3, 3) applied to points pts (n, m, 2), each to its own row: (n, m, 2)."""
+    p = np.concatenate([pts, np.ones(pts.shape[:2] + (1,))], axis=2) @ np.transpose(H, (0, 2, 1))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return p[..., :2] / p[..., 2:3]
 
 
 def _directions_match(a, b) -> bool:
