@@ -51,6 +51,12 @@ MISPLACED_CORNER_SIGMAS = 6.0
 """A corner off the board's smooth image by more than both (px; robust standard deviations of the others) was
 placed on the wrong feature."""
 
+MAX_SMOOTH_FIT_RMS_PX = 3.0
+"""A board's corners fit its smooth image (corner_refine.smooth_fit_rms) to at most this RMS, px: 0.02-0.41 px on
+every real and rendered set of tools/bench_intrinsics.py, wide lenses leave a few tenths more; the scrambled grids
+findChessboardCornersSB returns on a sub-board spec were at 8.7-21 px, and the checks relative to the grid's own
+noise pass them (their noise estimate is as large)."""
+
 MAX_PRUNED_FRACTION = 0.1
 """A grid grown from X-junctions may lose up to this fraction of its corners as misplaced; more is a bad view."""
 
@@ -123,20 +129,23 @@ def find_chessboard(gray: np.ndarray, board, refine_gray: np.ndarray | None = No
 
 
 def _whole_board(img, refine, board, **finders) -> tuple[ChessboardFind | None, str]:
-    """OpenCV's whole-board detection (:func:`find_whole_board` with ``finders``), refined and checked: the find (or
-    its rejection as part of a larger board, which ends the search), else None and why ("" when none was found)."""
-    whole = find_whole_board(img, board, **finders)
-    if whole is None:
-        return None, ""
-    uv, method = whole
-    outside = _corners_outside(uv, img.shape)
-    if outside:
-        return None, f"{method}: {outside}"
-    found = _refined_and_checked(refine, uv, grid_positions(board), True, method, board, prune=False)
-    if not found.found:
-        return None, found.reason
-    larger = _part_of_larger_board(refine, found.uv, found.ij, board)
-    return (ChessboardFind(None, None, reason=larger) if larger else found), ""
+    """OpenCV's whole-board detections (:func:`whole_board_detections` with ``finders``, in order), refined and
+    checked: the first that passes (or its rejection as part of a larger board, which ends the search), else None and
+    why ("" when no finder returned a board). A finder's grid that fails the checks does not stop the next finder:
+    on a sub-board spec findChessboardCornersSB returns scrambled grids that change from call to call."""
+    reasons = []
+    for uv, method in whole_board_detections(img, board, **finders):
+        outside = _corners_outside(uv, img.shape)
+        if outside:
+            reasons.append(f"{method}: {outside}")
+            continue
+        found = _refined_and_checked(refine, uv, grid_positions(board), True, method, board, prune=False)
+        if not found.found:
+            reasons.append(f"{method}: {found.reason}")
+            continue
+        larger = _part_of_larger_board(refine, found.uv, found.ij, board)
+        return (ChessboardFind(None, None, reason=larger) if larger else found), ""
+    return None, "; ".join(reasons)
 
 
 def _hidden_block(ij: np.ndarray) -> bool:
@@ -169,8 +178,15 @@ def _corners_outside(uv: np.ndarray, shape) -> str:
 
 def find_whole_board(img: np.ndarray, board, use_sb: bool = True, sector_first: bool = False,
                      use_classic: bool = True):
-    """(uv (N, 2), detector name) from OpenCV's finders (the classic one first, or the sector-based one first with
-    ``sector_first``; ``use_sb`` / ``use_classic`` False skip one), or None."""
+    """(uv (N, 2), detector name) of the first of OpenCV's finders that returns a board (see
+    :func:`whole_board_detections`), or None."""
+    return next(whole_board_detections(img, board, use_sb, sector_first, use_classic), None)
+
+
+def whole_board_detections(img: np.ndarray, board, use_sb: bool = True, sector_first: bool = False,
+                           use_classic: bool = True):
+    """(uv (N, 2), detector name) from each of OpenCV's finders that returns a board, run lazily in order: the classic
+    one first, or the sector-based one first with ``sector_first``; ``use_sb`` / ``use_classic`` False skip one."""
     finders = []
     if use_classic:
         finders.append(("findChessboardCorners", lambda: cv2.findChessboardCorners(img, board.pattern_size,
@@ -182,8 +198,7 @@ def find_whole_board(img: np.ndarray, board, use_sb: bool = True, sector_first: 
     for name, finder in finders:
         ok, c = finder()
         if ok and c is not None and len(c) == board.n_points:
-            return c.reshape(-1, 2).astype(np.float64), name
-    return None
+            yield c.reshape(-1, 2).astype(np.float64), name
 
 
 def find_partial_board(img: np.ndarray, board, refine: np.ndarray | None = None) -> ChessboardFind:
@@ -240,6 +255,9 @@ def _refined_and_checked(refine_img, uv, ij, absolute, method, board, prune: boo
         return ChessboardFind(None, None, reason=problem)
     fit = smooth_fit_residuals(uv_r, ij_r)
     rms = float(np.sqrt((fit[0] ** 2).sum() / max(fit[1], 1)))
+    if rms > MAX_SMOOTH_FIT_RMS_PX:
+        return ChessboardFind(None, None, reason=f"the corners fit a smooth board image only to {rms:.1f} px RMS "
+                                                  f"(limit {MAX_SMOOTH_FIT_RMS_PX:g} px): a scrambled grid")
     return ChessboardFind(uv_r, ij_r, absolute, method, ref.method, rms)
 
 
