@@ -133,3 +133,30 @@ def test_saddle_fit_with_windows_wider_than_remap_takes():
     wide = saddle_quadratic(cv2.GaussianBlur(img, (0, 0), 1.0), uv, 95.0)   # (2*95+1)^2 = 36481 samples
     assert np.all(np.isfinite(near)) and np.all(np.isfinite(wide))
     assert np.allclose(near, [[199.5, 199.5]], atol=0.05) and np.allclose(wide, near, atol=0.05)
+
+
+@pytest.mark.parametrize("kind, sb_calls", [("marker", 0), ("cut", 0), ("occluder", 0)])
+def test_sector_finder_skipped_where_the_grid_shows_the_board_is_not_all_in_view(kind, sb_calls, monkeypatch):
+    """Speed (issue 11): on a visible frame the X-junction grid runs before findChessboardCornersSB, which is not tried
+    when the grid shows rows or columns out of view or a 2 x 2 block of corners hidden (it cannot find such a
+    board); the view gives the same corners."""
+    calls = []
+    real = cv2.findChessboardCornersSB
+    monkeypatch.setattr(cv2, "findChessboardCornersSB", lambda *a, **k: calls.append(1) or real(*a, **k))
+    rng = np.random.default_rng({"marker": 1, "cut": 2, "occluder": 4}[kind])
+    render, board = _view(kind, rng)
+    found = search_board(render.image, board)
+    assert found.detection is not None and found.detection.method.startswith("x-junctions"), found.reason
+    assert len(calls) == sb_calls
+
+
+def test_hidden_block_and_span_of_a_grid():
+    from lasercal.image.chessboard import _hidden_block, _spans_board
+
+    full = np.array([(i, j) for i in range(9) for j in range(6)])
+    assert _spans_board(full, BOARD) and _spans_board(full[:, ::-1], BOARD) and not _hidden_block(full)
+    assert not _spans_board(full[full[:, 0] < 8], BOARD)                       # a column out of view
+    holes = full[~((full[:, 0] == 4) & (full[:, 1] == 2))]                  # one corner missed: SB may see it
+    assert not _hidden_block(holes)
+    marker = full[~np.isin(full[:, 0], (3, 4)) | ~np.isin(full[:, 1], (2, 3))]   # a 2 x 2 block under a marker
+    assert _hidden_block(marker) and _spans_board(marker, BOARD)

@@ -108,6 +108,42 @@ def _check_within_sigma(result, camera, label):
 
 # --- preprocessing -------------------------------------------------------------------------------------------------
 
+def test_integer_stretch_matches_the_float_percentile_formula():
+    """The histogram stretch of 8- and 16-bit frames (issue 11: 10x faster) gives the same pixels as np.percentile
+    and the float formula."""
+    from lasercal.image.load import to_detection_u8
+
+    rng = np.random.default_rng(3)
+    for k in range(40):
+        dtype, top = (np.uint8, 255) if k % 2 else (np.uint16, int(rng.integers(2, 65535)))
+        a = rng.integers(0, top, (int(rng.integers(1, 90)), int(rng.integers(1, 120)))).astype(dtype)
+        if k % 7 == 0:
+            a[:] = a.flat[0]                                     # a flat frame
+        lo_p, hi_p = ((1.0, 99.0), (0.0, 100.0), (2.5, 97.5))[k % 3]
+        f = a.astype(np.float32)
+        lo, hi = np.percentile(f, [lo_p, hi_p])
+        hi = hi if hi > lo else lo + 1.0
+        expected = np.clip((f - lo) * (255.0 / (hi - lo)) + 0.5, 0, 255).astype(np.uint8)
+        assert np.array_equal(to_detection_u8(a, percentiles=(lo_p, hi_p)), expected), (k, dtype)
+
+
+def test_scrambled_whole_board_grid_is_rejected_by_its_fit():
+    """findChessboardCornersSB on a sub-board spec (4x3 on this 9x6 board) returns grids that change from call to
+    call; this one (seen in the thermal view below) is convex and evenly spaced enough for the relative checks, and
+    fits no smooth board image: 8.7 px RMS."""
+    from lasercal.image.chessboard import _refined_and_checked, grid_positions
+    from lasercal.image.load import to_detection_u8
+
+    img, _ = _views("thermal")[0]
+    gray = to_detection_u8(img, percentiles=(1.0, 99.0))
+    uv = np.array([[230.6, 155.6], [208.4, 155.4], [186.5, 155.2], [164.9, 155.0], [254.3, 134.2], [210.1, 134.1],
+                   [167.0, 134.0], [125.3, 133.9], [258.8, 52.4], [214.9, 73.0], [130.2, 93.9], [64.4, 132.1]])
+    small = parse_board("chessboard:4x3:0.05")
+    found = _refined_and_checked(gray, uv, grid_positions(small), True, "findChessboardCornersSB", small, prune=False)
+    print(found.reason)
+    assert not found.found and "scrambled grid" in found.reason
+
+
 def test_to_detection_u8_stretches_low_contrast_without_moving_pixels():
     rng = np.random.default_rng(0)
     raw = (29000 + rng.normal(0, 5, (60, 80))).astype(np.uint16)
