@@ -39,9 +39,9 @@ from . import xcorners
 from .corner_refine import refine_corners, smooth_fit_residuals
 
 CLASSIC_FLAGS = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
-"""OpenCV's default flags. CALIB_CB_FAST_CHECK was measured slower (its pre-check runs on every view; on the 13
-OpenCV samples 0.33 s against 0.17 s, all found) and lost one of the two rendered partial views the classic detector
-finds; on views without a board it saved under 10 %."""
+"""OpenCV's default flags. CALIB_CB_FAST_CHECK was measured slower where the board is found (its pre-check runs on
+every view; the 13 OpenCV samples 0.22-0.33 s against 0.17 s) and lost one of the two rendered partial views the
+classic detector finds; on views without a whole board it saved 0-18 %."""
 SB_FLAGS = 0
 """Measured on thermal_board_czha626 (47 real LWIR views): SB without flags 47/47, with NORMALIZE_IMAGE 13/47, with
 NORMALIZE_IMAGE | EXHAUSTIVE 34/47; ACCURACY changed the calibration by 0.3 px in fx at 3x the time."""
