@@ -524,6 +524,7 @@ def _homography(labels: dict, uv):
 
 
 _HOMOGRAPHIES: dict = {}
+_NOT_CACHED = object()
 HOMOGRAPHY_CACHE_SIZE = 4096
 """Local homographies remembered: growing a grid fits the same neighbourhood again whenever a position near it is
 retried (half of the ~3400 fits of the rendered partial views of tools/bench_intrinsics.py were repeats)."""
@@ -535,8 +536,9 @@ def _fit_h(ij: np.ndarray, pts: np.ndarray):
         return None
     ij, pts = np.asarray(ij, np.float64), np.asarray(pts, np.float64)
     key = (ij.tobytes(), pts.tobytes())
-    if key in _HOMOGRAPHIES:
-        return _HOMOGRAPHIES[key]
+    hit = _HOMOGRAPHIES.get(key, _NOT_CACHED)          # one lookup: another worker thread may clear the cache
+    if hit is not _NOT_CACHED:
+        return hit
     H, _ = cv2.findHomography(ij, pts, 0)
     if H is None or not np.all(np.isfinite(H)):
         H = None
