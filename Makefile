@@ -5,6 +5,8 @@
 
 VENV := .venv
 PY := $(VENV)/bin/python
+# Two test workers (this machine and CI have 2 cores); `make test WORKERS=` runs in one process.
+WORKERS := -n 2 --dist loadgroup
 
 setup:
 	@bash tools/setup.sh
@@ -13,10 +15,10 @@ demo: setup
 	@$(PY) tools/demo.py
 
 test: setup
-	@$(PY) -m pytest -q
+	@$(PY) -m pytest -q $(WORKERS)
 
 test-fast: setup
-	@$(PY) -m pytest -q -m "not slow"
+	@$(PY) -m pytest -q $(WORKERS) -m "not slow"
 
 lint: setup
 	@$(PY) -m ruff check .

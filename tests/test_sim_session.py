@@ -6,6 +6,7 @@ One small ROAZ II session (coarse scan, few captures) is simulated once per test
 import filecmp
 from dataclasses import replace
 import hashlib
+import shutil
 
 import cv2
 import numpy as np
@@ -185,12 +186,30 @@ def test_streams_have_nuc_gaps(session_dir, truth):
     assert (gaps > 1.4).sum() == len(inside) >= 1
 
 
+def _robot_with_a_small_visible_camera(folder: Path) -> str:
+    """ROAZ II with its visible camera at a quarter of the resolution (same field of view and lens): what the
+    determinism test compares does not depend on the resolution, and the 1278x958 image is most of a tiny session's
+    rendering time (64 of 71 s)."""
+    folder.mkdir()
+    for f in (REPO / "robots").glob("roaz2*.yaml"):
+        shutil.copy2(f, folder / f.name)
+    cam = yaml.safe_load((folder / "roaz2_visible.yaml").read_text())
+    cam["image_width"], cam["image_height"] = 320, 240
+    for key in ("camera_matrix", "projection_matrix"):
+        data = cam[key]["data"]
+        cam[key]["data"] = [v * 0.25 if i in (0, 2, 4, 5) or (key == "projection_matrix" and i == 6) else v
+                            for i, v in enumerate(data)]
+    (folder / "roaz2_visible.yaml").write_text(yaml.safe_dump(cam, sort_keys=False))
+    return str(folder / "roaz2.yaml")
+
+
 def test_deterministic_for_a_seed(tmp_path):
     """Same seed, same options: the same images, streams, truth and scan points (a small session, twice)."""
     tiny = SimOptions(seed=11, n_captures=2, scan_step_deg=0.3, write_ply=True)
+    robot_file = _robot_with_a_small_visible_camera(tmp_path / "robot")
     a_dir, b_dir = tmp_path / "a", tmp_path / "b"
     for out in (a_dir, b_dir):
-        simulate_session(load_robot(ROBOT), out, tiny)
+        simulate_session(load_robot(robot_file), out, tiny)
     for rel in ["images/thermal/c001.png", "images/thermal/c002.png", "images/visible/c002.png",
                 "streams/thermal.csv", "streams/visible.csv", "session.yaml"]:
         assert filecmp.cmp(a_dir / rel, b_dir / rel, shallow=False), rel
@@ -200,16 +219,16 @@ def test_deterministic_for_a_seed(tmp_path):
     h = [hashlib.sha256((d / "scan.ply").read_bytes()).hexdigest() for d in (a_dir, b_dir)]
     assert h[0] == h[1]
     # and a different seed gives a different session
-    simulate_session(load_robot(ROBOT), tmp_path / "c", replace(tiny, seed=12))
+    simulate_session(load_robot(robot_file), tmp_path / "c", replace(tiny, seed=12))
     assert not filecmp.cmp(a_dir / "images/thermal/c001.png", tmp_path / "c/images/thermal/c001.png",
                            shallow=False)
     # the survey error has its own stream: without it, only the fiducials move (onto the robot file's coordinates)
-    simulate_session(load_robot(ROBOT), tmp_path / "d", replace(tiny, fiducial_survey=False))
+    simulate_session(load_robot(robot_file), tmp_path / "d", replace(tiny, fiducial_survey=False))
     d = yaml.safe_load((tmp_path / "d" / "truth.yaml").read_text())
     for key in ("T_body_scan", "cameras", "pan_tilts", "captures"):
         assert d[key] == a[key], key
     assert [t for t in d["targets"] if not t["fiducial"]] == [t for t in a["targets"] if not t["fiducial"]]
-    file_xyz = {f.id: list(f.xyz_m) for f in load_robot(ROBOT).fiducials}
+    file_xyz = {f.id: list(f.xyz_m) for f in load_robot(robot_file).fiducials}
     assert {t["id"]: t["center_body"] for t in d["targets"] if t["fiducial"]} == file_xyz
     assert all(v["error_m"] == [0.0, 0.0, 0.0] for v in d["fiducial_survey"].values())
 

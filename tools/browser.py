@@ -24,6 +24,9 @@ FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-
          "--disable-background-networking", "--disable-component-update", "--disable-sync",
          "--disable-dev-shm-usage", "--hide-scrollbars", "--mute-audio")
 
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # this checkout's lasercal, not the one the venv's editable install points at
+
 
 class BrowserUnavailable(RuntimeError):
     """No headless Chromium, and it could not be installed; the message says why."""
@@ -52,6 +55,18 @@ def ensure_chromium(install: bool = True, timeout_s: float = 1800.0) -> tuple[st
     path = find_chromium()
     if path:
         return path, 0.0
+    # Test workers (pytest -n 2) may ask at once: one installs, the others wait for it and then find it.
+    from lasercal.model.history import locked
+
+    with locked(Path(tempfile.gettempdir()) / "lasercal-chromium-install", timeout_s=timeout_s):
+        path = find_chromium()
+        if path:
+            return path, 0.0
+        return _install(install, timeout_s)
+
+
+def _install(install: bool, timeout_s: float) -> tuple[str, float]:
+    """Install Debian's chromium (the caller holds the install lock); ``(path, seconds)``."""
     if not install:
         raise BrowserUnavailable("chromium is not installed (install it with: apt-get install -y chromium)")
     if shutil.which("apt-get") is None:

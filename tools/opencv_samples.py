@@ -23,6 +23,9 @@ INSTALLED = Path("/usr/share/doc/opencv-doc/examples/data")
 NAMES = tuple(f"left{k:02d}.jpg" for k in (1, 2, 3, 4, 5, 6, 7, 8, 9, 11, 12, 13, 14))
 """The 13 views of the tutorial (there is no left10.jpg)."""
 
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # this checkout's lasercal, not the one the venv's editable install points at
+
 TUTORIAL_CAMERA = {"fx": 535.9, "cx": 342.3, "cy": 235.6}
 """The tutorial's published values (OpenCV's calibration tutorial on these 13 views)."""
 
@@ -52,30 +55,36 @@ def ensure_opencv_samples(timeout_s: float = 600.0) -> Path:
         raise SamplesUnavailable("OpenCV's sample images are not installed (Debian package opencv-doc) and there is "
                                  "no apt-get / dpkg-deb to fetch them")
     cache.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=cache) as tmp:
-        try:
-            r = subprocess.run(["apt-get", "download", "opencv-doc"], cwd=tmp, capture_output=True, text=True,
-                               timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            raise SamplesUnavailable(f"apt-get download opencv-doc took more than {timeout_s:.0f} s") from None
-        debs = sorted(Path(tmp).glob("opencv-doc_*.deb"))
-        if r.returncode != 0 or not debs:
-            last = (r.stderr or r.stdout).strip().splitlines()
-            raise SamplesUnavailable("apt-get download opencv-doc failed: " + (last[-1] if last else "no package")
-                                     + " (run apt-get update, or install opencv-doc)")
-        tar_path = Path(tmp) / "data.tar"
-        with open(tar_path, "wb") as f:
-            x = subprocess.run(["dpkg-deb", "--fsys-tarfile", str(debs[0])], stdout=f, timeout=timeout_s)
-        if x.returncode != 0:
-            raise SamplesUnavailable(f"dpkg-deb could not unpack {debs[0].name}")
-        with tarfile.open(tar_path) as tar:
-            for member in tar.getmembers():
-                name = Path(member.name).name
-                if name in NAMES and member.isfile() and "examples/data" in member.name:
-                    data = tar.extractfile(member).read()
-                    part = cache / (name + ".part")
-                    part.write_bytes(data)
-                    part.replace(cache / name)
+    # Test workers (pytest -n 2) may ask at once: one fetches, the others wait and then find the files.
+    from lasercal.model.history import locked
+
+    with locked(cache, timeout_s=timeout_s):
+        if _complete(cache):
+            return cache
+        with tempfile.TemporaryDirectory(dir=cache) as tmp:
+            try:
+                r = subprocess.run(["apt-get", "download", "opencv-doc"], cwd=tmp, capture_output=True, text=True,
+                                   timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                raise SamplesUnavailable(f"apt-get download opencv-doc took more than {timeout_s:.0f} s") from None
+            debs = sorted(Path(tmp).glob("opencv-doc_*.deb"))
+            if r.returncode != 0 or not debs:
+                last = (r.stderr or r.stdout).strip().splitlines()
+                raise SamplesUnavailable("apt-get download opencv-doc failed: " + (last[-1] if last else "no package")
+                                         + " (run apt-get update, or install opencv-doc)")
+            tar_path = Path(tmp) / "data.tar"
+            with open(tar_path, "wb") as f:
+                x = subprocess.run(["dpkg-deb", "--fsys-tarfile", str(debs[0])], stdout=f, timeout=timeout_s)
+            if x.returncode != 0:
+                raise SamplesUnavailable(f"dpkg-deb could not unpack {debs[0].name}")
+            with tarfile.open(tar_path) as tar:
+                for member in tar.getmembers():
+                    name = Path(member.name).name
+                    if name in NAMES and member.isfile() and "examples/data" in member.name:
+                        data = tar.extractfile(member).read()
+                        part = cache / (name + ".part")
+                        part.write_bytes(data)
+                        part.replace(cache / name)
     if not _complete(cache):
         raise SamplesUnavailable(f"opencv-doc did not hold all of {', '.join(NAMES)}")
     return cache
