@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from .noise import TlsNoise, floor_cov, point_range_sigma, scale_up
+from .noise import MIN_COS_FOR_SIGMA, MIN_INTENSITY_FOR_SIGMA, TlsNoise, floor_cov, point_range_sigma, scale_up
 
 MIN_COS_INCIDENCE = 0.2
 """Points whose beam meets the fitted sphere more grazing than this (78 deg) are left out: mixed pixels live there."""
@@ -125,6 +125,7 @@ def fit_sphere(points, radius: float, center0, origin=None, *, range_sigma_m: fl
         intensity = np.asarray(intensity, dtype=np.float64)
     gate = radius / 3 if gate_m is None else gate_m
     rays = _rays(points, origin) if origin is not None else None  # fixed for the whole fit
+    strength = _strength_factor(noise, intensity) if origin is not None else None  # fixed too
     sel = np.ones(n, dtype=bool)
     scale = None
     converged = False
@@ -132,30 +133,30 @@ def fit_sphere(points, radius: float, center0, origin=None, *, range_sigma_m: fl
         # inner Gauss-Newton on a fixed selection: only the selected points are evaluated (the same sums as
         # over all points with the others masked out, at the cost of the selection)
         if outer == 0:
-            p_sel, rays_sel, i_sel = points, rays, intensity
+            p_sel, rays_sel, i_sel, s_sel = points, rays, intensity, strength
         else:
             p_sel = points[sel]
             rays_sel = (rays[0][sel], rays[1][sel]) if rays is not None else None
             i_sel = intensity[sel] if intensity is not None else None
+            s_sel = strength[sel] if strength is not None else None
         for _ in range(max_iter):
-            r, J, g, ok = _residuals(p_sel, c, radius, origin, noise, rays_sel, i_sel)
+            r, J, g, ok = _residuals(p_sel, c, radius, origin, noise, rays_sel, i_sel, s_sel)
             use = ok if outer > 0 else sel & ok
             if np.count_nonzero(use) < 6:
                 return None
-            Jw, rw = J[use] * g[use, None], r[use] * g[use]
-            H = Jw.T @ Jw
-            try:
-                step = np.linalg.solve(H, -Jw.T @ rw)
-            except np.linalg.LinAlgError:
+            w = g * use  # the weights, zero for the points left out (no copies of the selection)
+            Jw = J * w[:, None]
+            step = _solve3(Jw.T @ Jw, -(Jw.T @ (r * w)))
+            if step is None:
                 return None
-            step_norm = np.linalg.norm(step)
+            step_norm = float(np.sqrt(step @ step))
             if step_norm > radius:  # do not jump off the candidate
                 step *= radius / step_norm
             c = c + step
             converged = step_norm < 1e-6
             if converged:
                 break
-        r, J, g, ok = _residuals(points, c, radius, origin, noise, rays, intensity)
+        r, J, g, ok = _residuals(points, c, radius, origin, noise, rays, intensity, strength)
         z = r * g  # residuals in sigmas of the noise model
         inl = ok & ((np.abs(r) < gate) if scale is None else (np.abs(z) < trim_sigmas * scale))
         if np.count_nonzero(inl) < 6:
@@ -166,7 +167,7 @@ def fit_sphere(points, radius: float, center0, origin=None, *, range_sigma_m: fl
         if outer > 0 and np.array_equal(new_sel, sel):
             break
         sel = new_sel
-    r, J, g, ok = _residuals(points, c, radius, origin, noise, rays, intensity)
+    # r, J, g, ok are those at the final centre (it has not moved since they were computed)
     use = sel & ok
     m = int(np.count_nonzero(use))
     if m < 6:
@@ -183,8 +184,26 @@ def fit_sphere(points, radius: float, center0, origin=None, *, range_sigma_m: fl
                      converged=converged, variance_factor=vf)
 
 
-def _residuals(points, c, radius, origin, noise: TlsNoise, rays=None, intensity=None):
-    """(r, J, g, ok): residuals (metres), Jacobian, weights 1 / sigma_i of the noise model, and usable flags."""
+def _solve3(H: np.ndarray, b: np.ndarray) -> np.ndarray | None:
+    """x with ``H x = b`` for a symmetric 3x3 ``H`` (normal equations), by its adjugate in Python floats: the
+    Gauss-Newton step of every iteration, where numpy.linalg.solve's per-call overhead is most of the cost.
+    None when H is singular."""
+    (a, d, e), (_, b_, f), (_, _, c) = H.tolist()
+    # cofactors of the symmetric matrix [[a, d, e], [d, b_, f], [e, f, c]]
+    A, B, C = b_ * c - f * f, a * c - e * e, a * b_ - d * d
+    D, E, F = e * f - d * c, d * f - b_ * e, d * e - a * f
+    det = a * A + d * D + e * E
+    if not det != 0.0 or not np.isfinite(det):
+        return None
+    x, y, z = b.tolist()
+    return np.array([A * x + D * y + E * z, D * x + B * y + F * z, E * x + F * y + C * z]) / det
+
+
+def _residuals(points, c, radius, origin, noise: TlsNoise, rays=None, intensity=None, strength=None):
+    """(r, J, g, ok): residuals (metres), Jacobian, weights 1 / sigma_i of the noise model, and usable flags.
+
+    ``strength``: :func:`_strength_factor` of ``intensity``, when already computed (it does not depend on the
+    centre). Rows of ``J`` and ``g`` where ``ok`` is False are finite but meaningless (every caller masks them)."""
     if origin is None:
         d = points - c
         dist = np.sqrt(np.einsum("ij,ij->i", d, d))
@@ -195,10 +214,39 @@ def _residuals(points, c, radius, origin, noise: TlsNoise, rays=None, intensity=
         else:
             g = 1.0 / point_range_sigma(noise, np.zeros(len(dist)), np.ones(len(dist)), intensity)
         return dist - radius, J, g, np.ones(len(dist), dtype=bool)
-    r, J, cos_inc, hit = _ray_model(points, c, radius, origin, rays)
-    ok = hit & (cos_inc >= MIN_COS_INCIDENCE)
-    rho = rays[0] if rays is not None else np.linalg.norm(points - origin, axis=1)
-    return r, J, 1.0 / point_range_sigma(noise, rho, cos_inc, intensity), ok
+    rho, u = _rays(points, origin) if rays is None else rays
+    # the ray model of _ray_model in fewer array passes (one call per Gauss-Newton step: its cost is the fit's):
+    # t = b - sq, d t / d c = u - (b u - q) / sq, so J = -dt/dc = (b / sq - 1) u - q / sq
+    q = c - origin
+    b = u @ q
+    sq = np.sqrt(np.maximum(b * b - (q @ q - radius * radius), 0.0))
+    cos_inc = sq / radius
+    ok = cos_inc >= MIN_COS_INCIDENCE  # implies the ray meets the sphere (sq > 0)
+    inv_sq = 1.0 / np.where(ok, sq, 1.0)
+    J = u * (b * inv_sq - 1.0)[:, None] - inv_sq[:, None] * q
+    if strength is None:
+        strength = _strength_factor(noise, intensity)
+    return rho - b + sq, J, 1.0 / _sigma_of(noise, rho, cos_inc, strength), ok
+
+
+def _strength_factor(noise: TlsNoise, intensity):
+    """(N,) the intensity part of :func:`lasercal.scan.noise.point_range_sigma`, or None (fixed over a fit)."""
+    if intensity is None or not noise.intensity_exponent:
+        return None
+    inten = np.maximum(np.asarray(intensity, dtype=np.float64), MIN_INTENSITY_FOR_SIGMA)
+    return (noise.reference_intensity / inten) ** noise.intensity_exponent
+
+
+def _sigma_of(noise: TlsNoise, rho, cos_inc, strength):
+    """:func:`lasercal.scan.noise.point_range_sigma` with its intensity part precomputed (``strength``)."""
+    cos_eff = np.clip(cos_inc, MIN_COS_FOR_SIGMA, 1.0)
+    sigma = noise.range_sigma_m / cos_eff ** noise.grazing_exponent
+    if strength is not None:
+        sigma = sigma * strength
+    if noise.encoder_sigma_rad:
+        tan_inc = np.sqrt(1.0 - cos_eff ** 2) / cos_eff
+        sigma = np.hypot(sigma, rho * noise.encoder_sigma_rad * tan_inc)
+    return sigma
 
 
 def sphere_support(points, center, radius, origin, sigma_m: float) -> dict:
