@@ -287,13 +287,15 @@ def _failed_test(ctx, fit, pts, nbhd, radius, opt: DetectOptions, grid: bool) ->
     # the model comparisons on at most EVIDENCE_POINTS (strided): a true sphere's gain grows with its points, and a
     # few hundred of a dense cap already give thousands
     sub = _strided(inl, EVIDENCE_POINTS)
-    evidence, n_need = _evidence_over_plane(sub, fit.center, radius, max(fit.sigma0_m, opt.range_sigma_m))
+    sigma = max(fit.sigma0_m, opt.range_sigma_m)
+    first = _best_plane(sub, 1.5 * sigma, tries=128)  # shared by both comparisons
+    evidence, n_need = _evidence_over_plane(sub, fit.center, radius, sigma, first)
     if evidence < MIN_EVIDENCE:
         return "not a plane", (f"{len(sub)} points fit a plane nearly as well as the sphere (chi-square gain "
                                f"{evidence:.1f} < {MIN_EVIDENCE:g}; "
                                f"at {max(fit.sigma0_m, opt.range_sigma_m) * 1000:.0f} mm "
                                f"noise a {2000 * radius:.0f} mm sphere needs ~{n_need:.0f} points on its cap)")
-    edge = _evidence_over_edge(sub, fit.center, radius, max(fit.sigma0_m, opt.range_sigma_m))
+    edge = _evidence_over_edge(sub, fit.center, radius, sigma, first)
     if edge < MIN_EDGE_EVIDENCE:
         return "not an edge", (f"two planes (an edge, a corner) fit its {len(sub)} points nearly as well as the "
                                f"sphere (chi-square gain {edge:.1f} < {MIN_EDGE_EVIDENCE:g})")
@@ -349,11 +351,12 @@ def _failed_test(ctx, fit, pts, nbhd, radius, opt: DetectOptions, grid: bool) ->
     return None
 
 
-def _evidence_over_plane(points, center, radius: float, sigma: float) -> tuple[float, float]:
+def _evidence_over_plane(points, center, radius: float, sigma: float, best=None) -> tuple[float, float]:
     """(chi-square gain of the sphere over a plane on ``points``, the points a sphere cap would need for a gain of
     MIN_EVIDENCE). Both models by orthogonal distances at noise ``sigma``; on a uniformly sampled cap a plane
     leaves a residual variance of about R^2 / 18 (the cap's sagitta less its mean and tilt), so the expected gain
-    is n R^2 / (18 sigma^2)."""
+    is n R^2 / (18 sigma^2). ``best``: :func:`_best_plane` of the points at a 1.5 sigma gate, when already
+    computed."""
     n_need = MIN_EVIDENCE * 18 * sigma ** 2 / radius ** 2
     plane = planar.fit_plane(points, trim_sigmas=1e9, iterations=1) if len(points) >= 5 else None
     if plane is None:
@@ -361,7 +364,8 @@ def _evidence_over_plane(points, center, radius: float, sigma: float) -> tuple[f
     pc, nrm, rms, _ = plane
     c2 = (EVIDENCE_CLIP_SIGMAS * sigma) ** 2
     ssr_plane = float(np.sum(np.minimum(((points - pc) @ nrm) ** 2, c2)))
-    best = _best_plane(points, 1.5 * sigma, tries=128)
+    if best is None:
+        best = _best_plane(points, 1.5 * sigma, tries=128)
     if best is not None:
         ssr_plane = min(ssr_plane, float(np.sum(np.minimum(((points - best[0]) @ best[1]) ** 2, c2))))
     ssr_sphere = float(np.sum(np.minimum((np.linalg.norm(points - center, axis=1) - radius) ** 2, c2)))
@@ -382,7 +386,7 @@ def _best_plane(points, gate: float, tries: int = 64, seed: int = 0):
     if not np.any(ok):
         return None
     nrm, a = nrm[ok] / norm[ok, None], a[ok]
-    dist = np.abs(np.einsum("ij,kj->ki", points, nrm) - np.einsum("ij,ij->i", a, nrm)[:, None])
+    dist = np.abs(nrm @ points.T - np.einsum("ij,ij->i", a, nrm)[:, None])  # BLAS: 4x the einsum here
     inl = dist[int(np.argmax(np.count_nonzero(dist < gate, axis=1)))] < gate
     if np.count_nonzero(inl) < 3:
         return None
@@ -391,12 +395,13 @@ def _best_plane(points, gate: float, tries: int = 64, seed: int = 0):
     return pc, normal, np.abs((points - pc) @ normal) < gate
 
 
-def _evidence_over_edge(points, center, radius: float, sigma: float) -> float:
+def _evidence_over_edge(points, center, radius: float, sigma: float, first=None) -> float:
     """Chi-square gain of the sphere over the best pair of planes (an edge or a corner of two surfaces: each point
     taken by the nearer plane) on ``points`` at noise ``sigma``. Started from the plane through the most points
     within 1.5 sigma and the best plane of the rest, then refined k-planes style (points to the nearer plane,
-    both refitted) a few times."""
-    first = _best_plane(points, 1.5 * sigma, tries=128)
+    both refitted) a few times. ``first``: that plane (:func:`_best_plane` at 1.5 sigma), when already computed."""
+    if first is None:
+        first = _best_plane(points, 1.5 * sigma, tries=128)
     if first is None:
         return 0.0
     rest = ~first[2]

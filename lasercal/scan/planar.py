@@ -300,7 +300,7 @@ def fit_checkerboard(points, intensity, size_m: float, center0, origin=None, dia
             res = least_squares(_saddle_residuals_fixed_w, p0, jac=_saddle_jac_fixed_w, args=(x, y, I, w_coarse),
                                 method="trf", bounds=([-lim, -lim, -np.inf, -np.inf, -np.inf],
                                                       [lim, lim, np.inf, np.inf, np.inf]),
-                                x_scale=[0.01, 0.01, 0.1, 0.1, 0.1])
+                                x_scale=[0.01, 0.01, 0.1, 0.1, 0.1], ftol=START_FIT_TOL, xtol=START_FIT_TOL)
         except ValueError:
             continue
         if best is None or res.cost < best.cost:
@@ -526,6 +526,11 @@ HUBER_SIGMAS = 3.0
 fits: mixed pixels far off the model (a spot on two surfaces at once) must not pull the centre."""
 
 
+START_FIT_TOL = 1e-4
+"""Relative ftol / xtol (scipy's least_squares) of the fits that only start another fit or check a size (the
+checkerboard's coarse saddles, the disk's free-radius fit): 1e-4 of the cost or the parameters is far below what
+those decide (which start is best, a size within 6 %), and the fit that gives the centre and its covariance keeps
+scipy's default 1e-8."""
 HUBER_MAX_EVALUATIONS = 25
 """The robust refit starts from the least-squares solution; a few mixed pixels move it in a few steps (the trf
 iterations' step-size control otherwise crawls at the end)."""
@@ -627,8 +632,9 @@ def fit_disk(points, intensity, diameter_m: float, center0, origin=None, spacing
     if fit_radius:
         p0, lo, hi, scale = p0 + [R], lo + [0.5 * R], hi + [1.5 * R], scale + [0.01]
     try:
+        tol = START_FIT_TOL if fit_radius else 1e-8  # the free-radius fit checks the size and starts the fixed one
         res = least_squares(_disk_residuals, np.array(p0), jac=_disk_jac, args=(x, y, I, R), method="trf",
-                            bounds=(lo, hi), x_scale=scale)
+                            bounds=(lo, hi), x_scale=scale, ftol=tol, xtol=tol)
         huber_c = _huber_threshold(res.fun)
         if fit_radius or res.x[4] <= w_lo + np.log(UNRESOLVED_BLUR_FACTOR):
             huber_c = None  # the size check needs no robust refit, and a sharp edge none (see fit_checkerboard)
