@@ -68,7 +68,8 @@ def parse_args(argv=None):
     p.add_argument("--voxel-m", type=float, default=0.02, help="baseline voxel size, metres (default 0.02)")
     p.add_argument("--no-baseline", action="store_true", help="skip the open3d baseline")
     p.add_argument("--repeats", type=int, default=None,
-                   help="raw read and load timed this many times, best kept (default 3 with --small, else 1)")
+                   help="raw read, load, detect, voting path and baseline timed this many times each, the best "
+                        "(least wall clock) kept; every run's seconds are recorded (default 3 with --small, else 1)")
     p.add_argument("--voting-points", type=int, default=334_000,
                    help="points of the unorganised, pose-less cloud timed on the voting path (default 334000)")
     p.add_argument("--out", metavar="JSON", default=None,
@@ -378,21 +379,23 @@ def raw_read(scan_path: Path, repeats: int = 1) -> dict:
     of ``repeats``: the speed of the file, against which read_scan is measured."""
     import pye57
 
-    best = None
+    runs = []
     for _ in range(repeats):
         t, c = time.perf_counter(), time.process_time()
         e57 = pye57.E57(str(scan_path))
         data = [e57.read_scan_raw(i) for i in range(e57.scan_count)]
         e57.close()
-        got = (time.perf_counter() - t, time.process_time() - c)
+        runs.append((time.perf_counter() - t, time.process_time() - c))
         del data
-        best = got if best is None or got[0] < best[0] else best
-    return {"seconds": best[0], "cpu_seconds": best[1], "repeats": repeats}
+    best = min(runs)
+    return {"seconds": best[0], "cpu_seconds": best[1], "repeats": repeats, "runs_s": [r[0] for r in runs],
+            "runs_cpu_s": [r[1] for r in runs]}
 
 
-def voting_path(scan, diameter_m: float, n_points: int) -> dict:
+def voting_path(scan, diameter_m: float, n_points: int, repeats: int = 1) -> dict:
     """Spheres of an unorganised cloud without a scanner pose (the general path: normal voting): ``n_points`` of
-    the scan taken evenly, their pose and grid dropped (a PLY export of a registered cloud)."""
+    the scan taken evenly, their pose and grid dropped (a PLY export of a registered cloud). Best of ``repeats``
+    (a fresh Scan each time: nothing is cached between runs)."""
     import numpy as np
 
     from lasercal.scan.read import Scan, ScanPart
@@ -401,13 +404,17 @@ def voting_path(scan, diameter_m: float, n_points: int) -> dict:
     idx = np.arange(0, scan.n_points, max(1, scan.n_points // n_points))[:n_points]
     pts = np.ascontiguousarray(scan.points[idx])
     inten = scan.intensity[idx] if scan.intensity is not None else None
-    part = ScanPart(name="unorganised", points=pts, intensity=inten, color=None, row=None, col=None, grid=None,
-                    T_file_scan=np.eye(4))
-    cloud = Scan(path="unorganised", points=pts, intensity=inten, color=None, parts=[part])
-    t, c = time.perf_counter(), time.process_time()
-    found = detect_targets(cloud, {"kind": "sphere", "diameter_m": diameter_m})
-    return {"points": len(pts), "spheres": len(found), "seconds": time.perf_counter() - t,
-            "cpu_seconds": time.process_time() - c}
+    runs = []
+    for _ in range(repeats):
+        part = ScanPart(name="unorganised", points=pts, intensity=inten, color=None, row=None, col=None, grid=None,
+                        T_file_scan=np.eye(4))
+        cloud = Scan(path="unorganised", points=pts, intensity=inten, color=None, parts=[part])
+        t, c = time.perf_counter(), time.process_time()
+        found = detect_targets(cloud, {"kind": "sphere", "diameter_m": diameter_m})
+        runs.append((time.perf_counter() - t, time.process_time() - c))
+    best = min(runs)
+    return {"points": len(pts), "spheres": len(found), "seconds": best[0], "cpu_seconds": best[1],
+            "repeats": repeats, "runs_s": [r[0] for r in runs], "runs_cpu_s": [r[1] for r in runs]}
 
 
 def bench(args, scan_path: Path, truth: dict) -> dict:
@@ -451,20 +458,24 @@ def bench(args, scan_path: Path, truth: dict) -> dict:
     say(f"  {n:,} points in {load.seconds:.1f} s")
 
     say("detect ...")
-    marks = []
-    with PeakRSS() as det:
-        targets = detect_targets(scan, specs, progress=lambda done, total: marks.append(
-            (time.perf_counter(), time.process_time())))
+    det_runs = []
+    for _ in range(args.repeats):
+        marks = []
+        with PeakRSS() as run:
+            targets = detect_targets(scan, specs, progress=lambda done, total: marks.append(
+                (time.perf_counter(), time.process_time())))
+        det_runs.append((run, marks))
+    det, marks = min(det_runs, key=lambda rm: rm[0].seconds)
     stage_names = ["grid"] + kinds
     edges = [(det.t0, det.c0)] + marks
     detect_split = {name: edges[i + 1][0] - edges[i][0] for i, name in enumerate(stage_names) if i + 1 < len(edges)}
     detect_split_cpu = {name: edges[i + 1][1] - edges[i][1] for i, name in enumerate(stage_names)
                         if i + 1 < len(edges)}
     say(f"  {len(targets)} targets in {det.seconds:.1f} s ("
-        + ", ".join(f"{k} {v:.1f} s" for k, v in detect_split.items()) + ")")
+        + ", ".join(f"{k} {v:.1f} s" for k, v in detect_split.items()) + f"), best of {args.repeats}")
 
     say("voting path (no scanner pose) ...")
-    voting = voting_path(scan, site.sphere_diameter_m, args.voting_points)
+    voting = voting_path(scan, site.sphere_diameter_m, args.voting_points, repeats=args.repeats)
     say(f"  {voting['points']:,} points: {voting['spheres']} spheres in {voting['seconds']:.2f} s "
         f"(cpu {voting['cpu_seconds']:.2f} s)")
 
@@ -497,11 +508,17 @@ def bench(args, scan_path: Path, truth: dict) -> dict:
         points = scan.points
         del targets
         say(f"baseline (open3d, voxel {args.voxel_m} m) ...")
-        with PeakRSS() as base:
-            res = baseline_spheres(points, site.sphere_diameter_m / 2, args.voxel_m, seed=args.seed)
+        base_runs = []
+        for _ in range(args.repeats):
+            with PeakRSS() as run:
+                res = baseline_spheres(points, site.sphere_diameter_m / 2, args.voxel_m, seed=args.seed)
+            base_runs.append((run, res))
+        base, res = min(base_runs, key=lambda rr: rr[0].seconds)
         say(f"  {len(res['centres'])} spheres in {base.seconds:.1f} s ("
             + ", ".join(f"{k} {v:.1f} s" for k, v in res["times"].items()) + ")")
         baseline = {"seconds": base.seconds, "cpu_seconds": base.cpu_seconds, "stages_s": res["times"],
+                    "repeats": args.repeats, "runs_s": [r.seconds for r, _ in base_runs],
+                    "runs_cpu_s": [r.cpu_seconds for r, _ in base_runs],
                     "voxel_m": args.voxel_m,
                     "points_after_voxel": res["n_down"], "planes_removed": res["n_planes"],
                     "points_after_planes": res["n_after_planes"], "clusters": res["n_clusters"],
@@ -518,8 +535,11 @@ def bench(args, scan_path: Path, truth: dict) -> dict:
         "rss_before_load_bytes": rss0,
         "raw_read": raw,
         "load": {"seconds": load_best[0], "cpu_seconds": load_best[1], "peak_rss_above_start_bytes": load.peak - rss0,
+                 "runs_s": [t[0] for t in load_times], "runs_cpu_s": [t[1] for t in load_times],
                  "rss_after_bytes": load.end - rss0, "repeats": args.repeats},
         "detect": {"seconds": det.seconds, "cpu_seconds": det.cpu_seconds, "split_s": detect_split,
+                   "repeats": args.repeats, "runs_s": [r.seconds for r, _ in det_runs],
+                   "runs_cpu_s": [r.cpu_seconds for r, _ in det_runs],
                    "split_cpu_s": detect_split_cpu,
                    "peak_rss_above_start_bytes": det.peak - rss0, "accuracy": found_acc},
         "voting_path": voting,
@@ -557,10 +577,10 @@ def table(r: dict) -> str:
     split = ", ".join(f"{k} {v:.2f}" for k, v in r["detect"]["split_s"].items())
     split_cpu = ", ".join(f"{k} {v:.2f}" for k, v in r["detect"]["split_cpu_s"].items())
     row("detect (3 kinds)", r["detect"]["seconds"], r["detect"]["peak_rss_above_start_bytes"],
-        f"{split}; cpu {r['detect']['cpu_seconds']:.2f} s: {split_cpu}")
+        f"{split}; cpu {r['detect']['cpu_seconds']:.2f} s: {split_cpu}; best of {r['detect']['repeats']}")
     v = r["voting_path"]
     lines.append(f"{'voting (no pose)':<22}{v['seconds']:9.2f}{'':>13}{'':>7}  cpu {v['cpu_seconds']:.2f} s, "
-                 f"{v['points']:,} points, {v['spheres']} spheres")
+                 f"{v['points']:,} points, {v['spheres']} spheres, best of {v['repeats']}")
     g = r["register"]
     note = (f"rms {g['rms_mm']:.2f} mm, error at fiducials {g['position_error_at_fiducials_mm']:.2f} mm / "
             f"{g['rotation_error_mrad']:.3f} mrad, matched {','.join(g['matched'])}" if g.get("rms_mm") is not None
@@ -570,7 +590,7 @@ def table(r: dict) -> str:
     if b:
         split = ", ".join(f"{k} {v:.2f}" for k, v in b["stages_s"].items())
         lines.append(f"{'baseline (open3d)':<22}{b['seconds']:9.2f}{b['peak_rss_above_scan_bytes'] / gb:13.2f}"
-                     f"{'':>7}  above the loaded scan; cpu {b['cpu_seconds']:.2f} s; {split}")
+                     f"{'':>7}  above the loaded scan; cpu {b['cpu_seconds']:.2f} s; {split}; best of {b['repeats']}")
     q = r["ratios"]
     lines += ["",
               f"load / raw read    {q['load_over_raw_read']:6.2f}   "
