@@ -74,6 +74,9 @@ def parse_args(argv=None):
                    help="points of the unorganised, pose-less cloud timed on the voting path (default 334000)")
     p.add_argument("--out", metavar="JSON", default=None,
                    help="result file (default out/bench/bench_scan.json, bench_scan_small.json with --small)")
+    p.add_argument("--profile", action="store_true",
+                   help="after the timed runs, run detect --repeats more times with per-stage CPU timers (exclusive: "
+                        "a stage's time leaves out the timed stages it calls) and print where its time goes")
     p.add_argument("--generate-only", action="store_true", help=argparse.SUPPRESS)  # the child process
     args = p.parse_args(argv)
     if args.repeats is None:
@@ -372,6 +375,105 @@ def _ransac_sphere(cloud, radius, thresh, rng, iterations: int = 1000, min_inlie
     return centre, inl
 
 
+# --- the detection profile ---------------------------------------------------------------------------------------
+
+PROFILE_STAGES = [
+    # (kind, stage, module, function): every function is called through its module's attribute, so a wrapper set
+    # there sees every call
+    ("sphere", "seeds: range-image minima and rings (whole image)", "lasercal.scan.sphere", "sphere_seeds_grid"),
+    ("sphere", "fits: quick 256-point, first, final (Gauss-Newton)", "lasercal.scan.sphere", "fit_sphere"),
+    ("sphere", "floor / wall patch test (one SVD)", "lasercal.scan.find_spheres", "_planar_patch"),
+    ("sphere", "tests: plane, edge, cap, isolation, free space, count", "lasercal.scan.find_spheres", "_failed_test"),
+    ("flat", "regions: edge-free mask and labelling (whole image)", "lasercal.scan.context", "_grid_regions"),
+    ("flat", "region points of the target's size", "lasercal.scan.find_flat", "_grid_region_points"),
+    ("flat", "region moments", "lasercal.scan.find_flat", "_Regions"),
+    ("flat", "neighbourhood gathers", "lasercal.scan.find_flat", "_gather"),
+    ("flat", "cheap sector test (checkerboard)", "lasercal.scan.find_flat", "_sector_agreement"),
+    ("flat", "saddle fits (checkerboard)", "lasercal.scan.planar", "fit_checkerboard"),
+    ("flat", "disk fits, free radius then fixed (circle)", "lasercal.scan.planar", "fit_disk"),
+]
+
+
+def profile_detect(scan, specs, repeats: int) -> dict:
+    """CPU seconds of detect_targets by kind and stage (PROFILE_STAGES, exclusive times; each kind's rest is what
+    no timed stage took), best of ``repeats`` runs by total. The timers cost a few microseconds a call: the total
+    runs a little above the untimed runs'."""
+    import importlib
+
+    from lasercal.scan.targets import detect_targets
+
+    totals: dict[str, float] = {}
+    calls: dict[str, int] = {}
+    stack: list[float] = []
+
+    def timed(key, fn):
+        def wrapper(*a, **k):
+            c0 = time.process_time()
+            stack.append(0.0)
+            try:
+                return fn(*a, **k)
+            finally:
+                inner = stack.pop()
+                dt = time.process_time() - c0
+                totals[key] = totals.get(key, 0.0) + dt - inner
+                calls[key] = calls.get(key, 0) + 1
+                if stack:
+                    stack[-1] += dt
+        return wrapper
+
+    saved = []
+    for _, stage, mod_name, fn_name in PROFILE_STAGES:
+        mod = importlib.import_module(mod_name)
+        saved.append((mod, fn_name, getattr(mod, fn_name)))
+        setattr(mod, fn_name, timed(stage, getattr(mod, fn_name)))
+    names = ["grid"] + [s["kind"] for s in specs]
+    best = None
+    try:
+        for _ in range(repeats):
+            kinds: list[dict] = []
+
+            def mark(done, total):  # a stage (grid set-up, then one kind) has finished: its share of the timers
+                kinds.append({"name": names[len(kinds)] if len(kinds) < len(names) else f"stage {len(kinds)}",
+                              "cpu_s": time.process_time() - last[0],
+                              "stages": {k: (v, calls[k]) for k, v in totals.items()}})
+                totals.clear()
+                calls.clear()
+                last[0] = time.process_time()
+
+            totals.clear()
+            calls.clear()
+            c0 = time.process_time()
+            last = [c0]
+            detect_targets(scan, specs, progress=mark)
+            run = {"total_cpu_s": time.process_time() - c0, "kinds": kinds}
+            if best is None or run["total_cpu_s"] < best["total_cpu_s"]:
+                best = run
+    finally:
+        for mod, fn_name, fn in saved:
+            setattr(mod, fn_name, fn)
+    best["repeats"] = repeats
+    return best
+
+
+def profile_table(prof: dict) -> str:
+    """The profile as rows ``stage  CPU s  share  calls``, kind by kind."""
+    total = prof["total_cpu_s"]
+    lines = [f"{'detection profile, CPU (best of ' + str(prof['repeats']) + ' runs with stage timers)':<64}"
+             f"{'CPU s':>7}{'share':>7}{'calls':>7}"]
+    for kind in prof["kinds"]:
+        name = "grid set-up (part context, angular steps)" if kind["name"] == "grid" else kind["name"]
+        lines.append(f"{name:<64}{kind['cpu_s']:7.3f}{kind['cpu_s'] / total:7.0%}")
+        shown = 0.0
+        for stage, (v, n) in sorted(kind["stages"].items(), key=lambda kv: -kv[1][0]):
+            shown += v
+            lines.append(f"  {stage:<62}{v:7.3f}{v / total:7.0%}{n:7d}")
+        if kind["stages"]:
+            rest = kind["cpu_s"] - shown
+            lines.append(f"  {'rest (windows, bias correction, candidates, dedupe)':<62}{rest:7.3f}{rest / total:7.0%}")
+    lines.append(f"{'total':<64}{total:7.3f}{1:7.0%}")
+    return "\n".join(lines)
+
+
 # --- the bench ---------------------------------------------------------------------------------------------------
 
 def raw_read(scan_path: Path, repeats: int = 1) -> dict:
@@ -526,8 +628,13 @@ def bench(args, scan_path: Path, truth: dict) -> dict:
                     "accuracy": accuracy(list(res["centres"]), ["sphere"] * len(res["centres"]), truth["targets"],
                                          ["sphere"])}
 
+    profile = None
+    if args.profile:
+        say(f"detect with stage timers (best of {args.repeats}) ...")
+        profile = profile_detect(scan, specs, args.repeats)
     grid = scan.parts[0].grid
     return {
+        "detect_profile": profile,
         "file": {"path": str(scan_path), "bytes": scan_path.stat().st_size, "grid": list(grid),
                  "grid_cells": int(grid[0] * grid[1]), "points": n, "settings": truth["settings"]},
         "memory_method": mem.method,
@@ -639,6 +746,8 @@ def main(argv=None) -> int:
     truth = ensure_scan(args, scan_path)
     result = bench(args, scan_path, truth)
     text = table(result)
+    if result.get("detect_profile"):
+        text += "\n\n" + profile_table(result["detect_profile"])
     print(text)
     import lasercal
     from lasercal.model.yamlio import write_json_atomic
