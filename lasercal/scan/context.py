@@ -204,8 +204,9 @@ class PartContext:
         return self._rc
 
 
-_CHUNK = 1 << 20
-"""Points or image cells per step of a whole-scan pass: bounds the temporaries (~10 MB each) at any scan size."""
+_CHUNK = 1 << 18
+"""Points or image cells per step of a whole-scan pass: bounds the temporaries (~2 MB each) at any scan size
+(numpy's per-call cost is still small against a quarter million cells)."""
 _GRID_CHECK_POINTS = 20_000
 """Points sampled to check that an organised part's scanner sits at its pose and which grid axis is elevation."""
 _STEP_SAMPLE_CELLS = 50_000

@@ -834,7 +834,7 @@ def edge_free_mask_grid(intensity_img, range_img, rel_contrast: float = 0.2, noi
     return free, sigma_I
 
 
-def _row_blocks(rows: int, cols: int, cells: int = 1 << 20):
+def _row_blocks(rows: int, cols: int, cells: int = 1 << 18):
     """(start, stop) row ranges of about ``cells`` image cells."""
     step = max(1, cells // max(cols, 1))
     return [(a, min(a + step, rows)) for a in range(0, rows, step)]

@@ -275,6 +275,8 @@ def sphere_support(points, center, radius, origin, sigma_m: float) -> dict:
 
 # --- candidates on an organised grid -------------------------------------------------------------------------------
 
+SEED_BLOCK_CELLS = 1 << 18
+"""Image cells per block of the range-minimum search (bounds its temporaries to a few MB at any scan size)."""
 _RING_ANGLES = np.linspace(0.0, 2 * np.pi, 16, endpoint=False)
 _INNER_ANGLES = np.linspace(0.0, 2 * np.pi, 8, endpoint=False) + np.pi / 8
 
@@ -298,8 +300,9 @@ def sphere_seeds_grid(range_img, cos_el_img_fn, step_row_rad: float, step_col_ra
     rows, cols = range_img.shape
     # local minima of the range, in blocks of rows with a 2-row halo (the 5 x 5 filter sees the same pixels)
     ri, ci = [], []
-    for r0 in range(0, rows, max(1, (1 << 20) // max(cols, 1))):
-        r1 = min(r0 + max(1, (1 << 20) // max(cols, 1)), rows)
+    block = max(1, SEED_BLOCK_CELLS // max(cols, 1))
+    for r0 in range(0, rows, block):
+        r1 = min(r0 + block, rows)
         h0, h1 = max(r0 - 2, 0), min(r1 + 2, rows)
         rng = np.where(np.isfinite(range_img[h0:h1]), range_img[h0:h1], np.inf).astype(np.float32)
         local_min = (rng == ndimage.minimum_filter(rng, size=5, mode="nearest")) & np.isfinite(rng)
