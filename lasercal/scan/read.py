@@ -43,8 +43,9 @@ UNITS = ("auto", "m", "mm")
 Progress = Callable[[int, int], None]
 """``progress(records_done, records_total)``, called while a scan is read."""
 
-_E57_CHUNK = 1 << 18  # records read per libE57 call: bounds the scratch memory to ~25 MB whatever the scan size
-# (1 << 20 read no faster and left ~100 MB of scratch: 2.5x the raw arrays of a 1.4 M-point scan)
+_E57_CHUNK = 1 << 16  # records read per libE57 call: bounds the scratch memory to ~6 MB whatever the scan size
+# (measured: 1 << 20 read no faster, on 1.4 M and 17 M points, and its ~100 MB of scratch, kept by the allocator
+# after the read, was 2.5x the raw arrays of a 1.4 M-point scan)
 _IMAGE_CELLS_PER_RECORD = 4
 """Grid images are built for grids of at most this many cells per record read (plus a million): bogus index bounds
 (a grid of 10^9 cells for a thousand points) must not allocate gigabytes."""
