@@ -27,10 +27,15 @@ are false positives; targets with at least 30 returns that were not found are mi
 Timings are wall-clock seconds on a shared machine: read the ratios (detect / load, baseline / detect), which come
 from one process, rather than the absolute seconds.
 
+Every timed stage runs ``--repeats`` times (3 with --small) and keeps its best run; every run's seconds go to the
+JSON. ``--profile`` then runs detect as often again with CPU timers on its stages and prints where its time goes
+(tools/README.md has the table and what it says).
+
 Prints a table and writes JSON (default out/bench/bench_scan.json, or bench_scan_small.json with --small).
 
   .venv/bin/python tools/bench_scan.py            # ~40 M points (first run also generates the scan)
   .venv/bin/python tools/bench_scan.py --small    # ~2.6 M cells, the session's own scan window: about a minute
+  .venv/bin/python tools/bench_scan.py --small --profile   # and detection's CPU by stage
 """
 
 from __future__ import annotations
@@ -576,11 +581,6 @@ def bench(args, scan_path: Path, truth: dict) -> dict:
     say(f"  {len(targets)} targets in {det.seconds:.1f} s ("
         + ", ".join(f"{k} {v:.1f} s" for k, v in detect_split.items()) + f"), best of {args.repeats}")
 
-    say("voting path (no scanner pose) ...")
-    voting = voting_path(scan, site.sphere_diameter_m, args.voting_points, repeats=args.repeats)
-    say(f"  {voting['points']:,} points: {voting['spheres']} spheres in {voting['seconds']:.2f} s "
-        f"(cpu {voting['cpu_seconds']:.2f} s)")
-
     say("register ...")
     reg_err = None
     with PeakRSS() as reg:
@@ -604,6 +604,13 @@ def bench(args, scan_path: Path, truth: dict) -> dict:
 
     found_acc = accuracy([t.center for t in targets], [t.kind for t in targets], truth["targets"], kinds)
     ours_peak = max(load.peak, det.peak, reg.peak) - rss0
+
+    # after register: the voting path's cloud, tree and normals are another scenario, and what the allocator keeps
+    # of them must not count in the peak of load, detect and register
+    say("voting path (no scanner pose) ...")
+    voting = voting_path(scan, site.sphere_diameter_m, args.voting_points, repeats=args.repeats)
+    say(f"  {voting['points']:,} points: {voting['spheres']} spheres in {voting['seconds']:.2f} s "
+        f"(cpu {voting['cpu_seconds']:.2f} s)")
 
     baseline = None
     if not args.no_baseline:
