@@ -316,10 +316,19 @@ def _grid_regions(ctx: PartContext) -> dict:
         area = np.zeros(n + 1)
         for r0, r1 in _row_blocks(rows, cols):
             lab = lab_img[r0:r1].ravel()
-            count += np.bincount(lab, minlength=n + 1)
+            on = lab > 0
+            n_on = int(np.count_nonzero(on))
+            count[0] += len(lab) - n_on
+            if n_on == 0:
+                continue
+            # the block's labels span lo..hi: its counts are summed over that span, not over all n labels (a full
+            # dome holds ~10^5 regions, and two (n + 1)-long sums a block were half this pass)
+            lab_on = lab[on]
+            lo, hi = int(lab_on.min()), int(lab_on.max())
             rng = g["range"][r0:r1].astype(np.float64)
-            foot = (rng * rng * cos_el_rows[r0:r1, None]).ravel()
-            area += np.bincount(lab, weights=np.where(lab > 0, foot, 0.0), minlength=n + 1)
+            foot = (rng * rng * cos_el_rows[r0:r1, None]).ravel()[on]
+            count[lo:hi + 1] += np.bincount(lab_on - lo, minlength=hi - lo + 1)
+            area[lo:hi + 1] += np.bincount(lab_on - lo, weights=foot, minlength=hi - lo + 1)
         area *= g["step_row"] * g["step_col"]
         g["regions"] = {"labels": lab_img, "n": int(n), "count": count, "area_m2": area}
     return g["regions"]
