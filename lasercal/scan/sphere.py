@@ -66,7 +66,9 @@ def _rays(points, origin):
 
 
 def _ray_model(points, center, radius, origin, rays=None):
-    """Range residuals of points along their rays from ``origin`` to the sphere (center, radius).
+    """Range residuals of points along their rays from ``origin`` to the sphere (center, radius): the model written
+    out step by step; the fit uses :func:`_residuals`, the same numbers in fewer array passes
+    (tests/test_scan_fast_paths.py holds one to the other).
 
     ``rays``: :func:`_rays` of the points, when already computed (they do not depend on the centre).
     Returns ``(r, J, cos_inc, hit)``: (N,) residual measured - predicted range, (N, 3) d r / d center,
