@@ -27,10 +27,15 @@ are false positives; targets with at least 30 returns that were not found are mi
 Timings are wall-clock seconds on a shared machine: read the ratios (detect / load, baseline / detect), which come
 from one process, rather than the absolute seconds.
 
+Every timed stage runs ``--repeats`` times (3 with --small) and keeps its best run; every run's seconds go to the
+JSON. ``--profile`` then runs detect as often again with CPU timers on its stages and prints where its time goes
+(tools/README.md has the table and what it says).
+
 Prints a table and writes JSON (default out/bench/bench_scan.json, or bench_scan_small.json with --small).
 
   .venv/bin/python tools/bench_scan.py            # ~40 M points (first run also generates the scan)
   .venv/bin/python tools/bench_scan.py --small    # ~2.6 M cells, the session's own scan window: about a minute
+  .venv/bin/python tools/bench_scan.py --small --profile   # and detection's CPU by stage
 """
 
 from __future__ import annotations
@@ -68,11 +73,15 @@ def parse_args(argv=None):
     p.add_argument("--voxel-m", type=float, default=0.02, help="baseline voxel size, metres (default 0.02)")
     p.add_argument("--no-baseline", action="store_true", help="skip the open3d baseline")
     p.add_argument("--repeats", type=int, default=None,
-                   help="raw read and load timed this many times, best kept (default 3 with --small, else 1)")
+                   help="raw read, load, detect, voting path and baseline timed this many times each, the best "
+                        "(least wall clock) kept; every run's seconds are recorded (default 3 with --small, else 1)")
     p.add_argument("--voting-points", type=int, default=334_000,
                    help="points of the unorganised, pose-less cloud timed on the voting path (default 334000)")
     p.add_argument("--out", metavar="JSON", default=None,
                    help="result file (default out/bench/bench_scan.json, bench_scan_small.json with --small)")
+    p.add_argument("--profile", action="store_true",
+                   help="after the timed runs, run detect --repeats more times with per-stage CPU timers (exclusive: "
+                        "a stage's time leaves out the timed stages it calls) and print where its time goes")
     p.add_argument("--generate-only", action="store_true", help=argparse.SUPPRESS)  # the child process
     args = p.parse_args(argv)
     if args.repeats is None:
@@ -371,6 +380,105 @@ def _ransac_sphere(cloud, radius, thresh, rng, iterations: int = 1000, min_inlie
     return centre, inl
 
 
+# --- the detection profile ---------------------------------------------------------------------------------------
+
+PROFILE_STAGES = [
+    # (kind, stage, module, function): every function is called through its module's attribute, so a wrapper set
+    # there sees every call
+    ("sphere", "seeds: range-image minima and rings (whole image)", "lasercal.scan.sphere", "sphere_seeds_grid"),
+    ("sphere", "fits: quick 256-point, first, final (Gauss-Newton)", "lasercal.scan.sphere", "fit_sphere"),
+    ("sphere", "floor / wall patch test (one SVD)", "lasercal.scan.find_spheres", "_planar_patch"),
+    ("sphere", "tests: plane, edge, cap, isolation, free space, count", "lasercal.scan.find_spheres", "_failed_test"),
+    ("flat", "regions: edge-free mask and labelling (whole image)", "lasercal.scan.context", "_grid_regions"),
+    ("flat", "region points of the target's size", "lasercal.scan.find_flat", "_grid_region_points"),
+    ("flat", "region moments", "lasercal.scan.find_flat", "_Regions"),
+    ("flat", "neighbourhood gathers", "lasercal.scan.find_flat", "_gather"),
+    ("flat", "cheap sector test (checkerboard)", "lasercal.scan.find_flat", "_sector_agreement"),
+    ("flat", "saddle fits (checkerboard)", "lasercal.scan.planar", "fit_checkerboard"),
+    ("flat", "disk fits, free radius then fixed (circle)", "lasercal.scan.planar", "fit_disk"),
+]
+
+
+def profile_detect(scan, specs, repeats: int) -> dict:
+    """CPU seconds of detect_targets by kind and stage (PROFILE_STAGES, exclusive times; each kind's rest is what
+    no timed stage took), best of ``repeats`` runs by total. The timers cost a few microseconds a call: the total
+    runs a little above the untimed runs'."""
+    import importlib
+
+    from lasercal.scan.targets import detect_targets
+
+    totals: dict[str, float] = {}
+    calls: dict[str, int] = {}
+    stack: list[float] = []
+
+    def timed(key, fn):
+        def wrapper(*a, **k):
+            c0 = time.process_time()
+            stack.append(0.0)
+            try:
+                return fn(*a, **k)
+            finally:
+                inner = stack.pop()
+                dt = time.process_time() - c0
+                totals[key] = totals.get(key, 0.0) + dt - inner
+                calls[key] = calls.get(key, 0) + 1
+                if stack:
+                    stack[-1] += dt
+        return wrapper
+
+    saved = []
+    for _, stage, mod_name, fn_name in PROFILE_STAGES:
+        mod = importlib.import_module(mod_name)
+        saved.append((mod, fn_name, getattr(mod, fn_name)))
+        setattr(mod, fn_name, timed(stage, getattr(mod, fn_name)))
+    names = ["grid"] + [s["kind"] for s in specs]
+    best = None
+    try:
+        for _ in range(repeats):
+            kinds: list[dict] = []
+
+            def mark(done, total):  # a stage (grid set-up, then one kind) has finished: its share of the timers
+                kinds.append({"name": names[len(kinds)] if len(kinds) < len(names) else f"stage {len(kinds)}",
+                              "cpu_s": time.process_time() - last[0],
+                              "stages": {k: (v, calls[k]) for k, v in totals.items()}})
+                totals.clear()
+                calls.clear()
+                last[0] = time.process_time()
+
+            totals.clear()
+            calls.clear()
+            c0 = time.process_time()
+            last = [c0]
+            detect_targets(scan, specs, progress=mark)
+            run = {"total_cpu_s": time.process_time() - c0, "kinds": kinds}
+            if best is None or run["total_cpu_s"] < best["total_cpu_s"]:
+                best = run
+    finally:
+        for mod, fn_name, fn in saved:
+            setattr(mod, fn_name, fn)
+    best["repeats"] = repeats
+    return best
+
+
+def profile_table(prof: dict) -> str:
+    """The profile as rows ``stage  CPU s  share  calls``, kind by kind."""
+    total = prof["total_cpu_s"]
+    lines = [f"{'detection profile, CPU (best of ' + str(prof['repeats']) + ' runs with stage timers)':<64}"
+             f"{'CPU s':>7}{'share':>7}{'calls':>7}"]
+    for kind in prof["kinds"]:
+        name = "grid set-up (part context, angular steps)" if kind["name"] == "grid" else kind["name"]
+        lines.append(f"{name:<64}{kind['cpu_s']:7.3f}{kind['cpu_s'] / total:7.0%}")
+        shown = 0.0
+        for stage, (v, n) in sorted(kind["stages"].items(), key=lambda kv: -kv[1][0]):
+            shown += v
+            lines.append(f"  {stage:<62}{v:7.3f}{v / total:7.0%}{n:7d}")
+        if kind["stages"]:
+            rest = kind["cpu_s"] - shown
+            lines.append(f"  {'rest (windows, bias correction, candidates, dedupe)':<62}{rest:7.3f}{rest / total:7.0%}")
+    lines.append(f"{'total':<64}{total:7.3f}{1:7.0%}")
+    return "\n".join(lines)
+
+
 # --- the bench ---------------------------------------------------------------------------------------------------
 
 def raw_read(scan_path: Path, repeats: int = 1) -> dict:
@@ -378,21 +486,23 @@ def raw_read(scan_path: Path, repeats: int = 1) -> dict:
     of ``repeats``: the speed of the file, against which read_scan is measured."""
     import pye57
 
-    best = None
+    runs = []
     for _ in range(repeats):
         t, c = time.perf_counter(), time.process_time()
         e57 = pye57.E57(str(scan_path))
         data = [e57.read_scan_raw(i) for i in range(e57.scan_count)]
         e57.close()
-        got = (time.perf_counter() - t, time.process_time() - c)
+        runs.append((time.perf_counter() - t, time.process_time() - c))
         del data
-        best = got if best is None or got[0] < best[0] else best
-    return {"seconds": best[0], "cpu_seconds": best[1], "repeats": repeats}
+    best = min(runs)
+    return {"seconds": best[0], "cpu_seconds": best[1], "repeats": repeats, "runs_s": [r[0] for r in runs],
+            "runs_cpu_s": [r[1] for r in runs]}
 
 
-def voting_path(scan, diameter_m: float, n_points: int) -> dict:
+def voting_path(scan, diameter_m: float, n_points: int, repeats: int = 1) -> dict:
     """Spheres of an unorganised cloud without a scanner pose (the general path: normal voting): ``n_points`` of
-    the scan taken evenly, their pose and grid dropped (a PLY export of a registered cloud)."""
+    the scan taken evenly, their pose and grid dropped (a PLY export of a registered cloud). Best of ``repeats``
+    (a fresh Scan each time: nothing is cached between runs)."""
     import numpy as np
 
     from lasercal.scan.read import Scan, ScanPart
@@ -401,13 +511,17 @@ def voting_path(scan, diameter_m: float, n_points: int) -> dict:
     idx = np.arange(0, scan.n_points, max(1, scan.n_points // n_points))[:n_points]
     pts = np.ascontiguousarray(scan.points[idx])
     inten = scan.intensity[idx] if scan.intensity is not None else None
-    part = ScanPart(name="unorganised", points=pts, intensity=inten, color=None, row=None, col=None, grid=None,
-                    T_file_scan=np.eye(4))
-    cloud = Scan(path="unorganised", points=pts, intensity=inten, color=None, parts=[part])
-    t, c = time.perf_counter(), time.process_time()
-    found = detect_targets(cloud, {"kind": "sphere", "diameter_m": diameter_m})
-    return {"points": len(pts), "spheres": len(found), "seconds": time.perf_counter() - t,
-            "cpu_seconds": time.process_time() - c}
+    runs = []
+    for _ in range(repeats):
+        part = ScanPart(name="unorganised", points=pts, intensity=inten, color=None, row=None, col=None, grid=None,
+                        T_file_scan=np.eye(4))
+        cloud = Scan(path="unorganised", points=pts, intensity=inten, color=None, parts=[part])
+        t, c = time.perf_counter(), time.process_time()
+        found = detect_targets(cloud, {"kind": "sphere", "diameter_m": diameter_m})
+        runs.append((time.perf_counter() - t, time.process_time() - c))
+    best = min(runs)
+    return {"points": len(pts), "spheres": len(found), "seconds": best[0], "cpu_seconds": best[1],
+            "repeats": repeats, "runs_s": [r[0] for r in runs], "runs_cpu_s": [r[1] for r in runs]}
 
 
 def bench(args, scan_path: Path, truth: dict) -> dict:
@@ -451,22 +565,21 @@ def bench(args, scan_path: Path, truth: dict) -> dict:
     say(f"  {n:,} points in {load.seconds:.1f} s")
 
     say("detect ...")
-    marks = []
-    with PeakRSS() as det:
-        targets = detect_targets(scan, specs, progress=lambda done, total: marks.append(
-            (time.perf_counter(), time.process_time())))
+    det_runs = []
+    for _ in range(args.repeats):
+        marks = []
+        with PeakRSS() as run:
+            targets = detect_targets(scan, specs, progress=lambda done, total: marks.append(
+                (time.perf_counter(), time.process_time())))
+        det_runs.append((run, marks))
+    det, marks = min(det_runs, key=lambda rm: rm[0].seconds)
     stage_names = ["grid"] + kinds
     edges = [(det.t0, det.c0)] + marks
     detect_split = {name: edges[i + 1][0] - edges[i][0] for i, name in enumerate(stage_names) if i + 1 < len(edges)}
     detect_split_cpu = {name: edges[i + 1][1] - edges[i][1] for i, name in enumerate(stage_names)
                         if i + 1 < len(edges)}
     say(f"  {len(targets)} targets in {det.seconds:.1f} s ("
-        + ", ".join(f"{k} {v:.1f} s" for k, v in detect_split.items()) + ")")
-
-    say("voting path (no scanner pose) ...")
-    voting = voting_path(scan, site.sphere_diameter_m, args.voting_points)
-    say(f"  {voting['points']:,} points: {voting['spheres']} spheres in {voting['seconds']:.2f} s "
-        f"(cpu {voting['cpu_seconds']:.2f} s)")
+        + ", ".join(f"{k} {v:.1f} s" for k, v in detect_split.items()) + f"), best of {args.repeats}")
 
     say("register ...")
     reg_err = None
@@ -492,16 +605,29 @@ def bench(args, scan_path: Path, truth: dict) -> dict:
     found_acc = accuracy([t.center for t in targets], [t.kind for t in targets], truth["targets"], kinds)
     ours_peak = max(load.peak, det.peak, reg.peak) - rss0
 
+    # after register: the voting path's cloud, tree and normals are another scenario, and what the allocator keeps
+    # of them must not count in the peak of load, detect and register
+    say("voting path (no scanner pose) ...")
+    voting = voting_path(scan, site.sphere_diameter_m, args.voting_points, repeats=args.repeats)
+    say(f"  {voting['points']:,} points: {voting['spheres']} spheres in {voting['seconds']:.2f} s "
+        f"(cpu {voting['cpu_seconds']:.2f} s)")
+
     baseline = None
     if not args.no_baseline:
         points = scan.points
         del targets
         say(f"baseline (open3d, voxel {args.voxel_m} m) ...")
-        with PeakRSS() as base:
-            res = baseline_spheres(points, site.sphere_diameter_m / 2, args.voxel_m, seed=args.seed)
+        base_runs = []
+        for _ in range(args.repeats):
+            with PeakRSS() as run:
+                res = baseline_spheres(points, site.sphere_diameter_m / 2, args.voxel_m, seed=args.seed)
+            base_runs.append((run, res))
+        base, res = min(base_runs, key=lambda rr: rr[0].seconds)
         say(f"  {len(res['centres'])} spheres in {base.seconds:.1f} s ("
             + ", ".join(f"{k} {v:.1f} s" for k, v in res["times"].items()) + ")")
         baseline = {"seconds": base.seconds, "cpu_seconds": base.cpu_seconds, "stages_s": res["times"],
+                    "repeats": args.repeats, "runs_s": [r.seconds for r, _ in base_runs],
+                    "runs_cpu_s": [r.cpu_seconds for r, _ in base_runs],
                     "voxel_m": args.voxel_m,
                     "points_after_voxel": res["n_down"], "planes_removed": res["n_planes"],
                     "points_after_planes": res["n_after_planes"], "clusters": res["n_clusters"],
@@ -509,8 +635,13 @@ def bench(args, scan_path: Path, truth: dict) -> dict:
                     "accuracy": accuracy(list(res["centres"]), ["sphere"] * len(res["centres"]), truth["targets"],
                                          ["sphere"])}
 
+    profile = None
+    if args.profile:
+        say(f"detect with stage timers (best of {args.repeats}) ...")
+        profile = profile_detect(scan, specs, args.repeats)
     grid = scan.parts[0].grid
     return {
+        "detect_profile": profile,
         "file": {"path": str(scan_path), "bytes": scan_path.stat().st_size, "grid": list(grid),
                  "grid_cells": int(grid[0] * grid[1]), "points": n, "settings": truth["settings"]},
         "memory_method": mem.method,
@@ -518,8 +649,11 @@ def bench(args, scan_path: Path, truth: dict) -> dict:
         "rss_before_load_bytes": rss0,
         "raw_read": raw,
         "load": {"seconds": load_best[0], "cpu_seconds": load_best[1], "peak_rss_above_start_bytes": load.peak - rss0,
+                 "runs_s": [t[0] for t in load_times], "runs_cpu_s": [t[1] for t in load_times],
                  "rss_after_bytes": load.end - rss0, "repeats": args.repeats},
         "detect": {"seconds": det.seconds, "cpu_seconds": det.cpu_seconds, "split_s": detect_split,
+                   "repeats": args.repeats, "runs_s": [r.seconds for r, _ in det_runs],
+                   "runs_cpu_s": [r.cpu_seconds for r, _ in det_runs],
                    "split_cpu_s": detect_split_cpu,
                    "peak_rss_above_start_bytes": det.peak - rss0, "accuracy": found_acc},
         "voting_path": voting,
@@ -557,10 +691,10 @@ def table(r: dict) -> str:
     split = ", ".join(f"{k} {v:.2f}" for k, v in r["detect"]["split_s"].items())
     split_cpu = ", ".join(f"{k} {v:.2f}" for k, v in r["detect"]["split_cpu_s"].items())
     row("detect (3 kinds)", r["detect"]["seconds"], r["detect"]["peak_rss_above_start_bytes"],
-        f"{split}; cpu {r['detect']['cpu_seconds']:.2f} s: {split_cpu}")
+        f"{split}; cpu {r['detect']['cpu_seconds']:.2f} s: {split_cpu}; best of {r['detect']['repeats']}")
     v = r["voting_path"]
     lines.append(f"{'voting (no pose)':<22}{v['seconds']:9.2f}{'':>13}{'':>7}  cpu {v['cpu_seconds']:.2f} s, "
-                 f"{v['points']:,} points, {v['spheres']} spheres")
+                 f"{v['points']:,} points, {v['spheres']} spheres, best of {v['repeats']}")
     g = r["register"]
     note = (f"rms {g['rms_mm']:.2f} mm, error at fiducials {g['position_error_at_fiducials_mm']:.2f} mm / "
             f"{g['rotation_error_mrad']:.3f} mrad, matched {','.join(g['matched'])}" if g.get("rms_mm") is not None
@@ -570,7 +704,7 @@ def table(r: dict) -> str:
     if b:
         split = ", ".join(f"{k} {v:.2f}" for k, v in b["stages_s"].items())
         lines.append(f"{'baseline (open3d)':<22}{b['seconds']:9.2f}{b['peak_rss_above_scan_bytes'] / gb:13.2f}"
-                     f"{'':>7}  above the loaded scan; cpu {b['cpu_seconds']:.2f} s; {split}")
+                     f"{'':>7}  above the loaded scan; cpu {b['cpu_seconds']:.2f} s; {split}; best of {b['repeats']}")
     q = r["ratios"]
     lines += ["",
               f"load / raw read    {q['load_over_raw_read']:6.2f}   "
@@ -619,6 +753,8 @@ def main(argv=None) -> int:
     truth = ensure_scan(args, scan_path)
     result = bench(args, scan_path, truth)
     text = table(result)
+    if result.get("detect_profile"):
+        text += "\n\n" + profile_table(result["detect_profile"])
     print(text)
     import lasercal
     from lasercal.model.yamlio import write_json_atomic
