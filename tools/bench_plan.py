@@ -86,6 +86,9 @@ def parse_args(argv=None):
                    help="also the spread tier: N more seeds (from --spread-first) of the demo sweep with the thermal "
                         "camera alone (fast renders), error against truth over predicted sigma")
     p.add_argument("--spread-first", type=int, default=201)
+    p.add_argument("--source-cache", default=None, metavar="DIR",
+                   help="sessions missing from --cache are taken from DIR (read only) and re-surveyed when they were "
+                        "rendered without the fiducials' survey error (see resurvey)")
     return p.parse_args(argv)
 
 
@@ -109,7 +112,7 @@ def ensure_session(args, seed: int, name: str, positions=None) -> Path:
         text = ";".join(f"{a:.6f},{b:.6f}" for a, b in positions)
         name = f"{name}_{hashlib.sha1(text.encode()).hexdigest()[:8]}"
     out = session_path(args, seed, name)
-    if (out / "truth.yaml").is_file():
+    if cached_session(args, out, ROOT / "robots" / "roaz2.yaml"):
         return out
     opts = SimOptions(seed=seed, n_captures=args.captures, scan_step_deg=args.step_deg, write_ply=False,
                       e57_spherical=False, fixed_camera_every=args.fixed_every,
@@ -121,6 +124,82 @@ def ensure_session(args, seed: int, name: str, positions=None) -> Path:
     simulate_session(load_robot(ROOT / "robots" / "roaz2.yaml"), out, opts)
     say(f"    {time.perf_counter() - t0:.0f} s")
     return out
+
+
+def cached_session(args, out: Path, robot_file: Path) -> bool:
+    """Whether the session ``out`` is there: rendered into the cache, or made now from the same-named session of
+    ``--source-cache`` (:func:`resurvey`). A source session rendered with the survey error is linked as it is."""
+    if (out / "truth.yaml").is_file():
+        return True
+    src = Path(args.source_cache) / out.name if args.source_cache else None
+    if src is None or not (src / "truth.yaml").is_file():
+        return False
+    say(f"  re-surveying {src}")
+    resurvey(src, out, robot_file)
+    return True
+
+
+def is_resurveyed(path: Path) -> bool:
+    """Whether the session was made by :func:`resurvey` (its truth.yaml says where from)."""
+    return "resurveyed_from:" in (path / "truth.yaml").read_text()
+
+
+def resurvey(src: Path, out: Path, robot_file: Path) -> None:
+    """A session of the simulator before the fiducials' survey error (its spheres stand exactly at the robot file's
+    coordinates F) made into one with it, without rendering: the robot file of ``out`` states F - e, where
+    e = survey_fiducials(robot, rng([seed, SURVEY_STREAM])) - F is the error the simulator draws now for that seed.
+
+    Why this is the simulator's session in distribution: the simulator now puts the spheres at F + e and states F,
+    so the registration sees stated - true = -e; here it sees (F - e) - F = -e, the same vector. The survey error
+    is drawn from its own stream, independent of everything else (mounting, site, scan noise, images), so the
+    images, the scan and every other draw of the cached session are a valid sample alongside it. What differs is
+    the constellation itself, F against F + e (1 mm on metres of baseline): the registration's covariance and the
+    planner's Jacobian change with it at second order only. truth.yaml keeps the true fiducials at F and gains the
+    simulator's ``fiducial_survey`` record (and ``resurveyed_from``); scan, images and streams are symlinks to the
+    source, which is only read."""
+    import numpy as np
+    import yaml
+
+    from lasercal.model import load_robot
+    from lasercal.model.yamlio import write_yaml_atomic
+    from lasercal.sim.layout import survey_fiducials
+    from lasercal.sim.session import SURVEY_STREAM
+
+    truth = yaml.safe_load((src / "truth.yaml").read_text())
+    session = yaml.safe_load((src / "session.yaml").read_text())
+    robot = load_robot(robot_file)
+    data = yaml.safe_load(Path(robot_file).read_text())
+    true = {t["id"]: np.asarray(t["center_body"], float) for t in truth["targets"] if t["fiducial"]}
+    survey = {}
+    if "fiducial_survey" not in truth:
+        drawn = survey_fiducials(robot, np.random.default_rng([int(truth["seed"]), SURVEY_STREAM]))
+        for f, point in zip(robot.fiducials, data["fiducials"]["points"]):
+            if np.abs(true[f.id] - np.asarray(f.xyz_m)).max() > 1e-9:
+                raise ValueError(f"{src}: fiducial {f.id} is not at {robot_file}'s coordinates: not a session of "
+                                 "the simulator without the survey error")
+            e = drawn[f.id] - np.asarray(f.xyz_m, float)
+            stated = true[f.id] - e
+            point["xyz_m"] = [float(v) for v in stated]
+            survey[f.id] = {"sigma_m": float(f.sigma_m), "file_xyz_m": point["xyz_m"],
+                            "true_xyz_m": [float(v) for v in true[f.id]], "error_m": [float(v) for v in -e]}
+        truth["fiducial_survey"] = survey
+    for cam in data["cameras"].values():                       # the intrinsics stay where they are
+        cam["intrinsics"] = str((Path(robot_file).parent / cam["intrinsics"]).resolve())
+    tmp = out.with_name(f".{out.name}.tmp")
+    if tmp.exists():
+        import shutil
+
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    for entry in src.iterdir():
+        if entry.name not in ("session.yaml", "truth.yaml"):
+            (tmp / entry.name).symlink_to(entry.resolve())
+    write_yaml_atomic(tmp / "robot.yaml", data, header_lines=[f"{robot_file}, fiducials re-surveyed for {src.name}"])
+    session["robot"] = "robot.yaml"
+    write_yaml_atomic(tmp / "session.yaml", session, header_lines=[f"re-surveyed from {src}"])
+    truth["resurveyed_from"] = str(src)
+    write_yaml_atomic(tmp / "truth.yaml", truth, header_lines=["ground truth of a re-surveyed lasercal session"])
+    os.replace(tmp, out)
 
 
 # --- one session: calibrate, predict, compare ----------------------------------------------------------------------
@@ -178,6 +257,7 @@ def measure(path: Path, fixed_every: int) -> dict:
     from lasercal.pipeline.plan import PlanJob, plan_session
 
     out = calibrated(path)
+    out["resurveyed"] = is_resurveyed(path)
     session = load_session(path)
     t0 = time.perf_counter()
     nominal = plan_session(session, PlanJob(evaluate=True, fixed_every=fixed_every, curve=False))
@@ -286,7 +366,7 @@ def spread_seed(args, seed: int) -> dict:
     from lasercal.sim.session import SimOptions, simulate_session
 
     out = session_path(args, seed, "thermal_demo")
-    if not (out / "truth.yaml").is_file():
+    if not cached_session(args, out, thermal_robot(args.cache)):
         say(f"  rendering {out.name}")
         t0 = time.perf_counter()
         simulate_session(load_robot(thermal_robot(args.cache)), out, SimOptions(
@@ -309,13 +389,17 @@ def spread_summary(rows: list) -> dict:
     err = np.array([r["cameras"]["thermal"]["error"] for r in ok])
     pred = np.array([r["cameras"]["thermal"]["predicted"] for r in ok])
     rep = np.array([r["cameras"]["thermal"]["reported"] for r in ok])
+    resurveyed = np.array([bool(r.get("resurveyed")) for r in ok])
     n = len(ok)
     z = np.sqrt(((err / pred) ** 2).mean(0))
     return {"n": n, "failed": len(rows) - n, "rms_err_over_pred": z.tolist(),
             "rms_err_over_reported": np.sqrt(((err / rep) ** 2).mean(0)).tolist(),
             "pred_over_reported_mean": (pred / rep).mean(0).tolist(), "rms_err": np.sqrt((err ** 2).mean(0)).tolist(),
             "rms_pred": np.sqrt((pred ** 2).mean(0)).tolist(), "slack_1sigma": float(1 / np.sqrt(2 * n)),
-            "within_goal": bool(np.all(np.abs(z - 1) <= GOAL_SPREAD))}
+            "within_goal": bool(np.all(np.abs(z - 1) <= GOAL_SPREAD)),
+            "by_source": {name: {"n": int(m.sum()), "rms_err_over_pred": np.sqrt(((err[m] / pred[m]) ** 2).mean(0))
+                                 .tolist()} for name, m in (("re-surveyed", resurveyed), ("rendered", ~resurveyed))
+                          if m.any()}}
 
 
 # --- summaries --------------------------------------------------------------------------------------------------------
@@ -390,6 +474,8 @@ def spread_table(t: dict) -> str:
              f"| mean predicted / reported | {_row(t['pred_over_reported_mean'])} |",
              f"| RMS error (mm, mrad) | {_row([v * 1e3 for v in t['rms_err']], '{:.3f}')} |",
              f"| RMS predicted sigma (mm, mrad) | {_row([v * 1e3 for v in t['rms_pred']], '{:.3f}')} |"]
+    for name, b in t.get("by_source", {}).items():
+        lines.append(f"| RMS error / predicted, {b['n']} {name} sessions | {_row(b['rms_err_over_pred'])} |")
     return "\n".join(lines)
 
 
