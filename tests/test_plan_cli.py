@@ -167,3 +167,45 @@ def test_plan_from_a_picked_targets_list(tmp_path):
     assert len(doc["captures"]) == 4 and all(c["targets_seen"]["thermal"] >= 5 for c in doc["captures"])
     # hand-picked points (3 mm in the scan, half a pixel in the images) give millimetres, not tenths
     assert doc["predicted_sigma"]["thermal"]["x_m"] > 2e-3
+
+
+def test_design_turns_the_degeneracy_warnings_of_a_narrow_range_into_advice():
+    """A pan-tilt working range of 0.04 rad on each axis: the check plan cannot span the 0.1 rad the solver asks
+    for, so design must say so for pan and for tilt, each with the site advice for that warning; the default working
+    range (coarse grid) gives no such advice."""
+    from lasercal.model import load_robot
+    from lasercal.pipeline.design import DesignJob, design_site
+    from lasercal.solve.design import ADVICE
+    from lasercal.solve.diagnostics import MIN_SPAN_RAD
+
+    robot = load_robot(ROOT / "robots" / "roaz2.yaml")
+    narrow = design_site(robot, DesignJob(pan_range=(0.0, 0.04), tilt_range=(0.0, 0.04), step_rad=0.02,
+                                          n_captures=3))
+    assert len(narrow.advice) == len(narrow.warnings) >= 2
+    for axis in ("pan", "tilt"):
+        line = next(a for a in narrow.advice if f"over a {axis} span of 0.040 rad" in a)
+        assert line.startswith("ptu: ") and line.endswith(" -> " + ADVICE["small_span"])
+        assert f"{axis} >= {MIN_SPAN_RAD:.3f} rad" in line
+    wide = design_site(robot, DesignJob(step_rad=0.15, n_captures=4))
+    assert not any("span" in a for a in wide.advice), wide.advice
+    assert all(s is not None for s in wide.plan["predicted_sigma"].values())
+
+
+@pytest.mark.slow
+def test_design_with_one_tilt_says_the_chain_is_not_determined():
+    """A tilt range narrower than the 0.05 rad grid step, so one tilt row of candidates: the chain's tilt axis
+    cannot be fitted. design still writes its document (the sigma of the undetermined camera null, not inf: it was
+    an internal error) and advises more pan-tilt positions."""
+    from lasercal.solve.design import ADVICE
+
+    args = ("design", "--robot", ROOT / "robots" / "roaz2.yaml", "--pan-range=0..0.1", "--tilt-range=0..0.04",
+            "--captures", 3, "--quiet", "--json")
+    r = lasercal(*args)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)
+    assert doc["check_plan"]["predicted_sigma"]["thermal"] is None
+    assert doc["check_plan"]["predicted_sigma"]["visible"]["x_m"] > 0
+    assert any("one tilt" in a and a.endswith(ADVICE["few_angles"]) for a in doc["layout"]["advice"])
+    from lasercal.commands.design import summary_lines
+
+    assert "  thermal   not determined by these captures" in summary_lines(doc)

@@ -231,7 +231,7 @@ def calibrated(path: Path) -> dict:
     out = {"session": str(path), "calibrate_s": time.perf_counter() - t0, "cameras": {},
            "n_observations": len(run.problem.observations), "outliers": len(run.result.outliers),
            "chi2_reduced": float(run.result.chi2_reduced), "captures_used": len(run.calibration.captures),
-           "variance_factors": run.details["diagnostics"]["variance_factors"],
+           "variance_factors": dict(run.details.diagnostics.variance_factors),
            "calibration": str(path.with_name(path.name + ".calibration.yaml"))}
     write_calibration(out["calibration"], run.calibration, "tools/bench_plan.py")
     chain = true_chain(truth)

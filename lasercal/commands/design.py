@@ -105,7 +105,8 @@ def summary_lines(doc: dict) -> list[str]:
     if "check_plan" in doc:
         lines.append(f"check plan ({len(doc['check_plan']['captures'])} captures) predicted sigma, mm and mrad:")
         for cam, s in doc["check_plan"]["predicted_sigma"].items():
-            lines.append(f"  {cam:<9} " + " ".join(f"{v * 1e3:6.2f}" for v in s.values()))
+            lines.append(f"  {cam:<9} " + ("not determined by these captures" if s is None else
+                                           " ".join(f"{v * 1e3:6.2f}" for v in s.values())))
     f = doc["fiducials"]
     lines.append(f"fiducials: {f['status']} ({f['layouts_checked']} layouts checked); registration sigma at the "
                  f"fiducials " + " ".join(f"{v * 1e3:.2f}" for v in f["registration_sigma_at_fiducials"].values()))

@@ -150,8 +150,12 @@ def _check_layout(robot, targets, fid, job, noise, note):
     pred = predict(rig, targets, caps, options)
     plan = {"captures": [{"pan_tilt": {p: {"pan_rad": a[0], "tilt_rad": a[1]} for p, a in c.pan_tilt.items()},
                           "targets_seen": pred.n_seen.get(c.id, {})} for c in caps],
-            "predicted_sigma": {c: p.sigma for c, p in pred.cameras.items()},
-            "predicted_sigma_without_registration": {c: p.sigma_pixels for c, p in pred.cameras.items()}}
+            "predicted_sigma": {c: p.sigma if p.determined else None for c, p in pred.cameras.items()},
+            "predicted_sigma_without_registration": {c: p.sigma_pixels if p.determined else None
+                                                     for c, p in pred.cameras.items()}}
+    for c, p in pred.cameras.items():
+        if not p.determined:
+            note(f"check plan: camera {c} is not determined by these captures")
     return plan, pred.warnings
 
 
@@ -190,9 +194,11 @@ def design_document(run: DesignRun, command: str | None = None) -> dict:
     if run.plan:
         plan = run.plan
         doc["check_plan"] = {"captures": plan["captures"],
-                             "predicted_sigma": {c: deviation_dict(s) for c, s in plan["predicted_sigma"].items()},
+                             "predicted_sigma": {c: None if s is None else deviation_dict(s)
+                                                 for c, s in plan["predicted_sigma"].items()},
                              "predicted_sigma_without_registration": {
-                                 c: deviation_dict(s) for c, s in plan["predicted_sigma_without_registration"].items()}}
+                                 c: None if s is None else deviation_dict(s)
+                                 for c, s in plan["predicted_sigma_without_registration"].items()}}
     return doc
 
 
