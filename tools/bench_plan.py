@@ -86,6 +86,9 @@ def parse_args(argv=None):
                    help="also the spread tier: N more seeds (from --spread-first) of the demo sweep with the thermal "
                         "camera alone (fast renders), error against truth over predicted sigma")
     p.add_argument("--spread-first", type=int, default=201)
+    p.add_argument("--thermal-only", action="store_true",
+                   help="the per-seed tier (demo, plan, random, fewer) on the robot without its fixed visible camera "
+                        "(renders of seconds instead of minutes; its demo sessions are the spread tier's)"),
     p.add_argument("--source-cache", default=None, metavar="DIR",
                    help="sessions missing from --cache are taken from DIR (read only) and re-surveyed when they were "
                         "rendered without the fiducials' survey error (see resurvey)")
@@ -111,8 +114,10 @@ def ensure_session(args, seed: int, name: str, positions=None) -> Path:
     if positions is not None:
         text = ";".join(f"{a:.6f},{b:.6f}" for a, b in positions)
         name = f"{name}_{hashlib.sha1(text.encode()).hexdigest()[:8]}"
+    robot_file = main_robot(args)
+    name = ("thermal_" if args.thermal_only else "") + name
     out = session_path(args, seed, name)
-    if cached_session(args, out, ROOT / "robots" / "roaz2.yaml"):
+    if cached_session(args, out, robot_file):
         return out
     opts = SimOptions(seed=seed, n_captures=args.captures, scan_step_deg=args.step_deg, write_ply=False,
                       e57_spherical=False, fixed_camera_every=args.fixed_every,
@@ -121,7 +126,7 @@ def ensure_session(args, seed: int, name: str, positions=None) -> Path:
         opts = SimOptions(**{**opts.__dict__, "plan": "positions", "positions": tuple(map(tuple, positions))})
     say(f"  rendering {out.name}")
     t0 = time.perf_counter()
-    simulate_session(load_robot(ROOT / "robots" / "roaz2.yaml"), out, opts)
+    simulate_session(load_robot(robot_file), out, opts)
     say(f"    {time.perf_counter() - t0:.0f} s")
     return out
 
@@ -344,6 +349,11 @@ def one_seed(args, seed: int) -> dict:
 
 
 # --- the spread tier --------------------------------------------------------------------------------------------------
+
+def main_robot(args) -> Path:
+    """The robot file of the per-seed tier: robots/roaz2.yaml, or its thermal-only copy (``--thermal-only``)."""
+    return thermal_robot(args.cache) if args.thermal_only else ROOT / "robots" / "roaz2.yaml"
+
 
 def thermal_robot(cache: Path) -> Path:
     """robots/roaz2.yaml without the fixed visible camera (its renders are the slow part), in the cache folder."""
