@@ -30,10 +30,22 @@ both alike.
 image's targets are detected at the truth's predictions and the detections compared with the true projections;
 prints the coefficients and the claimed-against-actual ratios.
 
+The simulator draws the fiducials' survey error (the robot file's coordinates against the hull's, N(0, sigma_m^2)
+per axis, ``fiducials.sigma_m``, default 1 mm), which the registration's covariance and the prediction count. Sessions
+rendered before it (their truth.yaml has no ``fiducial_survey``) are used through ``--source-cache DIR``: a session
+missing from ``--cache`` is taken from DIR (only read) and re-surveyed, without rendering (:func:`resurvey`: the
+stated coordinates moved by the error the simulator draws now for that seed, so the registration sees the same
+stated-minus-true error; valid because that error is independent of every other draw of the session).
+
+``--thermal-only``: the per-seed tier on the robot without its fixed visible camera (the planned positions are the
+pan-tilt camera's; renders of seconds, not minutes), sharing the spread tier's demo sessions.
+
 Prints markdown tables; writes out/bench/bench_plan.json atomically.
 
   .venv/bin/python tools/bench_plan.py                   # 4 seeds, 8 captures, 0.05 deg scan (renders ~5 min/session)
   .venv/bin/python tools/bench_plan.py --fit-noise 101 102
+  .venv/bin/python tools/bench_plan.py --seeds 0 --spread-seeds 35 --source-cache OLD/out/bench/plan
+  .venv/bin/python tools/bench_plan.py --thermal-only --first-seed 201 --seeds 10
 """
 
 from __future__ import annotations
