@@ -98,6 +98,8 @@ def parse_args(argv=None):
                    help="also the spread tier: N more seeds (from --spread-first) of the demo sweep with the thermal "
                         "camera alone (fast renders), error against truth over predicted sigma")
     p.add_argument("--spread-first", type=int, default=201)
+    p.add_argument("--check-resurvey", type=int, nargs="*", default=None, metavar="SEED",
+                   help="check the re-survey against the simulator on these spread-tier seeds (paired renders)")
     p.add_argument("--thermal-only", action="store_true",
                    help="the per-seed tier (demo, plan, random, fewer) on the robot without its fixed visible camera "
                         "(renders of seconds instead of minutes; its demo sessions are the spread tier's)"),
@@ -401,6 +403,54 @@ def spread_seed(args, seed: int) -> dict:
         return {"seed": seed, "failed": f"{type(exc).__name__}: {exc}"}
 
 
+def resurvey_check(args, seed: int) -> dict:
+    """The re-survey against the simulator, paired on one seed: the spread tier's session of the seed (rendered with
+    the survey error) beside the same seed rendered without it (``fiducial_survey=False``) and re-surveyed
+    (:func:`resurvey`). Both carry the same stated-minus-true fiducial error and the same images; their errors
+    against the truth should agree to a small part of the predicted sigma."""
+    import numpy as np
+
+    from lasercal.model import load_robot
+    from lasercal.sim.pantilt import PanTiltOptions
+    from lasercal.sim.session import SimOptions, simulate_session
+
+    robot = thermal_robot(args.cache)
+    fresh = session_path(args, seed, "thermal_demo")
+    if not cached_session(args, fresh, robot):
+        spread_seed(args, seed)
+    plain = session_path(args, seed, "thermal_demo_nosurvey")
+    if not (plain / "truth.yaml").is_file():
+        say(f"  rendering {plain.name}")
+        simulate_session(load_robot(robot), plain, SimOptions(
+            seed=seed, n_captures=args.captures, scan_step_deg=args.step_deg, write_ply=False, e57_spherical=False,
+            pan_tilt=PanTiltOptions(jitter_rad=args.jitter_rad), fiducial_survey=False))
+    again = session_path(args, seed, "thermal_demo_resurveyed")
+    if not (again / "truth.yaml").is_file():
+        import yaml
+
+        truth = yaml.safe_load((plain / "truth.yaml").read_text())
+        truth.pop("fiducial_survey", None)            # the simulator records the (zero) survey error: drawn anew
+        from lasercal.model.yamlio import write_yaml_atomic
+
+        staged = plain.with_name(plain.name + "_staged")
+        if not staged.exists():
+            staged.mkdir()
+            for entry in plain.iterdir():
+                if entry.name != "truth.yaml":
+                    (staged / entry.name).symlink_to(entry.resolve())
+            write_yaml_atomic(staged / "truth.yaml", truth)
+        resurvey(staged, again, robot)
+    try:
+        a, b = measure(fresh, 1), measure(again, 1)
+    except Exception as exc:  # reported and counted
+        return {"seed": seed, "failed": f"{type(exc).__name__}: {exc}"}
+    ca, cb = a["cameras"]["thermal"], b["cameras"]["thermal"]
+    pred = np.asarray(ca["predicted"])
+    return {"seed": seed, "error_rendered": ca["error"], "error_resurveyed": cb["error"], "predicted": ca["predicted"],
+            "predicted_resurveyed": cb["predicted"],
+            "difference_over_predicted": ((np.asarray(cb["error"]) - np.asarray(ca["error"])) / pred).tolist()}
+
+
 def spread_summary(rows: list) -> dict:
     import numpy as np
 
@@ -498,6 +548,24 @@ def spread_table(t: dict) -> str:
              f"| RMS predicted sigma (mm, mrad) | {_row([v * 1e3 for v in t['rms_pred']], '{:.3f}')} |"]
     for name, b in t.get("by_source", {}).items():
         lines.append(f"| RMS error / predicted, {b['n']} {name} sessions | {_row(b['rms_err_over_pred'])} |")
+    return "\n".join(lines)
+
+
+def resurvey_table(rows: list) -> str:
+    import numpy as np
+
+    ok = [r for r in rows if "failed" not in r]
+    lines = [f"## Re-survey check: {len(ok)} seeds rendered with the survey error and rendered without it then "
+             f"re-surveyed ({len(rows) - len(ok)} failed); thermal chain at pan = tilt = 0", "",
+             "| quantity | " + " | ".join(LABELS) + " |", "|---|" + "---|" * 6]
+    if ok:
+        d = np.array([r["difference_over_predicted"] for r in ok])
+        ea = np.array([r["error_rendered"] for r in ok])
+        pa = np.array([r["predicted"] for r in ok])
+        pb = np.array([r["predicted_resurveyed"] for r in ok])
+        lines += [f"| RMS (error re-surveyed - error rendered) / predicted | {_row(np.sqrt((d ** 2).mean(0)))} |",
+                  f"| RMS error rendered / predicted | {_row(np.sqrt(((ea / pa) ** 2).mean(0)))} |",
+                  f"| mean predicted re-surveyed / rendered | {_row((pb / pa).mean(0), '{:.3f}')} |"]
     return "\n".join(lines)
 
 
@@ -642,6 +710,17 @@ def main(argv=None) -> int:
                   f"{r['b']:.2f} | {r['a_claimed_px']:.4f} | {r['actual_over_claimed']:.2f} | {r['model_now']} |")
         _write_json_atomic(Path(args.out).with_name("bench_plan_noise.json"),
                            {"schema_version": 1, "generated": generated, "settings": settings, "fit": fit})
+        return 0
+    if args.check_resurvey is not None:
+        rows = []
+        for seed in args.check_resurvey:
+            say(f"re-survey check: seed {seed}")
+            rows.append(resurvey_check(args, seed))
+            _write_json_atomic(Path(args.out), {"schema_version": 1, "generated": generated, "settings": settings,
+                                                "resurvey_check": rows, "partial": True})
+        print(resurvey_table(rows))
+        _write_json_atomic(Path(args.out), {"schema_version": 1, "generated": generated, "settings": settings,
+                                            "resurvey_check": rows})
         return 0
     seeds = []
     for seed in range(args.first_seed, args.first_seed + args.seeds if args.seeds > 0 else args.first_seed):
