@@ -586,11 +586,12 @@ def tables(summary: dict, captures: int) -> str:
                                                                   zip(r["known_ratio_min"], r["known_ratio_max"]))
                      + " | |")
     lines += ["", "## Predicted sigma against the spread of the errors over sessions (RMS of error / predicted; goal "
-                  "1 +- 0.25)", "", "| camera | n | " + " | ".join(LABELS) + " | 1-sigma sampling | error / reported |",
+                  "1 +- 0.25)", "",
+              "| camera | n | " + " | ".join(LABELS) + " | 1-sigma sampling | error / reported (x..yaw) |",
               "|---|---|" + "---|" * 6 + "---|---|"]
     for cam, r in summary["spread"].items():
         lines.append(f"| {cam} | {r['n']} | {_row(r['rms_err_over_pred'])} | {r['slack_1sigma']:.2f} | "
-                     f"{_row(r['rms_err_over_reported'])} |")
+                     + " ".join(f"{v:.2f}" for v in r["rms_err_over_reported"]) + " |")
     lines += ["", f"## {captures} planned captures against {captures} random ones and the demo sweep (geometric mean "
                   "over seeds of other / planned; > 1: the plan is better)", "",
               "| camera | against | n | quantity | " + " | ".join(LABELS) + " |", "|---|---|---|---|" + "---|" * 6]
