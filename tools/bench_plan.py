@@ -30,10 +30,22 @@ both alike.
 image's targets are detected at the truth's predictions and the detections compared with the true projections;
 prints the coefficients and the claimed-against-actual ratios.
 
+The simulator draws the fiducials' survey error (the robot file's coordinates against the hull's, N(0, sigma_m^2)
+per axis, ``fiducials.sigma_m``, default 1 mm), which the registration's covariance and the prediction count. Sessions
+rendered before it (their truth.yaml has no ``fiducial_survey``) are used through ``--source-cache DIR``: a session
+missing from ``--cache`` is taken from DIR (only read) and re-surveyed, without rendering (:func:`resurvey`: the
+stated coordinates moved by the error the simulator draws now for that seed, so the registration sees the same
+stated-minus-true error; valid because that error is independent of every other draw of the session).
+
+``--thermal-only``: the per-seed tier on the robot without its fixed visible camera (the planned positions are the
+pan-tilt camera's; renders of seconds, not minutes), sharing the spread tier's demo sessions.
+
 Prints markdown tables; writes out/bench/bench_plan.json atomically.
 
   .venv/bin/python tools/bench_plan.py                   # 4 seeds, 8 captures, 0.05 deg scan (renders ~5 min/session)
   .venv/bin/python tools/bench_plan.py --fit-noise 101 102
+  .venv/bin/python tools/bench_plan.py --seeds 0 --spread-seeds 35 --source-cache OLD/out/bench/plan
+  .venv/bin/python tools/bench_plan.py --thermal-only --first-seed 201 --seeds 10
 """
 
 from __future__ import annotations
@@ -86,6 +98,14 @@ def parse_args(argv=None):
                    help="also the spread tier: N more seeds (from --spread-first) of the demo sweep with the thermal "
                         "camera alone (fast renders), error against truth over predicted sigma")
     p.add_argument("--spread-first", type=int, default=201)
+    p.add_argument("--check-resurvey", type=int, nargs="*", default=None, metavar="SEED",
+                   help="check the re-survey against the simulator on these spread-tier seeds (paired renders)")
+    p.add_argument("--thermal-only", action="store_true",
+                   help="the per-seed tier (demo, plan, random, fewer) on the robot without its fixed visible camera "
+                        "(renders of seconds instead of minutes; its demo sessions are the spread tier's)"),
+    p.add_argument("--source-cache", default=None, metavar="DIR",
+                   help="sessions missing from --cache are taken from DIR (read only) and re-surveyed when they were "
+                        "rendered without the fiducials' survey error (see resurvey)")
     return p.parse_args(argv)
 
 
@@ -108,8 +128,10 @@ def ensure_session(args, seed: int, name: str, positions=None) -> Path:
     if positions is not None:
         text = ";".join(f"{a:.6f},{b:.6f}" for a, b in positions)
         name = f"{name}_{hashlib.sha1(text.encode()).hexdigest()[:8]}"
+    robot_file = main_robot(args)
+    name = ("thermal_" if args.thermal_only else "") + name
     out = session_path(args, seed, name)
-    if (out / "truth.yaml").is_file():
+    if cached_session(args, out, robot_file):
         return out
     opts = SimOptions(seed=seed, n_captures=args.captures, scan_step_deg=args.step_deg, write_ply=False,
                       e57_spherical=False, fixed_camera_every=args.fixed_every,
@@ -118,9 +140,85 @@ def ensure_session(args, seed: int, name: str, positions=None) -> Path:
         opts = SimOptions(**{**opts.__dict__, "plan": "positions", "positions": tuple(map(tuple, positions))})
     say(f"  rendering {out.name}")
     t0 = time.perf_counter()
-    simulate_session(load_robot(ROOT / "robots" / "roaz2.yaml"), out, opts)
+    simulate_session(load_robot(robot_file), out, opts)
     say(f"    {time.perf_counter() - t0:.0f} s")
     return out
+
+
+def cached_session(args, out: Path, robot_file: Path) -> bool:
+    """Whether the session ``out`` is there: rendered into the cache, or made now from the same-named session of
+    ``--source-cache`` (:func:`resurvey`). A source session rendered with the survey error is linked as it is."""
+    if (out / "truth.yaml").is_file():
+        return True
+    src = Path(args.source_cache) / out.name if args.source_cache else None
+    if src is None or not (src / "truth.yaml").is_file():
+        return False
+    say(f"  re-surveying {src}")
+    resurvey(src, out, robot_file)
+    return True
+
+
+def is_resurveyed(path: Path) -> bool:
+    """Whether the session was made by :func:`resurvey` (its truth.yaml says where from)."""
+    return "resurveyed_from:" in (path / "truth.yaml").read_text()
+
+
+def resurvey(src: Path, out: Path, robot_file: Path) -> None:
+    """A session of the simulator before the fiducials' survey error (its spheres stand exactly at the robot file's
+    coordinates F) made into one with it, without rendering: the robot file of ``out`` states F - e, where
+    e = survey_fiducials(robot, rng([seed, SURVEY_STREAM])) - F is the error the simulator draws now for that seed.
+
+    Why this is the simulator's session in distribution: the simulator now puts the spheres at F + e and states F,
+    so the registration sees stated - true = -e; here it sees (F - e) - F = -e, the same vector. The survey error
+    is drawn from its own stream, independent of everything else (mounting, site, scan noise, images), so the
+    images, the scan and every other draw of the cached session are a valid sample alongside it. What differs is
+    the constellation itself, F against F + e (1 mm on metres of baseline): the registration's covariance and the
+    planner's Jacobian change with it at second order only. truth.yaml keeps the true fiducials at F and gains the
+    simulator's ``fiducial_survey`` record (and ``resurveyed_from``); scan, images and streams are symlinks to the
+    source, which is only read."""
+    import numpy as np
+    import yaml
+
+    from lasercal.model import load_robot
+    from lasercal.model.yamlio import write_yaml_atomic
+    from lasercal.sim.layout import survey_fiducials
+    from lasercal.sim.session import SURVEY_STREAM
+
+    truth = yaml.safe_load((src / "truth.yaml").read_text())
+    session = yaml.safe_load((src / "session.yaml").read_text())
+    robot = load_robot(robot_file)
+    data = yaml.safe_load(Path(robot_file).read_text())
+    true = {t["id"]: np.asarray(t["center_body"], float) for t in truth["targets"] if t["fiducial"]}
+    survey = {}
+    if "fiducial_survey" not in truth:
+        drawn = survey_fiducials(robot, np.random.default_rng([int(truth["seed"]), SURVEY_STREAM]))
+        for f, point in zip(robot.fiducials, data["fiducials"]["points"]):
+            if np.abs(true[f.id] - np.asarray(f.xyz_m)).max() > 1e-9:
+                raise ValueError(f"{src}: fiducial {f.id} is not at {robot_file}'s coordinates: not a session of "
+                                 "the simulator without the survey error")
+            e = drawn[f.id] - np.asarray(f.xyz_m, float)
+            stated = true[f.id] - e
+            point["xyz_m"] = [float(v) for v in stated]
+            survey[f.id] = {"sigma_m": float(f.sigma_m), "file_xyz_m": point["xyz_m"],
+                            "true_xyz_m": [float(v) for v in true[f.id]], "error_m": [float(v) for v in -e]}
+        truth["fiducial_survey"] = survey
+    for cam in data["cameras"].values():                       # the intrinsics stay where they are
+        cam["intrinsics"] = str((Path(robot_file).parent / cam["intrinsics"]).resolve())
+    tmp = out.with_name(f".{out.name}.tmp")
+    if tmp.exists():
+        import shutil
+
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    for entry in src.iterdir():
+        if entry.name not in ("session.yaml", "truth.yaml"):
+            (tmp / entry.name).symlink_to(entry.resolve())
+    write_yaml_atomic(tmp / "robot.yaml", data, header_lines=[f"{robot_file}, fiducials re-surveyed for {src.name}"])
+    session["robot"] = "robot.yaml"
+    write_yaml_atomic(tmp / "session.yaml", session, header_lines=[f"re-surveyed from {src}"])
+    truth["resurveyed_from"] = str(src)
+    write_yaml_atomic(tmp / "truth.yaml", truth, header_lines=["ground truth of a re-surveyed lasercal session"])
+    os.replace(tmp, out)
 
 
 # --- one session: calibrate, predict, compare ----------------------------------------------------------------------
@@ -152,7 +250,7 @@ def calibrated(path: Path) -> dict:
     out = {"session": str(path), "calibrate_s": time.perf_counter() - t0, "cameras": {},
            "n_observations": len(run.problem.observations), "outliers": len(run.result.outliers),
            "chi2_reduced": float(run.result.chi2_reduced), "captures_used": len(run.calibration.captures),
-           "variance_factors": run.details["diagnostics"]["variance_factors"],
+           "variance_factors": dict(run.details.diagnostics.variance_factors),
            "calibration": str(path.with_name(path.name + ".calibration.yaml"))}
     write_calibration(out["calibration"], run.calibration, "tools/bench_plan.py")
     chain = true_chain(truth)
@@ -178,6 +276,7 @@ def measure(path: Path, fixed_every: int) -> dict:
     from lasercal.pipeline.plan import PlanJob, plan_session
 
     out = calibrated(path)
+    out["resurveyed"] = is_resurveyed(path)
     session = load_session(path)
     t0 = time.perf_counter()
     nominal = plan_session(session, PlanJob(evaluate=True, fixed_every=fixed_every, curve=False))
@@ -265,6 +364,11 @@ def one_seed(args, seed: int) -> dict:
 
 # --- the spread tier --------------------------------------------------------------------------------------------------
 
+def main_robot(args) -> Path:
+    """The robot file of the per-seed tier: robots/roaz2.yaml, or its thermal-only copy (``--thermal-only``)."""
+    return thermal_robot(args.cache) if args.thermal_only else ROOT / "robots" / "roaz2.yaml"
+
+
 def thermal_robot(cache: Path) -> Path:
     """robots/roaz2.yaml without the fixed visible camera (its renders are the slow part), in the cache folder."""
     import yaml
@@ -286,7 +390,7 @@ def spread_seed(args, seed: int) -> dict:
     from lasercal.sim.session import SimOptions, simulate_session
 
     out = session_path(args, seed, "thermal_demo")
-    if not (out / "truth.yaml").is_file():
+    if not cached_session(args, out, thermal_robot(args.cache)):
         say(f"  rendering {out.name}")
         t0 = time.perf_counter()
         simulate_session(load_robot(thermal_robot(args.cache)), out, SimOptions(
@@ -299,6 +403,54 @@ def spread_seed(args, seed: int) -> dict:
         return {"seed": seed, "failed": f"{type(exc).__name__}: {exc}"}
 
 
+def resurvey_check(args, seed: int) -> dict:
+    """The re-survey against the simulator, paired on one seed: the spread tier's session of the seed (rendered with
+    the survey error) beside the same seed rendered without it (``fiducial_survey=False``) and re-surveyed
+    (:func:`resurvey`). Both carry the same stated-minus-true fiducial error and the same images; their errors
+    against the truth should agree to a small part of the predicted sigma."""
+    import numpy as np
+
+    from lasercal.model import load_robot
+    from lasercal.sim.pantilt import PanTiltOptions
+    from lasercal.sim.session import SimOptions, simulate_session
+
+    robot = thermal_robot(args.cache)
+    fresh = session_path(args, seed, "thermal_demo")
+    if not cached_session(args, fresh, robot):
+        spread_seed(args, seed)
+    plain = session_path(args, seed, "thermal_demo_nosurvey")
+    if not (plain / "truth.yaml").is_file():
+        say(f"  rendering {plain.name}")
+        simulate_session(load_robot(robot), plain, SimOptions(
+            seed=seed, n_captures=args.captures, scan_step_deg=args.step_deg, write_ply=False, e57_spherical=False,
+            pan_tilt=PanTiltOptions(jitter_rad=args.jitter_rad), fiducial_survey=False))
+    again = session_path(args, seed, "thermal_demo_resurveyed")
+    if not (again / "truth.yaml").is_file():
+        import yaml
+
+        truth = yaml.safe_load((plain / "truth.yaml").read_text())
+        truth.pop("fiducial_survey", None)            # the simulator records the (zero) survey error: drawn anew
+        from lasercal.model.yamlio import write_yaml_atomic
+
+        staged = plain.with_name(plain.name + "_staged")
+        if not staged.exists():
+            staged.mkdir()
+            for entry in plain.iterdir():
+                if entry.name != "truth.yaml":
+                    (staged / entry.name).symlink_to(entry.resolve())
+            write_yaml_atomic(staged / "truth.yaml", truth)
+        resurvey(staged, again, robot)
+    try:
+        a, b = measure(fresh, 1), measure(again, 1)
+    except Exception as exc:  # reported and counted
+        return {"seed": seed, "failed": f"{type(exc).__name__}: {exc}"}
+    ca, cb = a["cameras"]["thermal"], b["cameras"]["thermal"]
+    pred = np.asarray(ca["predicted"])
+    return {"seed": seed, "error_rendered": ca["error"], "error_resurveyed": cb["error"], "predicted": ca["predicted"],
+            "predicted_resurveyed": cb["predicted"],
+            "difference_over_predicted": ((np.asarray(cb["error"]) - np.asarray(ca["error"])) / pred).tolist()}
+
+
 def spread_summary(rows: list) -> dict:
     import numpy as np
 
@@ -309,13 +461,17 @@ def spread_summary(rows: list) -> dict:
     err = np.array([r["cameras"]["thermal"]["error"] for r in ok])
     pred = np.array([r["cameras"]["thermal"]["predicted"] for r in ok])
     rep = np.array([r["cameras"]["thermal"]["reported"] for r in ok])
+    resurveyed = np.array([bool(r.get("resurveyed")) for r in ok])
     n = len(ok)
     z = np.sqrt(((err / pred) ** 2).mean(0))
     return {"n": n, "failed": len(rows) - n, "rms_err_over_pred": z.tolist(),
             "rms_err_over_reported": np.sqrt(((err / rep) ** 2).mean(0)).tolist(),
             "pred_over_reported_mean": (pred / rep).mean(0).tolist(), "rms_err": np.sqrt((err ** 2).mean(0)).tolist(),
             "rms_pred": np.sqrt((pred ** 2).mean(0)).tolist(), "slack_1sigma": float(1 / np.sqrt(2 * n)),
-            "within_goal": bool(np.all(np.abs(z - 1) <= GOAL_SPREAD))}
+            "within_goal": bool(np.all(np.abs(z - 1) <= GOAL_SPREAD)),
+            "by_source": {name: {"n": int(m.sum()), "rms_err_over_pred": np.sqrt(((err[m] / pred[m]) ** 2).mean(0))
+                                 .tolist()} for name, m in (("re-surveyed", resurveyed), ("rendered", ~resurveyed))
+                          if m.any()}}
 
 
 # --- summaries --------------------------------------------------------------------------------------------------------
@@ -390,6 +546,26 @@ def spread_table(t: dict) -> str:
              f"| mean predicted / reported | {_row(t['pred_over_reported_mean'])} |",
              f"| RMS error (mm, mrad) | {_row([v * 1e3 for v in t['rms_err']], '{:.3f}')} |",
              f"| RMS predicted sigma (mm, mrad) | {_row([v * 1e3 for v in t['rms_pred']], '{:.3f}')} |"]
+    for name, b in t.get("by_source", {}).items():
+        lines.append(f"| RMS error / predicted, {b['n']} {name} sessions | {_row(b['rms_err_over_pred'])} |")
+    return "\n".join(lines)
+
+
+def resurvey_table(rows: list) -> str:
+    import numpy as np
+
+    ok = [r for r in rows if "failed" not in r]
+    lines = [f"## Re-survey check: {len(ok)} seeds rendered with the survey error and rendered without it then "
+             f"re-surveyed ({len(rows) - len(ok)} failed); thermal chain at pan = tilt = 0", "",
+             "| quantity | " + " | ".join(LABELS) + " |", "|---|" + "---|" * 6]
+    if ok:
+        d = np.array([r["difference_over_predicted"] for r in ok])
+        ea = np.array([r["error_rendered"] for r in ok])
+        pa = np.array([r["predicted"] for r in ok])
+        pb = np.array([r["predicted_resurveyed"] for r in ok])
+        lines += [f"| RMS (error re-surveyed - error rendered) / predicted | {_row(np.sqrt((d ** 2).mean(0)))} |",
+                  f"| RMS error rendered / predicted | {_row(np.sqrt(((ea / pa) ** 2).mean(0)))} |",
+                  f"| mean predicted re-surveyed / rendered | {_row((pb / pa).mean(0), '{:.3f}')} |"]
     return "\n".join(lines)
 
 
@@ -410,11 +586,12 @@ def tables(summary: dict, captures: int) -> str:
                                                                   zip(r["known_ratio_min"], r["known_ratio_max"]))
                      + " | |")
     lines += ["", "## Predicted sigma against the spread of the errors over sessions (RMS of error / predicted; goal "
-                  "1 +- 0.25)", "", "| camera | n | " + " | ".join(LABELS) + " | 1-sigma sampling | error / reported |",
+                  "1 +- 0.25)", "",
+              "| camera | n | " + " | ".join(LABELS) + " | 1-sigma sampling | error / reported (x..yaw) |",
               "|---|---|" + "---|" * 6 + "---|---|"]
     for cam, r in summary["spread"].items():
         lines.append(f"| {cam} | {r['n']} | {_row(r['rms_err_over_pred'])} | {r['slack_1sigma']:.2f} | "
-                     f"{_row(r['rms_err_over_reported'])} |")
+                     + " ".join(f"{v:.2f}" for v in r["rms_err_over_reported"]) + " |")
     lines += ["", f"## {captures} planned captures against {captures} random ones and the demo sweep (geometric mean "
                   "over seeds of other / planned; > 1: the plan is better)", "",
               "| camera | against | n | quantity | " + " | ".join(LABELS) + " |", "|---|---|---|---|" + "---|" * 6]
@@ -534,6 +711,17 @@ def main(argv=None) -> int:
                   f"{r['b']:.2f} | {r['a_claimed_px']:.4f} | {r['actual_over_claimed']:.2f} | {r['model_now']} |")
         _write_json_atomic(Path(args.out).with_name("bench_plan_noise.json"),
                            {"schema_version": 1, "generated": generated, "settings": settings, "fit": fit})
+        return 0
+    if args.check_resurvey is not None:
+        rows = []
+        for seed in args.check_resurvey:
+            say(f"re-survey check: seed {seed}")
+            rows.append(resurvey_check(args, seed))
+            _write_json_atomic(Path(args.out), {"schema_version": 1, "generated": generated, "settings": settings,
+                                                "resurvey_check": rows, "partial": True})
+        print(resurvey_table(rows))
+        _write_json_atomic(Path(args.out), {"schema_version": 1, "generated": generated, "settings": settings,
+                                            "resurvey_check": rows})
         return 0
     seeds = []
     for seed in range(args.first_seed, args.first_seed + args.seeds if args.seeds > 0 else args.first_seed):
