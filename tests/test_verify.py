@@ -4,7 +4,7 @@ A natural yard (lasercal.sim.natural) seen by the ROAZ II thermal camera on its 
 captures, so the test renders in seconds); the right calibration from truth.yaml must pass; the camera rotated by
 5 mrad across its optical axis (about 4 px) must be flagged with a correction that undoes it; a yard without
 edges (plain walls, no objects) must give exit 2 with the reason. The tolerance is 2 mrad here: a 0.1 deg scan
-samples edges 1.3 thermal pixels apart (tools/bench_verify.py measures the 1 mrad default on 0.036 deg scans).
+samples edges 1.3 thermal pixels apart (tools/bench_verify.py measures the 1 mrad default on 0.045 deg scans).
 Also the unit pieces: the decision rule and the random-effects combination.
 """
 

@@ -27,7 +27,7 @@ def register(sub) -> None:
     p.add_argument("session", help="session folder or its session.yaml (scan and images; no targets needed)")
     p.add_argument("--calibration", required=True, help="OUT_DIR/calibration.yaml to verify")
     p.add_argument("--json", action="store_true", help="print the result as JSON (FORMATS.md)")
-    p.add_argument("--tolerance-rad", type=float, default=0.001, help="per-axis tolerance (default 0.001)")
+    p.add_argument("--tolerance-rad", type=float, default=0.001, help="tolerance on the rotation angle, whatever its axis, rad (default 0.001)")
     p.add_argument("--camera", action="append", default=[], metavar="NAME",
                    help="verify only this camera (repeat for several; default: every camera)")
     p.add_argument("--registration", choices=["auto", "calibration", "fiducials"], default="auto",
@@ -46,7 +46,7 @@ def register(sub) -> None:
 def summary_lines(result) -> list[str]:
 
     tol = result.tolerance_rad
-    lines = [f"verify: {result.status.upper()}  (tolerance {tol * 1e3:g} mrad per axis; scan edges: "
+    lines = [f"verify: {result.status.upper()}  (tolerance {tol * 1e3:g} mrad on the rotation angle; scan edges: "
              f"{result.n_scan_edges[0]:,} depth, {result.n_scan_edges[1]:,} intensity; scan to body: "
              f"{result.registration})"]
     for name, cc in result.cameras.items():

@@ -39,7 +39,7 @@ from ..errors import InputError
 from ..geometry.pose import AXES
 
 TOLERANCE_RAD = 0.001
-"""Default tolerance per rotation axis (FORMATS.md: 1 mrad)."""
+"""Default tolerance on the rotation's angle, whatever its axis (FORMATS.md: 1 mrad; see :func:`decide`)."""
 SIGNIFICANT_CHI2 = 14.16
 """A rotation is significant when its Mahalanobis norm squared exceeds the 99.73 % point of chi-square with 3
 degrees of freedom (the 3-sigma level of one axis: 0.27 % false alarms by noise alone)."""
@@ -66,10 +66,10 @@ ROT_AXES = AXES[3:]
 
 @dataclass(frozen=True)
 class VerifyOptions:
-    """tolerance_rad : per-axis tolerance; cameras : names to verify (empty: all); registration : see
-    lasercal.pipeline.scene; search_rad : largest correction searched for; workers : images at once;
-    capture_poses : verify the calibration's own per-capture estimates where it has them (the captures it was
-    made from) instead of the chain at the reported angles."""
+    """tolerance_rad : tolerance on the correction's angle (rad; the rotation as a whole, see :func:`decide`);
+    cameras : names to verify (empty: all); registration : see lasercal.pipeline.scene; search_rad : largest
+    correction searched for; workers : images at once; capture_poses : verify the calibration's own per-capture
+    estimates where it has them (the captures it was made from) instead of the chain at the reported angles."""
 
     tolerance_rad: float = TOLERANCE_RAD
     cameras: tuple[str, ...] = ()
