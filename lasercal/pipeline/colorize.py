@@ -76,6 +76,9 @@ class ColorizeResult:
     registration: str
     warnings: list = field(default_factory=list)
     time_s: dict = field(default_factory=dict)
+    cpu_s: dict = field(default_factory=dict)
+    """Per stage (scan, views, fusion, total): wall seconds (``time_s``) and CPU seconds of the process, all
+    threads (``cpu_s``)."""
 
     @property
     def n_thermal(self) -> int:
@@ -163,10 +166,10 @@ def colorize(session, calibration, calibration_path=None, options: ColorizeOptio
     say = progress or (lambda msg: None)
     if options.method not in METHODS:
         raise InputError(f"fusion method {options.method!r}", key="--fusion", fix=f"use one of {', '.join(METHODS)}")
-    times = {}
-    t0 = time.perf_counter()
+    times, cpu = {}, {}
+    t0, c0 = time.perf_counter(), time.process_time()
     body = load_body_scan(session, calibration, calibration_path, options.registration, say)
-    times["scan"] = time.perf_counter() - t0
+    times["scan"], cpu["scan"] = time.perf_counter() - t0, time.process_time() - c0
     views, warnings = capture_views(session, calibration, options.cameras, prefer_capture_estimates=True)
     views = [v for v in views if v.image.is_file() or warnings.append(f"{v.capture}/{v.camera}: image {v.image} "
                                                                       "not found; left out")]
@@ -187,7 +190,7 @@ def colorize(session, calibration, calibration_path=None, options: ColorizeOptio
     groups: dict = {}
     for v in views:                      # images of one camera at one pose are sampled as one (their mean)
         groups.setdefault((v.camera, v.T_body_cam.tobytes()), []).append(v)
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), time.process_time()
     with ThreadPoolExecutor(max_workers=max(1, options.workers)) as pool:
         futures = [pool.submit(_sample_group, g, body, cache, lock) for g in groups.values()]
         done = 0
@@ -198,8 +201,8 @@ def colorize(session, calibration, calibration_path=None, options: ColorizeOptio
             done += len(g)
             say(f"{g[0].camera} ({', '.join(v.capture for v in g)}): {sts[0].visible:,} of {sts[0].in_view:,} "
                 f"points in view seen ({done}/{len(views)} images)")
-    times["views"] = time.perf_counter() - t1
-    t2 = time.perf_counter()
+    times["views"], cpu["views"] = time.perf_counter() - t1, time.process_time() - c1
+    t2, c2 = time.perf_counter(), time.process_time()
     ft, fv = thermal.result(), visible.result()
     rgb = np.zeros((n, 3), dtype=np.uint8)
     seen_rgb = np.isfinite(fv.value[:, 0])
@@ -207,8 +210,8 @@ def colorize(session, calibration, calibration_path=None, options: ColorizeOptio
     n_views = np.minimum(ft.n_views + fv.n_views, 255).astype(np.uint8)
     model = ThermalModel(points_body=body.points_body, temperature_k=ft.value[:, 0], rgb=rgb, n_views=n_views,
                          temperature_std_k=ft.spread[:, 0], unit=unit, body_frame=session.robot.body_frame)
-    times["fusion"] = time.perf_counter() - t2
-    times["total"] = time.perf_counter() - t0
+    times["fusion"], cpu["fusion"] = time.perf_counter() - t2, time.process_time() - c2
+    times["total"], cpu["total"] = time.perf_counter() - t0, time.process_time() - c0
     if not thermal_units:
         warnings.append("no thermal image was used: temperature_k is NaN everywhere")
-    return ColorizeResult(model, stats, body.registration, warnings, times)
+    return ColorizeResult(model, stats, body.registration, warnings, times, cpu)

@@ -178,6 +178,15 @@ class Scene:
                 better = tk < tb
                 tb[better] = tk[better]
                 pb[better] = k
+        return self.hits_of(origins, dirs, t, prim)
+
+    def hits_of(self, origins, dirs, t: np.ndarray, prim: np.ndarray) -> Hits:
+        """The :class:`Hits` of rays ``origins + t * dirs`` (dirs normalised here) whose nearest surface is the
+        primitive ``prim`` (N,) (-1: none) at ray parameter ``t`` (N,): points, normals facing the ray, materials
+        (patterns resolved)."""
+        dirs = np.asarray(dirs, dtype=np.float64).reshape(-1, 3)
+        n = len(dirs)
+        origins = np.broadcast_to(np.asarray(origins, dtype=np.float64), (n, 3))
         d = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
         hit = prim >= 0
         point = np.full((n, 3), np.nan)
