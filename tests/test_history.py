@@ -79,3 +79,20 @@ def test_two_writers_at_once(tmp_path):
     contents = sorted(v.file("calibration.yaml").read_text() for v in vs)
     assert contents == sorted([f"run a {k}\n" for k in range(6)] + [f"run b {k}\n" for k in range(6)])
     assert (tmp_path / "calibration.yaml").read_text() in contents
+
+
+def test_output_folder_of_a_published_calibration(tmp_path):
+    """colorize and verify keep their results in the output folder of the calibration they are given: found through
+    OUT/calibration.yaml (a link into the history, not followed), OUT/current/... and the version's own file."""
+    from lasercal.model.history import output_folder
+
+    out = tmp_path / "out"
+    v = add_version(out, "calibrate", {"calibration.yaml": b"a\n"}, {"command": "x"},
+                    publish=["calibration.yaml"])
+    assert (out / "calibration.yaml").is_symlink()
+    for path in (out / "calibration.yaml", out / "current" / "calibration.yaml", v.path / "calibration.yaml"):
+        assert output_folder(path) == out, path
+    plain = tmp_path / "elsewhere" / "calibration.yaml"
+    plain.parent.mkdir()
+    plain.write_bytes(b"a\n")
+    assert output_folder(plain) is None

@@ -124,9 +124,6 @@ def run(args) -> int:
 
 def _history_dir(calibration_path):
     """The calibration's output folder when it keeps a history (written by lasercal calibrate), else None."""
-    from pathlib import Path
+    from ..model.history import output_folder
 
-    from ..model.history import HISTORY
-
-    out = Path(calibration_path).resolve().parent
-    return out if (out / HISTORY).is_dir() else None
+    return output_folder(calibration_path)

@@ -27,7 +27,8 @@ def register(sub) -> None:
     p.add_argument("session", help="session folder or its session.yaml (scan and images; no targets needed)")
     p.add_argument("--calibration", required=True, help="OUT_DIR/calibration.yaml to verify")
     p.add_argument("--json", action="store_true", help="print the result as JSON (FORMATS.md)")
-    p.add_argument("--tolerance-rad", type=float, default=0.001, help="tolerance on the rotation angle, whatever its axis, rad (default 0.001)")
+    p.add_argument("--tolerance-rad", type=float, default=0.001,
+                   help="tolerance on the rotation's angle, whatever its axis, rad (default 0.001)")
     p.add_argument("--camera", action="append", default=[], metavar="NAME",
                    help="verify only this camera (repeat for several; default: every camera)")
     p.add_argument("--registration", choices=["auto", "calibration", "fiducials"], default="auto",
@@ -122,12 +123,9 @@ def run(args) -> int:
 
 def _out_dir(calibration_path):
     """The calibration's output folder when it keeps a history (written by lasercal calibrate), else None."""
-    from pathlib import Path
+    from ..model.history import output_folder
 
-    from ..model.history import HISTORY
-
-    out = Path(calibration_path).resolve().parent
-    return out if (out / HISTORY).is_dir() else None
+    return output_folder(calibration_path)
 
 
 def keep_history(args, session, result, data, lines):

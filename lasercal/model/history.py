@@ -146,6 +146,19 @@ def latest(out_dir, kind: str | None = None) -> Version | None:
     return vs[-1] if vs else None
 
 
+def output_folder(calibration_path) -> Path | None:
+    """The output folder (with a history) that a calibration file belongs to, or None: ``OUT`` for
+    ``OUT/calibration.yaml`` (a link into ``OUT/current``: not followed, the folder is the link's own),
+    ``OUT/current/calibration.yaml`` and ``OUT/history/NNNN-kind/calibration.yaml``."""
+    given = Path(os.path.abspath(calibration_path)).parent
+    if (given / HISTORY).is_dir():
+        return given
+    version = Path(os.path.realpath(calibration_path)).parent
+    if version.parent.name == HISTORY and (version / VERSION_FILE).is_file():
+        return version.parent.parent
+    return None
+
+
 def published_folder(out_dir) -> Path | None:
     """The folder of the published version (what ``OUT/current`` names), or None when nothing is published
     through ``current`` (an empty folder, or one laid out by an older lasercal: its files are at the top)."""
