@@ -160,6 +160,16 @@ def _sample_group(views: list[CameraView], body, cache, lock):
     return ViewSamples(index, values, weight, count=k, variance=variance), stats
 
 
+class _Done:
+    """A finished result with the interface of a Future."""
+
+    def __init__(self, value):
+        self.value = value
+
+    def result(self):
+        return self.value
+
+
 def colorize(session, calibration, calibration_path=None, options: ColorizeOptions = ColorizeOptions(),
              progress: Callable[[str], None] | None = None) -> ColorizeResult:
     """Build the thermal model of ``session``'s scan under ``calibration`` (see the module docstring)."""
@@ -192,9 +202,12 @@ def colorize(session, calibration, calibration_path=None, options: ColorizeOptio
         groups.setdefault((v.camera, v.T_body_cam.tobytes()), []).append(v)
     t1, c1 = time.perf_counter(), time.process_time()
     with ThreadPoolExecutor(max_workers=max(1, options.workers)) as pool:
-        futures = [pool.submit(_sample_group, g, body, cache, lock) for g in groups.values()]
+        if options.workers > 1:
+            results = [pool.submit(_sample_group, g, body, cache, lock) for g in groups.values()]
+        else:   # in this thread, one image at a time (a profiler sees the work)
+            results = (_Done(_sample_group(g, body, cache, lock)) for g in groups.values())
         done = 0
-        for g, fut in zip(groups.values(), futures):
+        for g, fut in zip(groups.values(), results):
             samples, sts = fut.result()
             (thermal if g[0].spec.modality == "thermal" else visible).add(samples)
             stats += sts
