@@ -184,3 +184,24 @@ def test_bad_camera_is_one_error_line(run, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and err.count("error:") == 1 and "infrared" in err
     assert not (run["root"] / "x.ply").exists()
+
+
+def test_e57_output_has_the_plys_fields(run, capsys):
+    """--out MODEL.e57 writes the same model (every field equal to the PLY's); an unknown suffix is one error line
+    and nothing written."""
+    from lasercal.model.thermal_model_e57 import read_thermal_model_e57
+
+    path = run["root"] / "model.e57"
+    assert main(["colorize", str(run["dir"]), "--calibration", str(run["cal"]), "--out", str(path),
+                 "--registration", "calibration", "--quiet", "--no-history"]) == 0
+    e, p = read_thermal_model_e57(path), run["model"]
+    assert np.array_equal(e.points_body, p.points_body)
+    assert np.array_equal(e.temperature_k, p.temperature_k, equal_nan=True)
+    assert np.array_equal(e.temperature_std_k, p.temperature_std_k, equal_nan=True)
+    assert np.array_equal(e.rgb, p.rgb) and np.array_equal(e.n_views, p.n_views) and e.unit == p.unit
+    capsys.readouterr()
+    rc = main(["colorize", str(run["dir"]), "--calibration", str(run["cal"]), "--out", str(run["root"] / "m.las"),
+               "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("error:") == 1 and "--out" in err and ".e57" in err
+    assert not (run["root"] / "m.las").exists()

@@ -1,6 +1,9 @@
-"""The thermal model PLY: written atomically, read back exactly, and readable by open3d with every property."""
+"""The thermal model PLY: written atomically, read back exactly, and readable by open3d with every property; and its
+E57 form (lasercal.model.thermal_model_e57) with the same fields."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -50,3 +53,28 @@ def test_truncated_file_is_an_error(tmp_path):
     path.write_bytes(data[:-10])
     with pytest.raises(InputError, match="truncated"):
         read_thermal_model(path)
+
+
+def test_e57_round_trip(tmp_path):
+    """The E57 form holds the same fields exactly (NaN kept), standard readers get the points and colours, and a
+    file that is not a thermal model is one InputError naming it."""
+    import pye57
+
+    from lasercal.model.thermal_model_e57 import read_thermal_model_e57, write_thermal_model_e57
+
+    m = _model()
+    m.rgb[::4] = 0                                   # unseen by the visible camera
+    path = write_thermal_model_e57(tmp_path / "m.e57", m)
+    r = read_thermal_model_e57(path)
+    assert np.array_equal(r.points_body, m.points_body)
+    assert np.array_equal(r.temperature_k, m.temperature_k, equal_nan=True)
+    assert np.array_equal(r.temperature_std_k, m.temperature_std_k)
+    assert np.array_equal(r.rgb, m.rgb) and np.array_equal(r.n_views, m.n_views)
+    assert r.unit == "kelvin" and r.body_frame == "base_link"
+    assert [p.name for p in tmp_path.iterdir()] == ["m.e57"]
+    std = pye57.E57(str(path)).read_scan(0, colors=True, ignore_missing_fields=True)   # standard fields only
+    assert np.array_equal(std["cartesianX"], m.points_body[:, 0])
+    assert np.array_equal(std["colorGreen"], m.rgb[:, 1])
+    scan = Path(__file__).resolve().parents[1] / "scans" / "roaz2_demo" / "scan.e57"
+    with pytest.raises(InputError, match="not a lasercal thermal model"):
+        read_thermal_model_e57(scan)

@@ -9,7 +9,9 @@ cleaner views weigh more, their spread kept; or --fusion best). Points no therma
 visible image sees colour 0.
 
 Writes MODEL.ply (binary, atomically): x y z (double, body frame), temperature_k (float), red green blue (uchar),
-n_views (uchar), temperature_std_k (float); open3d and CloudCompare read it.
+n_views (uchar), temperature_std_k (float); open3d and CloudCompare read it. With --out MODEL.e57, the same fields
+as E57: cartesianX/Y/Z, colorRed/Green/Blue (colorInvalidState where unseen) and the extension fields
+lasercal:temperature_k, lasercal:temperature_std_k, lasercal:n_views (lasercal.model.thermal_model_e57).
 """
 
 from __future__ import annotations
@@ -19,12 +21,16 @@ import sys
 import time
 
 
+MODEL_SUFFIXES = (".ply", ".e57")
+
+
 def register(sub) -> None:
     p = sub.add_parser("colorize", help="map temperatures and colours onto the scan (writes MODEL.ply)",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("session", help="session folder or its session.yaml (scan and images)")
     p.add_argument("--calibration", required=True, help="OUT_DIR/calibration.yaml")
-    p.add_argument("--out", required=True, metavar="MODEL.ply", help="the thermal model to write (binary PLY)")
+    p.add_argument("--out", required=True, metavar="MODEL.ply",
+                   help="the thermal model to write: binary PLY, or E57 when the name ends in .e57")
     p.add_argument("--camera", action="append", default=[], metavar="NAME",
                    help="use only this camera (repeat for several; default: every camera)")
     p.add_argument("--fusion", choices=["mean", "best"], default="mean",
@@ -68,6 +74,7 @@ def summary_lines(result, path) -> list[str]:
 def run(args) -> int:
     from pathlib import Path
 
+    from ..errors import InputError
     from ..model import load_calibration, load_session
     from ..model.thermal_model import write_thermal_model
     from ..pipeline.colorize import ColorizeOptions, colorize
@@ -78,6 +85,10 @@ def run(args) -> int:
         if not args.quiet:
             print(f"[{time.perf_counter() - t0:6.1f} s] {msg}", file=sys.stderr, flush=True)
 
+    suffix = Path(args.out).suffix.lower()
+    if suffix not in MODEL_SUFFIXES:
+        raise InputError(f"--out {args.out}: unknown model format {suffix or '(no suffix)'!r}", key="--out",
+                         fix="name the model MODEL.ply (binary PLY) or MODEL.e57 (E57)")
     session = load_session(args.session)
     cal = load_calibration(args.calibration)
     options = ColorizeOptions(cameras=tuple(args.camera), method=args.fusion, registration=args.registration)
@@ -89,7 +100,12 @@ def run(args) -> int:
                                             f"calibration {Path(args.calibration).resolve()}",
                                             f"command: {command}"))
     progress(f"writing {args.out}")
-    write_thermal_model(args.out, model)
+    if suffix == ".e57":
+        from ..model.thermal_model_e57 import write_thermal_model_e57
+
+        write_thermal_model_e57(args.out, model)
+    else:
+        write_thermal_model(args.out, model)
     lines = summary_lines(result, args.out)
     out_dir = _history_dir(args.calibration) if not args.no_history else None
     png = None
