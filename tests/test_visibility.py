@@ -49,7 +49,7 @@ def world():
     T_body_cam = look_at([0.0, 0.0, 1.5], [9.0, 1.0, 0.8])
     return dict(scene=scene, points=points, step=step, station=station, camera=camera, T_body_cam=T_body_cam,
                 sampling=ScanSampling((slice(0, len(points)),), origin[None], np.array([step])),
-                blocks=PointBlocks.from_points(points))
+                blocks=PointBlocks.from_points(points), rows=rows, cols=cols, grid=(scan.rows, scan.cols))
 
 
 def _truth(world, view):
@@ -120,3 +120,28 @@ def test_station_image_any_grid_direction(col_sign, row_sign):
     st = station_image(pts, T, r_idx.ravel(), c_idx.ravel(), (rows, cols))
     r, surface, _, inside = st.lookup(pts)
     assert inside.all() and np.abs(r - surface).max() < 1e-3
+
+
+def test_grid_tile_blocks_cull_exactly(world):
+    """Blocks made of tiles of the scanner's grid (what colorize and verify use for organised scans) give the same
+    view as blocks of consecutive points, keep every point inside the camera's cone, and keep fewer points: the
+    scan here is stored column-major (the E57 order), so a consecutive block spans a whole column."""
+    from lasercal.geometry.projection import view_cone
+
+    pts, cam, T = world["points"], world["camera"], world["T_body_cam"]
+    order = np.lexsort((world["rows"], world["cols"]))              # column-major, as a scanner's export
+    p = pts[order]
+    rows, cols = world["rows"][order], world["cols"][order]
+    tiles = PointBlocks.from_parts(p, [(slice(0, len(p)), rows, cols, world["grid"])], tile=16)
+    consecutive = PointBlocks.from_points(p)
+    half = view_cone(cam).half_angle_rad
+    rel = p - T[:3, 3]
+    in_cone = np.flatnonzero(rel @ T[:3, 2] >= np.cos(half) * np.linalg.norm(rel, axis=1))
+    got = tiles.in_cone(T, half)
+    assert np.all(np.diff(got) > 0) and np.isin(in_cone, got).all()
+    assert len(got) < 0.8 * len(consecutive.in_cone(T, half))
+    sampling = ScanSampling((slice(0, len(p)),), world["sampling"].origin_body, world["sampling"].step_rad)
+    a = view_of_scan(cam, T, p, tiles, sampling, [world["station"]])
+    b = view_of_scan(cam, T, p, consecutive, sampling, [world["station"]])
+    assert np.array_equal(a.index, b.index) and np.array_equal(a.visible, b.visible)
+    assert np.array_equal(a.depth_buffer, b.depth_buffer)

@@ -177,7 +177,8 @@ def load_body_scan(session, calibration, calibration_path=None, registration: st
     origins = np.array([transform_points(T_body_scan, part.T_file_scan[:3, 3][None])[0] for part in scan.parts])
     steps = np.array([estimate_step_rad(p[sl], origins[k]) for k, sl in enumerate(slices)])
     located = np.array([part.is_organised or not np.allclose(part.T_file_scan, np.eye(4)) for part in scan.parts])
-    blocks = PointBlocks.from_points(p)
+    blocks = PointBlocks.from_parts(p, [(sl, part.row, part.col, part.grid if part.is_organised else None)
+                                        for part, sl in zip(scan.parts, slices)])
     stations, unplaced = [], []
     for k, (part, sl) in enumerate(zip(scan.parts, slices)):
         T_body_station = T_body_scan @ part.T_file_scan

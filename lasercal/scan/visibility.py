@@ -57,15 +57,59 @@ UNSCANNED_NEAR_REL = 0.05
 """A nearby surface counts as nearer when it is 5 % (plus 0.1 m) nearer than the point."""
 
 
+GRID_TILE_CELLS = 64
+"""Side of the square tiles of an organised scan's grid that make its culling blocks (64 x 64 cells: 2.3 deg at
+the FARO 1/5 step, so a block's sphere is small wherever the scan runs; consecutive points of a full-dome scan
+span whole columns, floor to roof, and every such block meets every camera's cone)."""
+
+
 @dataclass(frozen=True)
 class PointBlocks:
-    """Bounding spheres of consecutive blocks of points: ``centre`` (B, 3), ``radius`` (B,), ``size`` points per
-    block (the last one shorter), ``n`` points in all."""
+    """Bounding spheres of blocks of points: ``centre`` (B, 3), ``radius`` (B,), ``n`` points in all; blocks are
+    either ``size`` consecutive points (the last one shorter; ``labels`` None) or given by ``labels`` (N,) int32,
+    the block of each point (tiles of a scanner's grid: :meth:`from_parts`)."""
 
     centre: np.ndarray
     radius: np.ndarray
     size: int
     n: int
+    labels: np.ndarray | None = None
+
+    @classmethod
+    def from_parts(cls, points, parts, tile: int = GRID_TILE_CELLS, size: int = BLOCK_POINTS) -> "PointBlocks":
+        """Blocks of the scan ``points`` (N, 3) made of ``parts``: a list of ``(slice, row, col, grid)`` per part
+        (the part's rows of ``points``; ``row``/``col`` (M,) its points' grid cells and ``grid`` (rows, cols), or
+        None for an unorganised part). An organised part's blocks are ``tile`` x ``tile`` tiles of its grid, an
+        unorganised one's ``size`` consecutive points."""
+        p = np.asarray(points)
+        labels = np.empty(len(p), dtype=np.int32)
+        offset = 0
+        for sl, row, col, grid in parts:
+            m = sl.stop - sl.start
+            if grid is not None and row is not None:
+                tiles_c = -(-int(grid[1]) // tile)
+                labels[sl] = offset + (np.asarray(row) // tile) * tiles_c + np.asarray(col) // tile
+                offset += -(-int(grid[0]) // tile) * tiles_c
+            else:
+                labels[sl] = offset + np.arange(m) // size
+                offset += -(-m // size)
+        return cls.from_labels(p, labels, offset)
+
+    @classmethod
+    def from_labels(cls, points, labels: np.ndarray, n_blocks: int, chunk: int = 1 << 21) -> "PointBlocks":
+        """Blocks given by ``labels`` (N,) in [0, n_blocks): each block's sphere about its points' centroid (empty
+        blocks get radius -1 and are never in a cone)."""
+        p = np.asarray(points)
+        count = np.bincount(labels, minlength=n_blocks)
+        centre = np.column_stack([np.bincount(labels, p[:, k], minlength=n_blocks) for k in range(3)])
+        centre /= np.maximum(count, 1)[:, None]
+        r2 = np.zeros(n_blocks)
+        for s in range(0, len(p), chunk):
+            lab = labels[s:s + chunk]
+            d = p[s:s + chunk] - centre[lab]
+            np.maximum.at(r2, lab, np.einsum("ij,ij->i", d, d))
+        radius = np.where(count > 0, np.sqrt(r2) * (1 + 1e-9) + 1e-9, -1.0)
+        return cls(centre=centre, radius=radius, size=0, n=len(p), labels=labels)
 
     @classmethod
     def from_points(cls, points, size: int = BLOCK_POINTS) -> "PointBlocks":
@@ -97,6 +141,9 @@ class PointBlocks:
             angle = np.arccos(np.clip(along / np.maximum(dist, 1e-12), -1.0, 1.0))
             spread = np.arcsin(np.clip(self.radius / np.maximum(dist, 1e-12), 0.0, 1.0))
         keep = inside | ((angle - spread <= half_angle_rad) & (dist - self.radius <= max_range_m))
+        if self.labels is not None:
+            keep &= self.radius >= 0
+            return np.flatnonzero(keep[self.labels]).astype(np.int64, copy=False)
         blocks = np.flatnonzero(keep)
         if blocks.size == 0:
             return np.zeros(0, dtype=np.int64)
