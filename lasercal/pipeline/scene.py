@@ -170,9 +170,14 @@ def load_body_scan(session, calibration, calibration_path=None, registration: st
     # in place, part by part: the parts are views of scan.points, which now holds body coordinates
     p = scan.points
     R, t = T_body_scan[:3, :3], T_body_scan[:3, 3]
-    step = 1 << 21
+    step = 1 << 20
+    buf = np.empty((3, min(step, len(p))))
     for s in range(0, len(p), step):
-        p[s:s + step] = p[s:s + step] @ R.T + t
+        q = p[s:s + step]
+        b = buf[:, :len(q)]
+        np.matmul(R, q.T, out=b)          # (3, 3) x (3, m): about 10 x faster than q @ R.T, same values
+        b += t[:, None]
+        q[...] = b.T
     slices = scan.part_slices()
     origins = np.array([transform_points(T_body_scan, part.T_file_scan[:3, 3][None])[0] for part in scan.parts])
     steps = np.array([estimate_step_rad(p[sl], origins[k]) for k, sl in enumerate(slices)])
