@@ -22,8 +22,12 @@ axis; the truth is zero) and the edge RMS. Results go to JSON as each seed finis
     .venv/bin/python tools/bench_verify.py --seeds 5      # a quick look
 
 Options: --seeds, --first-seed, --captures, --step-deg, --roll, --cache DIR, --jobs (simulation workers), --out JSON.
-A seed costs about a minute of CPU to render (the scan's ray casting and the visible render) and 20 s per case to
-verify (8 images).
+Cost of a seed, measured on this 2-core machine when it was quiet (seed 1012, cProfile): 42 s to simulate (ray
+casting is 27 s of it: the 111 x 37 deg, 0.045 deg scan 18 s, the fixed visible image 18 s with its shadow rays, the
+four thermal images 3 s), 4.5 s to prepare the scan's edges and 7 s per case to verify; shared with 3 other
+helpers' jobs (load 12-18) the same seed took 5-6 minutes of wall time. The simulation runs in a thread beside the
+verification of the previous seed (--jobs). --fresh-from splits the tables into seeds seen and not seen when the
+rule was chosen.
 """
 
 from __future__ import annotations
@@ -41,6 +45,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 CASES = ("truth", "thermal_1.5mrad", "visible_1mrad")
+FRESH_FROM = 1009
+"""Seeds from here on were not seen when verify's rule and its systematic term were chosen (1000-1008 were)."""
 ROLL_CASE = "thermal_roll_1.5mrad"
 
 
@@ -169,8 +175,8 @@ def summarise(results: list[dict]) -> dict:
     return s
 
 
-def print_table(s: dict) -> None:
-    print(f"\nverify on {s['seeds']} natural scenes (no targets); tolerance 1 mrad")
+def print_table(s: dict, title: str = "") -> None:
+    print(f"\nverify on {s['seeds']} natural scenes (no targets){title}; tolerance 1 mrad")
     print(f"{'case':<24} {'pass':>5} {'misaligned':>11} {'unverified':>11}")
     for case in CASES + (ROLL_CASE,):
         c = s[case]
@@ -185,6 +191,16 @@ def print_table(s: dict) -> None:
               + " ".join(f"{v:.2f}" for v in t["rms_z"]) + f", median edge RMS {t['median_edge_rms_px']:.2f} px")
 
 
+def print_tables(results: list[dict], fresh_from: int) -> None:
+    """The table of all seeds, then those before ``fresh_from`` and from it on apart (when both exist)."""
+    print_table(summarise(results))
+    old = [r for r in results if r["seed"] < fresh_from]
+    fresh = [r for r in results if r["seed"] >= fresh_from]
+    if old and fresh:
+        print_table(summarise(old), f", seeds before {fresh_from} (seen when the rule was chosen)")
+        print_table(summarise(fresh), f", seeds {fresh_from} on (fresh)")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=50)
@@ -197,6 +213,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(ROOT / "out" / "bench" / "bench_verify.json"))
     ap.add_argument("--rescore", action="store_true",
                     help="only re-decide the stored results with the current rule and print the table")
+    ap.add_argument("--fresh-from", type=int, default=FRESH_FROM, metavar="SEED",
+                    help="also print the tables of the seeds before SEED and from SEED on apart (default "
+                         f"{FRESH_FROM}: the 0.15 px systematic term was chosen after seeing seeds 1000-1008)")
     args = ap.parse_args(argv)
     cache = Path(args.cache)
     cache.mkdir(parents=True, exist_ok=True)
@@ -214,7 +233,7 @@ def main(argv=None) -> int:
     if args.rescore:
         res = rescore([done[s] for s in seeds if s in done], session_of)
         out_path.write_text(json.dumps({"settings": vars(args), "summary": summarise(res), "results": res}, indent=1))
-        print_table(summarise(res))
+        print_tables(res, args.fresh_from)
         return 0
     todo = [s for s in seeds if s not in done]
     with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
@@ -231,7 +250,7 @@ def main(argv=None) -> int:
             print(f"seed {seed}: " + ", ".join(f"{k} {v['status']}" for k, v in r["cases"].items())
                   + f" ({time.perf_counter() - t:.0f} s)", flush=True)
     res = [done[s] for s in seeds if s in done]
-    print_table(summarise(res))
+    print_tables(res, args.fresh_from)
     return 0
 
 
