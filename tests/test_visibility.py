@@ -120,6 +120,15 @@ def test_station_image_any_grid_direction(col_sign, row_sign):
     st = station_image(pts, T, r_idx.ravel(), c_idx.ravel(), (rows, cols))
     r, surface, _, inside = st.lookup(pts)
     assert inside.all() and np.abs(r - surface).max() < 1e-3
+    # the reader's range image (NaN where no return) gives the same station image as the points do
+    keep = np.ones(rows * cols, bool)
+    keep[::7] = False
+    image = np.where(keep.reshape(rows, cols), rng_m, np.nan).astype(np.float32)
+    a = station_image(pts[keep], T, r_idx.ravel()[keep], c_idx.ravel()[keep], (rows, cols))
+    b = station_image(pts[keep], T, r_idx.ravel()[keep], c_idx.ravel()[keep], (rows, cols), range_image=image)
+    assert np.array_equal(np.isinf(a.range_min), np.isinf(b.range_min))
+    assert np.allclose(a.range_min, b.range_min, rtol=1e-6)
+    assert np.allclose(a.zone_m, b.zone_m, rtol=1e-5)
 
 
 def test_grid_tile_blocks_cull_exactly(world):

@@ -188,7 +188,8 @@ def load_body_scan(session, calibration, calibration_path=None, registration: st
     for k, (part, sl) in enumerate(zip(scan.parts, slices)):
         T_body_station = T_body_scan @ part.T_file_scan
         if part.is_organised:
-            stations.append(station_image(p[sl], T_body_station, part.row, part.col, part.grid))
+            stations.append(station_image(p[sl], T_body_station, part.row, part.col, part.grid,
+                                          range_image=part.images.range_m if part.images is not None else None))
         elif not np.allclose(part.T_file_scan, np.eye(4)):
             stations.append(station_image(p[sl], T_body_station, step_rad=steps[k]))
         else:

@@ -97,17 +97,21 @@ ANGLE_SAMPLE = 2_000_000
 
 
 def station_image(points_body: np.ndarray, T_body_station: np.ndarray, row=None, col=None, grid=None,
-                  step_rad: float | None = None) -> StationImage:
+                  step_rad: float | None = None, range_image: np.ndarray | None = None) -> StationImage:
     """The range image of one station from its points (N, 3) in the body frame.
 
     row, col, grid : the scan's organised grid (as read from E57), or None to bin the points at ``step_rad``.
+    range_image : (rows, cols) the grid's range from the station, NaN where no return (the reader's
+        lasercal.scan.read.GridImages.range_m), or None to compute it from the points (the same values: a rigid
+        transform keeps ranges; giving it saves a pass over the scan).
     """
     T_station_body = np.linalg.inv(np.asarray(T_body_station, dtype=np.float64))
     pts = np.asarray(points_body, dtype=np.float64)
-    r = np.linalg.norm(pts - np.asarray(T_body_station, dtype=np.float64)[:3, 3], axis=1)
+    given = range_image is not None and grid is not None and tuple(np.shape(range_image)) == tuple(grid)
+    r = None if given else np.linalg.norm(pts - np.asarray(T_body_station, dtype=np.float64)[:3, 3], axis=1)
 
     def angles(q):
-        local = q @ T_station_body[:3, :3].T + T_station_body[:3, 3]
+        local = (T_station_body[:3, :3] @ q.T).T + T_station_body[:3, 3]   # (3, 3) x (3, N): the fast product
         return (np.arctan2(local[:, 1], local[:, 0]),
                 np.arctan2(local[:, 2], np.hypot(local[:, 0], local[:, 1])))
 
@@ -124,12 +128,10 @@ def station_image(points_body: np.ndarray, T_body_station: np.ndarray, row=None,
         el_row = el.max() - (np.arange(grid[0]) + 0.5) * step
     else:
         rows, cols = grid
-        row = np.asarray(row, dtype=np.int64)
-        col = np.asarray(col, dtype=np.int64)
         # measured angles of the grid, on a subsample: circular mean azimuth per column, mean elevation per row
         sub = slice(None, None, max(1, len(pts) // ANGLE_SAMPLE))
         az, el = angles(pts[sub])
-        cs, rs = col[sub], row[sub]
+        cs, rs = np.asarray(col[sub], dtype=np.int64), np.asarray(row[sub], dtype=np.int64)
         c_sum = np.bincount(cs, np.cos(az), cols) + 1j * np.bincount(cs, np.sin(az), cols)
         have = np.flatnonzero(np.bincount(cs, minlength=cols) > 0)
         az_col = np.interp(np.arange(cols), have, np.unwrap(np.angle(c_sum[have])))
@@ -137,9 +139,13 @@ def station_image(points_body: np.ndarray, T_body_station: np.ndarray, row=None,
         e_have = np.flatnonzero(e_n > 0)
         el_row = np.interp(np.arange(rows), e_have, np.bincount(rs, el, rows)[e_have] / e_n[e_have])
     rows, cols = grid
-    rng = np.full(rows * cols, np.inf, dtype=np.float32)
-    np.minimum.at(rng, row * cols + col, r.astype(np.float32))
-    rng = rng.reshape(rows, cols)
+    if given:
+        rng = np.where(np.isnan(range_image), np.float32(np.inf), range_image).astype(np.float32, copy=False)
+    else:
+        rng = np.full(rows * cols, np.inf, dtype=np.float32)
+        np.minimum.at(rng, np.asarray(row, dtype=np.int64) * cols + np.asarray(col, dtype=np.int64),
+                      r.astype(np.float32))
+        rng = rng.reshape(rows, cols)
     step_c = abs(az_col[-1] - az_col[0]) / max(cols - 1, 1)
     step_r = abs(el_row[0] - el_row[-1]) / max(rows - 1, 1)
     width = np.minimum(_extent_m(rng, step_c, axis=1), _extent_m(rng, step_r, axis=0))
