@@ -28,6 +28,12 @@ four thermal images 3 s), 4.5 s to prepare the scan's edges and 7 s per case to 
 helpers' jobs (load 12-18) the same seed took 5-6 minutes of wall time. The simulation runs in a thread beside the
 verification of the previous seed (--jobs). --fresh-from splits the tables into seeds seen and not seen when the
 rule was chosen.
+
+Measured 2026-12-17, seeds 1000-1049 (1000-1008 seen when the 0.15 px systematic term was chosen, 1009-1049 fresh):
+right calibration 9/9 and 41/41 pass; thermal 1.5 mrad 9/9 and 41/41 misaligned; visible 1 mrad 9/9 and 41/41
+misaligned; no camera unverified. Tightest margins over the 50: a detected thermal error's Mahalanobis norm squared
+15.4 (threshold 14.16, seed of the old set; fresh minimum 18.6); a detected visible error's angle + 2 sigma 1.08 mrad
+(threshold 1); the right calibration's largest norm squared 11.0 (visible) and 4.6 (thermal).
 """
 
 from __future__ import annotations
