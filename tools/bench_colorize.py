@@ -25,9 +25,10 @@ Measured in this process on the same file:
 Goal: colorize (read to written PLY) under 60 s here. Read the ratio colorize / read too: the machine may be shared;
 on a shared machine the CPU seconds (all threads, printed beside the wall times) are the figure to compare.
 
-Measured 2026-12-17 (41,663,065 points, 24 images, both cores shared with other jobs at load 9.5): read to written
-PLY 30.0 s of CPU (scan 15.4 s, of which read_scan 7.9 s; images 9.0 s on two threads; fusion 2.4 s; PLY write
-3.1 s), 328 s of wall time at that load; peak 4.0 GB. The same colorize before the grid-tile culling blocks and the
+Measured 2026-12-18 on a quiet machine (load 0.2; 41,663,065 points, 24 images): read to written PLY 25.8 s
+(colorize 21.8 s: scan 14.2 s, images 5.0 s on two threads, fusion 2.6 s; PLY write 4.1 s), 29.4 s of CPU, 2.80 x
+read_scan (9.2 s); peak 4.0 GB; goal met. Shared with other jobs (load 9.5) the same run took 328 s of wall time
+for 30.0 s of CPU. The same colorize before the grid-tile culling blocks and the
 (3, 3) x (3, N) transforms took 106.5 s of CPU (a consecutive block of a full-dome scan spans whole columns, so every
 image transformed all 41.7 M points). Guide check: 11 of 200,000 dense beams differ from the exact caster.
 
