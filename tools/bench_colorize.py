@@ -29,8 +29,10 @@ Measured 2026-12-18 on a quiet machine (load 0.2; 41,663,065 points, 24 images):
 (colorize 21.8 s: scan 14.2 s, images 5.0 s on two threads, fusion 2.6 s; PLY write 4.1 s), 29.4 s of CPU, 2.80 x
 read_scan (9.2 s); peak 4.0 GB; goal met. Shared with other jobs (load 9.5) the same run took 328 s of wall time
 for 30.0 s of CPU. The same colorize before the grid-tile culling blocks and the
-(3, 3) x (3, N) transforms took 106.5 s of CPU (a consecutive block of a full-dome scan spans whole columns, so every
-image transformed all 41.7 M points). Guide check: 11 of 200,000 dense beams differ from the exact caster.
+(3, 3) x (3, N) transforms (main at 1cd2be9, same file, quiet machine) took 56.8 s of wall time and 71.1 s of CPU for
+colorize alone (scan 22.5 s, images 32.3 s: a consecutive block of a full-dome scan spans whole columns, so every
+image transformed all 41.7 M points), 106.5 s of CPU under load. Guide check: 11 of 200,000 dense beams differ from
+the exact caster.
 
     .venv/bin/python tools/bench_colorize.py             # a table, and out/bench/bench_colorize.json
     .venv/bin/python tools/bench_colorize.py --small     # 0.1 deg instead (about 5.4 M points): a quick look
