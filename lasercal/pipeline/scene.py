@@ -170,19 +170,26 @@ def load_body_scan(session, calibration, calibration_path=None, registration: st
     # in place, part by part: the parts are views of scan.points, which now holds body coordinates
     p = scan.points
     R, t = T_body_scan[:3, :3], T_body_scan[:3, 3]
-    step = 1 << 21
+    step = 1 << 20
+    buf = np.empty((3, min(step, len(p))))
     for s in range(0, len(p), step):
-        p[s:s + step] = p[s:s + step] @ R.T + t
+        q = p[s:s + step]
+        b = buf[:, :len(q)]
+        np.matmul(R, q.T, out=b)          # (3, 3) x (3, m): about 10 x faster than q @ R.T, same values
+        b += t[:, None]
+        q[...] = b.T
     slices = scan.part_slices()
     origins = np.array([transform_points(T_body_scan, part.T_file_scan[:3, 3][None])[0] for part in scan.parts])
     steps = np.array([estimate_step_rad(p[sl], origins[k]) for k, sl in enumerate(slices)])
     located = np.array([part.is_organised or not np.allclose(part.T_file_scan, np.eye(4)) for part in scan.parts])
-    blocks = PointBlocks.from_points(p)
+    blocks = PointBlocks.from_parts(p, [(sl, part.row, part.col, part.grid if part.is_organised else None)
+                                        for part, sl in zip(scan.parts, slices)])
     stations, unplaced = [], []
     for k, (part, sl) in enumerate(zip(scan.parts, slices)):
         T_body_station = T_body_scan @ part.T_file_scan
         if part.is_organised:
-            stations.append(station_image(p[sl], T_body_station, part.row, part.col, part.grid))
+            stations.append(station_image(p[sl], T_body_station, part.row, part.col, part.grid,
+                                          range_image=part.images.range_m if part.images is not None else None))
         elif not np.allclose(part.T_file_scan, np.eye(4)):
             stations.append(station_image(p[sl], T_body_station, step_rad=steps[k]))
         else:
