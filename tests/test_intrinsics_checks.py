@@ -238,3 +238,17 @@ def test_sigma_hint_suggests_only_flags_not_given(fix, model, hint):
     print(fix, model, check.cause)
     flags = [w for w in check.cause.replace("(", " ").replace(")", " ").split() if w.startswith("--")]
     assert flags == ([hint] if hint else [])
+
+
+def test_bootstrap_spread_ignores_resamples_without_the_view_the_result_rests_on():
+    """The reported bootstrap sigma is the robust spread of the resamples: the normal standard deviation on a normal
+    sample, unmoved by the third of resamples that lack one decisive view (which the plain one, kept for the
+    ``stability`` check, counts in full)."""
+    from lasercal.image.intrinsics import robust_spread
+
+    rng = np.random.default_rng(3)
+    core = rng.normal(0.0, 1.0, (3000, 2))
+    np.testing.assert_allclose(robust_spread(core), core.std(axis=0, ddof=1), rtol=0.06)
+    far = core.copy()
+    far[: len(far) // 5] += rng.normal(0.0, 20.0, (len(far) // 5, 2))   # a fifth of the resamples scatter far
+    assert np.all(robust_spread(far) < 1.5) and np.all(far.std(axis=0) > 5.0)

@@ -379,6 +379,7 @@ def result_json(run_, board) -> dict:
         "std": result.std,
         "std_analytic": sc.std_analytic if sc else None,
         "std_bootstrap": sc.std_bootstrap if sc else None,
+        "std_bootstrap_all": sc.std_bootstrap_all if sc else None,
         "sigma_reported_from": sc.reported_from if sc else None,
         "split_half_z": sc.split_half_z if sc else None,
         "sigma_note": sc.note if sc else "",

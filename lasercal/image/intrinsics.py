@@ -22,7 +22,8 @@ and, for large sets, which views were chosen. Options are one record, :class:`In
   coordinate (OpenCV's ``stdDeviationsIntrinsics``; from OpenCV's projection Jacobians for ``equidistant``), assume
   independent pixel noise; board flatness, lens-model misfit and detection bias are shared by the points of a view,
   and real sets spread more. A bootstrap over the views (``bootstrap`` resamples of the views with replacement, each
-  calibrated from the solution) measures that spread; where it exceeds the analytic sigmas by more than its own
+  calibrated from the solution) measures that spread (robustly: the median absolute deviation, see
+  :func:`robust_spread`); where it exceeds the analytic sigmas by more than its own
   sampling noise (the ratios of fx, fy, cx, cy pooled, against :func:`bootstrap_optimism_ratio`), the larger sigma
   of each parameter is reported and the result says so. A split-half
   check (even and odd views calibrated apart) gives the difference of the halves in units of their sigmas.
@@ -78,6 +79,23 @@ BOOTSTRAP_NOISE_MULTIPLE = 2.0
 relative sampling errors, ``sqrt(1 / (2 n_views) + 1 / (2 n_resamples))`` (the views are the independent units; on
 exact projections with Gaussian noise the bootstrap / analytic ratio scattered 0.8-1.6 over 13 views): 1.4x for 13
 views, 1.2x for 47, at 100 resamples."""
+
+
+MAD_TO_SIGMA = 1.4826
+"""The median absolute deviation times this is the standard deviation of a normal distribution."""
+
+
+def robust_spread(samples: np.ndarray) -> np.ndarray:
+    """(n,) standard deviation of (B, n) bootstrap estimates from their median absolute deviation.
+
+    With few views one view can carry a parameter (the one steep view that fixes fx): about a third of the resamples
+    (``(1 - 1/n)^n``) lack it and scatter far, which is not the spread of the estimate from the whole set. The plain
+    standard deviation of 100 rendered 12-view sets then reported 2-5x the analytic sigma on 4-6 % of the clean sets
+    (their errors were ordinary) and made the reported sigma 1.22-1.24x the spread over the seeds; the median
+    absolute deviation equals the standard deviation on a normal distribution and ignores those resamples.
+    """
+    med = np.median(samples, axis=0)
+    return MAD_TO_SIGMA * np.median(np.abs(samples - med), axis=0)
 
 
 def pooled_ratio(ratio: dict) -> float:
@@ -221,6 +239,9 @@ class SigmaCheck:
         set is too small to split)
     reported_from : {parameter: "analytic" | "bootstrap"}
     note : one sentence for the user, "" when the analytic sigmas hold
+    std_bootstrap_all : {parameter: plain standard deviation of the resamples}: the resamples that lack a view the
+        result rests on count in full here (``std_bootstrap`` is their robust spread); the plausibility check
+        ``stability`` reads it
     """
 
     std_analytic: dict
@@ -230,6 +251,7 @@ class SigmaCheck:
     split_half_z: dict
     reported_from: dict
     note: str = ""
+    std_bootstrap_all: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -628,10 +650,11 @@ def sigma_check(sol: _Solution, image_size, opt: IntrinsicsOptions) -> SigmaChec
     analytic = sol.std if (sol.std is not None and "aspect" not in opt.fix) else own
     std_a = {k: float(s) for k, s in zip(names, analytic)}
     boot = _bootstrap(sol, image_size, opt)
-    std_b, ratio, reported_from = {}, {}, {}
+    std_b, std_all, ratio, reported_from = {}, {}, {}, {}
     reported_from = {k: "analytic" for k in names}
     if len(boot) >= MIN_BOOTSTRAP_SAMPLES:
-        sb = boot.std(axis=0, ddof=1)
+        sb = robust_spread(boot)
+        std_all = {k: float(v) for k, v in zip(names, boot.std(axis=0, ddof=1))}
         for k, a, b in zip(names, analytic, sb):
             std_b[k] = float(b)
             ratio[k] = float(b / a) if a > 0 else float("nan")
@@ -654,7 +677,7 @@ def sigma_check(sol: _Solution, image_size, opt: IntrinsicsOptions) -> SigmaChec
         note = (note + "; " if note else "") + (f"the two halves of the set (even and odd views) differ in {k} by "
                                                  f"{z[k]:.1f} sigma: the sigmas are optimistic, or the camera changed "
                                                  "(focus, zoom, a knock) during the set")
-    return SigmaCheck(std_a, std_b, int(len(boot)), ratio, z, reported_from, note)
+    return SigmaCheck(std_a, std_b, int(len(boot)), ratio, z, reported_from, note, std_all)
 
 
 def _bootstrap(sol: _Solution, image_size, opt: IntrinsicsOptions) -> np.ndarray:

@@ -17,6 +17,10 @@ compare the result with physics, and with what the user or the robot file says t
   project well where the data are. Propagating their covariance to a fixed ray through an image corner, without
   mrcal's compensation of the camera frame by the board poses, gave 9-24 px on real sets that calibrate well, so
   that test is not made.)
+- ``stability``: when the bootstrap over the views ran, the plain standard deviation of its resamples within the
+  same limits. About a third of the resamples lack any one view; if they scatter far, the result rests on one or two
+  views (7 views of partial grids: fx +-160 px), even when the spread of the rest (the reported bootstrap sigma, a
+  robust one) looks small.
 
 :func:`check_plausibility` returns a :class:`Plausibility`; ``passed`` False is exit status 2 in the CLI unless
 ``--force``, and every check (numbers, limit, verdict, likely cause) is printed and written in the output's header.
@@ -128,6 +132,18 @@ def check_plausibility(result, modality: str = "visible", nominal=None, nominal_
                         "image size", ok,
                         "too few views, or views that do not cover the image (see the coverage picture)"
                         + _free_terms_hint(result)))
+    sc = getattr(result, "sigma_check", None)
+    b = sc.std_bootstrap_all if sc is not None else {}
+    if all(k in b for k in ("fx", "fy", "cx", "cy")):
+        worst_f = max(b["fx"] / cam.fx, b["fy"] / cam.fy)
+        worst_c = max(b["cx"] / w, b["cy"] / h)
+        checks.append(Check("stability", f"bootstrap over {sc.n_bootstrap} resamples of the views: fx +-{b['fx']:.2f}, "
+                                         f"fy +-{b['fy']:.2f}, cx +-{b['cx']:.2f}, cy +-{b['cy']:.2f} px",
+                            f"{100 * MAX_FOCAL_SIGMA_FRACTION:g} % of f, {100 * MAX_PRINCIPAL_SIGMA_FRACTION:g} % of "
+                            "the image size",
+                            worst_f <= MAX_FOCAL_SIGMA_FRACTION and worst_c <= MAX_PRINCIPAL_SIGMA_FRACTION,
+                            "the result rests on one or two views (without them it moves that far): add views that "
+                            "tilt the board and cover the image"))
     return Plausibility(tuple(checks))
 
 
