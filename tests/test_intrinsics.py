@@ -127,6 +127,26 @@ def test_integer_stretch_matches_the_float_percentile_formula():
         assert np.array_equal(to_detection_u8(a, percentiles=(lo_p, hi_p)), expected), (k, dtype)
 
 
+@pytest.mark.parametrize("tilt_deg, range_m", [(30, 0.6), (45, 0.6), (60, 0.6), (60, 0.8)])
+def test_large_tilted_distorted_board_images_pass_the_smooth_fit_limit(tilt_deg, range_m):
+    """A 9x6 board filling a 4000x3000 image (f 2200 px, k1 -0.2), tilted: exact projections fit the cubic board
+    surface only to 6-24 px RMS, above the 3 px that suits VGA images, and are still a board (the limit grows with
+    the squares: a tenth of one)."""
+    from lasercal.image.chessboard import MAX_SMOOTH_FIT_RMS_PX, smooth_fit_limit_px
+    from lasercal.image.corner_refine import smooth_fit_residuals
+
+    ij = np.array([(i, j) for j in range(6) for i in range(9)], float)
+    obj = np.column_stack([(ij - [4, 2.5]) * 0.1, np.zeros(len(ij))])
+    K = np.array([[2200.0, 0, 2000], [0, 2200, 1500], [0, 0, 1]])
+    rvec = np.radians([tilt_deg, tilt_deg / 2, 0.0])
+    uv, _ = cv2.projectPoints(obj, rvec, np.array([0, 0, range_m]), K, np.array([-0.2, 0, 0, 0, 0.0]))
+    uv = uv.reshape(-1, 2)
+    assert np.all((uv > 0) & (uv < [4000, 3000]))
+    res, dof = smooth_fit_residuals(uv, ij)
+    rms = float(np.sqrt((res ** 2).sum() / dof))
+    assert MAX_SMOOTH_FIT_RMS_PX < rms <= smooth_fit_limit_px(uv, ij)
+
+
 def test_scrambled_whole_board_grid_is_rejected_by_its_fit():
     """findChessboardCornersSB on a sub-board spec (4x3 on this 9x6 board) returns grids that change from call to
     call; this one (seen in the thermal view below) is convex and evenly spaced enough for the relative checks, and

@@ -190,10 +190,14 @@ def test_unknown_fix_for_the_model_is_an_error(tmp_path, capsys):
 def test_reported_sigma_matches_the_spread_over_100_seeds():
     """With honest noise (independent Gaussian pixel noise) the reported sigma -- the analytic one unless the
     bootstrap shows it optimistic -- matches the spread of the estimates over 100 seeds within 20 %."""
+    from lasercal.image.plausibility import check_plausibility
+
     estimates, reported, boot_used = [], [], 0
     for seed in range(100):
         rng = np.random.default_rng(1000 + seed)
         r = calibrate(_views(12, rng, sigma_px=0.1), BOARD, (320, 240), IntrinsicsOptions(bootstrap=20, seed=seed))
+        stability = [c for c in check_plausibility(r).checks if c.name == "stability"]
+        assert len(stability) == 1 and stability[0].passed, (seed, stability)      # no clean set refused
         estimates.append([getattr(r.camera, k) for k in ("fx", "fy", "cx", "cy")])
         reported.append([r.std[k] for k in ("fx", "fy", "cx", "cy")])
         boot_used += any(r.sigma_check.reported_from[k] == "bootstrap" for k in ("fx", "fy", "cx", "cy"))

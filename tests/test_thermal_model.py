@@ -78,3 +78,19 @@ def test_e57_round_trip(tmp_path):
     scan = Path(__file__).resolve().parents[1] / "scans" / "roaz2_demo" / "scan.e57"
     with pytest.raises(InputError, match="not a lasercal thermal model"):
         read_thermal_model_e57(scan)
+
+
+def test_e57_output_folder_made_and_unwritable_place_is_an_output_error(tmp_path):
+    """A missing folder is made (as for the PLY); a file standing where the folder should be is one OutputError
+    naming the path, not an internal error after the whole colorize run, and nothing is left behind."""
+    from lasercal.errors import OutputError
+    from lasercal.model.thermal_model_e57 import read_thermal_model_e57, write_thermal_model_e57
+
+    m = _model()
+    path = write_thermal_model_e57(tmp_path / "new" / "deeper" / "m.e57", m)
+    assert np.array_equal(read_thermal_model_e57(path).points_body, m.points_body)
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(OutputError) as e:
+        write_thermal_model_e57(tmp_path / "afile" / "m.e57", m)
+    assert "afile" in str(e.value)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "new"]

@@ -56,13 +56,17 @@ def ensure_chromium(install: bool = True, timeout_s: float = 1800.0) -> tuple[st
     if path:
         return path, 0.0
     # Test workers (pytest -n 2) may ask at once: one installs, the others wait for it and then find it.
+    from lasercal.errors import InputError
     from lasercal.model.history import locked
 
-    with locked(Path(tempfile.gettempdir()) / "lasercal-chromium-install", timeout_s=timeout_s):
-        path = find_chromium()
-        if path:
-            return path, 0.0
-        return _install(install, timeout_s)
+    try:    # the waiter allows for an install that takes its whole time, twice (update, then install)
+        with locked(Path(tempfile.gettempdir()) / "lasercal-chromium-install", timeout_s=3 * timeout_s):
+            path = find_chromium()
+            if path:
+                return path, 0.0
+            return _install(install, timeout_s)
+    except InputError as e:
+        raise BrowserUnavailable(f"another process has been installing chromium for too long ({e})") from None
 
 
 def _install(install: bool, timeout_s: float) -> tuple[str, float]:

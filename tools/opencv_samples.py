@@ -56,9 +56,18 @@ def ensure_opencv_samples(timeout_s: float = 600.0) -> Path:
                                  "no apt-get / dpkg-deb to fetch them")
     cache.mkdir(parents=True, exist_ok=True)
     # Test workers (pytest -n 2) may ask at once: one fetches, the others wait and then find the files.
+    from lasercal.errors import InputError
     from lasercal.model.history import locked
 
-    with locked(cache, timeout_s=timeout_s):
+    try:
+        return _fetch_locked(cache, timeout_s, locked)
+    except InputError as e:
+        raise SamplesUnavailable(f"another process has been fetching opencv-doc for too long ({e})") from None
+
+
+def _fetch_locked(cache: Path, timeout_s: float, locked) -> Path:
+    """Fetch the samples into ``cache`` holding its lock (another process may have fetched them meanwhile)."""
+    with locked(cache, timeout_s=2 * timeout_s):
         if _complete(cache):
             return cache
         with tempfile.TemporaryDirectory(dir=cache) as tmp:

@@ -10,8 +10,9 @@ visible image sees colour 0.
 
 Writes MODEL.ply (binary, atomically): x y z (double, body frame), temperature_k (float), red green blue (uchar),
 n_views (uchar), temperature_std_k (float); open3d and CloudCompare read it. With --out MODEL.e57, the same fields
-as E57: cartesianX/Y/Z, colorRed/Green/Blue (colorInvalidState where unseen) and the extension fields
-lasercal:temperature_k, lasercal:temperature_std_k, lasercal:n_views (lasercal.model.thermal_model_e57).
+as E57: cartesianX/Y/Z, colorRed/Green/Blue (colorInvalidState where the colour is 0 0 0: unseen) and the
+extension fields lasercal:temperature_k, lasercal:temperature_std_k, lasercal:n_views
+(lasercal.model.thermal_model_e57).
 """
 
 from __future__ import annotations

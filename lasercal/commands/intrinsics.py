@@ -39,9 +39,11 @@ resamples, default 100; 0 disables) and a split-half check; where the bootstrap 
 the bootstrap is reported and the output says so.
 
 Plausibility: fx/fy near 1, the principal point in the central part of the image, the field of view near the
-robot file's camera (--robot, --camera) or a given --nominal-fov-deg, the RMS below a limit per modality, and
-meaningful sigmas. A calibration that fails is exit status 2 with the numbers and the likely cause, and nothing is
-written, unless --force; the verdict is always printed and written in the output's header.
+robot file's camera (--robot, --camera) or a given --nominal-fov-deg, the RMS below a limit per modality,
+meaningful sigmas, and stability (resamples of the views do not move the result far: it does not rest on one or two
+views; checked when the bootstrap runs, 20 resamples or more). A calibration that fails is exit status 2 with the
+numbers and the likely cause, and nothing is written, unless --force; the verdict is always printed and written in
+the output's header.
 
 Writes OUT as ROS camera_info YAML (atomically) and, with --opencv, an OpenCV FileStorage YAML as OpenCV's
 calibration sample writes it. Prints the RMS reprojection error, the intrinsics with their standard deviations, the

@@ -52,10 +52,14 @@ MISPLACED_CORNER_SIGMAS = 6.0
 placed on the wrong feature."""
 
 MAX_SMOOTH_FIT_RMS_PX = 3.0
-"""A board's corners fit its smooth image (corner_refine.smooth_fit_rms) to at most this RMS, px: 0.02-0.41 px on
-every real and rendered set of tools/bench_intrinsics.py, wide lenses leave a few tenths more; the scrambled grids
-findChessboardCornersSB returns on a sub-board spec were at 8.7-21 px, and the checks relative to the grid's own
-noise pass them (their noise estimate is as large)."""
+MAX_SMOOTH_FIT_SQUARES = 0.1
+"""A board's corners fit its smooth image (corner_refine.smooth_fit_rms) to at most the larger of these: px, and
+squares (the median side of the grid's squares in the image). 0.02-0.41 px on every real and rendered set of
+tools/bench_intrinsics.py (images up to 1278 px wide); the cubic surface leaves more on a large, tilted, distorted
+image of the board (3.3-6.6 px on a 1278 px camera at f 700 px, k1 -0.2, tilted 30-60 deg; up to 20 px at 4000 px,
+0.02 squares there), so the limit grows with the squares. The scrambled grids findChessboardCornersSB returns on a
+sub-board spec were at 8.7-21 px, about 0.4 squares, and the checks relative to the grid's own noise pass them
+(their noise estimate is as large)."""
 
 MAX_PRUNED_FRACTION = 0.1
 """A grid grown from X-junctions may lose up to this fraction of its corners as misplaced; more is a bad view."""
@@ -255,10 +259,27 @@ def _refined_and_checked(refine_img, uv, ij, absolute, method, board, prune: boo
         return ChessboardFind(None, None, reason=problem)
     fit = smooth_fit_residuals(uv_r, ij_r)
     rms = float(np.sqrt((fit[0] ** 2).sum() / max(fit[1], 1)))
-    if rms > MAX_SMOOTH_FIT_RMS_PX:
+    limit = smooth_fit_limit_px(uv_r, ij_r)
+    if rms > limit:
         return ChessboardFind(None, None, reason=f"the corners fit a smooth board image only to {rms:.1f} px RMS "
-                                                  f"(limit {MAX_SMOOTH_FIT_RMS_PX:g} px): a scrambled grid")
+                                                  f"(limit {limit:.1f} px): a scrambled grid")
     return ChessboardFind(uv_r, ij_r, absolute, method, ref.method, rms)
+
+
+def median_square_px(uv: np.ndarray, ij: np.ndarray) -> float:
+    """Median distance, px, between grid neighbours (one square side) of labelled corners ``uv`` (N, 2) at integer
+    grid positions ``ij`` (N, 2); NaN when no two corners are neighbours."""
+    index = {(int(a), int(b)): k for k, (a, b) in enumerate(np.rint(np.asarray(ij, float)).astype(int))}
+    sides = [np.hypot(*(uv[index[(a + da, b + db)]] - uv[k])) for (a, b), k in index.items()
+             for da, db in ((1, 0), (0, 1)) if (a + da, b + db) in index]
+    return float(np.median(sides)) if sides else float("nan")
+
+
+def smooth_fit_limit_px(uv: np.ndarray, ij: np.ndarray) -> float:
+    """The largest RMS, px, of a board's corners about its smooth image (MAX_SMOOTH_FIT_RMS_PX or
+    MAX_SMOOTH_FIT_SQUARES of a square, whichever is larger)."""
+    side = median_square_px(uv, ij)
+    return max(MAX_SMOOTH_FIT_RMS_PX, MAX_SMOOTH_FIT_SQUARES * side) if np.isfinite(side) else MAX_SMOOTH_FIT_RMS_PX
 
 
 def misplaced_corners(uv: np.ndarray, ij: np.ndarray) -> np.ndarray:

@@ -78,7 +78,9 @@ BOOTSTRAP_NOISE_MULTIPLE = 2.0
 """The bootstrap sigma is reported instead of the analytic one when it is larger by more than this many of its own
 relative sampling errors, ``sqrt(1 / (2 n_views) + 1 / (2 n_resamples))`` (the views are the independent units; on
 exact projections with Gaussian noise the bootstrap / analytic ratio scattered 0.8-1.6 over 13 views): 1.4x for 13
-views, 1.2x for 47, at 100 resamples."""
+views, 1.2x for 47, at 100 resamples. (That sampling error is the plain standard deviation's; the reported
+bootstrap spread is now the median absolute deviation's, about 1.65x noisier, so the threshold errs on the cautious
+side: it was not re-derived. Over 100 clean rendered 12-view sets the bootstrap was reported on 0-3 %.)"""
 
 
 MAD_TO_SIGMA = 1.4826

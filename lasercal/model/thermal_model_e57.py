@@ -5,8 +5,9 @@ One ``data3D`` entry, ``name`` "lasercal thermal model", identity pose (the poin
 ``description``), one record per scan point in the scan's order:
 
 - ``cartesianX/Y/Z``: double, metres, body frame;
-- ``colorRed/Green/Blue``: integers 0-255 (``colorLimits`` 0-255), ``colorInvalidState`` 1 where no visible image
-  saw the point (its colour is then 0, as in the PLY);
+- ``colorRed/Green/Blue``: integers 0-255 (``colorLimits`` 0-255), ``colorInvalidState`` 1 where the colour is
+  0 0 0, which the thermal model (as the PLY) uses for "no visible image saw the point" (so a pure black pixel that
+  a visible image did see is marked invalid too);
 - extension fields of the namespace ``lasercal`` (:data:`NAMESPACE_URI`, registered in the file):
   ``lasercal:temperature_k`` (single float: kelvin, or counts without radiometry, as ``description`` says; NaN
   where no thermal image saw the point), ``lasercal:temperature_std_k`` (single float, NaN where unseen) and
@@ -53,20 +54,33 @@ def write_thermal_model_e57(path, model: ThermalModel) -> Path:
     """Write ``model`` as E57, atomically (a temporary file beside ``path``, renamed over it when complete)."""
     import pye57
 
+    from ..errors import OutputError
+
     lib = pye57.libe57
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.resolve().parent)
-    os.close(fd)
-    os.remove(tmp)                      # libE57 creates the file itself
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.resolve().parent)
+        os.close(fd)
+        os.remove(tmp)                      # libE57 creates the file itself
+    except OSError as e:
+        raise OutputError(f"cannot write: {e.strerror}", path=str(path),
+                          fix="check the folder and permissions") from None
     try:
         with pye57.E57(tmp, mode="w") as e57:
             imf = e57.image_file
             imf.extensionsAdd(NAMESPACE_PREFIX, NAMESPACE_URI)
             _write_points(e57, lib, imf, model)
+        with open(tmp, "rb") as f:          # durable before it replaces an earlier model
+            os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         if os.path.exists(tmp):
             os.remove(tmp)
+        if isinstance(e, Exception) and not isinstance(e, (ValueError, TypeError)):
+            # OSError, or libE57's own exceptions (a full disk, a failed write)
+            raise OutputError(f"cannot write the E57 file: {e}", path=str(path),
+                              fix="check disk space and permissions; the previous file, if any, is intact") from None
         raise
     return path
 
